@@ -1,0 +1,16 @@
+//! diffpolicy: Diffusion Policy (Chi et al., RSS 2023) for robot learning, on libtorch (`tch`).
+//!
+//! Folders name the concepts:
+//! - [`diffusion`]: noise schedules, DDPM and DDIM sampling (diffusers' numerics);
+//! - [`nn`]: the noise-prediction networks and state-dict loading by reference key names;
+//! - [`data`]: normalization and the sequence sampler that cuts demonstrations into windows;
+//! - [`train`]: optimizer, LR schedule, EMA, checkpoints and the training loop;
+//! - [`policy`]: policies (diffusion, BC-MSE) and receding-horizon inference.
+pub mod data;
+pub mod diffusion;
+pub mod fixtures;
+pub mod nn;
+pub mod policy;
+pub mod train;
+
+pub use tch;

@@ -1,0 +1,1 @@
+//! Rendering (owned by the render work; see PUSHT.md §1 Rendering).
