@@ -1,6 +1,31 @@
 //! Push-T, faithful to the reference environment (gym-pusht 0.1.8 / diffusion_policy's `PushTEnv`).
 //!
-//! See `../shared/reference/PUSHT.md` for the facts this crate reproduces. No dependency on tch:
-//! the environment, its expert and its renderer are plain Rust.
+//! See `../shared/reference/PUSHT.md` for the facts this crate reproduces and `docs/PUSHT.md` for
+//! the measured fidelity. No dependency on tch: the environment, its expert and its renderer are
+//! plain Rust.
+//!
+//! * [`env::PushTEnv`]: reset(seed) / step(action) / observations;
+//! * [`vec_env::VecPushT`]: N environments stepped together (evaluation interface);
+//! * [`expert::PushTExpert`]: the scripted multimodal expert;
+//! * [`replay`]: replay recorded actions (`replay_actions`, `replay_safetensors`);
+//! * [`physics`]: the Chipmunk-faithful contact solver; [`coverage`], [`keypoints`], [`reset`],
+//!   [`numpy_rng`].
+pub mod coverage;
+pub mod env;
+pub mod error;
+pub mod expert;
 pub mod geometry;
+pub mod keypoints;
+pub mod numpy_rng;
+pub mod physics;
 pub mod render;
+pub mod replay;
+pub mod reset;
+pub mod vec_env;
+
+pub use env::{EnvConfig, ObsType, Observation, PushTEnv, StepInfo};
+pub use error::PushTError;
+pub use expert::PushTExpert;
+pub use replay::{replay_actions, replay_safetensors, ReplaySummary};
+pub use reset::ResetDistribution;
+pub use vec_env::VecPushT;

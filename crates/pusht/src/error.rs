@@ -1,0 +1,32 @@
+//! Errors of the Push-T crate (thiserror).
+use std::path::PathBuf;
+
+/// Everything the environment's fallible API can report.
+#[derive(Debug, thiserror::Error)]
+pub enum PushTError {
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A safetensors file could not be parsed or written.
+    #[error("{path}: invalid safetensors: {message}")]
+    Safetensors { path: PathBuf, message: String },
+    /// A required tensor is absent.
+    #[error("{path}: missing key `{key}`")]
+    MissingKey { path: PathBuf, key: String },
+    /// A tensor has the wrong shape.
+    #[error("{path}: key `{key}` has shape {found:?}, expected {expected}")]
+    BadShape { path: PathBuf, key: String, found: Vec<usize>, expected: String },
+    /// A tensor has the wrong dtype.
+    #[error("{path}: key `{key}` has dtype {found}, expected {expected}")]
+    BadDtype { path: PathBuf, key: String, found: String, expected: String },
+    /// The input holds no `E.states`/`E.actions` episode.
+    #[error("{path}: no episode (a prefix E with both `E.states` and `E.actions`) found")]
+    NoEpisodes { path: PathBuf },
+    /// A vectorized call got the wrong number of inputs.
+    #[error("expected {expected} {what}, got {found}")]
+    BatchSize { what: &'static str, expected: usize, found: usize },
+}
