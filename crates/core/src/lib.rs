@@ -5,12 +5,19 @@
 //! - [`nn`]: the noise-prediction networks and state-dict loading by reference key names;
 //! - [`data`]: normalization and the sequence sampler that cuts demonstrations into windows;
 //! - [`train`]: optimizer, LR schedule, EMA, checkpoints and the training loop;
-//! - [`policy`]: policies (diffusion, BC-MSE) and receding-horizon inference.
+//! - [`policy`]: policies (diffusion, BC-MSE) and receding-horizon inference;
+//! - [`tasks`] and [`eval`]: where demonstrations come from, and closed-loop evaluation;
+//! - [`config`]: TOML run configs with presets and `key=value` overrides.
+pub mod config;
+pub mod bench;
 pub mod data;
 pub mod diffusion;
+pub mod eval;
 pub mod fixtures;
+pub mod jobs;
 pub mod nn;
 pub mod policy;
+pub mod tasks;
 pub mod train;
 
 pub use tch;

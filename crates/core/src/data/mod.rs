@@ -1,1 +1,6 @@
-//! (module being written)
+//! Data: demonstrations in memory, diffusion_policy's LinearNormalizer and SequenceSampler.
+pub mod dataset;
+pub mod normalizer;
+pub mod sampler;
+
+pub use dataset::{DatasetError, EpisodeData, WindowDataset};

@@ -1,0 +1,268 @@
+//! Run configuration: one TOML document with `[task]`, `[policy]`, `[train]` and `[eval]` tables.
+//!
+//! Configs start from a built-in preset (the TOML files in `configs/` at the repository root,
+//! compiled in), optionally replaced by a user's TOML file, then patched with `--set key=value`
+//! overrides. Every key is checked: an unknown key is an error that names it, and the resolved
+//! config is stored in every checkpoint so a run can be reproduced or resumed exactly.
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use sha2::Digest;
+
+use crate::diffusion::SchedulerConfig;
+use crate::nn::ConditionalUnet1DConfig;
+use crate::train::ema::EmaConfig;
+
+/// Errors from reading, patching or validating a configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("invalid config {origin}: {message}")]
+    Parse { origin: String, message: String },
+    #[error("unknown config key `{key}`{hint}")]
+    UnknownKey { key: String, hint: String },
+    #[error("invalid override `{0}`: expected key=value")]
+    BadOverride(String),
+    #[error("unknown preset `{name}` (available: {available})")]
+    UnknownPreset { name: String, available: String },
+    #[error("invalid config value for `{key}`: {message}")]
+    Invalid { key: String, message: String },
+}
+
+/// Which data a run trains on and which environment evaluates it.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TaskConfig {
+    /// `obstacle` (the built-in multimodal 2-D task).
+    pub name: String,
+    /// Number of scripted demonstrations to generate when the task makes its own data.
+    pub n_demos: usize,
+    /// Seed of the demonstration generator.
+    pub demo_seed: u64,
+    /// Geometry and dynamics of the obstacle task (defaults: the documented layout).
+    #[serde(default)]
+    pub obstacle: diffpolicy_obstacle::ObstacleConfig,
+}
+
+/// The kind of policy head trained on the windows.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyKind {
+    /// Denoising diffusion over the action chunk (Chi et al. 2023).
+    Diffusion,
+    /// Behaviour cloning by mean-squared-error regression of the action chunk.
+    BcMse,
+}
+
+/// Policy windows and networks.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    pub kind: PolicyKind,
+    /// Prediction horizon T (actions per sampled chunk).
+    pub horizon: usize,
+    /// Observation history T_o.
+    pub n_obs_steps: usize,
+    /// Actions executed per chunk T_e (receding horizon).
+    pub n_action_steps: usize,
+    /// The noise predictor. `input_dim` and `global_cond_dim` are filled in from the data.
+    pub unet: ConditionalUnet1DConfig,
+    pub scheduler: SchedulerConfig,
+}
+
+/// The optimisation loop.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingConfig {
+    pub seed: u64,
+    /// Optimizer steps (batches) in total.
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub betas: [f64; 2],
+    pub eps: f64,
+    pub weight_decay: f64,
+    /// `cosine`, `constant` or `constant_with_warmup`.
+    pub lr_scheduler: String,
+    pub lr_warmup_steps: usize,
+    /// Clip the global gradient norm to this value; 0 disables clipping.
+    pub grad_clip_norm: f64,
+    pub use_ema: bool,
+    #[serde(default)]
+    pub ema: EmaConfig,
+    /// Share of episodes held out for validation.
+    pub val_ratio: f64,
+    /// Cap on training episodes (0 = all).
+    pub max_train_episodes: usize,
+    pub log_every: usize,
+    pub checkpoint_every: usize,
+    /// Torch intra-op threads (0 = libtorch's default).
+    pub threads: usize,
+}
+
+/// Closed-loop evaluation.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    pub episodes: usize,
+    pub seed: u64,
+    pub max_steps: usize,
+    /// Denoising steps at inference (0: the scheduler's own setting).
+    pub num_inference_steps: usize,
+}
+
+/// A whole run.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub task: TaskConfig,
+    pub policy: PolicyConfig,
+    pub train: TrainingConfig,
+    pub eval: EvalConfig,
+}
+
+/// Built-in presets: name, TOML text.
+pub const PRESETS: &[(&str, &str)] = &[
+    ("obstacle", include_str!("../../../configs/obstacle.toml")),
+    ("obstacle-tiny", include_str!("../../../configs/obstacle-tiny.toml")),
+];
+
+impl RunConfig {
+    /// The named built-in preset.
+    pub fn preset(name: &str) -> Result<Self, ConfigError> {
+        let text = preset_text(name)?;
+        Self::from_toml_str(text, &format!("preset `{name}`"))
+    }
+
+    /// Parses a TOML document (`origin` names it in errors).
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let value: toml::Value =
+            toml::from_str(text).map_err(|e| ConfigError::Parse { origin: origin.to_string(), message: e.to_string() })?;
+        Self::from_value(value, origin)
+    }
+
+    /// Reads a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    fn from_value(value: toml::Value, origin: &str) -> Result<Self, ConfigError> {
+        let cfg: RunConfig = value
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse { origin: origin.to_string(), message: e.to_string() })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Applies `key=value` overrides (dotted keys, TOML values; bare words are strings).
+    /// Every key must already exist in the config.
+    pub fn with_overrides(self, overrides: &[String]) -> Result<Self, ConfigError> {
+        if overrides.is_empty() {
+            return Ok(self);
+        }
+        let mut value = toml::Value::try_from(&self)
+            .map_err(|e| ConfigError::Parse { origin: "resolved config".into(), message: e.to_string() })?;
+        for ov in overrides {
+            let (key, raw) = ov.split_once('=').ok_or_else(|| ConfigError::BadOverride(ov.clone()))?;
+            let key = key.trim();
+            set_path(&mut value, key, parse_value(raw.trim()))?;
+        }
+        Self::from_value(value, "--set overrides")
+    }
+
+    /// Checks cross-field invariants.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let p = &self.policy;
+        let invalid = |key: &str, message: String| Err(ConfigError::Invalid { key: key.into(), message });
+        if p.n_obs_steps == 0 {
+            return invalid("policy.n_obs_steps", "must be at least 1".into());
+        }
+        if p.n_action_steps == 0 || p.n_obs_steps - 1 + p.n_action_steps > p.horizon {
+            return invalid(
+                "policy.n_action_steps",
+                format!(
+                    "need 1 <= n_action_steps and n_obs_steps - 1 + n_action_steps <= horizon ({} - 1 + {} > {})",
+                    p.n_obs_steps, p.n_action_steps, p.horizon
+                ),
+            );
+        }
+        let levels = p.unet.down_dims.len();
+        if levels == 0 {
+            return invalid("policy.unet.down_dims", "must list at least one width".into());
+        }
+        let div = 1usize << (levels - 1);
+        if p.horizon % div != 0 {
+            return invalid("policy.horizon", format!("must be divisible by 2^(len(down_dims)-1) = {div}"));
+        }
+        let t = &self.train;
+        if t.batch_size == 0 {
+            return invalid("train.batch_size", "must be at least 1".into());
+        }
+        if !["cosine", "constant", "constant_with_warmup"].contains(&t.lr_scheduler.as_str()) {
+            return invalid("train.lr_scheduler", format!("`{}` is not one of cosine, constant, constant_with_warmup", t.lr_scheduler));
+        }
+        if !(0.0..1.0).contains(&t.val_ratio) {
+            return invalid("train.val_ratio", "must be in [0, 1)".into());
+        }
+        if self.task.name != "obstacle" {
+            return invalid("task.name", format!("unknown task `{}` (available: obstacle)", self.task.name));
+        }
+        Ok(())
+    }
+
+    /// The config as TOML text.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# config could not be serialized: {e}\n"))
+    }
+
+    /// A short hash of the resolved config (hex SHA-256 prefix), for reports.
+    pub fn hash(&self) -> String {
+        let digest = sha2::Sha256::digest(self.to_toml().as_bytes());
+        digest.iter().take(8).map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+/// The TOML text of a built-in preset.
+pub fn preset_text(name: &str) -> Result<&'static str, ConfigError> {
+    PRESETS.iter().find(|(n, _)| *n == name).map(|(_, t)| *t).ok_or_else(|| ConfigError::UnknownPreset {
+        name: name.to_string(),
+        available: PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "),
+    })
+}
+
+fn parse_value(raw: &str) -> toml::Value {
+    // A TOML value if it parses as one (numbers, booleans, arrays, quoted strings), else a bare string.
+    toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()))
+}
+
+fn set_path(root: &mut toml::Value, key: &str, value: toml::Value) -> Result<(), ConfigError> {
+    let parts: Vec<&str> = key.split('.').collect();
+    let Some((last, tables)) = parts.split_last() else {
+        return Err(ConfigError::BadOverride(key.to_string()));
+    };
+    let mut node = root;
+    for (i, part) in tables.iter().enumerate() {
+        let unknown = |node: &toml::Value| {
+            let mut known: Vec<String> = node.as_table().map(|t| t.keys().cloned().collect()).unwrap_or_default();
+            known.sort();
+            ConfigError::UnknownKey {
+                key: key.to_string(),
+                hint: format!(" (`{}` is not a table; known keys there: {})", parts[..=i].join("."), known.join(", ")),
+            }
+        };
+        if !node.get(*part).is_some_and(|v| v.is_table()) {
+            return Err(unknown(node));
+        }
+        node = node.get_mut(*part).ok_or_else(|| ConfigError::BadOverride(key.to_string()))?;
+    }
+    // A key absent here may be an unset optional field: serde's deny_unknown_fields names it if not.
+    let table = node.as_table_mut().ok_or_else(|| ConfigError::BadOverride(key.to_string()))?;
+    table.insert(last.to_string(), value);
+    Ok(())
+}

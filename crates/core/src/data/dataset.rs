@@ -1,0 +1,151 @@
+//! Demonstrations in memory, and the batches of training windows cut from them.
+//!
+//! A dataset is diffusion_policy's replay buffer flattened to two arrays, `obs` (N, Do) and
+//! `action` (N, Da), with `episode_ends` (exclusive cumulative ends). Windows follow
+//! diffusion_policy's SequenceSampler: `horizon` consecutive steps, padded before by
+//! T_o − 1 and after by T_e − 1 steps with copies of the episode's first and last frames.
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use tch::Tensor;
+
+use super::sampler::SequenceSampler;
+
+/// Errors for malformed datasets.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("dataset {origin} has no episodes")]
+    Empty { origin: String },
+    #[error("dataset {origin}: {message}")]
+    Invalid { origin: String, message: String },
+}
+
+/// Observations and actions of a set of episodes.
+#[derive(Clone, Debug)]
+pub struct EpisodeData {
+    /// Where the data came from (a path or a generator), for messages.
+    pub origin: String,
+    pub obs: Vec<f32>,
+    pub obs_dim: usize,
+    pub action: Vec<f32>,
+    pub action_dim: usize,
+    pub episode_ends: Vec<usize>,
+}
+
+impl EpisodeData {
+    /// Checks that the arrays and episode ends agree.
+    pub fn validate(&self) -> Result<(), DatasetError> {
+        let invalid = |message: String| DatasetError::Invalid { origin: self.origin.clone(), message };
+        if self.episode_ends.is_empty() {
+            return Err(DatasetError::Empty { origin: self.origin.clone() });
+        }
+        if self.obs_dim == 0 || self.action_dim == 0 {
+            return Err(invalid(format!("obs_dim {} / action_dim {} must be positive", self.obs_dim, self.action_dim)));
+        }
+        let n = self.len();
+        if self.obs.len() != n * self.obs_dim || self.action.len() != n * self.action_dim {
+            return Err(invalid(format!(
+                "obs has {} values and action {} values, expected {} x {} and {} x {} (episode_ends ends at {n})",
+                self.obs.len(),
+                self.action.len(),
+                n,
+                self.obs_dim,
+                n,
+                self.action_dim
+            )));
+        }
+        let mut prev = 0;
+        for (i, &e) in self.episode_ends.iter().enumerate() {
+            if e <= prev && !(i == 0 && e > 0) {
+                return Err(invalid(format!("episode_ends[{i}] = {e} is not greater than the previous end {prev}")));
+            }
+            prev = e;
+        }
+        if self.obs.iter().chain(&self.action).any(|v| !v.is_finite()) {
+            return Err(invalid("obs or action holds NaN or Inf".into()));
+        }
+        Ok(())
+    }
+
+    /// Total steps.
+    pub fn len(&self) -> usize {
+        self.episode_ends.last().copied().unwrap_or(0)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn n_episodes(&self) -> usize {
+        self.episode_ends.len()
+    }
+}
+
+/// Training windows over a subset of episodes.
+pub struct WindowDataset<'a> {
+    data: &'a EpisodeData,
+    sampler: SequenceSampler,
+    horizon: usize,
+}
+
+impl<'a> WindowDataset<'a> {
+    /// Windows of `horizon` steps over the episodes where `episode_mask` is true.
+    pub fn new(
+        data: &'a EpisodeData,
+        episode_mask: &[bool],
+        horizon: usize,
+        pad_before: usize,
+        pad_after: usize,
+    ) -> Result<Self, DatasetError> {
+        data.validate()?;
+        let sampler = SequenceSampler::new(&data.episode_ends, horizon, pad_before, pad_after, episode_mask)
+            .map_err(|e| DatasetError::Invalid { origin: data.origin.clone(), message: e.to_string() })?;
+        if sampler.len() == 0 {
+            return Err(DatasetError::Empty { origin: format!("{} (no windows for the selected episodes)", data.origin) });
+        }
+        Ok(Self { data, sampler, horizon })
+    }
+
+    pub fn len(&self) -> usize {
+        self.sampler.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.sampler.len() == 0
+    }
+
+    /// The windows at `indices`, stacked.
+    ///
+    /// # Shapes
+    /// returns obs (B, T, Do) and action (B, T, Da), raw.
+    pub fn batch(&self, indices: &[usize]) -> (Tensor, Tensor) {
+        let (t, dobs, dact) = (self.horizon, self.data.obs_dim, self.data.action_dim);
+        let mut obs = Vec::with_capacity(indices.len() * t * dobs);
+        let mut act = Vec::with_capacity(indices.len() * t * dact);
+        for &i in indices {
+            obs.extend(self.sampler.sample_window(i, &self.data.obs, dobs));
+            act.extend(self.sampler.sample_window(i, &self.data.action, dact));
+        }
+        let b = indices.len() as i64;
+        (
+            Tensor::from_slice(&obs).reshape([b, t as i64, dobs as i64]),
+            Tensor::from_slice(&act).reshape([b, t as i64, dact as i64]),
+        )
+    }
+
+    /// The window indices of optimizer step `step`: each epoch visits the windows in a fresh
+    /// seeded permutation, in batches of `batch_size` (a last partial batch is dropped; when
+    /// there are fewer windows than a batch, the epoch is one batch drawn with replacement).
+    /// A pure function of `(seed, step)`, so a resumed run sees exactly the same batches.
+    pub fn batch_indices(&self, seed: u64, step: usize, batch_size: usize) -> Vec<usize> {
+        let n = self.len();
+        let per_epoch = (n / batch_size).max(1);
+        let (epoch, k) = (step / per_epoch, step % per_epoch);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0000_0000_0000 ^ epoch as u64);
+        if n < batch_size {
+            return (0..batch_size).map(|_| rng.gen_range(0..n)).collect();
+        }
+        let mut perm: Vec<usize> = (0..n).collect();
+        perm.shuffle(&mut rng);
+        perm[k * batch_size..(k + 1) * batch_size].to_vec()
+    }
+}

@@ -1,0 +1,2 @@
+//! Closed-loop evaluation of policies in their environments.
+pub mod obstacle;

@@ -1,0 +1,134 @@
+//! Evaluation on the obstacle task: N seeded episodes stepped together, one batched policy
+//! call per re-plan, with success rate and the share of left and right passes.
+use std::path::Path;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use diffpolicy_obstacle::{plot_rollouts, ObstacleConfig, Side, VecObstacleEnv};
+
+use crate::diffusion::NoiseSource;
+use crate::policy::{RecedingHorizon, UnetPolicy};
+
+/// One episode's result.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct EpisodeResult {
+    pub seed: u64,
+    pub success: bool,
+    pub collided: bool,
+    pub steps: usize,
+    pub side: Side,
+}
+
+/// The whole evaluation, as written to `eval.json`.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct EvalReport {
+    pub task: String,
+    pub checkpoint: Option<String>,
+    pub config_hash: Option<String>,
+    pub policy_kind: String,
+    pub num_inference_steps: usize,
+    pub n_episodes: usize,
+    pub success_rate: f64,
+    pub collision_rate: f64,
+    /// Share of all episodes that passed the obstacle on the left / right.
+    pub left_share: f64,
+    pub right_share: f64,
+    pub wall_s: f64,
+    pub policy_calls: usize,
+    pub episodes: Vec<EpisodeResult>,
+}
+
+/// Options of one evaluation.
+pub struct EvalOptions<'a> {
+    pub episodes: usize,
+    pub seed: u64,
+    pub max_steps: usize,
+    pub num_inference_steps: usize,
+    pub out_dir: Option<&'a Path>,
+    pub quiet: bool,
+    pub title: String,
+}
+
+/// Runs `opts.episodes` episodes with seeds `seed, seed+1, …`; writes `eval.json` and
+/// `rollouts.png` into `out_dir` when given.
+pub fn evaluate(
+    policy: &UnetPolicy,
+    env_cfg: &ObstacleConfig,
+    opts: &EvalOptions,
+    noise: &mut dyn NoiseSource,
+) -> anyhow::Result<EvalReport> {
+    let t0 = std::time::Instant::now();
+    let mut cfg = env_cfg.clone();
+    cfg.max_steps = opts.max_steps;
+    let n = opts.episodes;
+    let seeds: Vec<u64> = (0..n as u64).map(|i| opts.seed + i).collect();
+    let mut env = VecObstacleEnv::new(cfg.clone(), n);
+    let first = env.reset_all(&seeds);
+    let mut runner = RecedingHorizon::new(n, policy);
+    for (i, o) in first.iter().enumerate() {
+        runner.reset(i, o);
+    }
+    let pb = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(opts.max_steps as u64) };
+    pb.set_style(
+        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} env steps  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb.set_prefix(format!("eval {}", opts.title));
+    for _ in 0..opts.max_steps {
+        let active = env.active();
+        if !active.iter().any(|&a| a) {
+            break;
+        }
+        let acts = runner.act(policy, &active, opts.num_inference_steps, noise)?;
+        let actions: Vec<[f32; 2]> = acts.iter().map(|a| a.as_ref().map(|v| [v[0], v[1]]).unwrap_or([f32::NAN; 2])).collect();
+        let results = env.step(&actions);
+        for (i, r) in results.iter().enumerate() {
+            if active[i] {
+                runner.observe(i, &r.obs);
+            }
+        }
+        pb.inc(1);
+        pb.set_message(format!("{} running", env.active().iter().filter(|&&a| a).count()));
+    }
+    pb.finish_and_clear();
+
+    let outcomes = env.outcomes();
+    let episodes: Vec<EpisodeResult> = outcomes
+        .iter()
+        .zip(&seeds)
+        .map(|(o, &seed)| EpisodeResult { seed, success: o.success, collided: o.collided, steps: o.steps, side: o.side })
+        .collect();
+    let share = |f: &dyn Fn(&EpisodeResult) -> bool| episodes.iter().filter(|e| f(e)).count() as f64 / n.max(1) as f64;
+    let report = EvalReport {
+        task: "obstacle".into(),
+        checkpoint: None,
+        config_hash: None,
+        policy_kind: format!("{:?}", policy.cfg.kind),
+        num_inference_steps: opts.num_inference_steps,
+        n_episodes: n,
+        success_rate: share(&|e| e.success),
+        collision_rate: share(&|e| e.collided),
+        left_share: share(&|e| e.side == Side::Left),
+        right_share: share(&|e| e.side == Side::Right),
+        wall_s: t0.elapsed().as_secs_f64(),
+        policy_calls: runner.plans,
+        episodes,
+    };
+    if let Some(dir) = opts.out_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let trajectories: Vec<(Vec<[f32; 2]>, bool)> =
+            env.envs().iter().zip(&outcomes).map(|(e, o)| (e.trajectory().to_vec(), o.success)).collect();
+        plot_rollouts(&dir.join("rollouts.png"), &cfg, &trajectories, &opts.title)?;
+        write_json(&dir.join("eval.json"), &report)?;
+    }
+    Ok(report)
+}
+
+/// Writes a JSON report (pretty) atomically.
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    crate::train::checkpoint::write_atomic(path, text.as_bytes())?;
+    Ok(())
+}

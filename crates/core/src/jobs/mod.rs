@@ -1,0 +1,2 @@
+//! Whole jobs that the CLI runs: train-then-evaluate, and the quickstart comparison.
+pub mod quickstart;

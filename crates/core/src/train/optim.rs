@@ -1,0 +1,179 @@
+//! AdamW (Loshchilov & Hutter, 2019), written on tensors so its state can be checkpointed.
+//!
+//! Matches `torch.optim.AdamW` (non-fused, `amsgrad=False`, `maximize=False`) step for step:
+//!
+//! ```text
+//! θ ← θ·(1 − lr·λ)                      decoupled weight decay (only where enabled)
+//! m ← β₁·m + (1 − β₁)·g                 (torch: m.lerp_(g, 1 − β₁))
+//! v ← β₂·v + (1 − β₂)·g²
+//! θ ← θ − lr/(1 − β₁ᵗ) · m / (√v/√(1 − β₂ᵗ) + ε)
+//! ```
+//!
+//! tch's own optimizers keep their moments inside libtorch where they cannot be saved, so a
+//! resumed run would restart its moments from zero. Owning the state makes resume exact.
+use tch::{Kind, Tensor};
+
+/// AdamW hyper-parameters (defaults: diffusion_policy's Push-T settings).
+#[derive(serde::Serialize, serde::Deserialize, Clone, Debug, PartialEq)]
+pub struct AdamWConfig {
+    pub lr: f64,
+    pub betas: [f64; 2],
+    pub eps: f64,
+    pub weight_decay: f64,
+}
+
+impl Default for AdamWConfig {
+    fn default() -> Self {
+        Self { lr: 1e-4, betas: [0.95, 0.999], eps: 1e-8, weight_decay: 1e-6 }
+    }
+}
+
+struct Slot {
+    name: String,
+    param: Tensor,
+    exp_avg: Tensor,
+    exp_avg_sq: Tensor,
+    decay: bool,
+}
+
+/// AdamW over a fixed, named set of parameters (sorted by name).
+pub struct AdamW {
+    cfg: AdamWConfig,
+    slots: Vec<Slot>,
+    step: i64,
+}
+
+impl AdamW {
+    /// `params`: (name, tensor, apply weight decay?). Tensors are shallow clones of the model's
+    /// variables, so updates land in the model.
+    pub fn new(cfg: AdamWConfig, mut params: Vec<(String, Tensor, bool)>) -> Self {
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let slots = params
+            .into_iter()
+            .map(|(name, param, decay)| {
+                let exp_avg = param.zeros_like().detach();
+                let exp_avg_sq = param.zeros_like().detach();
+                Slot { name, param, exp_avg, exp_avg_sq, decay }
+            })
+            .collect();
+        Self { cfg, slots, step: 0 }
+    }
+
+    /// All trainable variables of a VarStore, with weight decay on all of them (as
+    /// diffusion_policy's U-Net workspaces configure it).
+    pub fn for_var_store(cfg: AdamWConfig, vs: &tch::nn::VarStore) -> Self {
+        let params = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| t.requires_grad())
+            .map(|(n, t)| (n, t, true))
+            .collect();
+        Self::new(cfg, params)
+    }
+
+    /// Number of steps taken.
+    pub fn step_count(&self) -> i64 {
+        self.step
+    }
+
+    pub fn config(&self) -> &AdamWConfig {
+        &self.cfg
+    }
+
+    /// Clears the gradients of all parameters.
+    pub fn zero_grad(&mut self) {
+        for s in &mut self.slots {
+            let mut g = s.param.grad();
+            if g.defined() {
+                let _ = g.detach_().zero_();
+            }
+        }
+    }
+
+    /// Global L2 norm of the gradients (0 when none are defined).
+    pub fn grad_norm(&self) -> f64 {
+        let _guard = tch::no_grad_guard();
+        let mut total = 0.0f64;
+        for s in &self.slots {
+            let g = s.param.grad();
+            if g.defined() {
+                total += g.pow_tensor_scalar(2).sum(Kind::Double).double_value(&[]);
+            }
+        }
+        total.sqrt()
+    }
+
+    /// Scales gradients so their global norm is at most `max_norm` (torch's clip_grad_norm_,
+    /// with its 1e-6 guard). Returns the norm before clipping.
+    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
+        let norm = self.grad_norm();
+        let coef = max_norm / (norm + 1e-6);
+        if coef < 1.0 {
+            let _guard = tch::no_grad_guard();
+            for s in &mut self.slots {
+                let mut g = s.param.grad();
+                if g.defined() {
+                    let _ = g.g_mul_scalar_(coef);
+                }
+            }
+        }
+        norm
+    }
+
+    /// One AdamW update at learning rate `lr`.
+    pub fn step(&mut self, lr: f64) {
+        let _guard = tch::no_grad_guard();
+        self.step += 1;
+        let [b1, b2] = self.cfg.betas;
+        let bc1 = 1.0 - b1.powi(self.step as i32);
+        let bc2 = 1.0 - b2.powi(self.step as i32);
+        let step_size = lr / bc1;
+        let bc2_sqrt = bc2.sqrt();
+        for s in &mut self.slots {
+            let g = s.param.grad();
+            if !g.defined() {
+                continue;
+            }
+            if s.decay && self.cfg.weight_decay != 0.0 {
+                let _ = s.param.g_mul_scalar_(1.0 - lr * self.cfg.weight_decay);
+            }
+            let _ = s.exp_avg.lerp_(&g, 1.0 - b1);
+            let _ = s.exp_avg_sq.g_mul_scalar_(b2);
+            let _ = s.exp_avg_sq.g_add_(&(&g * &g * (1.0 - b2)));
+            let denom = s.exp_avg_sq.sqrt() / bc2_sqrt + self.cfg.eps;
+            let _ = s.param.g_sub_(&(s.exp_avg.g_div(&denom) * step_size));
+        }
+    }
+
+    /// The optimizer state as named tensors (`<param>.exp_avg`, `<param>.exp_avg_sq`) plus `step`.
+    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.slots.len() + 1);
+        for s in &self.slots {
+            out.push((format!("{}.exp_avg", s.name), s.exp_avg.shallow_clone()));
+            out.push((format!("{}.exp_avg_sq", s.name), s.exp_avg_sq.shallow_clone()));
+        }
+        out.push(("step".to_string(), Tensor::from_slice(&[self.step])));
+        out
+    }
+
+    /// Restores the state written by [`AdamW::state_tensors`]; names must match exactly.
+    pub fn load_state(&mut self, get: &dyn Fn(&str) -> Option<Tensor>) -> Result<(), String> {
+        let _guard = tch::no_grad_guard();
+        let mut missing = Vec::new();
+        for s in &mut self.slots {
+            for (suffix, dst) in [("exp_avg", &mut s.exp_avg), ("exp_avg_sq", &mut s.exp_avg_sq)] {
+                let key = format!("{}.{suffix}", s.name);
+                match get(&key) {
+                    Some(t) if t.size() == dst.size() => dst.copy_(&t),
+                    Some(t) => return Err(format!("`{key}` has shape {:?}, expected {:?}", t.size(), dst.size())),
+                    None => missing.push(key),
+                }
+            }
+        }
+        if !missing.is_empty() {
+            return Err(format!("missing optimizer state: {}", missing.join(", ")));
+        }
+        self.step = get("step").map(|t| t.int64_value(&[0])).ok_or("missing optimizer state: step")?;
+        Ok(())
+    }
+}

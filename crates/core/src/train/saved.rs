@@ -1,0 +1,127 @@
+//! Saving and restoring a run: the policy, its EMA copy, the optimizer and the loop state in
+//! one atomic checkpoint (see [`super::checkpoint`]), and loading a policy back for inference.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+
+use crate::config::RunConfig;
+use crate::data::dataset::EpisodeData;
+use crate::data::normalizer::LinearNormalizer;
+use crate::nn::state_dict;
+use crate::policy::UnetPolicy;
+use crate::train::checkpoint::{Checkpoint, CheckpointError, FORMAT};
+use crate::train::ema::Ema;
+use crate::train::optim::AdamW;
+
+/// The loop state stored beside the tensors.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct LoopState {
+    pub step: usize,
+    pub seed: u64,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    pub data_origin: String,
+    pub n_episodes: usize,
+    /// How the random streams are derived: they are re-seeded from (seed, step) every step.
+    pub rng: String,
+}
+
+/// `run_dir/checkpoints/latest.safetensors`.
+pub fn latest_path(run_dir: &Path) -> PathBuf {
+    run_dir.join("checkpoints").join("latest.safetensors")
+}
+
+/// Writes the whole training state atomically.
+pub fn save(
+    path: &Path,
+    cfg: &RunConfig,
+    policy: &UnetPolicy,
+    ema: &Ema,
+    opt: &AdamW,
+    step: usize,
+    data: &EpisodeData,
+) -> anyhow::Result<()> {
+    let mut ck = Checkpoint::default();
+    ck.tensors.extend(policy.vs.variables());
+    ck.tensors.extend(policy.normalizer.to_named_tensors());
+    ck.insert_group("ema", ema.named_tensors());
+    ck.insert_group("optim", opt.state_tensors());
+    let state = LoopState {
+        step,
+        seed: cfg.train.seed,
+        obs_dim: policy.obs_dim,
+        action_dim: policy.action_dim,
+        data_origin: data.origin.clone(),
+        n_episodes: data.n_episodes(),
+        rng: "torch and batch generators re-seeded from step_seed(seed, step) every step".into(),
+    };
+    ck.metadata.insert("format".into(), FORMAT.into());
+    ck.metadata.insert("config".into(), cfg.to_toml());
+    ck.metadata.insert("state".into(), serde_json::to_string(&state)?);
+    ck.metadata.insert("ema_step".into(), ema.num_updates().to_string());
+    ck.save(path)?;
+    Ok(())
+}
+
+/// Reads a checkpoint's config and loop state.
+pub fn read_header(ck: &Checkpoint, path: &Path) -> anyhow::Result<(RunConfig, LoopState)> {
+    let format = ck.meta("format", path)?;
+    if format != FORMAT {
+        return Err(CheckpointError::Content {
+            path: path.display().to_string(),
+            message: format!("format `{format}` is not `{FORMAT}`"),
+        }
+        .into());
+    }
+    let cfg = RunConfig::from_toml_str(ck.meta("config", path)?, &format!("config stored in {}", path.display()))?;
+    let state: LoopState = serde_json::from_str(ck.meta("state", path)?)
+        .with_context(|| format!("checkpoint {}: metadata `state` is not valid", path.display()))?;
+    Ok((cfg, state))
+}
+
+/// Restores policy weights, EMA and optimizer from `path`; returns the step to continue from.
+pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut UnetPolicy, ema: &mut Ema, opt: &mut AdamW) -> anyhow::Result<usize> {
+    let ck = Checkpoint::load(path)?;
+    let (saved_cfg, state) = read_header(&ck, path)?;
+    if saved_cfg != *cfg {
+        anyhow::bail!(
+            "cannot resume from {}: its config differs from this run's (hash {} vs {}); resume with the same config, or start a new run folder",
+            path.display(),
+            saved_cfg.hash(),
+            cfg.hash()
+        );
+    }
+    let model = model_weights(&ck, "model.");
+    state_dict::load_into(&mut policy.vs, &model, "").with_context(|| format!("checkpoint {}", path.display()))?;
+    let ema_step: u64 = ck.meta("ema_step", path)?.parse().with_context(|| format!("checkpoint {}: bad ema_step", path.display()))?;
+    ema.load_named(&ck.group("ema"), ema_step).map_err(|e| anyhow::anyhow!("checkpoint {}: EMA: {e}", path.display()))?;
+    let optim = ck.group("optim");
+    opt.load_state(&|k| optim.get(k).map(|t| t.shallow_clone()))
+        .map_err(|e| anyhow::anyhow!("checkpoint {}: {e}", path.display()))?;
+    Ok(state.step)
+}
+
+/// A policy loaded from a checkpoint for inference, with its EMA weights when the run used
+/// EMA (and `prefer_ema`), and the run's config and state.
+pub fn load_policy(path: &Path, prefer_ema: bool) -> anyhow::Result<(UnetPolicy, RunConfig, LoopState)> {
+    let ck = Checkpoint::load(path)?;
+    let (cfg, state) = read_header(&ck, path)?;
+    let normalizer = LinearNormalizer::from_named_tensors(&ck.tensors)
+        .map_err(|e| anyhow::anyhow!("checkpoint {}: normalizer: {e}", path.display()))?;
+    let mut policy = UnetPolicy::new(&cfg.policy, state.obs_dim, state.action_dim, normalizer, tch::Device::cuda_if_available())?;
+    let use_ema = prefer_ema && cfg.train.use_ema;
+    let model = model_weights(&ck, if use_ema { "ema.model." } else { "model." });
+    state_dict::load_into(&mut policy.vs, &model, "").with_context(|| format!("checkpoint {}", path.display()))?;
+    Ok((policy, cfg, state))
+}
+
+/// The network weights stored under `prefix` (`model.` or `ema.model.`), renamed to the
+/// policy's own variable names (`model.*`).
+fn model_weights(ck: &Checkpoint, prefix: &str) -> BTreeMap<String, tch::Tensor> {
+    ck.tensors
+        .iter()
+        .filter_map(|(k, t)| k.strip_prefix(prefix).map(|rest| (format!("model.{rest}"), t.shallow_clone())))
+        .collect()
+}

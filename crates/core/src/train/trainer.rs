@@ -1,0 +1,167 @@
+//! The training loop, top to bottom: data → normalizer → policy → AdamW + cosine LR + EMA →
+//! checkpoints, metrics and a loss plot.
+//!
+//! Determinism: every random draw of step `k` (the batch, the diffusion noise and timesteps)
+//! comes from generators re-seeded from `(seed, k)`, so the stream is a pure function of the
+//! step. A checkpoint therefore only needs the step to resume exactly: N steps, a resume and M
+//! more give the same weights as N + M uninterrupted steps.
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use tch::Device;
+
+use crate::config::RunConfig;
+use crate::data::dataset::{EpisodeData, WindowDataset};
+use crate::data::normalizer::LinearNormalizer;
+use crate::data::sampler;
+use crate::policy::UnetPolicy;
+use crate::train::ema::Ema;
+use crate::train::lr_schedule::LrSchedule;
+use crate::train::optim::{AdamW, AdamWConfig};
+use crate::train::{metrics, plot, saved};
+
+/// Options that are not part of the run's config.
+#[derive(Clone, Debug, Default)]
+pub struct TrainOptions {
+    /// Continue from `run_dir/checkpoints/latest.safetensors` if it exists.
+    pub resume: bool,
+    /// Hide the progress bar (tests).
+    pub quiet: bool,
+    /// Stop after this many steps in this invocation (simulates an interruption; tests).
+    pub stop_after: Option<usize>,
+}
+
+/// What a training run produced.
+#[derive(Debug, Clone)]
+pub struct TrainOutcome {
+    pub step: usize,
+    pub checkpoint: PathBuf,
+    pub final_loss: f64,
+    pub wall_s: f64,
+    pub num_params: i64,
+}
+
+/// The step's seed: a SplitMix64 mix of the run seed and the step.
+pub fn step_seed(seed: u64, step: usize) -> u64 {
+    let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(step as u64 + 1));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Trains `cfg.policy` on `data`, writing into `run_dir`.
+pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
+    let t0 = Instant::now();
+    let tc = &cfg.train;
+    if tc.threads > 0 {
+        tch::set_num_threads(tc.threads as i32);
+    }
+    let device = Device::cuda_if_available();
+    std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
+    let ckpt_path = saved::latest_path(run_dir);
+
+    // Data: normalizer over all episodes (as diffusion_policy), windows over the train split.
+    data.validate()?;
+    let normalizer = LinearNormalizer::fit_fields(&[("obs", &data.obs, data.obs_dim), ("action", &data.action, data.action_dim)])?;
+    let val_mask = sampler::get_val_mask(data.n_episodes(), tc.val_ratio, tc.seed);
+    let mut train_mask: Vec<bool> = val_mask.iter().map(|v| !v).collect();
+    if tc.max_train_episodes > 0 {
+        train_mask = sampler::downsample_mask(&train_mask, tc.max_train_episodes, tc.seed);
+    }
+    let p = &cfg.policy;
+    let (pad_before, pad_after) = (p.n_obs_steps - 1, p.n_action_steps - 1);
+    let windows = WindowDataset::new(data, &train_mask, p.horizon, pad_before, pad_after)?;
+    let val_windows = if val_mask.iter().any(|&v| v) {
+        Some(WindowDataset::new(data, &val_mask, p.horizon, pad_before, pad_after)?)
+    } else {
+        None
+    };
+
+    // Model, optimizer, schedule, EMA.
+    tch::manual_seed(tc.seed as i64);
+    let mut policy = UnetPolicy::new(p, data.obs_dim, data.action_dim, normalizer, device)?;
+    let adam = AdamWConfig { lr: tc.lr, betas: tc.betas, eps: tc.eps, weight_decay: tc.weight_decay };
+    let mut opt = AdamW::for_var_store(adam, &policy.vs);
+    let mut ema = Ema::new(&policy.vs, tc.ema.clone())?;
+    let lr_schedule = LrSchedule::from_name(&tc.lr_scheduler, tc.lr_warmup_steps, tc.steps)?;
+    let mut step = 0usize;
+    if opts.resume && ckpt_path.exists() {
+        step = saved::restore(&ckpt_path, cfg, &mut policy, &mut ema, &mut opt)?;
+        tracing::info!("resumed from {} at step {step}", ckpt_path.display());
+    }
+    let mut log = metrics::MetricsLog::open(&run_dir.join("metrics.jsonl"), step)?;
+
+    let pb = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(tc.steps as u64) };
+    pb.set_style(
+        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} steps  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb.set_prefix(format!("train {:?}", p.kind));
+    pb.set_position(step as u64);
+
+    let stop = opts.stop_after.map(|n| (step + n).min(tc.steps)).unwrap_or(tc.steps);
+    let (mut loss_sum, mut loss_n, mut last_loss) = (0.0f64, 0usize, f64::NAN);
+    while step < stop {
+        // One step: seeded batch and noise, loss, backward, clip, AdamW, EMA.
+        let seed = step_seed(tc.seed, step);
+        tch::manual_seed(seed as i64);
+        let idx = windows.batch_indices(tc.seed, step, tc.batch_size);
+        let (obs, action) = windows.batch(&idx);
+        let loss = policy.compute_loss(&obs.to_device(device), &action.to_device(device))?;
+        opt.zero_grad();
+        loss.f_backward()?;
+        let grad_norm = if tc.grad_clip_norm > 0.0 { Some(opt.clip_grad_norm(tc.grad_clip_norm)) } else { None };
+        let lr = tc.lr * lr_schedule.lr_factor(step);
+        opt.step(lr);
+        ema.update(&policy.vs)?;
+        step += 1;
+
+        let l = loss.double_value(&[]);
+        anyhow::ensure!(l.is_finite(), "loss became {l} at step {step}: lower train.lr or enable train.grad_clip_norm");
+        (loss_sum, loss_n, last_loss) = (loss_sum + l, loss_n + 1, l);
+        pb.inc(1);
+        if step % tc.log_every.max(1) == 0 || step == tc.steps {
+            let train_loss = loss_sum / loss_n as f64;
+            let val_loss = match &val_windows {
+                Some(v) => Some(validation_loss(&policy, v, tc.seed, tc.batch_size, device)?),
+                None => None,
+            };
+            log.write(&metrics::Record { step, train_loss, val_loss, lr, grad_norm, elapsed_s: t0.elapsed().as_secs_f64() })?;
+            pb.set_message(format!("loss {train_loss:.4}"));
+            (loss_sum, loss_n) = (0.0, 0);
+        }
+        if step % tc.checkpoint_every.max(1) == 0 || step == tc.steps {
+            saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, data)?;
+        }
+    }
+    pb.finish_and_clear();
+    if step < tc.steps {
+        saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, data)?;
+    }
+    let records = metrics::read(&run_dir.join("metrics.jsonl"))?;
+    plot::loss_curve(&run_dir.join("loss.png"), &records, &format!("{:?} policy on {}", p.kind, cfg.task.name))?;
+    Ok(TrainOutcome {
+        step,
+        checkpoint: ckpt_path,
+        final_loss: last_loss,
+        wall_s: t0.elapsed().as_secs_f64(),
+        num_params: policy.num_params(),
+    })
+}
+
+/// Mean loss over a fixed, seeded set of validation windows (at most 4 batches).
+fn validation_loss(policy: &UnetPolicy, v: &WindowDataset, seed: u64, batch_size: usize, device: Device) -> anyhow::Result<f64> {
+    let _guard = tch::no_grad_guard();
+    let n_batches = (v.len() / batch_size).clamp(1, 4);
+    let mut total = 0.0;
+    for k in 0..n_batches {
+        tch::manual_seed(step_seed(seed ^ 0x7661_6c00, k) as i64);
+        let idx = v.batch_indices(seed, k, batch_size.min(v.len()));
+        let (obs, action) = v.batch(&idx);
+        total += policy.compute_loss(&obs.to_device(device), &action.to_device(device))?.double_value(&[]);
+    }
+    // The training generator is re-seeded every step, so this draw does not disturb it.
+    Ok(total / n_batches as f64)
+}

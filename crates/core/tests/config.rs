@@ -1,0 +1,66 @@
+//! Run configs: presets parse, overrides apply, and bad input gets errors that name the key.
+use diffpolicy::config::{PolicyKind, RunConfig, PRESETS};
+
+#[test]
+fn every_preset_parses_and_validates() {
+    for (name, _) in PRESETS {
+        let cfg = RunConfig::preset(name).unwrap_or_else(|e| panic!("preset {name}: {e}"));
+        cfg.validate().unwrap();
+        // Round trip through TOML is lossless.
+        let again = RunConfig::from_toml_str(&cfg.to_toml(), "round trip").unwrap();
+        assert_eq!(cfg, again, "preset {name} does not round-trip");
+    }
+}
+
+#[test]
+fn overrides_apply_with_toml_values() {
+    let cfg = RunConfig::preset("obstacle")
+        .unwrap()
+        .with_overrides(&["train.steps=123".into(), "policy.kind=bc_mse".into(), "policy.unet.down_dims=[16, 32]".into()])
+        .unwrap();
+    assert_eq!(cfg.train.steps, 123);
+    assert_eq!(cfg.policy.kind, PolicyKind::BcMse);
+    assert_eq!(cfg.policy.unet.down_dims, vec![16, 32]);
+}
+
+#[test]
+fn unknown_override_key_is_named() {
+    let err = RunConfig::preset("obstacle").unwrap().with_overrides(&["train.stepz=5".into()]).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("stepz"), "{msg}");
+    let err = RunConfig::preset("obstacle").unwrap().with_overrides(&["trian.steps=5".into()]).unwrap_err();
+    assert!(err.to_string().contains("trian.steps"), "{err}");
+}
+
+#[test]
+fn unknown_key_in_file_is_named_with_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.toml");
+    let text = diffpolicy::config::preset_text("obstacle").unwrap().replace("batch_size = 64", "batch_size = 64\nbatchsize = 3");
+    std::fs::write(&path, text).unwrap();
+    let msg = RunConfig::from_file(&path).unwrap_err().to_string();
+    assert!(msg.contains("batchsize") && msg.contains("bad.toml"), "{msg}");
+}
+
+#[test]
+fn missing_config_file_is_named() {
+    let msg = RunConfig::from_file(std::path::Path::new("/nonexistent/run.toml")).unwrap_err().to_string();
+    assert!(msg.contains("/nonexistent/run.toml"), "{msg}");
+}
+
+#[test]
+fn invalid_values_are_rejected_with_their_key() {
+    let base = RunConfig::preset("obstacle").unwrap();
+    let msg = base.clone().with_overrides(&["policy.horizon=10".into()]).unwrap_err().to_string();
+    assert!(msg.contains("policy.horizon"), "{msg}");
+    let msg = base.clone().with_overrides(&["policy.n_action_steps=20".into()]).unwrap_err().to_string();
+    assert!(msg.contains("policy.n_action_steps"), "{msg}");
+    let msg = base.with_overrides(&["train.steps=many".into()]).unwrap_err().to_string();
+    assert!(msg.contains("steps"), "{msg}");
+}
+
+#[test]
+fn unknown_preset_lists_the_available_ones() {
+    let msg = RunConfig::preset("nope").unwrap_err().to_string();
+    assert!(msg.contains("nope") && msg.contains("obstacle"), "{msg}");
+}

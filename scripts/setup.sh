@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Sets everything up on a fresh Debian/Ubuntu machine, idempotently:
+#   1. system packages the build needs (C/C++ compiler, fontconfig for plots), via apt when missing;
+#   2. a Python venv with pip's torch==2.15.0 (libtorch for tch), numpy, safetensors and zarr,
+#      kept outside the clone in ~/.cache/diffpolicy/venv-torch-2.15.0;
+#   3. the `.libtorch` link that .cargo/config.toml points LIBTORCH at;
+#   4. a release build of the `diffpolicy` binary.
+# Options: --no-build skips step 4.
+set -euo pipefail
+source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
+cd "$ROOT"
+
+need_apt=()
+command -v c++ >/dev/null || need_apt+=(g++)
+command -v pkg-config >/dev/null || need_apt+=(pkg-config)
+[ -e /usr/include/fontconfig/fontconfig.h ] || need_apt+=(libfontconfig1-dev)
+[ -e /usr/include/freetype2/ft2build.h ] || need_apt+=(libfreetype-dev)
+fc-list 2>/dev/null | grep -qi dejavu || need_apt+=(fonts-dejavu-core)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  echo "setup: installing system packages: ${need_apt[*]}"
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq "${need_apt[@]}"
+fi
+command -v cargo >/dev/null || { echo "setup: cargo not found: install Rust from https://rustup.rs" >&2; exit 1; }
+
+if [ ! -f "$VENV/.complete" ]; then
+  echo "setup: creating $VENV (torch==$TORCH_VERSION; a one-time download of a few GB)"
+  rm -rf "$VENV"
+  mkdir -p "$DIFFPOLICY_CACHE"
+  python3 -m venv "$VENV"
+  "$PY" -m pip install -q --upgrade pip
+  "$PY" -m pip install -q "torch==$TORCH_VERSION" numpy safetensors "zarr==2.18.7" numcodecs
+  touch "$VENV/.complete"
+fi
+TORCH_DIR="$("$PY" -c 'import os, torch; print(os.path.dirname(torch.__file__))')"
+ln -sfn "$TORCH_DIR" "$ROOT/.libtorch"
+
+if [ "${1:-}" != "--no-build" ]; then
+  echo "setup: building diffpolicy (release)"
+  cargo build --release -p diffpolicy-cli
+fi
