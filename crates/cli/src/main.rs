@@ -87,6 +87,59 @@ enum Command {
         #[command(flatten)]
         config: ConfigArgs,
     },
+    /// The Push-T environment: replay recorded actions, render episode videos, generate expert demos.
+    Pusht {
+        #[command(subcommand)]
+        command: PushtCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum PushtCommand {
+    /// Replay recorded actions from each episode's first state and write the resulting states and coverage.
+    ///
+    /// IN is a safetensors file with `E.states` (N+1, 5) and `E.actions` (N, 2) per episode prefix E,
+    /// or a zarr replay buffer (then `--episode` picks one episode; default all).
+    Replay {
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        #[arg(long)]
+        episode: Option<usize>,
+    },
+    /// Render an episode of a zarr replay buffer as an animated GIF (goal, action target, coverage).
+    Video {
+        /// A zarr replay buffer, e.g. ../shared/data/pusht_expert_v0.zarr
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        #[arg(long)]
+        output: PathBuf,
+        /// Re-simulate the recorded actions in f64 from the first state instead of drawing the stored states.
+        #[arg(long)]
+        resimulate: bool,
+        #[arg(long, default_value_t = 256)]
+        size: usize,
+    },
+    /// Generate scripted-expert demonstrations into a zarr replay buffer (diffusion_policy's layout).
+    Demos {
+        #[arg(long, default_value_t = 200)]
+        n: usize,
+        #[arg(long)]
+        output: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        start_seed: u64,
+        #[arg(long, default_value_t = 2024)]
+        expert_seed: u64,
+        /// Skip the 96x96 frames.
+        #[arg(long)]
+        no_images: bool,
+        /// Replace OUTPUT if it exists.
+        #[arg(long)]
+        overwrite: bool,
+    },
 }
 
 #[derive(Args)]
@@ -186,6 +239,58 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{n} demos ({left} left, {} right); wrote {}/demos.{{png,json}}", n - left, out.display());
         }
         Command::Config { config } => print!("{}", config.resolve()?.to_toml()),
+        Command::Pusht { command } => pusht(command)?,
+    }
+    Ok(())
+}
+
+fn pusht(command: PushtCommand) -> anyhow::Result<()> {
+    use diffpolicy_pusht as pt;
+    match command {
+        PushtCommand::Replay { input, output, episode } => {
+            let summary = if input.is_dir() {
+                pt::replay_zarr(&input, episode, &output)?
+            } else {
+                anyhow::ensure!(episode.is_none(), "--episode applies to a zarr replay buffer; {} is a file", input.display());
+                pt::replay_safetensors(&input, &output)?
+            };
+            let successes = summary.first_success.iter().filter(|s| s.is_some()).count();
+            println!(
+                "replayed {} episodes ({} steps); {} reach coverage > 0.95; wrote {}",
+                summary.episodes.len(),
+                summary.steps,
+                successes,
+                output.display()
+            );
+        }
+        PushtCommand::Video { input, episode, output, resimulate, size } => {
+            let (mut states, actions) = pt::demos::read_episode(&input, episode)?;
+            if resimulate {
+                let first = *states.first().context("empty episode")?;
+                states = pt::replay_actions(first, &actions).0;
+            }
+            pt::video::write_episode_gif(&output, &states, &actions, 10.0, size)?;
+            println!("wrote {} ({} frames)", output.display(), states.len());
+        }
+        PushtCommand::Demos { n, output, start_seed, expert_seed, no_images, overwrite } => {
+            let opts = pt::DemoOptions { n_episodes: n, start_seed, expert_seed, with_images: !no_images, overwrite, ..Default::default() };
+            let pb = indicatif::ProgressBar::new(n as u64);
+            pb.set_style(
+                indicatif::ProgressStyle::with_template("demos [{elapsed_precise}] {wide_bar} {pos}/{len} episodes")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let summary = pt::generate_demos(&output, &opts, |k| pb.set_position(k as u64))?;
+            pb.finish_and_clear();
+            write_json(&output.join("generation.json"), &summary)?;
+            println!(
+                "{} episodes, {} steps ({} failed seeds skipped) in {:.1} s; wrote {}",
+                summary.n_episodes,
+                summary.n_steps,
+                summary.failed_seeds.len(),
+                summary.wall_s,
+                output.display()
+            );
+        }
     }
     Ok(())
 }

@@ -26,6 +26,15 @@ pub enum PushTError {
     /// The input holds no `E.states`/`E.actions` episode.
     #[error("{path}: no episode (a prefix E with both `E.states` and `E.actions`) found")]
     NoEpisodes { path: PathBuf },
+    /// A zarr replay buffer could not be read or written.
+    #[error(transparent)]
+    ReplayBuffer(#[from] diffpolicy_replay_buffer::ReplayBufferError),
+    /// A rollout video could not be written.
+    #[error(transparent)]
+    Render(#[from] crate::render::RenderError),
+    /// An episode index past the end of a dataset.
+    #[error("{path}: episode {index} out of range (the dataset has {n_episodes} episodes)")]
+    EpisodeOutOfRange { path: PathBuf, index: usize, n_episodes: usize },
     /// A vectorized call got the wrong number of inputs.
     #[error("expected {expected} {what}, got {found}")]
     BatchSize { what: &'static str, expected: usize, found: usize },

@@ -7,10 +7,12 @@
 //! * [`env::PushTEnv`]: reset(seed) / step(action) / observations;
 //! * [`vec_env::VecPushT`]: N environments stepped together (evaluation interface);
 //! * [`expert::PushTExpert`]: the scripted multimodal expert;
-//! * [`replay`]: replay recorded actions (`replay_actions`, `replay_safetensors`);
+//! * [`replay`]: replay recorded actions (`replay_actions`, `replay_safetensors`, `replay_zarr`);
+//! * [`demos`]: expert demonstrations into a zarr replay buffer;
 //! * [`physics`]: the Chipmunk-faithful contact solver; [`coverage`], [`keypoints`], [`reset`],
 //!   [`numpy_rng`].
 pub mod coverage;
+pub mod demos;
 pub mod env;
 pub mod error;
 pub mod expert;
@@ -22,10 +24,12 @@ pub mod render;
 pub mod replay;
 pub mod reset;
 pub mod vec_env;
+pub mod video;
 
 pub use env::{EnvConfig, ObsType, Observation, PushTEnv, StepInfo};
 pub use error::PushTError;
 pub use expert::PushTExpert;
-pub use replay::{replay_actions, replay_safetensors, ReplaySummary};
+pub use demos::{generate_demos, DemoOptions, DemoSummary};
+pub use replay::{replay_actions, replay_safetensors, replay_zarr, ReplaySummary};
 pub use reset::ResetDistribution;
 pub use vec_env::VecPushT;

@@ -83,8 +83,7 @@ pub fn replay_safetensors(input: &Path, output: &Path) -> Result<ReplaySummary, 
         }
         return Err(PushTError::NoEpisodes { path: input.into() });
     }
-    let mut out: BTreeMap<String, (Vec<usize>, Vec<u8>)> = BTreeMap::new();
-    let mut summary = ReplaySummary { episodes: Vec::new(), steps: 0, max_coverage: Vec::new(), first_success: Vec::new() };
+    let mut episodes = Vec::with_capacity(prefixes.len());
     for p in &prefixes {
         let skey = format!("{p}.states");
         let akey = format!("{p}.actions");
@@ -103,10 +102,39 @@ pub fn replay_safetensors(input: &Path, output: &Path) -> Result<ReplaySummary, 
         }
         let s0 = [states[0], states[1], states[2], states[3], states[4]];
         let acts: Vec<[f64; 2]> = actions.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
-        let (rs, cov) = replay_actions(s0, &acts);
+        episodes.push((p.clone(), s0, acts));
+    }
+    replay_and_write(input, &episodes, output)
+}
+
+/// Replays episodes of a zarr replay buffer (all, or only `episode`) from their first stored
+/// state and writes `episode_{i}.states` and `episode_{i}.coverage` to `output`.
+pub fn replay_zarr(input: &Path, episode: Option<usize>, output: &Path) -> Result<ReplaySummary, PushTError> {
+    let n = diffpolicy_replay_buffer::ReplayBuffer::open(input)?.n_episodes();
+    let indices: Vec<usize> = match episode {
+        Some(i) => vec![i],
+        None => (0..n).collect(),
+    };
+    let mut episodes = Vec::with_capacity(indices.len());
+    for i in indices {
+        let (states, actions) = crate::demos::read_episode(input, i)?;
+        let s0 = *states.first().ok_or(PushTError::NoEpisodes { path: input.into() })?;
+        episodes.push((format!("episode_{i}"), s0, actions));
+    }
+    replay_and_write(input, &episodes, output)
+}
+
+/// Replays `(prefix, state0, actions)` episodes and writes `prefix.states` (N+1, 5) and
+/// `prefix.coverage` (N), float64, to `output`.
+fn replay_and_write(input: &Path, episodes: &[(String, [f64; 5], Vec<[f64; 2]>)], output: &Path) -> Result<ReplaySummary, PushTError> {
+    let mut out: BTreeMap<String, (Vec<usize>, Vec<u8>)> = BTreeMap::new();
+    let mut summary = ReplaySummary { episodes: Vec::new(), steps: 0, max_coverage: Vec::new(), first_success: Vec::new() };
+    for (p, s0, acts) in episodes {
+        let n = acts.len();
+        let (rs, cov) = replay_actions(*s0, acts);
         let sbytes: Vec<u8> = rs.iter().flatten().flat_map(|x| x.to_le_bytes()).collect();
         let cbytes: Vec<u8> = cov.iter().flat_map(|x| x.to_le_bytes()).collect();
-        out.insert(skey, (vec![n + 1, 5], sbytes));
+        out.insert(format!("{p}.states"), (vec![n + 1, 5], sbytes));
         out.insert(format!("{p}.coverage"), (vec![n], cbytes));
         summary.episodes.push(p.clone());
         summary.steps += n;
