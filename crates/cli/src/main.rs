@@ -87,10 +87,45 @@ enum Command {
         #[command(flatten)]
         config: ConfigArgs,
     },
+    /// Benchmarks, side by side with PyTorch in the project's venv.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
     /// The Push-T environment: replay recorded actions, render episode videos, generate expert demos.
     Pusht {
         #[command(subcommand)]
         command: PushtCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// The Push-T lowdim ConditionalUnet1D (dims 256/512/1024): batch-1 forward, DDIM-10 chunk, b64 training step.
+    Unet {
+        #[arg(long, default_value_t = 2)]
+        threads: i32,
+        /// Alternating Rust / PyTorch rounds (the report takes medians).
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        #[arg(long, default_value_t = 15)]
+        reps: usize,
+        #[arg(long, default_value_t = 3)]
+        train_reps: usize,
+        /// Diffusion-step embedding width (128: DP's Push-T yaml; 256: the constructor default).
+        #[arg(long, default_value_t = 128)]
+        dsed: i64,
+        #[arg(long)]
+        skip_train: bool,
+        /// Measure the calling thread's CPU time (use with --threads 1 on a busy machine).
+        #[arg(long)]
+        cpu_time: bool,
+        /// Only time the Rust side.
+        #[arg(long)]
+        no_python: bool,
+        /// Write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
 }
 
@@ -240,6 +275,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Config { config } => print!("{}", config.resolve()?.to_toml()),
         Command::Pusht { command } => pusht(command)?,
+        Command::Bench { command: BenchCommand::Unet { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, no_python, json } } => {
+            let mut o = diffpolicy::bench::BenchOptions { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, ..Default::default() };
+            if no_python {
+                o.python = None;
+            }
+            let report = diffpolicy::bench::run_unet_bench(&o)?;
+            print!("{}", report.table());
+            if let Some(p) = json {
+                write_json(&p, &report)?;
+                println!("wrote {}", p.display());
+            }
+        }
     }
     Ok(())
 }

@@ -8,8 +8,8 @@
 //!   [`crate::diffusion::Scheduler`] DDIM step; epsilon prediction, clip_sample, set_alpha_to_one,
 //!   η = 0, squaredcos_cap_v2, 100 training steps);
 //! - `train_b64`: a training step at batch `train_batch`: add_noise, forward, MSE loss, backward,
-//!   AdamW step (lr 1e-4, betas (0.95, 0.999), wd 1e-6; `tch::nn::AdamW`, i.e. libtorch's C++
-//!   optimizer), zero_grad (set to none).
+//!   AdamW step (lr 1e-4, betas (0.95, 0.999), wd 1e-6; our [`crate::train::optim::AdamW`], the
+//!   one training uses), zero_grad.
 //!
 //! `python/bench_unet.py` does the same in plain PyTorch (the same architecture written out in
 //! the script); [`run_unet_bench`] can run it with the given interpreter, alternating Rust and
@@ -21,7 +21,7 @@ use anyhow::{bail, Context};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::time::Instant;
-use tch::nn::{OptimizerConfig, VarStore};
+use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
 
 /// What to time and how.
@@ -266,7 +266,7 @@ pub fn run_rust_round(opts: &BenchOptions) -> anyhow::Result<Timings> {
         Vec::new()
     } else {
         let b = opts.train_batch;
-        let mut opt = tch::nn::AdamW { beta1: 0.95, beta2: 0.999, wd: 1e-6, eps: 1e-8, amsgrad: false }.build(&vs, 1e-4)?;
+        let mut opt = crate::train::optim::AdamW::for_var_store(crate::train::optim::AdamWConfig::default(), &vs);
         let x0 = Tensor::f_randn([b, t, da], (Kind::Float, dev))?.f_clamp(-1.0, 1.0)?;
         let noise = Tensor::f_randn([b, t, da], (Kind::Float, dev))?;
         let ts = Tensor::f_randint(100, [b], (Kind::Int64, dev))?;
@@ -276,7 +276,7 @@ pub fn run_rust_round(opts: &BenchOptions) -> anyhow::Result<Timings> {
             let loss = net.forward(&noisy, &ts, Some(&gc))?.f_mse_loss(&noise, Reduction::Mean)?;
             opt.zero_grad();
             loss.f_backward()?;
-            opt.step();
+            opt.step(1e-4);
             Ok(())
         })?
     };

@@ -21,3 +21,11 @@ pub mod tasks;
 pub mod train;
 
 pub use tch;
+
+/// Serializes users of libtorch's process-global random generator (training and seeded
+/// evaluation), so that two runs in one process cannot interleave their draws and lose their
+/// determinism. A panic in a previous holder does not poison it for the next.
+pub fn torch_rng_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}

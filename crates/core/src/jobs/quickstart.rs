@@ -35,6 +35,7 @@ pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) 
     let outcome = train(cfg, &data, run_dir, opts)?;
     let (policy, cfg, _) = saved::load_policy(&outcome.checkpoint, true)?;
     let e = &cfg.eval;
+    let _rng = crate::torch_rng_lock();
     tch::manual_seed(e.seed as i64);
     let title = format!("{:?}", cfg.policy.kind);
     let eval_opts = EvalOptions {

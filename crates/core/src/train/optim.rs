@@ -137,11 +137,21 @@ impl AdamW {
             if s.decay && self.cfg.weight_decay != 0.0 {
                 let _ = s.param.g_mul_scalar_(1.0 - lr * self.cfg.weight_decay);
             }
+            // In place, as torch's single-tensor AdamW, with one temporary (the denominator):
+            // v ← (1−β₂)·(v·β₂/(1−β₂) + g²) avoids a scaled copy of g.
             let _ = s.exp_avg.lerp_(&g, 1.0 - b1);
-            let _ = s.exp_avg_sq.g_mul_scalar_(b2);
-            let _ = s.exp_avg_sq.g_add_(&(&g * &g * (1.0 - b2)));
-            let denom = s.exp_avg_sq.sqrt() / bc2_sqrt + self.cfg.eps;
-            let _ = s.param.g_sub_(&(s.exp_avg.g_div(&denom) * step_size));
+            let _ = s.exp_avg_sq.g_mul_scalar_(b2 / (1.0 - b2));
+            let _ = s.exp_avg_sq.addcmul_(&g, &g);
+            let _ = s.exp_avg_sq.g_mul_scalar_(1.0 - b2);
+            if step_size == 0.0 {
+                continue; // lr 0 (the first warm-up step): moments move, weights do not.
+            }
+            // denom = (√v/√(1−β₂ᵗ) + ε)·(−1/step_size), in two passes, so that θ += m/denom
+            // is θ −= step_size·m/(√v/√(1−β₂ᵗ) + ε).
+            let mut denom = s.exp_avg_sq.sqrt();
+            let _ = denom.g_mul_scalar_(-1.0 / (step_size * bc2_sqrt));
+            let _ = denom.g_add_scalar_(-self.cfg.eps / step_size);
+            let _ = s.param.addcdiv_(&s.exp_avg, &denom);
         }
     }
 
@@ -175,5 +185,41 @@ impl AdamW {
         }
         self.step = get("step").map(|t| t.int64_value(&[0])).ok_or("missing optimizer state: step")?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Three steps on a 3-vector against the formula evaluated in f64 (torch.optim.AdamW's
+    /// update, decoupled weight decay first), including an lr-0 warm-up step.
+    #[test]
+    fn matches_the_adamw_formula() {
+        let cfg = AdamWConfig { lr: 0.0, betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.1 };
+        let p = Tensor::from_slice(&[1.0f64, -2.0, 0.5]).set_requires_grad(true);
+        let mut opt = AdamW::new(cfg.clone(), vec![("w".into(), p.shallow_clone(), true)]);
+        let (mut theta, mut m, mut v) = ([1.0f64, -2.0, 0.5], [0.0f64; 3], [0.0f64; 3]);
+        for (t, lr) in [0.0, 0.01, 0.02].into_iter().enumerate() {
+            opt.zero_grad();
+            let loss = (&p * &p * Tensor::from_slice(&[1.0f64, 2.0, 3.0])).sum(Kind::Double);
+            loss.backward();
+            opt.step(lr);
+            let (b1, b2) = (cfg.betas[0], cfg.betas[1]);
+            let n = (t + 1) as i32;
+            for i in 0..3 {
+                let g = 2.0 * theta[i] * [1.0, 2.0, 3.0][i];
+                theta[i] *= 1.0 - lr * cfg.weight_decay;
+                m[i] = b1 * m[i] + (1.0 - b1) * g;
+                v[i] = b2 * v[i] + (1.0 - b2) * g * g;
+                let denom = v[i].sqrt() / (1.0 - b2.powi(n)).sqrt() + cfg.eps;
+                theta[i] -= lr / (1.0 - b1.powi(n)) * m[i] / denom;
+            }
+            let got: Vec<f64> = Vec::<f64>::try_from(&p.detach()).unwrap();
+            for i in 0..3 {
+                assert!((got[i] - theta[i]).abs() < 1e-12, "step {t}, element {i}: {} vs {}", got[i], theta[i]);
+            }
+        }
+        assert_eq!(opt.step_count(), 3);
     }
 }

@@ -26,6 +26,9 @@ pub struct LoopState {
     pub n_episodes: usize,
     /// How the random streams are derived: they are re-seeded from (seed, step) every step.
     pub rng: String,
+    /// Losses of the steps since the last metrics record (so a resumed run logs the same means).
+    #[serde(default)]
+    pub pending_losses: Vec<f64>,
 }
 
 /// `run_dir/checkpoints/latest.safetensors`.
@@ -41,6 +44,7 @@ pub fn save(
     ema: &Ema,
     opt: &AdamW,
     step: usize,
+    pending_losses: &[f64],
     data: &EpisodeData,
 ) -> anyhow::Result<()> {
     let mut ck = Checkpoint::default();
@@ -56,6 +60,7 @@ pub fn save(
         data_origin: data.origin.clone(),
         n_episodes: data.n_episodes(),
         rng: "torch and batch generators re-seeded from step_seed(seed, step) every step".into(),
+        pending_losses: pending_losses.to_vec(),
     };
     ck.metadata.insert("format".into(), FORMAT.into());
     ck.metadata.insert("config".into(), cfg.to_toml());
@@ -81,8 +86,8 @@ pub fn read_header(ck: &Checkpoint, path: &Path) -> anyhow::Result<(RunConfig, L
     Ok((cfg, state))
 }
 
-/// Restores policy weights, EMA and optimizer from `path`; returns the step to continue from.
-pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut UnetPolicy, ema: &mut Ema, opt: &mut AdamW) -> anyhow::Result<usize> {
+/// Restores policy weights, EMA and optimizer from `path`; returns the loop state to continue from.
+pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut UnetPolicy, ema: &mut Ema, opt: &mut AdamW) -> anyhow::Result<LoopState> {
     let ck = Checkpoint::load(path)?;
     let (saved_cfg, state) = read_header(&ck, path)?;
     if saved_cfg != *cfg {
@@ -100,7 +105,7 @@ pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut UnetPolicy, ema: &mut 
     let optim = ck.group("optim");
     opt.load_state(&|k| optim.get(k).map(|t| t.shallow_clone()))
         .map_err(|e| anyhow::anyhow!("checkpoint {}: {e}", path.display()))?;
-    Ok(state.step)
+    Ok(state)
 }
 
 /// A policy loaded from a checkpoint for inference, with its EMA weights when the run used

@@ -52,7 +52,11 @@ pub fn step_seed(seed: u64, step: usize) -> u64 {
 }
 
 /// Trains `cfg.policy` on `data`, writing into `run_dir`.
+///
+/// libtorch's random generator is process-global, so concurrent runs in one process would
+/// interleave their draws; training holds [`crate::torch_rng_lock`] throughout.
 pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
+    let _rng = crate::torch_rng_lock();
     let t0 = Instant::now();
     let tc = &cfg.train;
     if tc.threads > 0 {
@@ -86,9 +90,10 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     let mut opt = AdamW::for_var_store(adam, &policy.vs);
     let mut ema = Ema::new(&policy.vs, tc.ema.clone())?;
     let lr_schedule = LrSchedule::from_name(&tc.lr_scheduler, tc.lr_warmup_steps, tc.steps)?;
-    let mut step = 0usize;
+    let (mut step, mut pending) = (0usize, Vec::new());
     if opts.resume && ckpt_path.exists() {
-        step = saved::restore(&ckpt_path, cfg, &mut policy, &mut ema, &mut opt)?;
+        let state = saved::restore(&ckpt_path, cfg, &mut policy, &mut ema, &mut opt)?;
+        (step, pending) = (state.step, state.pending_losses);
         tracing::info!("resumed from {} at step {step}", ckpt_path.display());
     }
     let mut log = metrics::MetricsLog::open(&run_dir.join("metrics.jsonl"), step)?;
@@ -102,7 +107,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     pb.set_position(step as u64);
 
     let stop = opts.stop_after.map(|n| (step + n).min(tc.steps)).unwrap_or(tc.steps);
-    let (mut loss_sum, mut loss_n, mut last_loss) = (0.0f64, 0usize, f64::NAN);
+    let mut last_loss = f64::NAN;
     while step < stop {
         // One step: seeded batch and noise, loss, backward, clip, AdamW, EMA.
         let seed = step_seed(tc.seed, step);
@@ -120,25 +125,26 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
 
         let l = loss.double_value(&[]);
         anyhow::ensure!(l.is_finite(), "loss became {l} at step {step}: lower train.lr or enable train.grad_clip_norm");
-        (loss_sum, loss_n, last_loss) = (loss_sum + l, loss_n + 1, l);
+        last_loss = l;
+        pending.push(l);
         pb.inc(1);
         if step % tc.log_every.max(1) == 0 || step == tc.steps {
-            let train_loss = loss_sum / loss_n as f64;
+            let train_loss = pending.iter().sum::<f64>() / pending.len() as f64;
             let val_loss = match &val_windows {
                 Some(v) => Some(validation_loss(&policy, v, tc.seed, tc.batch_size, device)?),
                 None => None,
             };
             log.write(&metrics::Record { step, train_loss, val_loss, lr, grad_norm, elapsed_s: t0.elapsed().as_secs_f64() })?;
             pb.set_message(format!("loss {train_loss:.4}"));
-            (loss_sum, loss_n) = (0.0, 0);
+            pending.clear();
         }
         if step % tc.checkpoint_every.max(1) == 0 || step == tc.steps {
-            saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, data)?;
+            saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, &pending, data)?;
         }
     }
     pb.finish_and_clear();
     if step < tc.steps {
-        saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, data)?;
+        saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, &pending, data)?;
     }
     let records = metrics::read(&run_dir.join("metrics.jsonl"))?;
     plot::loss_curve(&run_dir.join("loss.png"), &records, &format!("{:?} policy on {}", p.kind, cfg.task.name))?;
