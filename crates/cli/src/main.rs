@@ -158,6 +158,22 @@ enum PushtCommand {
         #[arg(long, default_value_t = 256)]
         size: usize,
     },
+    /// Run the scripted expert over seeded episodes: success rate, mean max reward, eval.json and GIFs.
+    Expert {
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        start_seed: u64,
+        #[arg(long, default_value_t = 2024)]
+        expert_seed: u64,
+        #[arg(long, default_value_t = 300)]
+        max_steps: usize,
+        /// Write GIFs of the first K episodes.
+        #[arg(long, default_value_t = 3)]
+        videos: usize,
+        #[arg(long, default_value = "runs/pusht-expert")]
+        out: PathBuf,
+    },
     /// Generate scripted-expert demonstrations into a zarr replay buffer (diffusion_policy's layout).
     Demos {
         #[arg(long, default_value_t = 200)]
@@ -318,6 +334,28 @@ fn pusht(command: PushtCommand) -> anyhow::Result<()> {
             }
             pt::video::write_episode_gif(&output, &states, &actions, 10.0, size)?;
             println!("wrote {} ({} frames)", output.display(), states.len());
+        }
+        PushtCommand::Expert { episodes, start_seed, expert_seed, max_steps, videos, out } => {
+            std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+            let mut env = pt::PushTEnv::new(pt::EnvConfig { max_episode_steps: max_steps, ..Default::default() });
+            let mut expert = pt::PushTExpert::new(expert_seed);
+            let pb = indicatif::ProgressBar::new(episodes as u64);
+            let mut rows = Vec::with_capacity(episodes);
+            for (k, seed) in (start_seed..start_seed + episodes as u64).enumerate() {
+                let ep = pt::expert::record_episode(&mut env, &mut expert, seed, max_steps);
+                if k < videos {
+                    pt::video::write_episode_gif(&out.join(format!("episode_seed{seed}.gif")), &ep.states, &ep.actions, 10.0, 256)?;
+                }
+                rows.push(serde_json::json!({"seed": seed, "success": ep.success, "steps": ep.actions.len(), "max_reward": ep.max_reward()}));
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+            let n_ok = rows.iter().filter(|r| r["success"] == true).count();
+            let mean: f64 = rows.iter().filter_map(|r| r["max_reward"].as_f64()).sum::<f64>() / episodes.max(1) as f64;
+            let report = serde_json::json!({"policy": "scripted expert", "expert_seed": expert_seed, "episodes": episodes,
+                "success_rate": n_ok as f64 / episodes.max(1) as f64, "mean_max_reward": mean, "per_episode": rows});
+            write_json(&out.join("eval.json"), &report)?;
+            println!("expert: {n_ok}/{episodes} succeeded, mean max reward {mean:.3}; wrote {}/eval.json and {} GIFs", out.display(), videos.min(episodes));
         }
         PushtCommand::Demos { n, output, start_seed, expert_seed, no_images, overwrite } => {
             let opts = pt::DemoOptions { n_episodes: n, start_seed, expert_seed, with_images: !no_images, overwrite, ..Default::default() };

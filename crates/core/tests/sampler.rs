@@ -1,5 +1,6 @@
 //! diffusion_policy SequenceSampler semantics: window indices, edge-copy padding, the split.
-use diffpolicy::data::sampler::{create_indices, downsample_mask, get_val_mask, NumpyRng, SampleWindow, SequenceSampler};
+use diffpolicy_numpy_rng::Generator;
+use diffpolicy::data::sampler::{create_indices, downsample_mask, get_val_mask, SampleWindow, SequenceSampler};
 
 /// The windows diffusion_policy's `create_indices` gives, written out by hand from its loop.
 fn dp_create_indices(ends: &[usize], h: i64, mask: &[bool], pb: i64, pa: i64) -> Vec<[i64; 4]> {
@@ -118,12 +119,12 @@ fn true_idx(m: &[bool]) -> Vec<usize> {
 /// `get_val_mask` / `downsample_mask` and `np.random.default_rng(seed).choice(...)`.
 #[test]
 fn split_equals_numpy_default_rng() {
-    let mut g = NumpyRng::new(42);
+    let mut g = Generator::new(42);
     assert_eq!(g.choice_without_replacement(206, 4), vec![18, 90, 134, 157]);
-    assert_eq!(NumpyRng::new(42).choice_without_replacement(100, 2), vec![8, 77]);
-    assert_eq!(NumpyRng::new(0).choice_without_replacement(10, 3), vec![5, 6, 9]);
+    assert_eq!(Generator::new(42).choice_without_replacement(100, 2), vec![8, 77]);
+    assert_eq!(Generator::new(0).choice_without_replacement(10, 3), vec![5, 6, 9]);
     assert_eq!(
-        NumpyRng::new(7).choice_without_replacement(1000, 20),
+        Generator::new(7).choice_without_replacement(1000, 20),
         vec![5, 54, 118, 131, 222, 282, 297, 467, 497, 569, 613, 672, 764, 795, 817, 822, 866, 882, 906, 926]
     );
     // Push-T lowdim: 206 episodes, val_ratio 0.02, max_train_episodes 90, seed 42.
@@ -149,13 +150,13 @@ fn split_equals_numpy_default_rng() {
 #[test]
 fn numpy_rng_raw_outputs_and_tail_shuffle() {
     // `np.random.PCG64(seed).random_raw(k)` (numpy 2.4.6).
-    let mut g = NumpyRng::new(42);
+    let mut g = Generator::new(42);
     assert_eq!([g.next_u64(), g.next_u64(), g.next_u64()], [14276969152011380360, 8095878257575067585, 15838336090824644132]);
-    let mut g = NumpyRng::new((1 << 40) + 7);
+    let mut g = Generator::new((1 << 40) + 7);
     assert_eq!([g.next_u64(), g.next_u64()], [15307346044642009514, 4709548916763817589]);
     // pop > 10000 and size > pop // 50 takes numpy's tail-shuffle branch:
     // sorted(default_rng(3).choice(20000, 500, replace=False)).
-    let r = NumpyRng::new(3).choice_without_replacement(20_000, 500);
+    let r = Generator::new(3).choice_without_replacement(20_000, 500);
     assert_eq!(r.len(), 500);
     assert_eq!(&r[..5], &[22, 29, 94, 164, 176]);
     assert_eq!(&r[497..], &[19816, 19872, 19908]);

@@ -479,3 +479,41 @@ pub fn run_episode(env: &mut crate::env::PushTEnv, expert: &mut PushTExpert, see
     }
     ExpertEpisode { success: false, steps: max_steps, final_coverage: cov }
 }
+
+/// A recorded expert episode: the states before each action (plus the final one), the actions,
+/// and the coverage after each action.
+#[derive(Clone, Debug)]
+pub struct RecordedEpisode {
+    pub seed: u64,
+    pub states: Vec<[f64; 5]>,
+    pub actions: Vec<[f64; 2]>,
+    pub coverage: Vec<f64>,
+    pub success: bool,
+}
+
+impl RecordedEpisode {
+    /// The episode's score under diffusion_policy's protocol: the maximum reward reached.
+    pub fn max_reward(&self) -> f64 {
+        self.coverage.iter().map(|&c| crate::coverage::reward(c)).fold(0.0, f64::max)
+    }
+}
+
+/// Like [`run_episode`], recording everything (for videos and reports).
+pub fn record_episode(env: &mut crate::env::PushTEnv, expert: &mut PushTExpert, seed: u64, max_steps: usize) -> RecordedEpisode {
+    let mut state = env.reset(seed);
+    expert.reset();
+    let mut ep = RecordedEpisode { seed, states: vec![state], actions: Vec::new(), coverage: Vec::new(), success: false };
+    for _ in 0..max_steps {
+        let a = expert.act(&state);
+        let info = env.step(a);
+        state = env.raw_state();
+        ep.states.push(state);
+        ep.actions.push(a);
+        ep.coverage.push(info.coverage);
+        if info.terminated {
+            ep.success = true;
+            break;
+        }
+    }
+    ep
+}

@@ -18,7 +18,8 @@ pub mod error;
 pub mod expert;
 pub mod geometry;
 pub mod keypoints;
-pub mod numpy_rng;
+/// numpy's random machinery (re-exported; it lives in `diffpolicy-numpy-rng`).
+pub use diffpolicy_numpy_rng as numpy_rng;
 pub mod physics;
 pub mod render;
 pub mod replay;

@@ -226,6 +226,18 @@ impl LinearNormalizer {
     }
 
     /// A field by name, or an error listing the known ones.
+    /// Checks that each `(field, dim)` is present with that dimension (e.g. a checkpoint's
+    /// normalizer against the data a policy is built for).
+    pub fn check_dims(&self, fields: &[(&str, usize)]) -> Result<(), NormalizerError> {
+        for &(name, dim) in fields {
+            let f = self.field(name)?;
+            if f.dim() != dim {
+                return Err(NormalizerError::Shape { field: name.to_string(), dim: f.dim(), shape: vec![dim as i64] });
+            }
+        }
+        Ok(())
+    }
+
     pub fn field(&self, name: &str) -> Result<&FieldNormalizer, NormalizerError> {
         self.fields.get(name).ok_or_else(|| NormalizerError::UnknownField {
             field: name.to_string(),

@@ -18,10 +18,11 @@
 //! episodes (Python's round: half to even; none when ratio ≤ 0) go to validation, chosen
 //! without replacement by `numpy.random.default_rng(seed).choice(n, n_val, replace=False)`;
 //! `downsample_mask` keeps `max_n` of the `true` entries, chosen the same way. The numpy draw
-//! is reproduced exactly ([`NumpyRng`]: `SeedSequence` → `PCG64` → Lemire-bounded integers →
+//! is reproduced exactly (`diffpolicy_numpy_rng::Generator`: `SeedSequence` → `PCG64` → Lemire-bounded integers →
 //! Floyd's algorithm or a tail shuffle, as numpy's `Generator.choice`), so the same seed picks
 //! the **same episodes** as diffusion_policy (checked against numpy 2.4 in `tests/sampler.rs`).
 
+use diffpolicy_numpy_rng::Generator;
 /// Errors for invalid layouts or window requests.
 #[derive(Debug, thiserror::Error)]
 pub enum SamplerError {
@@ -189,7 +190,7 @@ pub fn get_val_mask(n_episodes: usize, val_ratio: f64, seed: u64) -> Vec<bool> {
         return mask;
     }
     let n_val = ((n_episodes as f64 * val_ratio).round_ties_even() as usize).max(1).min(n_episodes - 1);
-    for i in NumpyRng::new(seed).choice_without_replacement(n_episodes, n_val) {
+    for i in Generator::new(seed).choice_without_replacement(n_episodes, n_val) {
         mask[i] = true;
     }
     mask
@@ -203,172 +204,9 @@ pub fn downsample_mask(mask: &[bool], max_n: usize, seed: u64) -> Vec<bool> {
         return mask.to_vec();
     }
     let mut out = vec![false; mask.len()];
-    for j in NumpyRng::new(seed).choice_without_replacement(idxs.len(), max_n) {
+    for j in Generator::new(seed).choice_without_replacement(idxs.len(), max_n) {
         out[idxs[j]] = true;
     }
     out
 }
 
-/// numpy's `default_rng(seed)`: a `PCG64` (XSL-RR 128/64) seeded through `SeedSequence(seed)`,
-/// with the integer sampling that `Generator.choice(replace=False)` uses. Only what the split
-/// needs is implemented.
-#[derive(Clone, Debug)]
-pub struct NumpyRng {
-    state: u128,
-    inc: u128,
-    buffered: Option<u32>,
-}
-
-impl NumpyRng {
-    const MULT: u128 = 0x2360_ED05_1FC6_5DA4_4385_DF64_9FCC_F645;
-
-    /// `numpy.random.default_rng(seed)` (a non-negative integer seed).
-    pub fn new(seed: u64) -> Self {
-        let v = seed_sequence_state(seed);
-        let init_state = ((v[0] as u128) << 64) | v[1] as u128;
-        let init_seq = ((v[2] as u128) << 64) | v[3] as u128;
-        let mut rng = Self { state: 0, inc: (init_seq << 1) | 1, buffered: None };
-        rng.step();
-        rng.state = rng.state.wrapping_add(init_state);
-        rng.step();
-        rng
-    }
-
-    fn step(&mut self) {
-        self.state = self.state.wrapping_mul(Self::MULT).wrapping_add(self.inc);
-    }
-
-    /// The next raw 64-bit output (`PCG64.random_raw`).
-    pub fn next_u64(&mut self) -> u64 {
-        self.step();
-        let hi = (self.state >> 64) as u64;
-        let lo = self.state as u64;
-        (hi ^ lo).rotate_right((hi >> 58) as u32)
-    }
-
-    /// numpy's buffered 32-bit draw: the low half of a 64-bit output, then its high half.
-    fn next_u32(&mut self) -> u32 {
-        if let Some(v) = self.buffered.take() {
-            return v;
-        }
-        let n = self.next_u64();
-        self.buffered = Some((n >> 32) as u32);
-        n as u32
-    }
-
-    /// A uniform integer in [0, max] (numpy's `random_bounded_uint64`, Lemire's method).
-    fn bounded(&mut self, max: u64) -> u64 {
-        if max == 0 {
-            return 0;
-        }
-        if max <= u32::MAX as u64 {
-            if max == u32::MAX as u64 {
-                return self.next_u32() as u64;
-            }
-            let excl = max + 1;
-            let mut m = self.next_u32() as u64 * excl;
-            let mut left = m & 0xFFFF_FFFF;
-            if left < excl {
-                let threshold = (u32::MAX as u64 - max) % excl;
-                while left < threshold {
-                    m = self.next_u32() as u64 * excl;
-                    left = m & 0xFFFF_FFFF;
-                }
-            }
-            return m >> 32;
-        }
-        // 64-bit ranges (populations above 2^32; not exercised by the tests).
-        if max == u64::MAX {
-            return self.next_u64();
-        }
-        let excl = max + 1;
-        let mut m = self.next_u64() as u128 * excl as u128;
-        let mut left = m as u64;
-        if left < excl {
-            let threshold = (u64::MAX - max) % excl;
-            while left < threshold {
-                m = self.next_u64() as u128 * excl as u128;
-                left = m as u64;
-            }
-        }
-        (m >> 64) as u64
-    }
-
-    /// The *set* that `Generator.choice(pop, size, replace=False)` draws, sorted ascending (the
-    /// final shuffle numpy applies to the order is skipped). `size` is capped at `pop`.
-    pub fn choice_without_replacement(&mut self, pop: usize, size: usize) -> Vec<usize> {
-        let size = size.min(pop);
-        let mut out: Vec<usize> = if pop > 10_000 && size > pop / 50 {
-            // Tail shuffle of 0..pop.
-            let mut idx: Vec<usize> = (0..pop).collect();
-            for i in (pop.saturating_sub(size).max(1)..pop).rev() {
-                let j = self.bounded(i as u64) as usize;
-                idx.swap(i, j);
-            }
-            idx[pop - size..].to_vec()
-        } else {
-            // Floyd's algorithm.
-            let mut seen = std::collections::HashSet::with_capacity(size);
-            let mut res = Vec::with_capacity(size);
-            for j in pop - size..pop {
-                let val = self.bounded(j as u64) as usize;
-                let pick = if seen.contains(&val) { j } else { val };
-                seen.insert(pick);
-                res.push(pick);
-            }
-            res
-        };
-        out.sort_unstable();
-        out
-    }
-}
-
-/// `numpy.random.SeedSequence(seed).generate_state(4, np.uint64)` (pool size 4, no spawn key).
-fn seed_sequence_state(seed: u64) -> [u64; 4] {
-    const INIT_A: u32 = 0x43b0_d7e5;
-    const MULT_A: u32 = 0x931e_8875;
-    const INIT_B: u32 = 0x8b51_f9dd;
-    const MULT_B: u32 = 0x58f3_8ded;
-    const MIX_MULT_L: u32 = 0xca01_f9dd;
-    const MIX_MULT_R: u32 = 0x4973_f715;
-    // The seed as little-endian 32-bit words (at least one).
-    let entropy: Vec<u32> = if seed >> 32 == 0 { vec![seed as u32] } else { vec![seed as u32, (seed >> 32) as u32] };
-    let mut hash_const = INIT_A;
-    let mut hashmix = |value: u32| -> u32 {
-        let mut v = value ^ hash_const;
-        hash_const = hash_const.wrapping_mul(MULT_A);
-        v = v.wrapping_mul(hash_const);
-        v ^ (v >> 16)
-    };
-    let mix = |x: u32, y: u32| -> u32 {
-        let r = MIX_MULT_L.wrapping_mul(x).wrapping_sub(MIX_MULT_R.wrapping_mul(y));
-        r ^ (r >> 16)
-    };
-    let mut pool = [0u32; 4];
-    for (i, p) in pool.iter_mut().enumerate() {
-        *p = hashmix(entropy.get(i).copied().unwrap_or(0));
-    }
-    for src in 0..4 {
-        for dst in 0..4 {
-            if src != dst {
-                let h = hashmix(pool[src]);
-                pool[dst] = mix(pool[dst], h);
-            }
-        }
-    }
-    for &e in entropy.iter().skip(4) {
-        for dst in 0..4 {
-            let h = hashmix(e);
-            pool[dst] = mix(pool[dst], h);
-        }
-    }
-    let mut hash_b = INIT_B;
-    let mut words = [0u32; 8];
-    for (i, w) in words.iter_mut().enumerate() {
-        let mut v = pool[i % 4] ^ hash_b;
-        hash_b = hash_b.wrapping_mul(MULT_B);
-        v = v.wrapping_mul(hash_b);
-        *w = v ^ (v >> 16);
-    }
-    [0, 1, 2, 3].map(|k| words[2 * k] as u64 | (words[2 * k + 1] as u64) << 32)
-}

@@ -49,6 +49,7 @@ impl UnetPolicy {
         normalizer: LinearNormalizer,
         device: Device,
     ) -> anyhow::Result<Self> {
+        normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
         let mut cfg = cfg.clone();
         cfg.unet = unet_config_for(&cfg, obs_dim, action_dim);
         let vs = VarStore::new(device);

@@ -128,10 +128,7 @@ impl IbcPolicy {
     ) -> anyhow::Result<Self> {
         cfg.validate()?;
         anyhow::ensure!(obs_dim >= 1 && action_dim >= 1, "obs_dim and action_dim must be ≥ 1");
-        for (field, dim) in [("obs", obs_dim), ("action", action_dim)] {
-            let f = normalizer.field(field)?;
-            anyhow::ensure!(f.dim() == dim, "normalizer field `{field}` has dim {}, expected {dim}", f.dim());
-        }
+        normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
         let vs = VarStore::new(device);
         let input = (obs_dim * cfg.n_obs_steps + action_dim * cfg.n_action_steps) as i64;
         let hid = cfg.hidden_dim as i64;

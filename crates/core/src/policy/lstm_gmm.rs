@@ -290,10 +290,7 @@ impl LstmGmmPolicy {
     ) -> anyhow::Result<Self> {
         cfg.validate()?;
         anyhow::ensure!(obs_dim >= 1 && action_dim >= 1, "obs_dim and action_dim must be ≥ 1");
-        for (field, dim) in [("obs", obs_dim), ("action", action_dim)] {
-            let f = normalizer.field(field)?;
-            anyhow::ensure!(f.dim() == dim, "normalizer field `{field}` has dim {}, expected {dim}", f.dim());
-        }
+        normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
         let vs = VarStore::new(device);
         let root = vs.root() / "nets" / "policy" / "nets";
         let (h, k, da) = (cfg.rnn_hidden_dim as i64, cfg.num_modes as i64, action_dim as i64);

@@ -1,4 +1,6 @@
-//! Bit-exact ports of the numpy random machinery the reference resets use.
+//! Bit-exact ports of the numpy random machinery the references use: gym-pusht's reset
+//! (`Generator`), diffusion_policy's legacy reset (`RandomState`) and its train/val episode split
+//! (`Generator.choice(replace=False)`).
 //!
 //! * [`SeedSequence`] (numpy `bit_generator.pyx`): entropy → 4-word pool via `hashmix`/`mix`
 //!   (constants INIT_A, MULT_A, MIX_MULT_L/R), then `generate_state` with INIT_B/MULT_B.
@@ -162,28 +164,80 @@ impl Generator {
         Generator { bitgen: Pcg64::from_seed(seed) }
     }
 
-    /// `integers(low, high)` (int64, high exclusive) for `0 < high − low ≤ 2³²`.
+    /// `integers(low, high)` (int64, high exclusive, `low < high`).
     pub fn integers(&mut self, low: i64, high: i64) -> i64 {
-        let rng = (high - low - 1) as u64;
-        if rng == 0 {
-            return low;
+        low + self.bounded((high - low - 1) as u64) as i64
+    }
+
+    /// A uniform integer in `[0, max]`: numpy's `random_bounded_uint64` with Lemire's
+    /// multiply-and-reject, on buffered 32-bit draws when `max < 2³²`, else on 64-bit draws.
+    pub fn bounded(&mut self, max: u64) -> u64 {
+        if max == 0 {
+            return 0;
         }
-        if rng >= 0xFFFF_FFFF {
-            // Not needed by Push-T: fall back to the full-width 32-bit draw numpy uses at 2³²−1.
-            return low + self.bitgen.next_u32() as i64;
+        if max <= u32::MAX as u64 {
+            if max == u32::MAX as u64 {
+                return self.bitgen.next_u32() as u64;
+            }
+            let excl = max + 1;
+            let mut m = self.bitgen.next_u32() as u64 * excl;
+            let mut left = m & 0xFFFF_FFFF;
+            if left < excl {
+                let threshold = (u32::MAX as u64 - max) % excl;
+                while left < threshold {
+                    m = self.bitgen.next_u32() as u64 * excl;
+                    left = m & 0xFFFF_FFFF;
+                }
+            }
+            return m >> 32;
         }
-        let rng32 = rng as u32;
-        let rng_excl = rng32 + 1;
-        let mut m = (self.bitgen.next_u32() as u64) * rng_excl as u64;
-        let mut leftover = (m & 0xFFFF_FFFF) as u32;
-        if leftover < rng_excl {
-            let threshold = (u32::MAX - rng32) % rng_excl;
-            while leftover < threshold {
-                m = (self.bitgen.next_u32() as u64) * rng_excl as u64;
-                leftover = (m & 0xFFFF_FFFF) as u32;
+        if max == u64::MAX {
+            return self.bitgen.next_u64();
+        }
+        let excl = max + 1;
+        let mut m = self.bitgen.next_u64() as u128 * excl as u128;
+        let mut left = m as u64;
+        if left < excl {
+            let threshold = (u64::MAX - max) % excl;
+            while left < threshold {
+                m = self.bitgen.next_u64() as u128 * excl as u128;
+                left = m as u64;
             }
         }
-        low + (m >> 32) as i64
+        (m >> 64) as u64
+    }
+
+    /// The raw 64-bit output of the bit generator (`random_raw`).
+    pub fn next_u64(&mut self) -> u64 {
+        self.bitgen.next_u64()
+    }
+
+    /// The *set* that `choice(pop, size, replace=False)` draws, sorted ascending (numpy's final
+    /// shuffle of the order is skipped). `size` is capped at `pop`.
+    pub fn choice_without_replacement(&mut self, pop: usize, size: usize) -> Vec<usize> {
+        let size = size.min(pop);
+        let mut out: Vec<usize> = if pop > 10_000 && size > pop / 50 {
+            // numpy's tail shuffle of 0..pop.
+            let mut idx: Vec<usize> = (0..pop).collect();
+            for i in (pop.saturating_sub(size).max(1)..pop).rev() {
+                let j = self.bounded(i as u64) as usize;
+                idx.swap(i, j);
+            }
+            idx[pop - size..].to_vec()
+        } else {
+            // Floyd's algorithm, as numpy.
+            let mut seen = std::collections::HashSet::with_capacity(size);
+            let mut res = Vec::with_capacity(size);
+            for j in pop - size..pop {
+                let val = self.bounded(j as u64) as usize;
+                let pick = if seen.contains(&val) { j } else { val };
+                seen.insert(pick);
+                res.push(pick);
+            }
+            res
+        };
+        out.sort_unstable();
+        out
     }
 
     /// `uniform(low, high)`.
