@@ -195,7 +195,7 @@ enum PushtCommand {
 
 #[derive(Args)]
 struct ConfigArgs {
-    /// Built-in preset (obstacle, obstacle-tiny).
+    /// Built-in preset (obstacle, obstacle-tiny, pusht-lowdim-cpu, pusht-lowdim).
     #[arg(long, default_value = "obstacle")]
     preset: String,
     /// A TOML config file (replaces the preset).
@@ -238,11 +238,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train { config, out, resume, eval } => {
             let cfg = config.resolve()?;
             let opts = TrainOptions { resume, ..Default::default() };
-            if eval {
+            if eval && cfg.task.name == "pusht_lowdim" {
+                let r = diffpolicy::jobs::pusht::train_and_evaluate(&cfg, &out, &opts)?;
+                println!("mean score {:.3}  success {:.1}%  ({} episodes); wrote {}/eval", r.mean_score, 100.0 * r.success_rate, r.n_episodes, out.display());
+            } else if eval {
                 let row = quickstart::train_and_evaluate(&cfg, &out, &opts)?;
                 println!("{}", quickstart::table(&[row]));
             } else {
-                let data = diffpolicy::tasks::obstacle::demo_episodes(&cfg.task.obstacle, cfg.task.n_demos, cfg.task.demo_seed);
+                let data = diffpolicy::tasks::episodes_for(&cfg)?;
                 std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
                 std::fs::write(out.join("config.toml"), cfg.to_toml())?;
                 let o = diffpolicy::train::train(&cfg, &data, &out, &opts)?;
@@ -251,6 +254,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema } => {
             let (policy, cfg) = load_for_eval(&checkpoint, !no_ema, sampler.as_deref())?;
+            if cfg.task.name == "pusht_lowdim" {
+                let mut cfg = cfg;
+                cfg.eval.episodes = episodes.unwrap_or(cfg.eval.episodes);
+                cfg.eval.seed = seed.unwrap_or(cfg.eval.seed);
+                cfg.eval.num_inference_steps = inference_steps.unwrap_or(cfg.eval.num_inference_steps);
+                let out = out.unwrap_or_else(|| default_eval_dir(&checkpoint));
+                let r = diffpolicy::jobs::pusht::evaluate_checkpoint(&policy, &checkpoint, &out, &cfg)?;
+                println!(
+                    "mean score {:.3}  success {:.1}%  ({} episodes, {:.1} s, {} policy calls); wrote {}",
+                    r.mean_score,
+                    100.0 * r.success_rate,
+                    r.n_episodes,
+                    r.wall_s,
+                    r.policy_calls,
+                    out.join("eval.json").display()
+                );
+                return Ok(());
+            }
             let e = &cfg.eval;
             let out = out.unwrap_or_else(|| default_eval_dir(&checkpoint));
             let seed = seed.unwrap_or(e.seed);

@@ -34,8 +34,11 @@ pub enum ConfigError {
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TaskConfig {
-    /// `obstacle` (the built-in multimodal 2-D task).
+    /// `obstacle` (the built-in multimodal 2-D task) or `pusht_lowdim` (keypoint Push-T).
     pub name: String,
+    /// The dataset of tasks that train from a file: a zarr replay buffer (`pusht_lowdim`).
+    #[serde(default)]
+    pub dataset: String,
     /// Number of scripted demonstrations to generate when the task makes its own data.
     pub n_demos: usize,
     /// Seed of the demonstration generator.
@@ -110,6 +113,9 @@ pub struct EvalConfig {
     pub max_steps: usize,
     /// Denoising steps at inference (0: the scheduler's own setting).
     pub num_inference_steps: usize,
+    /// Rollout videos (GIFs) of the first episodes, where the task renders them.
+    #[serde(default)]
+    pub videos: usize,
 }
 
 /// A whole run.
@@ -126,6 +132,8 @@ pub struct RunConfig {
 pub const PRESETS: &[(&str, &str)] = &[
     ("obstacle", include_str!("../../../configs/obstacle.toml")),
     ("obstacle-tiny", include_str!("../../../configs/obstacle-tiny.toml")),
+    ("pusht-lowdim-cpu", include_str!("../../../configs/pusht-lowdim-cpu.toml")),
+    ("pusht-lowdim", include_str!("../../../configs/pusht-lowdim.toml")),
 ];
 
 impl RunConfig {
@@ -207,8 +215,11 @@ impl RunConfig {
         if !(0.0..1.0).contains(&t.val_ratio) {
             return invalid("train.val_ratio", "must be in [0, 1)".into());
         }
-        if self.task.name != "obstacle" {
-            return invalid("task.name", format!("unknown task `{}` (available: obstacle)", self.task.name));
+        match self.task.name.as_str() {
+            "obstacle" => {}
+            "pusht_lowdim" if !self.task.dataset.is_empty() => {}
+            "pusht_lowdim" => return invalid("task.dataset", "pusht_lowdim needs a zarr replay buffer path".into()),
+            other => return invalid("task.name", format!("unknown task `{other}` (available: obstacle, pusht_lowdim)")),
         }
         Ok(())
     }

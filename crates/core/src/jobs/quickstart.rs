@@ -11,7 +11,6 @@ use serde::{Deserialize, Serialize};
 use crate::config::{PolicyKind, RunConfig};
 use crate::diffusion::TorchNoise;
 use crate::eval::obstacle::{evaluate, write_json, EvalOptions, EvalReport};
-use crate::tasks::obstacle::demo_episodes;
 use crate::train::{saved, train, TrainOptions};
 
 /// One row of the comparison.
@@ -29,7 +28,7 @@ pub struct Row {
 /// Trains `cfg` on its task's demonstrations into `run_dir`, then evaluates its checkpoint
 /// (EMA weights when the run used EMA) into `run_dir/eval`.
 pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<Row> {
-    let data = demo_episodes(&cfg.task.obstacle, cfg.task.n_demos, cfg.task.demo_seed);
+    let data = crate::tasks::episodes_for(cfg)?;
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
     std::fs::write(run_dir.join("config.toml"), cfg.to_toml()).with_context(|| format!("cannot write {}", run_dir.display()))?;
     let outcome = train(cfg, &data, run_dir, opts)?;

@@ -1,0 +1,125 @@
+//! Evaluation on Push-T with diffusion_policy's protocol: `episodes` test episodes with reset
+//! seeds `seed, seed+1, …` (100000–100049 by default), gym-pusht's reset, at most 300 env steps,
+//! per-episode score = the maximum reward reached, success = coverage > 0.95 at any step. All
+//! environments are stepped together, with one batched policy call per re-plan.
+use std::path::Path;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use diffpolicy_pusht::{EnvConfig, VecPushT};
+
+use crate::diffusion::NoiseSource;
+use crate::eval::obstacle::write_json;
+use crate::policy::{RecedingHorizon, UnetPolicy};
+
+/// One episode's result.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct PushTEpisode {
+    pub seed: u64,
+    pub max_reward: f64,
+    pub success: bool,
+    pub steps: usize,
+}
+
+/// The whole evaluation, as written to `eval.json`.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct PushTReport {
+    pub task: String,
+    pub checkpoint: Option<String>,
+    pub config_hash: Option<String>,
+    pub policy_kind: String,
+    pub num_inference_steps: usize,
+    pub n_episodes: usize,
+    pub mean_score: f64,
+    pub success_rate: f64,
+    pub wall_s: f64,
+    pub policy_calls: usize,
+    pub videos: Vec<String>,
+    pub episodes: Vec<PushTEpisode>,
+}
+
+/// Runs the protocol; writes `eval.json` and GIFs of the first `videos` episodes to `out_dir`.
+pub fn evaluate(
+    policy: &UnetPolicy,
+    episodes: usize,
+    seed: u64,
+    max_steps: usize,
+    num_inference_steps: usize,
+    videos: usize,
+    out_dir: Option<&Path>,
+    noise: &mut dyn NoiseSource,
+) -> anyhow::Result<PushTReport> {
+    let t0 = std::time::Instant::now();
+    let n = episodes;
+    let seeds: Vec<u64> = (0..n as u64).map(|i| seed + i).collect();
+    let mut env = VecPushT::new(n, EnvConfig { max_episode_steps: max_steps, ..Default::default() });
+    env.reset(&seeds)?;
+    let mut runner = RecedingHorizon::new(n, policy);
+    let keypoint_obs = |env: &VecPushT, i: usize| -> Vec<f32> {
+        env.env(i).map(|e| e.keypoint_obs().iter().map(|&v| v as f32).collect()).unwrap_or_default()
+    };
+    for i in 0..n {
+        runner.reset(i, &keypoint_obs(&env, i));
+    }
+    let mut steps = vec![0usize; n];
+    let mut tracks: Vec<(Vec<[f64; 5]>, Vec<[f64; 2]>)> = (0..videos.min(n))
+        .map(|i| (vec![env.raw_states()[i]], Vec::new()))
+        .collect();
+    let pb = ProgressBar::new(max_steps as u64);
+    pb.set_style(
+        ProgressStyle::with_template("eval pusht [{elapsed_precise}] {wide_bar} {pos}/{len} env steps  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    for _ in 0..max_steps {
+        let active: Vec<bool> = env.done().iter().map(|d| !d).collect();
+        if !active.iter().any(|&a| a) {
+            break;
+        }
+        let acts = runner.act(policy, &active, num_inference_steps, noise)?;
+        let actions: Vec<[f64; 2]> = acts.iter().map(|a| a.as_ref().map(|v| [v[0] as f64, v[1] as f64]).unwrap_or([0.0; 2])).collect();
+        env.step(&actions)?;
+        let states = if tracks.is_empty() { Vec::new() } else { env.raw_states() };
+        for i in 0..n {
+            if active[i] {
+                steps[i] += 1;
+                runner.observe(i, &keypoint_obs(&env, i));
+                if let Some(t) = tracks.get_mut(i) {
+                    t.0.push(states[i]);
+                    t.1.push(actions[i]);
+                }
+            }
+        }
+        pb.inc(1);
+        pb.set_message(format!("mean max reward {:.3}", env.max_reward().iter().sum::<f64>() / n as f64));
+    }
+    pb.finish_and_clear();
+    let episodes: Vec<PushTEpisode> = (0..n)
+        .map(|i| PushTEpisode { seed: seeds[i], max_reward: env.max_reward()[i], success: env.success()[i], steps: steps[i] })
+        .collect();
+    let mut report = PushTReport {
+        task: "pusht_lowdim".into(),
+        checkpoint: None,
+        config_hash: None,
+        policy_kind: format!("{:?}", policy.cfg.kind),
+        num_inference_steps,
+        n_episodes: n,
+        mean_score: episodes.iter().map(|e| e.max_reward).sum::<f64>() / n.max(1) as f64,
+        success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n.max(1) as f64,
+        wall_s: t0.elapsed().as_secs_f64(),
+        policy_calls: runner.plans,
+        videos: Vec::new(),
+        episodes,
+    };
+    if let Some(dir) = out_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        for (i, (states, actions)) in tracks.iter().enumerate() {
+            let path = dir.join(format!("episode_seed{}.gif", seeds[i]));
+            diffpolicy_pusht::video::write_episode_gif(&path, states, actions, 10.0, 256)?;
+            report.videos.push(path.display().to_string());
+        }
+        write_json(&dir.join("eval.json"), &report)?;
+    }
+    Ok(report)
+}

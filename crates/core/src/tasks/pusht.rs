@@ -1,0 +1,44 @@
+//! Low-dimensional Push-T training data from a diffusion_policy zarr replay buffer.
+//!
+//! The observation is diffusion_policy's 20-d keypoint vector: the 9 block keypoints
+//! (`data/keypoint`, flattened x0, y0, …, x8, y8) followed by the agent position
+//! (`data/state[:, :2]`), exactly as `PushTLowdimDataset` builds it; the action is
+//! `data/action` (absolute target positions).
+use std::path::Path;
+
+use anyhow::Context;
+use diffpolicy_replay_buffer::ReplayBuffer;
+
+use crate::data::EpisodeData;
+
+/// Observation width of the keypoint observation.
+pub const KEYPOINT_OBS_DIM: usize = 20;
+
+/// Reads `path` (a zarr replay buffer with `data/{keypoint,state,action}`) as keypoint episodes.
+pub fn keypoint_episodes(path: &Path) -> anyhow::Result<EpisodeData> {
+    let rb = ReplayBuffer::open(path)?;
+    let keypoint: Vec<f32> = rb.read("keypoint")?;
+    let state: Vec<f32> = rb.read("state")?;
+    let action: Vec<f32> = rb.read("action")?;
+    let n = rb.n_steps();
+    anyhow::ensure!(
+        keypoint.len() == n * 18 && state.len() == n * 5 && action.len() == n * 2,
+        "{}: expected data/keypoint (N, 9, 2), data/state (N, 5) and data/action (N, 2) for N = {n}",
+        path.display()
+    );
+    let mut obs = Vec::with_capacity(n * KEYPOINT_OBS_DIM);
+    for i in 0..n {
+        obs.extend_from_slice(&keypoint[i * 18..(i + 1) * 18]);
+        obs.extend_from_slice(&state[i * 5..i * 5 + 2]);
+    }
+    let data = EpisodeData {
+        origin: path.display().to_string(),
+        obs,
+        obs_dim: KEYPOINT_OBS_DIM,
+        action,
+        action_dim: 2,
+        episode_ends: rb.episode_ends().iter().map(|&e| e as usize).collect(),
+    };
+    data.validate().with_context(|| format!("replay buffer {}", path.display()))?;
+    Ok(data)
+}
