@@ -240,15 +240,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let opts = TrainOptions { resume, ..Default::default() };
             if eval && cfg.task.name == "pusht_lowdim" {
                 let r = diffpolicy::jobs::pusht::train_and_evaluate(&cfg, &out, &opts)?;
-                println!("mean score {:.3}  success {:.1}%  ({} episodes); wrote {}/eval", r.mean_score, 100.0 * r.success_rate, r.n_episodes, out.display());
+                println!("mean score {:.3}  success {:.1}%  ({} episodes); wrote {}/eval", r.mean_score, 100.0 * r.success_rate, r.run.n_episodes, out.display());
             } else if eval {
                 let row = quickstart::train_and_evaluate(&cfg, &out, &opts)?;
                 println!("{}", quickstart::table(&[row]));
             } else {
-                let data = diffpolicy::tasks::episodes_for(&cfg)?;
-                std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-                std::fs::write(out.join("config.toml"), cfg.to_toml())?;
-                let o = diffpolicy::train::train(&cfg, &data, &out, &opts)?;
+                let o = diffpolicy::jobs::prepare_and_train(&cfg, &out, &opts)?;
                 println!("trained {} steps in {:.0} s (final loss {:.4}); checkpoint {}", o.step, o.wall_s, o.final_loss, o.checkpoint.display());
             }
         }
@@ -265,9 +262,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "mean score {:.3}  success {:.1}%  ({} episodes, {:.1} s, {} policy calls); wrote {}",
                     r.mean_score,
                     100.0 * r.success_rate,
-                    r.n_episodes,
-                    r.wall_s,
-                    r.policy_calls,
+                    r.run.n_episodes,
+                    r.run.wall_s,
+                    r.run.policy_calls,
                     out.join("eval.json").display()
                 );
                 return Ok(());
@@ -286,8 +283,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 title: format!("{:?}", cfg.policy.kind),
             };
             let mut report = evaluate(&policy, &cfg.task.obstacle, &opts, &mut TorchNoise)?;
-            report.checkpoint = Some(checkpoint.display().to_string());
-            report.config_hash = Some(cfg.hash());
+            report.run.set_source(&checkpoint, &cfg);
             write_json(&out.join("eval.json"), &report)?;
             println!(
                 "success {:.1}%  collided {:.1}%  left {:.1}%  right {:.1}%  ({} episodes, {:.1} s); wrote {}",
@@ -295,8 +291,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 100.0 * report.collision_rate,
                 100.0 * report.left_share,
                 100.0 * report.right_share,
-                report.n_episodes,
-                report.wall_s,
+                report.run.n_episodes,
+                report.run.wall_s,
                 out.join("eval.json").display()
             );
         }

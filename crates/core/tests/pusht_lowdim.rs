@@ -28,9 +28,9 @@ fn tiny_pusht_run_trains_and_evaluates() {
         .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let report = train_and_evaluate(&cfg, dir.path(), &TrainOptions { quiet: true, ..Default::default() }).unwrap();
-    assert_eq!(report.n_episodes, 3);
+    assert_eq!(report.run.n_episodes, 3);
     assert!(report.episodes.iter().all(|e| (0.0..=1.0).contains(&e.max_reward) && e.steps > 0));
-    assert_eq!(report.policy_calls, 3, "24 steps at T_e = 8 is 3 batched plans");
+    assert_eq!(report.run.policy_calls, 3, "24 steps at T_e = 8 is 3 batched plans");
     let records = diffpolicy::train::metrics::read(&dir.path().join("metrics.jsonl")).unwrap();
     assert!(records.iter().all(|r| r.train_loss.is_finite()));
     assert!(records.last().unwrap().train_loss < records[0].train_loss, "loss did not fall: {records:?}");

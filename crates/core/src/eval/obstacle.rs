@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use diffpolicy_obstacle::{plot_rollouts, ObstacleConfig, Side, VecObstacleEnv};
 
+use super::RunInfo;
 use crate::diffusion::NoiseSource;
 use crate::policy::{RecedingHorizon, UnetPolicy};
 
@@ -24,19 +25,13 @@ pub struct EpisodeResult {
 /// The whole evaluation, as written to `eval.json`.
 #[derive(Serialize, Deserialize, Clone, Debug)]
 pub struct EvalReport {
-    pub task: String,
-    pub checkpoint: Option<String>,
-    pub config_hash: Option<String>,
-    pub policy_kind: String,
-    pub num_inference_steps: usize,
-    pub n_episodes: usize,
+    #[serde(flatten)]
+    pub run: RunInfo,
     pub success_rate: f64,
     pub collision_rate: f64,
     /// Share of all episodes that passed the obstacle on the left / right.
     pub left_share: f64,
     pub right_share: f64,
-    pub wall_s: f64,
-    pub policy_calls: usize,
     pub episodes: Vec<EpisodeResult>,
 }
 
@@ -102,18 +97,20 @@ pub fn evaluate(
         .collect();
     let share = |f: &dyn Fn(&EpisodeResult) -> bool| episodes.iter().filter(|e| f(e)).count() as f64 / n.max(1) as f64;
     let report = EvalReport {
-        task: "obstacle".into(),
-        checkpoint: None,
-        config_hash: None,
-        policy_kind: format!("{:?}", policy.cfg.kind),
-        num_inference_steps: opts.num_inference_steps,
-        n_episodes: n,
+        run: RunInfo {
+            task: "obstacle".into(),
+            checkpoint: None,
+            config_hash: None,
+            policy_kind: format!("{:?}", policy.cfg.kind),
+            num_inference_steps: opts.num_inference_steps,
+            n_episodes: n,
+            wall_s: t0.elapsed().as_secs_f64(),
+            policy_calls: runner.plans,
+        },
         success_rate: share(&|e| e.success),
         collision_rate: share(&|e| e.collided),
         left_share: share(&|e| e.side == Side::Left),
         right_share: share(&|e| e.side == Side::Right),
-        wall_s: t0.elapsed().as_secs_f64(),
-        policy_calls: runner.plans,
         episodes,
     };
     if let Some(dir) = opts.out_dir {

@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use diffpolicy_pusht::{EnvConfig, VecPushT};
 
+use super::RunInfo;
 use crate::diffusion::NoiseSource;
 use crate::eval::obstacle::write_json;
 use crate::policy::{RecedingHorizon, UnetPolicy};
@@ -26,16 +27,11 @@ pub struct PushTEpisode {
 /// The whole evaluation, as written to `eval.json`.
 #[derive(Serialize, Deserialize, Clone, Debug)]
 pub struct PushTReport {
-    pub task: String,
-    pub checkpoint: Option<String>,
-    pub config_hash: Option<String>,
-    pub policy_kind: String,
-    pub num_inference_steps: usize,
-    pub n_episodes: usize,
+    #[serde(flatten)]
+    pub run: RunInfo,
+    /// Mean over episodes of the per-episode maximum reward.
     pub mean_score: f64,
     pub success_rate: f64,
-    pub wall_s: f64,
-    pub policy_calls: usize,
     pub videos: Vec<String>,
     pub episodes: Vec<PushTEpisode>,
 }
@@ -99,16 +95,18 @@ pub fn evaluate(
         .map(|i| PushTEpisode { seed: seeds[i], max_reward: env.max_reward()[i], success: env.success()[i], steps: steps[i] })
         .collect();
     let mut report = PushTReport {
-        task: "pusht_lowdim".into(),
-        checkpoint: None,
-        config_hash: None,
-        policy_kind: format!("{:?}", policy.cfg.kind),
-        num_inference_steps,
-        n_episodes: n,
+        run: RunInfo {
+            task: "pusht_lowdim".into(),
+            checkpoint: None,
+            config_hash: None,
+            policy_kind: format!("{:?}", policy.cfg.kind),
+            num_inference_steps,
+            n_episodes: n,
+            wall_s: t0.elapsed().as_secs_f64(),
+            policy_calls: runner.plans,
+        },
         mean_score: episodes.iter().map(|e| e.max_reward).sum::<f64>() / n.max(1) as f64,
         success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n.max(1) as f64,
-        wall_s: t0.elapsed().as_secs_f64(),
-        policy_calls: runner.plans,
         videos: Vec::new(),
         episodes,
     };

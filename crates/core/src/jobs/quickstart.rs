@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{PolicyKind, RunConfig};
 use crate::diffusion::TorchNoise;
 use crate::eval::obstacle::{evaluate, write_json, EvalOptions, EvalReport};
-use crate::train::{saved, train, TrainOptions};
+use crate::train::{saved, TrainOptions};
 
 /// One row of the comparison.
 #[derive(Serialize, Deserialize, Clone, Debug)]
@@ -28,10 +28,7 @@ pub struct Row {
 /// Trains `cfg` on its task's demonstrations into `run_dir`, then evaluates its checkpoint
 /// (EMA weights when the run used EMA) into `run_dir/eval`.
 pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<Row> {
-    let data = crate::tasks::episodes_for(cfg)?;
-    std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    std::fs::write(run_dir.join("config.toml"), cfg.to_toml()).with_context(|| format!("cannot write {}", run_dir.display()))?;
-    let outcome = train(cfg, &data, run_dir, opts)?;
+    let outcome = super::prepare_and_train(cfg, run_dir, opts)?;
     let (policy, cfg, _) = saved::load_policy(&outcome.checkpoint, true)?;
     let e = &cfg.eval;
     let _rng = crate::torch_rng_lock();
@@ -47,8 +44,7 @@ pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) 
         title,
     };
     let mut report = evaluate(&policy, &cfg.task.obstacle, &eval_opts, &mut TorchNoise)?;
-    report.checkpoint = Some(outcome.checkpoint.display().to_string());
-    report.config_hash = Some(cfg.hash());
+    report.run.set_source(&outcome.checkpoint, &cfg);
     write_json(&run_dir.join("eval").join("eval.json"), &report)?;
     Ok(Row {
         policy: policy_name(cfg.policy.kind).into(),
