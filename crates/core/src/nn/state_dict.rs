@@ -15,7 +15,7 @@ use tch::{Device, Kind, Tensor};
 #[derive(Debug, thiserror::Error)]
 pub enum StateDictError {
     /// The file could not be read or written.
-    #[error("{op} {path}: {source}")]
+    #[error("{op} {path}")]
     Io {
         /// What was being done ("reading", "writing", …).
         op: &'static str,

@@ -20,7 +20,7 @@ pub const FORMAT: &str = "diffpolicy-checkpoint-v1";
 /// Errors reading or writing checkpoints.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
-    #[error("checkpoint {path}: {source}")]
+    #[error("cannot read or write checkpoint {path}")]
     Io { path: String, source: std::io::Error },
     #[error("checkpoint {path} is not a valid safetensors file: {message}")]
     Corrupt { path: String, message: String },
