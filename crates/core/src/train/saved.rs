@@ -115,7 +115,12 @@ pub fn load_policy(path: &Path, prefer_ema: bool) -> anyhow::Result<(UnetPolicy,
     let (cfg, state) = read_header(&ck, path)?;
     let normalizer = LinearNormalizer::from_named_tensors(&ck.tensors)
         .map_err(|e| anyhow::anyhow!("checkpoint {}: normalizer: {e}", path.display()))?;
-    let mut policy = UnetPolicy::new(&cfg.policy, state.obs_dim, state.action_dim, normalizer, tch::Device::cuda_if_available())?;
+    // Building draws initial weights from libtorch's global generator: hold the lock so that a
+    // concurrent training run in this process keeps its random stream.
+    let mut policy = {
+        let _rng = crate::torch_rng_lock();
+        UnetPolicy::new(&cfg.policy, state.obs_dim, state.action_dim, normalizer, tch::Device::cuda_if_available())?
+    };
     let use_ema = prefer_ema && cfg.train.use_ema;
     let model = model_weights(&ck, if use_ema { "ema.model." } else { "model." });
     state_dict::load_into(&mut policy.vs, &model, "").with_context(|| format!("checkpoint {}", path.display()))?;
