@@ -100,3 +100,8 @@ pub enum ReplayBufferError {
 
 /// Shorthand result type.
 pub type Result<T> = std::result::Result<T, ReplayBufferError>;
+
+/// A zarrs error while handling `key` of the store at `path`.
+pub(crate) fn zarr_err(path: &std::path::Path, key: &str, e: impl std::fmt::Display) -> ReplayBufferError {
+    ReplayBufferError::Zarr { path: path.to_path_buf(), key: key.to_string(), message: e.to_string() }
+}

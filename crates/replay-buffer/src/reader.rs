@@ -19,7 +19,7 @@ use zarrs::array::{Array, ArraySubset};
 use zarrs::filesystem::FilesystemStore;
 
 use crate::dtype::BufferElement;
-use crate::error::{ReplayBufferError, Result};
+use crate::error::{zarr_err, ReplayBufferError, Result};
 use crate::meta::{read_zarray, ArrayInfo};
 
 /// Key of the episode index array.
@@ -33,14 +33,6 @@ pub struct ReplayBuffer {
     arrays: BTreeMap<String, ArrayInfo>,
     episode_ends: Vec<u64>,
     n_steps: u64,
-}
-
-fn zarr_err(path: &Path, key: &str, e: impl std::fmt::Display) -> ReplayBufferError {
-    ReplayBufferError::Zarr {
-        path: path.to_path_buf(),
-        key: key.to_string(),
-        message: e.to_string(),
-    }
 }
 
 /// Reads a whole array with zarrs, checking the element type first.

@@ -25,7 +25,7 @@ use zarrs::filesystem::FilesystemStore;
 
 use crate::chunks::{get_optimal_chunks, TARGET_CHUNK_BYTES};
 use crate::dtype::Dtype;
-use crate::error::{ReplayBufferError, Result};
+use crate::error::{zarr_err, ReplayBufferError, Result};
 use crate::meta::{dp_blosc_compressor, to_python_json, write_file, write_zgroup, zarray_document};
 use crate::reader::EPISODE_ENDS;
 
@@ -177,14 +177,6 @@ pub struct ReplayBufferWriter {
     arrays: BTreeMap<String, ArrayWriter>,
     episode_ends: Vec<i64>,
     n_steps: u64,
-}
-
-fn zarr_err(path: &Path, key: &str, e: impl std::fmt::Display) -> ReplayBufferError {
-    ReplayBufferError::Zarr {
-        path: path.to_path_buf(),
-        key: key.to_string(),
-        message: e.to_string(),
-    }
 }
 
 impl ReplayBufferWriter {
