@@ -6,8 +6,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 
 use diffpolicy::config::RunConfig;
-use diffpolicy::diffusion::TorchNoise;
-use diffpolicy::eval::obstacle::{evaluate, write_json, EvalOptions};
+use diffpolicy::eval::obstacle::write_json;
 use diffpolicy::jobs::quickstart;
 use diffpolicy::train::{checkpoint::Checkpoint, saved, TrainOptions};
 
@@ -41,6 +40,22 @@ enum Command {
         /// Also evaluate the final checkpoint (into OUT/eval).
         #[arg(long)]
         eval: bool,
+    },
+    /// The Push-T comparison table: train (or resume) and evaluate each preset with the same
+    /// data and protocol; writes OUT/summary.{md,json}, OUT/scores.png and each run's curves.
+    Compare {
+        /// Comma-separated presets, one run each.
+        #[arg(long, default_value = "pusht-dp-cpu,pusht-bc-cpu,pusht-lstm-gmm-cpu,pusht-ibc-cpu")]
+        presets: String,
+        /// Sampler settings for the diffusion runs, evaluated from the same checkpoint.
+        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8")]
+        samplers: String,
+        /// Overrides applied to every run (--set train.steps=2000), or to one preset
+        /// (--set pusht-ibc-cpu:train.eval_every=0)
+        #[arg(long = "set", value_name = "[PRESET:]KEY=VALUE")]
+        overrides: Vec<String>,
+        #[arg(long, default_value = "runs/pusht-compare")]
+        out: PathBuf,
     },
     /// Evaluate a checkpoint in closed loop.
     Eval {
@@ -195,7 +210,7 @@ enum PushtCommand {
 
 #[derive(Args)]
 struct ConfigArgs {
-    /// Built-in preset (obstacle, obstacle-tiny, pusht-lowdim-cpu, pusht-lowdim).
+    /// Built-in preset (obstacle, obstacle-tiny, pusht-dp-cpu, pusht-dp, pusht-{bc,lstm-gmm,ibc}[-cpu]; `diffpolicy config --list`).
     #[arg(long, default_value = "obstacle")]
     preset: String,
     /// A TOML config file (replaces the preset).
@@ -238,63 +253,46 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train { config, out, resume, eval } => {
             let cfg = config.resolve()?;
             let opts = TrainOptions { resume, ..Default::default() };
-            if eval && cfg.task.name == "pusht_lowdim" {
-                let r = diffpolicy::jobs::pusht::train_and_evaluate(&cfg, &out, &opts)?;
-                println!("mean score {:.3}  success {:.1}%  ({} episodes); wrote {}/eval", r.mean_score, 100.0 * r.success_rate, r.run.n_episodes, out.display());
-            } else if eval {
-                let row = quickstart::train_and_evaluate(&cfg, &out, &opts)?;
-                println!("{}", quickstart::table(&[row]));
+            if eval {
+                let (o, report) = diffpolicy::jobs::train_and_evaluate(&cfg, &out, &opts)?;
+                println!("trained {} steps in {:.0} s (final loss {:.4})", o.step, o.wall_s, o.final_loss);
+                println!("{}; wrote {}", report.summary(), out.join("eval").join("eval.json").display());
             } else {
                 let o = diffpolicy::jobs::prepare_and_train(&cfg, &out, &opts)?;
                 println!("trained {} steps in {:.0} s (final loss {:.4}); checkpoint {}", o.step, o.wall_s, o.final_loss, o.checkpoint.display());
             }
         }
-        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema } => {
-            let (policy, cfg) = load_for_eval(&checkpoint, !no_ema, sampler.as_deref())?;
-            if cfg.task.name == "pusht_lowdim" {
-                let mut cfg = cfg;
-                cfg.eval.episodes = episodes.unwrap_or(cfg.eval.episodes);
-                cfg.eval.seed = seed.unwrap_or(cfg.eval.seed);
-                cfg.eval.num_inference_steps = inference_steps.unwrap_or(cfg.eval.num_inference_steps);
-                let out = out.unwrap_or_else(|| default_eval_dir(&checkpoint));
-                let r = diffpolicy::jobs::pusht::evaluate_checkpoint(&policy, &checkpoint, &out, &cfg)?;
-                println!(
-                    "mean score {:.3}  success {:.1}%  ({} episodes, {:.1} s, {} policy calls); wrote {}",
-                    r.mean_score,
-                    100.0 * r.success_rate,
-                    r.run.n_episodes,
-                    r.run.wall_s,
-                    r.run.policy_calls,
-                    out.join("eval.json").display()
-                );
-                return Ok(());
+        Command::Compare { presets, samplers, overrides, out } => {
+            let names: Vec<&str> = presets.split(',').map(str::trim).filter(|n| !n.is_empty()).collect();
+            for o in &overrides {
+                if let Some((preset, _)) = o.split_once(':').filter(|(p, _)| !p.contains('=')) {
+                    anyhow::ensure!(names.contains(&preset), "--set {o}: `{preset}` is not one of --presets {presets}");
+                }
             }
-            let e = &cfg.eval;
+            let mut runs = Vec::new();
+            for &name in &names {
+                let mine: Vec<String> = overrides
+                    .iter()
+                    .filter_map(|o| match o.split_once(':') {
+                        Some((preset, kv)) if !preset.contains('=') => (preset == name).then(|| kv.to_string()),
+                        _ => Some(o.clone()),
+                    })
+                    .collect();
+                runs.push((name.to_string(), RunConfig::preset(name)?.with_overrides(&mine)?));
+            }
+            let opts = diffpolicy::jobs::comparison::ComparisonOptions { runs, samplers: diffpolicy::jobs::comparison::parse_samplers(&samplers)?, quiet: false };
+            let rows = diffpolicy::jobs::comparison::run(&opts, &out)?;
+            println!("\n{}", diffpolicy::jobs::comparison::table(&rows));
+            println!("Wrote {0}/summary.md, {0}/summary.json and {0}/scores.png", out.display());
+        }
+        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema } => {
+            let (policy, mut cfg) = load_for_eval(&checkpoint, !no_ema, sampler.as_deref())?;
+            cfg.eval.episodes = episodes.unwrap_or(cfg.eval.episodes);
+            cfg.eval.seed = seed.unwrap_or(cfg.eval.seed);
+            cfg.eval.num_inference_steps = inference_steps.unwrap_or(cfg.eval.num_inference_steps);
             let out = out.unwrap_or_else(|| default_eval_dir(&checkpoint));
-            let seed = seed.unwrap_or(e.seed);
-            tch::manual_seed(seed as i64);
-            let opts = EvalOptions {
-                episodes: episodes.unwrap_or(e.episodes),
-                seed,
-                max_steps: e.max_steps,
-                num_inference_steps: inference_steps.unwrap_or(e.num_inference_steps),
-                out_dir: Some(&out),
-                quiet: false,
-                title: format!("{:?}", cfg.policy.kind),
-            };
-            let mut report = evaluate(&policy, &cfg.task.obstacle, &opts, &mut TorchNoise)?;
-            report.run.set_source(&checkpoint, &cfg);
-            write_json(&out.join("eval.json"), &report)?;
-            println!(
-                "success {:.1}%  collided {:.1}%  left {:.1}%  right {:.1}%  ({} episodes, {:.1} s); wrote {}",
-                100.0 * report.success_rate,
-                100.0 * report.collision_rate,
-                100.0 * report.left_share,
-                100.0 * report.right_share,
-                report.run.n_episodes,
-                report.run.wall_s,
-                out.join("eval.json").display()
-            );
+            let report = diffpolicy::jobs::evaluate_checkpoint(&policy, &checkpoint, &out, &cfg, false)?;
+            println!("{}; wrote {}", report.summary(), out.join("eval.json").display());
         }
         Command::Inspect { checkpoint, tensors } => inspect(&checkpoint, tensors)?,
         Command::Demos { n, seed, out } => {
@@ -402,7 +400,7 @@ fn default_eval_dir(checkpoint: &Path) -> PathBuf {
     checkpoint.parent().and_then(Path::parent).map(|p| p.join("eval")).unwrap_or_else(|| PathBuf::from("eval"))
 }
 
-fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow::Result<(diffpolicy::policy::UnetPolicy, RunConfig)> {
+fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow::Result<(diffpolicy::policy::Policy, RunConfig)> {
     let (mut policy, mut cfg, _) = saved::load_policy(checkpoint, ema)?;
     if let Some(s) = sampler {
         cfg = cfg.with_overrides(&[format!("policy.scheduler.sampler=\"{s}\"")])?;
@@ -414,9 +412,9 @@ fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow:
 fn inspect(path: &Path, list: bool) -> anyhow::Result<()> {
     let ck = Checkpoint::load(path)?;
     let (cfg, state) = saved::read_header(&ck, path)?;
-    let model: i64 = ck.tensors.iter().filter(|(k, _)| k.starts_with("model.")).map(|(_, t)| t.numel() as i64).sum();
+    let model: i64 = ck.tensors.iter().filter(|(k, _)| !["ema.", "optim.", "normalizer."].iter().any(|p| k.starts_with(p))).map(|(_, t)| t.numel() as i64).sum();
     println!("checkpoint  {}", path.display());
-    println!("policy      {:?}  (T={}, T_o={}, T_e={})", cfg.policy.kind, cfg.policy.horizon, cfg.policy.n_obs_steps, cfg.policy.n_action_steps);
+    println!("policy      {}  (T={}, T_o={}, T_e={})", cfg.policy.kind.name(), cfg.policy.horizon, cfg.policy.n_obs_steps, cfg.policy.n_action_steps);
     println!("step        {} of {}", state.step, cfg.train.steps);
     println!("parameters  {model}");
     println!("data        {} ({} episodes; obs {} / action {})", state.data_origin, state.n_episodes, state.obs_dim, state.action_dim);

@@ -11,6 +11,8 @@ use sha2::Digest;
 
 use crate::diffusion::SchedulerConfig;
 use crate::nn::ConditionalUnet1DConfig;
+use crate::policy::ibc::IbcConfig;
+use crate::policy::lstm_gmm::LstmGmmConfig;
 use crate::train::ema::EmaConfig;
 
 /// Errors from reading, patching or validating a configuration.
@@ -56,6 +58,27 @@ pub enum PolicyKind {
     Diffusion,
     /// Behaviour cloning by mean-squared-error regression of the action chunk.
     BcMse,
+    /// robomimic's BC-RNN with a Gaussian-mixture head (`[policy.lstm_gmm]`).
+    LstmGmm,
+    /// Implicit BC: an energy MLP with derivative-free optimisation (`[policy.ibc]`).
+    Ibc,
+}
+
+impl PolicyKind {
+    /// Whether the policy runs on the ConditionalUnet1D (`[policy.unet]`, `[policy.scheduler]`).
+    pub fn uses_unet(self) -> bool {
+        matches!(self, PolicyKind::Diffusion | PolicyKind::BcMse)
+    }
+
+    /// The name used in configs, run folders and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Diffusion => "diffusion",
+            PolicyKind::BcMse => "bc_mse",
+            PolicyKind::LstmGmm => "lstm_gmm",
+            PolicyKind::Ibc => "ibc",
+        }
+    }
 }
 
 /// Policy windows and networks.
@@ -69,9 +92,34 @@ pub struct PolicyConfig {
     pub n_obs_steps: usize,
     /// Actions executed per chunk T_e (receding horizon).
     pub n_action_steps: usize,
-    /// The noise predictor. `input_dim` and `global_cond_dim` are filled in from the data.
+    /// The noise predictor of `diffusion` and `bc_mse`. `input_dim` and `global_cond_dim` are
+    /// filled in from the data.
+    #[serde(default)]
     pub unet: ConditionalUnet1DConfig,
+    #[serde(default)]
     pub scheduler: SchedulerConfig,
+    /// The network of `lstm_gmm` (its windows are this table's `horizon`/`n_obs_steps`/`n_action_steps`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lstm_gmm: Option<LstmGmmConfig>,
+    /// The energy model and optimiser of `ibc`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ibc: Option<IbcConfig>,
+}
+
+impl PolicyConfig {
+    /// The `lstm_gmm` network config, with this table's windows.
+    pub fn lstm_gmm_config(&self) -> LstmGmmConfig {
+        let mut c = self.lstm_gmm.clone().unwrap_or_default();
+        (c.horizon, c.n_obs_steps, c.n_action_steps) = (self.horizon, self.n_obs_steps, self.n_action_steps);
+        c
+    }
+
+    /// The `ibc` model config, with this table's windows.
+    pub fn ibc_config(&self) -> IbcConfig {
+        let mut c = self.ibc.clone().unwrap_or_default();
+        (c.horizon, c.n_obs_steps, c.n_action_steps) = (self.horizon, self.n_obs_steps, self.n_action_steps);
+        c
+    }
 }
 
 /// The optimisation loop.
@@ -102,6 +150,13 @@ pub struct TrainingConfig {
     pub checkpoint_every: usize,
     /// Torch intra-op threads (0 = libtorch's default).
     pub threads: usize,
+    /// Run the closed-loop evaluation every this many steps, on the EMA weights when the run
+    /// uses EMA (0 = never). Scores go to `evals.jsonl` and `score.png`.
+    #[serde(default)]
+    pub eval_every: usize,
+    /// Episodes of each in-loop evaluation (0 = `eval.episodes`), with `eval`'s seeds and steps.
+    #[serde(default)]
+    pub eval_episodes: usize,
 }
 
 /// Closed-loop evaluation.
@@ -132,8 +187,14 @@ pub struct RunConfig {
 pub const PRESETS: &[(&str, &str)] = &[
     ("obstacle", include_str!("../../../configs/obstacle.toml")),
     ("obstacle-tiny", include_str!("../../../configs/obstacle-tiny.toml")),
-    ("pusht-lowdim-cpu", include_str!("../../../configs/pusht-lowdim-cpu.toml")),
-    ("pusht-lowdim", include_str!("../../../configs/pusht-lowdim.toml")),
+    ("pusht-dp-cpu", include_str!("../../../configs/pusht-dp-cpu.toml")),
+    ("pusht-dp", include_str!("../../../configs/pusht-dp.toml")),
+    ("pusht-bc-cpu", include_str!("../../../configs/pusht-bc-cpu.toml")),
+    ("pusht-bc", include_str!("../../../configs/pusht-bc.toml")),
+    ("pusht-lstm-gmm-cpu", include_str!("../../../configs/pusht-lstm-gmm-cpu.toml")),
+    ("pusht-lstm-gmm", include_str!("../../../configs/pusht-lstm-gmm.toml")),
+    ("pusht-ibc-cpu", include_str!("../../../configs/pusht-ibc-cpu.toml")),
+    ("pusht-ibc", include_str!("../../../configs/pusht-ibc.toml")),
 ];
 
 impl RunConfig {
@@ -184,6 +245,7 @@ impl RunConfig {
     /// Checks cross-field invariants.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let p = &self.policy;
+        let t = &self.train;
         let invalid = |key: &str, message: String| Err(ConfigError::Invalid { key: key.into(), message });
         if p.n_obs_steps == 0 {
             return invalid("policy.n_obs_steps", "must be at least 1".into());
@@ -197,15 +259,40 @@ impl RunConfig {
                 ),
             );
         }
-        let levels = p.unet.down_dims.len();
-        if levels == 0 {
-            return invalid("policy.unet.down_dims", "must list at least one width".into());
+        match p.kind {
+            PolicyKind::Diffusion | PolicyKind::BcMse => {
+                let levels = p.unet.down_dims.len();
+                if levels == 0 {
+                    return invalid("policy.unet.down_dims", "must list at least one width".into());
+                }
+                let div = 1usize << (levels - 1);
+                if p.horizon % div != 0 {
+                    return invalid("policy.horizon", format!("must be divisible by 2^(len(down_dims)-1) = {div}"));
+                }
+            }
+            PolicyKind::LstmGmm => {
+                if p.n_obs_steps != 1 || p.n_action_steps != 1 {
+                    return invalid(
+                        "policy.n_obs_steps",
+                        format!(
+                            "lstm_gmm carries its history in the LSTM state: n_obs_steps and n_action_steps must be 1 (got {} and {})",
+                            p.n_obs_steps, p.n_action_steps
+                        ),
+                    );
+                }
+                if let Err(e) = p.lstm_gmm_config().validate() {
+                    return invalid("policy.lstm_gmm", format!("{e:#}"));
+                }
+            }
+            PolicyKind::Ibc => {
+                if let Err(e) = p.ibc_config().validate() {
+                    return invalid("policy.ibc", format!("{e:#}"));
+                }
+            }
         }
-        let div = 1usize << (levels - 1);
-        if p.horizon % div != 0 {
-            return invalid("policy.horizon", format!("must be divisible by 2^(len(down_dims)-1) = {div}"));
+        if t.eval_every > 0 && self.eval.episodes == 0 && t.eval_episodes == 0 {
+            return invalid("train.eval_every", "evaluating in the loop needs eval.episodes or train.eval_episodes > 0".into());
         }
-        let t = &self.train;
         if t.batch_size == 0 {
             return invalid("train.batch_size", "must be at least 1".into());
         }

@@ -1,43 +1,82 @@
-//! Plumbing of keypoint Push-T end to end: the shared zarr → 20-d keypoint windows → a tiny
-//! diffusion policy → the 300-step protocol on our environment → eval.json and GIFs.
+//! Plumbing of the keypoint Push-T comparison end to end, for each of the four policies: the
+//! shared zarr → 20-d keypoint windows → a tiny network trained for a few hundred steps with
+//! in-loop evaluation → the 300-step protocol (shortened) on our environment → eval.json,
+//! evals.jsonl, plots and GIFs. It checks the plumbing, not success rates.
 use diffpolicy::config::RunConfig;
-use diffpolicy::jobs::pusht::train_and_evaluate;
+use diffpolicy::jobs::{train_and_evaluate, TaskReport};
+use diffpolicy::train::metrics::{self, EvalRecord, Record};
 use diffpolicy::train::TrainOptions;
 
-#[test]
-fn tiny_pusht_run_trains_and_evaluates() {
+/// Trains `preset`, shrunk by `overrides`, on 12 training episodes and evaluates 3 episodes.
+fn plumbing(preset: &str, overrides: &[&str], calls_per_24_steps: usize) {
     let zarr = diffpolicy::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
     assert!(zarr.is_dir(), "{} is missing", zarr.display());
-    let cfg = RunConfig::preset("pusht-lowdim-cpu")
-        .unwrap()
-        .with_overrides(&[
-            format!("task.dataset=\"{}\"", zarr.display()),
-            "train.steps=40".into(),
-            "train.batch_size=32".into(),
-            "train.log_every=10".into(),
-            "train.lr=1e-3".into(),
-            "train.lr_warmup_steps=5".into(),
-            "policy.unet.down_dims=[16, 32]".into(),
-            "policy.unet.diffusion_step_embed_dim=16".into(),
-            "policy.scheduler.sampler=\"ddim\"".into(),
-            "eval.num_inference_steps=4".into(),
-            "eval.episodes=3".into(),
-            "eval.max_steps=24".into(),
-            "eval.videos=1".into(),
-        ])
-        .unwrap();
+    let mut all: Vec<String> = vec![
+        format!("task.dataset=\"{}\"", zarr.display()),
+        "train.steps=200".into(),
+        "train.batch_size=32".into(),
+        "train.max_train_episodes=12".into(),
+        "train.log_every=20".into(),
+        "train.checkpoint_every=100".into(),
+        "train.lr=1e-3".into(),
+        "train.lr_warmup_steps=5".into(),
+        "train.eval_every=100".into(),
+        "train.eval_episodes=2".into(),
+        "eval.episodes=3".into(),
+        "eval.max_steps=24".into(),
+        "eval.videos=1".into(),
+        "train.threads=1".into(),
+    ];
+    all.extend(overrides.iter().map(|s| s.to_string()));
+    let cfg = RunConfig::preset(preset).unwrap().with_overrides(&all).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let report = train_and_evaluate(&cfg, dir.path(), &TrainOptions { quiet: true, ..Default::default() }).unwrap();
+    let (outcome, report) = train_and_evaluate(&cfg, dir.path(), &TrainOptions { quiet: true, ..Default::default() }).unwrap();
+    assert_eq!(outcome.step, 200);
+    let TaskReport::PushT(report) = report else { panic!("{preset}: not a Push-T report") };
     assert_eq!(report.run.n_episodes, 3);
-    assert!(report.episodes.iter().all(|e| (0.0..=1.0).contains(&e.max_reward) && e.steps > 0));
-    assert_eq!(report.run.policy_calls, 3, "24 steps at T_e = 8 is 3 batched plans");
-    let records = diffpolicy::train::metrics::read(&dir.path().join("metrics.jsonl")).unwrap();
-    assert!(records.iter().all(|r| r.train_loss.is_finite()));
-    assert!(records.last().unwrap().train_loss < records[0].train_loss, "loss did not fall: {records:?}");
+    assert_eq!(report.run.policy_kind, cfg.policy.kind.name());
+    assert!(report.episodes.iter().all(|e| (0.0..=1.0).contains(&e.max_reward) && e.steps == 24), "{preset}: {:?}", report.episodes);
+    assert_eq!(report.run.policy_calls, calls_per_24_steps, "{preset}: batched policy calls in 24 steps");
+    assert!(report.run.policy_s > 0.0 && report.run.policy_s <= report.run.wall_s);
+
+    let records: Vec<Record> = metrics::read(&dir.path().join("metrics.jsonl")).unwrap();
+    assert_eq!(records.len(), 10, "{preset}: one record per 20 steps");
+    assert!(records.iter().all(|r| r.train_loss.is_finite() && r.val_loss.is_some_and(f64::is_finite)), "{preset}: {records:?}");
+    let (first, last) = (records[0].train_loss, records.last().unwrap().train_loss);
+    assert!(last < first, "{preset}: loss did not fall: {first} → {last}");
+    let evals: Vec<EvalRecord> = metrics::read(&dir.path().join("evals.jsonl")).unwrap();
+    assert_eq!(evals.iter().map(|e| e.step).collect::<Vec<_>>(), vec![100, 200], "{preset}: in-loop evaluations");
+    assert!(evals.iter().all(|e| (0.0..=1.0).contains(&e.mean_score) && e.episodes == 2));
+    for f in ["loss.png", "score.png", "eval/episode_seed100000.gif", "checkpoints/latest.safetensors"] {
+        assert!(dir.path().join(f).exists(), "{preset}: {f} missing");
+    }
+
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("eval/eval.json")).unwrap()).unwrap();
     assert_eq!(json["episodes"].as_array().unwrap().len(), 3);
-    assert!(json["config_hash"].is_string() && json["checkpoint"].is_string());
-    assert!(dir.path().join("eval/episode_seed100000.gif").exists());
+    assert_eq!(json["episodes"][0]["seed"], 100000);
+    assert!(json["config_hash"].is_string() && json["checkpoint"].is_string() && json["mean_score"].is_number());
+}
+
+#[test]
+fn diffusion_policy_plumbing() {
+    let net = ["policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16", "policy.scheduler.sampler=\"ddim\"", "eval.num_inference_steps=4"];
+    plumbing("pusht-dp-cpu", &net, 3); // 24 steps at T_e = 8
+}
+
+#[test]
+fn bc_mse_plumbing() {
+    plumbing("pusht-bc-cpu", &["policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16"], 3);
+}
+
+#[test]
+fn lstm_gmm_plumbing() {
+    plumbing("pusht-lstm-gmm-cpu", &["policy.lstm_gmm.rnn_hidden_dim=32", "train.lr_warmup_steps=0"], 24); // one step per call
+}
+
+#[test]
+fn ibc_plumbing() {
+    let net = ["policy.ibc.hidden_dim=64", "policy.ibc.train_n_neg=32", "policy.ibc.pred_n_samples=32"];
+    plumbing("pusht-ibc-cpu", &net, 24);
 }
 
 #[test]

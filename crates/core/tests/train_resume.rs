@@ -66,7 +66,7 @@ fn resume_continues_exactly() {
 
     // Same metrics log, no duplicated steps.
     let steps = |p: &Path| {
-        diffpolicy::train::metrics::read(&p.join("metrics.jsonl")).unwrap().into_iter().map(|r| (r.step, r.train_loss)).collect::<Vec<_>>()
+        diffpolicy::train::metrics::read::<diffpolicy::train::metrics::Record>(&p.join("metrics.jsonl")).unwrap().into_iter().map(|r| (r.step, r.train_loss)).collect::<Vec<_>>()
     };
     assert_eq!(steps(&a), steps(&b));
     assert!(a.join("loss.png").exists());

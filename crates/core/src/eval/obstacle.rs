@@ -8,9 +8,9 @@ use serde::{Deserialize, Serialize};
 
 use diffpolicy_obstacle::{plot_rollouts, ObstacleConfig, Side, VecObstacleEnv};
 
-use super::RunInfo;
+use super::{EvalOptions, RunInfo};
 use crate::diffusion::NoiseSource;
-use crate::policy::{RecedingHorizon, UnetPolicy};
+use crate::policy::{Policy, RecedingHorizon};
 
 /// One episode's result.
 #[derive(Serialize, Deserialize, Clone, Debug)]
@@ -35,21 +35,10 @@ pub struct EvalReport {
     pub episodes: Vec<EpisodeResult>,
 }
 
-/// Options of one evaluation.
-pub struct EvalOptions<'a> {
-    pub episodes: usize,
-    pub seed: u64,
-    pub max_steps: usize,
-    pub num_inference_steps: usize,
-    pub out_dir: Option<&'a Path>,
-    pub quiet: bool,
-    pub title: String,
-}
-
 /// Runs `opts.episodes` episodes with seeds `seed, seed+1, …`; writes `eval.json` and
 /// `rollouts.png` into `out_dir` when given.
 pub fn evaluate(
-    policy: &UnetPolicy,
+    policy: &Policy,
     env_cfg: &ObstacleConfig,
     opts: &EvalOptions,
     noise: &mut dyn NoiseSource,
@@ -97,16 +86,7 @@ pub fn evaluate(
         .collect();
     let share = |f: &dyn Fn(&EpisodeResult) -> bool| episodes.iter().filter(|e| f(e)).count() as f64 / n.max(1) as f64;
     let report = EvalReport {
-        run: RunInfo {
-            task: "obstacle".into(),
-            checkpoint: None,
-            config_hash: None,
-            policy_kind: format!("{:?}", policy.cfg.kind),
-            num_inference_steps: opts.num_inference_steps,
-            n_episodes: n,
-            wall_s: t0.elapsed().as_secs_f64(),
-            policy_calls: runner.plans,
-        },
+        run: RunInfo::new("obstacle", policy, opts, &runner, t0.elapsed().as_secs_f64()),
         success_rate: share(&|e| e.success),
         collision_rate: share(&|e| e.collided),
         left_share: share(&|e| e.side == Side::Left),

@@ -2,7 +2,6 @@
 //! seeds `seed, seed+1, …` (100000–100049 by default), gym-pusht's reset, at most 300 env steps,
 //! per-episode score = the maximum reward reached, success = coverage > 0.95 at any step. All
 //! environments are stepped together, with one batched policy call per re-plan.
-use std::path::Path;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -10,10 +9,10 @@ use serde::{Deserialize, Serialize};
 
 use diffpolicy_pusht::{EnvConfig, VecPushT};
 
-use super::RunInfo;
+use super::{EvalOptions, RunInfo};
 use crate::diffusion::NoiseSource;
 use crate::eval::obstacle::write_json;
-use crate::policy::{RecedingHorizon, UnetPolicy};
+use crate::policy::{Policy, RecedingHorizon};
 
 /// One episode's result.
 #[derive(Serialize, Deserialize, Clone, Debug)]
@@ -37,19 +36,10 @@ pub struct PushTReport {
 }
 
 /// Runs the protocol; writes `eval.json` and GIFs of the first `videos` episodes to `out_dir`.
-pub fn evaluate(
-    policy: &UnetPolicy,
-    episodes: usize,
-    seed: u64,
-    max_steps: usize,
-    num_inference_steps: usize,
-    videos: usize,
-    out_dir: Option<&Path>,
-    noise: &mut dyn NoiseSource,
-) -> anyhow::Result<PushTReport> {
+pub fn evaluate(policy: &Policy, opts: &EvalOptions, noise: &mut dyn NoiseSource) -> anyhow::Result<PushTReport> {
     let t0 = std::time::Instant::now();
-    let n = episodes;
-    let seeds: Vec<u64> = (0..n as u64).map(|i| seed + i).collect();
+    let (n, max_steps, videos) = (opts.episodes, opts.max_steps, opts.videos);
+    let seeds: Vec<u64> = (0..n as u64).map(|i| opts.seed + i).collect();
     let mut env = VecPushT::new(n, EnvConfig { max_episode_steps: max_steps, ..Default::default() });
     env.reset(&seeds)?;
     let mut runner = RecedingHorizon::new(n, policy);
@@ -63,17 +53,18 @@ pub fn evaluate(
     let mut tracks: Vec<(Vec<[f64; 5]>, Vec<[f64; 2]>)> = (0..videos.min(n))
         .map(|i| (vec![env.raw_states()[i]], Vec::new()))
         .collect();
-    let pb = ProgressBar::new(max_steps as u64);
+    let pb = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(max_steps as u64) };
     pb.set_style(
-        ProgressStyle::with_template("eval pusht [{elapsed_precise}] {wide_bar} {pos}/{len} env steps  {msg}")
+        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} env steps  {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
+    pb.set_prefix(format!("eval pusht {}", opts.title));
     for _ in 0..max_steps {
         let active: Vec<bool> = env.done().iter().map(|d| !d).collect();
         if !active.iter().any(|&a| a) {
             break;
         }
-        let acts = runner.act(policy, &active, num_inference_steps, noise)?;
+        let acts = runner.act(policy, &active, opts.num_inference_steps, noise)?;
         let actions: Vec<[f64; 2]> = acts.iter().map(|a| a.as_ref().map(|v| [v[0] as f64, v[1] as f64]).unwrap_or([0.0; 2])).collect();
         env.step(&actions)?;
         let states = if tracks.is_empty() { Vec::new() } else { env.raw_states() };
@@ -95,22 +86,13 @@ pub fn evaluate(
         .map(|i| PushTEpisode { seed: seeds[i], max_reward: env.max_reward()[i], success: env.success()[i], steps: steps[i] })
         .collect();
     let mut report = PushTReport {
-        run: RunInfo {
-            task: "pusht_lowdim".into(),
-            checkpoint: None,
-            config_hash: None,
-            policy_kind: format!("{:?}", policy.cfg.kind),
-            num_inference_steps,
-            n_episodes: n,
-            wall_s: t0.elapsed().as_secs_f64(),
-            policy_calls: runner.plans,
-        },
+        run: RunInfo::new("pusht_lowdim", policy, opts, &runner, t0.elapsed().as_secs_f64()),
         mean_score: episodes.iter().map(|e| e.max_reward).sum::<f64>() / n.max(1) as f64,
         success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n.max(1) as f64,
         videos: Vec::new(),
         episodes,
     };
-    if let Some(dir) = out_dir {
+    if let Some(dir) = opts.out_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         for (i, (states, actions)) in tracks.iter().enumerate() {
             let path = dir.join(format!("episode_seed{}.gif", seeds[i]));

@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
+use super::TaskReport;
 use crate::config::{PolicyKind, RunConfig};
-use crate::diffusion::TorchNoise;
-use crate::eval::obstacle::{evaluate, write_json, EvalOptions, EvalReport};
-use crate::train::{saved, TrainOptions};
+use crate::eval::obstacle::{write_json, EvalReport};
+use crate::train::TrainOptions;
 
 /// One row of the comparison.
 #[derive(Serialize, Deserialize, Clone, Debug)]
@@ -28,24 +28,10 @@ pub struct Row {
 /// Trains `cfg` on its task's demonstrations into `run_dir`, then evaluates its checkpoint
 /// (EMA weights when the run used EMA) into `run_dir/eval`.
 pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<Row> {
-    let outcome = super::prepare_and_train(cfg, run_dir, opts)?;
-    let (policy, cfg, _) = saved::load_policy(&outcome.checkpoint, true)?;
-    let e = &cfg.eval;
-    let _rng = crate::torch_rng_lock();
-    tch::manual_seed(e.seed as i64);
-    let title = format!("{:?}", cfg.policy.kind);
-    let eval_opts = EvalOptions {
-        episodes: e.episodes,
-        seed: e.seed,
-        max_steps: e.max_steps,
-        num_inference_steps: e.num_inference_steps,
-        out_dir: Some(&run_dir.join("eval")),
-        quiet: opts.quiet,
-        title,
+    let (outcome, report) = super::train_and_evaluate(cfg, run_dir, opts)?;
+    let TaskReport::Obstacle(eval) = report else {
+        anyhow::bail!("the quickstart comparison runs on the obstacle task, not `{}`", cfg.task.name);
     };
-    let mut report = evaluate(&policy, &cfg.task.obstacle, &eval_opts, &mut TorchNoise)?;
-    report.run.set_source(&outcome.checkpoint, &cfg);
-    write_json(&run_dir.join("eval").join("eval.json"), &report)?;
     Ok(Row {
         policy: policy_name(cfg.policy.kind).into(),
         params: outcome.num_params,
@@ -53,7 +39,7 @@ pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) 
         train_wall_s: outcome.wall_s,
         final_loss: outcome.final_loss,
         checkpoint: outcome.checkpoint,
-        eval: report,
+        eval,
     })
 }
 
@@ -61,6 +47,8 @@ pub fn policy_name(kind: PolicyKind) -> &'static str {
     match kind {
         PolicyKind::Diffusion => "diffusion (DDPM, U-Net)",
         PolicyKind::BcMse => "BC-MSE (same U-Net)",
+        PolicyKind::LstmGmm => "LSTM-GMM (BC-RNN)",
+        PolicyKind::Ibc => "IBC (energy MLP, DFO)",
     }
 }
 

@@ -91,6 +91,13 @@ pub struct ConditionalUnet1DConfig {
     pub cond_predict_scale: bool,
 }
 
+impl Default for ConditionalUnet1DConfig {
+    /// The reference defaults with the data-dependent widths unset (filled in from the data).
+    fn default() -> Self {
+        Self::new(0, None)
+    }
+}
+
 impl ConditionalUnet1DConfig {
     /// The reference defaults for the given input and global-conditioning widths.
     pub fn new(input_dim: i64, global_cond_dim: Option<i64>) -> Self {

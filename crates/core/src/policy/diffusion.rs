@@ -49,6 +49,7 @@ impl UnetPolicy {
         normalizer: LinearNormalizer,
         device: Device,
     ) -> anyhow::Result<Self> {
+        anyhow::ensure!(cfg.kind.uses_unet(), "a {} policy does not run on the U-Net", cfg.kind.name());
         normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
         let mut cfg = cfg.clone();
         cfg.unet = unet_config_for(&cfg, obs_dim, action_dim);
@@ -105,7 +106,8 @@ impl UnetPolicy {
                 let target = self.scheduler.training_target(&nact, &noise);
                 Ok(pred.f_mse_loss(target, tch::Reduction::Mean)?)
             }
-            PolicyKind::BcMse => {
+            // BC-MSE (`new` admits no other kind).
+            _ => {
                 let pred = self.bc_forward(&cond, b, nact.size()[1])?;
                 Ok(pred.f_mse_loss(&nact, tch::Reduction::Mean)?)
             }
@@ -148,7 +150,7 @@ impl UnetPolicy {
                 };
                 self.scheduler.sample(x_t, steps, &mut model, noise)?
             }
-            PolicyKind::BcMse => self.bc_forward(&cond, b, shape[1])?,
+            _ => self.bc_forward(&cond, b, shape[1])?,
         };
         let action_pred = self.normalizer.unnormalize("action", &naction)?;
         let start = self.cfg.n_obs_steps as i64 - 1;

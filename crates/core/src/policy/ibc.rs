@@ -36,15 +36,18 @@ use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::NoiseSource;
 use crate::nn::Linear;
 
-/// IBC hyper-parameters (defaults: diffusion_policy's Push-T IBC-DFO settings).
+/// IBC hyper-parameters, the `[policy.ibc]` table (the windows are set from `[policy]`; defaults: diffusion_policy's Push-T IBC-DFO settings).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct IbcConfig {
     /// Sampled window length T (≥ n_obs_steps − 1 + n_action_steps): 2.
+    #[serde(skip)]
     pub horizon: usize,
     /// Observation frames T_o: 2.
+    #[serde(skip)]
     pub n_obs_steps: usize,
     /// Actions per prediction T_a (the scored window `[T_o−1, T_o−1+T_a)`): 1.
+    #[serde(skip)]
     pub n_action_steps: usize,
     /// Width of the hidden layers: 1024.
     pub hidden_dim: usize,

@@ -59,17 +59,20 @@ pub enum StdActivation {
     Exp,
 }
 
-/// LSTM-GMM hyper-parameters (defaults: robomimic v0.2.0 BC-RNN-GMM low-dim paper config, and
+/// LSTM-GMM hyper-parameters, the `[policy.lstm_gmm]` table (the windows are set from `[policy]`; defaults: robomimic v0.2.0 BC-RNN-GMM low-dim paper config, and
 /// diffusion_policy's Push-T windows).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct LstmGmmConfig {
     /// Training sequence length T (robomimic `train.seq_length` = `algo.rnn.horizon`): 10.
+    #[serde(skip)]
     pub horizon: usize,
     /// Observation frames the runner hands to [`LstmGmmPolicy::predict_action`]: 1 in DP's
     /// yaml (robomimic carries the rest in the LSTM state; raise it for a stateless runner).
+    #[serde(skip)]
     pub n_obs_steps: usize,
     /// Actions executed per call: must be 1.
+    #[serde(skip)]
     pub n_action_steps: usize,
     /// LSTM hidden size: 400.
     pub rnn_hidden_dim: usize,
@@ -450,18 +453,29 @@ impl LstmGmmPolicy {
         Ok(self.normalizer.unnormalize("action", &naction)?)
     }
 
+    /// [`Self::step`] on an optional state, created on first use.
+    ///
+    /// # Shapes
+    /// - `obs_t`: (B, Do), raw; returns (B, Da), raw
+    pub fn step_lazy(&self, obs_t: &Tensor, state: &mut Option<RnnState>, noise: &mut dyn NoiseSource) -> anyhow::Result<Tensor> {
+        let mut st = match state.take() {
+            Some(s) => s,
+            None => self.zero_state(obs_t.size().first().copied().unwrap_or(1).max(1))?,
+        };
+        let out = self.step(obs_t, &mut st, noise);
+        *state = Some(st);
+        out
+    }
+
     /// [`Self::step`] on the policy's own rollout state (created on first use; [`Self::reset`]
     /// clears it).
     ///
     /// # Shapes
     /// - `obs_t`: (B, Do), raw; returns (B, Da), raw
     pub fn act_step(&mut self, obs_t: &Tensor, noise: &mut dyn NoiseSource) -> anyhow::Result<Tensor> {
-        let mut state = match self.rollout.take() {
-            Some(s) => s,
-            None => self.zero_state(obs_t.size().first().copied().unwrap_or(1).max(1))?,
-        };
-        let out = self.step(obs_t, &mut state, noise);
-        self.rollout = Some(state);
+        let mut state = self.rollout.take();
+        let out = self.step_lazy(obs_t, &mut state, noise);
+        self.rollout = state;
         out
     }
 

@@ -1,9 +1,12 @@
 //! Policies and their execution: the U-Net diffusion policy (and BC-MSE on the same network),
-//! and the receding-horizon runner that turns action chunks into a stream of actions.
+//! the LSTM-GMM and IBC baselines, [`Policy`] over all four, and the receding-horizon runner
+//! that turns predictions into a stream of actions.
 pub mod diffusion;
+pub mod dispatch;
 pub mod ibc;
 pub mod lstm_gmm;
 pub mod runner;
 
 pub use diffusion::{ActionChunk, UnetPolicy};
+pub use dispatch::{Policy, PolicyModel};
 pub use runner::RecedingHorizon;

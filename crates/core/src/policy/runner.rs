@@ -6,11 +6,16 @@
 //! `horizon`-long chunk from its queued observations and the queue is refilled with the
 //! T_e actions starting at index T_o − 1; all environments that need a plan are sampled in one
 //! batched call.
+//!
+//! A recurrent policy (LSTM-GMM) instead steps every environment each call with its newest
+//! observation, carrying one batched LSTM state; all environments must then be reset together.
 use std::collections::VecDeque;
+use std::time::Instant;
 
 use tch::{Kind, Tensor};
 
-use super::diffusion::UnetPolicy;
+use super::dispatch::Policy;
+use super::lstm_gmm::RnnState;
 use crate::diffusion::NoiseSource;
 
 /// Observation and action queues for `n` environments.
@@ -20,19 +25,25 @@ pub struct RecedingHorizon {
     action_dim: usize,
     obs: Vec<VecDeque<Vec<f32>>>,
     actions: Vec<VecDeque<Vec<f32>>>,
+    /// The batched recurrent state (recurrent policies only).
+    rnn: Option<RnnState>,
     /// Number of batched policy calls made so far.
     pub plans: usize,
+    /// Seconds spent inside those policy calls.
+    pub policy_s: f64,
 }
 
 impl RecedingHorizon {
-    pub fn new(n_envs: usize, policy: &UnetPolicy) -> Self {
+    pub fn new(n_envs: usize, policy: &Policy) -> Self {
         Self {
             n_obs_steps: policy.cfg.n_obs_steps,
             obs_dim: policy.obs_dim,
             action_dim: policy.action_dim,
             obs: vec![VecDeque::new(); n_envs],
             actions: vec![VecDeque::new(); n_envs],
+            rnn: None,
             plans: 0,
+            policy_s: 0.0,
         }
     }
 
@@ -40,6 +51,7 @@ impl RecedingHorizon {
     pub fn reset(&mut self, i: usize, first_obs: &[f32]) {
         self.obs[i] = std::iter::repeat(first_obs.to_vec()).take(self.n_obs_steps).collect();
         self.actions[i].clear();
+        self.rnn = None;
     }
 
     /// Records the newest observation of environment `i`.
@@ -55,7 +67,39 @@ impl RecedingHorizon {
     /// re-planning in one batched call for those whose action queue ran out.
     pub fn act(
         &mut self,
-        policy: &UnetPolicy,
+        policy: &Policy,
+        active: &[bool],
+        num_inference_steps: usize,
+        noise: &mut dyn NoiseSource,
+    ) -> anyhow::Result<Vec<Option<Vec<f32>>>> {
+        let t0 = Instant::now();
+        let out = if policy.is_recurrent() {
+            self.act_recurrent(policy, active, noise)
+        } else {
+            self.act_chunked(policy, active, num_inference_steps, noise)
+        };
+        self.policy_s += t0.elapsed().as_secs_f64();
+        out
+    }
+
+    fn act_recurrent(&mut self, policy: &Policy, active: &[bool], noise: &mut dyn NoiseSource) -> anyhow::Result<Vec<Option<Vec<f32>>>> {
+        let n = self.obs.len();
+        let mut flat = Vec::with_capacity(n * self.obs_dim);
+        for q in &self.obs {
+            let newest = q.back().ok_or_else(|| anyhow::anyhow!("receding horizon: an environment was not reset"))?;
+            flat.extend_from_slice(newest);
+        }
+        let obs = Tensor::from_slice(&flat).reshape([n as i64, self.obs_dim as i64]).to_device(policy.device());
+        let a = policy.step_recurrent(&obs, &mut self.rnn, noise)?;
+        let vals = to_vec(&a)?;
+        self.plans += 1;
+        let da = self.action_dim;
+        Ok((0..n).map(|i| active[i].then(|| vals[i * da..(i + 1) * da].to_vec())).collect())
+    }
+
+    fn act_chunked(
+        &mut self,
+        policy: &Policy,
         active: &[bool],
         num_inference_steps: usize,
         noise: &mut dyn NoiseSource,
@@ -72,10 +116,8 @@ impl RecedingHorizon {
                 .reshape([need.len() as i64, self.n_obs_steps as i64, self.obs_dim as i64])
                 .to_device(policy.device());
             let chunk = policy.predict_action(&obs, num_inference_steps, noise)?;
-            let a = chunk.action.to_device(tch::Device::Cpu).to_kind(Kind::Float).contiguous();
-            let te = a.size()[1] as usize;
-            let mut vals = vec![0f32; a.numel()];
-            a.f_copy_data(&mut vals, a.numel())?;
+            let te = chunk.action.size()[1] as usize;
+            let vals = to_vec(&chunk.action)?;
             for (k, &i) in need.iter().enumerate() {
                 for s in 0..te {
                     let off = (k * te + s) * self.action_dim;
@@ -86,4 +128,12 @@ impl RecedingHorizon {
         }
         Ok((0..self.obs.len()).map(|i| if active[i] { self.actions[i].pop_front() } else { None }).collect())
     }
+}
+
+/// A tensor's values as f32, on the CPU.
+fn to_vec(t: &Tensor) -> anyhow::Result<Vec<f32>> {
+    let a = t.f_to_device(tch::Device::Cpu)?.f_to_kind(Kind::Float)?.f_contiguous()?;
+    let mut vals = vec![0f32; a.numel()];
+    a.f_copy_data(&mut vals, a.numel())?;
+    Ok(vals)
 }

@@ -1,4 +1,5 @@
-//! `metrics.jsonl`: one JSON object per logged step, appended as training goes.
+//! `metrics.jsonl` (one JSON object per logged step) and `evals.jsonl` (one per in-loop
+//! evaluation), appended as training goes.
 //!
 //! On resume the log is truncated to the checkpoint's step, so steps that ran after the last
 //! checkpoint (and will run again) are not logged twice.
@@ -6,7 +7,13 @@ use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
+
+/// A record that belongs to a training step.
+pub trait Stepped {
+    fn step(&self) -> usize;
+}
 
 /// One logged step.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
@@ -19,6 +26,30 @@ pub struct Record {
     pub elapsed_s: f64,
 }
 
+impl Stepped for Record {
+    fn step(&self) -> usize {
+        self.step
+    }
+}
+
+/// One in-loop closed-loop evaluation (on the EMA weights when the run uses EMA).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct EvalRecord {
+    pub step: usize,
+    pub mean_score: f64,
+    pub success_rate: f64,
+    pub episodes: usize,
+    /// Seconds the evaluation took.
+    pub eval_s: f64,
+    pub elapsed_s: f64,
+}
+
+impl Stepped for EvalRecord {
+    fn step(&self) -> usize {
+        self.step
+    }
+}
+
 /// An open metrics file.
 pub struct MetricsLog {
     path: PathBuf,
@@ -27,9 +58,9 @@ pub struct MetricsLog {
 
 impl MetricsLog {
     /// Opens `path` for appending, keeping only records with `step <= keep_up_to`.
-    pub fn open(path: &Path, keep_up_to: usize) -> anyhow::Result<Self> {
-        let kept: Vec<Record> = if path.exists() && keep_up_to > 0 {
-            read(path)?.into_iter().filter(|r| r.step <= keep_up_to).collect()
+    pub fn open<T: Serialize + DeserializeOwned + Stepped>(path: &Path, keep_up_to: usize) -> anyhow::Result<Self> {
+        let kept: Vec<T> = if path.exists() && keep_up_to > 0 {
+            read::<T>(path)?.into_iter().filter(|r| r.step() <= keep_up_to).collect()
         } else {
             Vec::new()
         };
@@ -40,7 +71,7 @@ impl MetricsLog {
         Ok(Self { path: path.to_path_buf(), file })
     }
 
-    pub fn write(&mut self, r: &Record) -> anyhow::Result<()> {
+    pub fn write<T: Serialize>(&mut self, r: &T) -> anyhow::Result<()> {
         writeln!(self.file, "{}", serde_json::to_string(r)?).with_context(|| format!("cannot write {}", self.path.display()))?;
         self.file.flush()?;
         Ok(())
@@ -48,7 +79,7 @@ impl MetricsLog {
 }
 
 /// Reads every record of a metrics file.
-pub fn read(path: &Path) -> anyhow::Result<Vec<Record>> {
+pub fn read<T: DeserializeOwned>(path: &Path) -> anyhow::Result<Vec<T>> {
     let f = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let mut out = Vec::new();
     for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
@@ -56,7 +87,7 @@ pub fn read(path: &Path) -> anyhow::Result<Vec<Record>> {
         if line.trim().is_empty() {
             continue;
         }
-        out.push(serde_json::from_str(&line).with_context(|| format!("{}:{}: not a metrics record", path.display(), i + 1))?);
+        out.push(serde_json::from_str(&line).with_context(|| format!("{}:{}: not a valid record", path.display(), i + 1))?);
     }
     Ok(out)
 }

@@ -10,7 +10,7 @@ use crate::config::RunConfig;
 use crate::data::dataset::EpisodeData;
 use crate::data::normalizer::LinearNormalizer;
 use crate::nn::state_dict;
-use crate::policy::UnetPolicy;
+use crate::policy::Policy;
 use crate::train::checkpoint::{Checkpoint, CheckpointError, FORMAT};
 use crate::train::ema::Ema;
 use crate::train::optim::AdamW;
@@ -40,7 +40,7 @@ pub fn latest_path(run_dir: &Path) -> PathBuf {
 pub fn save(
     path: &Path,
     cfg: &RunConfig,
-    policy: &UnetPolicy,
+    policy: &Policy,
     ema: &Ema,
     opt: &AdamW,
     step: usize,
@@ -48,8 +48,8 @@ pub fn save(
     data: &EpisodeData,
 ) -> anyhow::Result<()> {
     let mut ck = Checkpoint::default();
-    ck.tensors.extend(policy.vs.variables());
-    ck.tensors.extend(policy.normalizer.to_named_tensors());
+    ck.tensors.extend(policy.vs().variables());
+    ck.tensors.extend(policy.normalizer().to_named_tensors());
     ck.insert_group("ema", ema.named_tensors());
     ck.insert_group("optim", opt.state_tensors());
     let state = LoopState {
@@ -87,7 +87,7 @@ pub fn read_header(ck: &Checkpoint, path: &Path) -> anyhow::Result<(RunConfig, L
 }
 
 /// Restores policy weights, EMA and optimizer from `path`; returns the loop state to continue from.
-pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut UnetPolicy, ema: &mut Ema, opt: &mut AdamW) -> anyhow::Result<LoopState> {
+pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut Policy, ema: &mut Ema, opt: &mut AdamW) -> anyhow::Result<LoopState> {
     let ck = Checkpoint::load(path)?;
     let (saved_cfg, state) = read_header(&ck, path)?;
     if saved_cfg != *cfg {
@@ -98,8 +98,8 @@ pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut UnetPolicy, ema: &mut 
             cfg.hash()
         );
     }
-    let model = model_weights(&ck, "model.");
-    state_dict::load_into(&mut policy.vs, &model, "").with_context(|| format!("checkpoint {}", path.display()))?;
+    let model = model_weights(&ck, false);
+    state_dict::load_into(policy.vs_mut(), &model, "").with_context(|| format!("checkpoint {}", path.display()))?;
     let ema_step: u64 = ck.meta("ema_step", path)?.parse().with_context(|| format!("checkpoint {}: bad ema_step", path.display()))?;
     ema.load_named(&ck.group("ema"), ema_step).map_err(|e| anyhow::anyhow!("checkpoint {}: EMA: {e}", path.display()))?;
     let optim = ck.group("optim");
@@ -110,7 +110,7 @@ pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut UnetPolicy, ema: &mut 
 
 /// A policy loaded from a checkpoint for inference, with its EMA weights when the run used
 /// EMA (and `prefer_ema`), and the run's config and state.
-pub fn load_policy(path: &Path, prefer_ema: bool) -> anyhow::Result<(UnetPolicy, RunConfig, LoopState)> {
+pub fn load_policy(path: &Path, prefer_ema: bool) -> anyhow::Result<(Policy, RunConfig, LoopState)> {
     let ck = Checkpoint::load(path)?;
     let (cfg, state) = read_header(&ck, path)?;
     let normalizer = LinearNormalizer::from_named_tensors(&ck.tensors)
@@ -119,19 +119,23 @@ pub fn load_policy(path: &Path, prefer_ema: bool) -> anyhow::Result<(UnetPolicy,
     // concurrent training run in this process keeps its random stream.
     let mut policy = {
         let _rng = crate::torch_rng_lock();
-        UnetPolicy::new(&cfg.policy, state.obs_dim, state.action_dim, normalizer, tch::Device::cuda_if_available())?
+        Policy::new(&cfg.policy, state.obs_dim, state.action_dim, normalizer, tch::Device::cuda_if_available())?
     };
-    let use_ema = prefer_ema && cfg.train.use_ema;
-    let model = model_weights(&ck, if use_ema { "ema.model." } else { "model." });
-    state_dict::load_into(&mut policy.vs, &model, "").with_context(|| format!("checkpoint {}", path.display()))?;
+    policy.set_training(false);
+    let model = model_weights(&ck, prefer_ema && cfg.train.use_ema);
+    state_dict::load_into(policy.vs_mut(), &model, "").with_context(|| format!("checkpoint {}", path.display()))?;
     Ok((policy, cfg, state))
 }
 
-/// The network weights stored under `prefix` (`model.` or `ema.model.`), renamed to the
-/// policy's own variable names (`model.*`).
-fn model_weights(ck: &Checkpoint, prefix: &str) -> BTreeMap<String, tch::Tensor> {
+/// The policy's weights by variable name: the EMA copy (`ema.*`, prefix removed), or the
+/// live weights (every tensor outside the `ema.`, `optim.` and `normalizer.` groups).
+fn model_weights(ck: &Checkpoint, ema: bool) -> BTreeMap<String, tch::Tensor> {
+    if ema {
+        return ck.group("ema");
+    }
     ck.tensors
         .iter()
-        .filter_map(|(k, t)| k.strip_prefix(prefix).map(|rest| (format!("model.{rest}"), t.shallow_clone())))
+        .filter(|(k, _)| !["ema.", "optim.", "normalizer."].iter().any(|p| k.starts_with(p)))
+        .map(|(k, t)| (k.clone(), t.shallow_clone()))
         .collect()
 }

@@ -1,5 +1,5 @@
 //! The training loop, top to bottom: data → normalizer → policy → AdamW + cosine LR + EMA →
-//! checkpoints, metrics and a loss plot.
+//! checkpoints, metrics, closed-loop evaluations every `eval_every` steps, and plots.
 //!
 //! Determinism: every random draw of step `k` (the batch, the diffusion noise and timesteps)
 //! comes from generators re-seeded from `(seed, k)`, so the stream is a pure function of the
@@ -16,7 +16,9 @@ use crate::config::RunConfig;
 use crate::data::dataset::{EpisodeData, WindowDataset};
 use crate::data::normalizer::LinearNormalizer;
 use crate::data::sampler;
-use crate::policy::UnetPolicy;
+use crate::diffusion::TorchNoise;
+use crate::eval::{evaluate_task, EvalOptions};
+use crate::policy::Policy;
 use crate::train::ema::Ema;
 use crate::train::lr_schedule::LrSchedule;
 use crate::train::optim::{AdamW, AdamWConfig};
@@ -85,10 +87,11 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
 
     // Model, optimizer, schedule, EMA.
     tch::manual_seed(tc.seed as i64);
-    let mut policy = UnetPolicy::new(p, data.obs_dim, data.action_dim, normalizer, device)?;
+    let mut policy = Policy::new(p, data.obs_dim, data.action_dim, normalizer.clone(), device)?;
+    policy.set_training(true);
     let adam = AdamWConfig { lr: tc.lr, betas: tc.betas, eps: tc.eps, weight_decay: tc.weight_decay };
-    let mut opt = AdamW::for_var_store(adam, &policy.vs);
-    let mut ema = Ema::new(&policy.vs, tc.ema.clone())?;
+    let mut opt = AdamW::for_var_store(adam, policy.vs());
+    let mut ema = Ema::new(policy.vs(), tc.ema.clone())?;
     let lr_schedule = LrSchedule::from_name(&tc.lr_scheduler, tc.lr_warmup_steps, tc.steps)?;
     let (mut step, mut pending) = (0usize, Vec::new());
     if opts.resume && ckpt_path.exists() {
@@ -96,7 +99,10 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         (step, pending) = (state.step, state.pending_losses);
         tracing::info!("resumed from {} at step {step}", ckpt_path.display());
     }
-    let mut log = metrics::MetricsLog::open(&run_dir.join("metrics.jsonl"), step)?;
+    let mut log = metrics::MetricsLog::open::<metrics::Record>(&run_dir.join("metrics.jsonl"), step)?;
+    let mut eval_log = metrics::MetricsLog::open::<metrics::EvalRecord>(&run_dir.join("evals.jsonl"), step)?;
+    // In-loop evaluations run on a second copy of the network holding the EMA (or live) weights.
+    let mut eval_policy = if tc.eval_every > 0 { Some(Policy::new(p, data.obs_dim, data.action_dim, normalizer, device)?) } else { None };
 
     let pb = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(tc.steps as u64) };
     pb.set_style(
@@ -120,7 +126,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         let grad_norm = if tc.grad_clip_norm > 0.0 { Some(opt.clip_grad_norm(tc.grad_clip_norm)) } else { None };
         let lr = tc.lr * lr_schedule.lr_factor(step);
         opt.step(lr);
-        ema.update(&policy.vs)?;
+        ema.update(policy.vs())?;
         step += 1;
 
         let l = loss.double_value(&[]);
@@ -130,10 +136,12 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         pb.inc(1);
         if step % tc.log_every.max(1) == 0 || step == tc.steps {
             let train_loss = pending.iter().sum::<f64>() / pending.len() as f64;
+            policy.set_training(false);
             let val_loss = match &val_windows {
                 Some(v) => Some(validation_loss(&policy, v, tc.seed, tc.batch_size, device)?),
                 None => None,
             };
+            policy.set_training(true);
             log.write(&metrics::Record { step, train_loss, val_loss, lr, grad_norm, elapsed_s: t0.elapsed().as_secs_f64() })?;
             pb.set_message(format!("loss {train_loss:.4}"));
             pending.clear();
@@ -141,13 +149,20 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         if step % tc.checkpoint_every.max(1) == 0 || step == tc.steps {
             saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, &pending, data)?;
         }
+        if let Some(ep) = eval_policy.as_mut().filter(|_| step % tc.eval_every.max(1) == 0 || step == tc.steps) {
+            let r = evaluate_in_loop(cfg, &policy, &ema, ep, step, t0.elapsed().as_secs_f64(), opts.quiet)?;
+            eval_log.write(&r)?;
+            pb.println(format!("step {step}: closed-loop mean score {:.3}, success {:.0}% ({} episodes)", r.mean_score, 100.0 * r.success_rate, r.episodes));
+        }
     }
     pb.finish_and_clear();
     if step < tc.steps {
         saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, &pending, data)?;
     }
     let records = metrics::read(&run_dir.join("metrics.jsonl"))?;
-    plot::loss_curve(&run_dir.join("loss.png"), &records, &format!("{:?} policy on {}", p.kind, cfg.task.name))?;
+    plot::loss_curve(&run_dir.join("loss.png"), &records, &format!("{} policy on {}", p.kind.name(), cfg.task.name))?;
+    let evals: Vec<metrics::EvalRecord> = metrics::read(&run_dir.join("evals.jsonl"))?;
+    plot::score_curve(&run_dir.join("score.png"), &evals, &format!("{} policy on {}: closed-loop score", p.kind.name(), cfg.task.name))?;
     Ok(TrainOutcome {
         step,
         checkpoint: ckpt_path,
@@ -158,7 +173,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
 }
 
 /// Mean loss over a fixed, seeded set of validation windows (at most 4 batches).
-fn validation_loss(policy: &UnetPolicy, v: &WindowDataset, seed: u64, batch_size: usize, device: Device) -> anyhow::Result<f64> {
+fn validation_loss(policy: &Policy, v: &WindowDataset, seed: u64, batch_size: usize, device: Device) -> anyhow::Result<f64> {
     let _guard = tch::no_grad_guard();
     let n_batches = (v.len() / batch_size).clamp(1, 4);
     let mut total = 0.0;
@@ -170,4 +185,39 @@ fn validation_loss(policy: &UnetPolicy, v: &WindowDataset, seed: u64, batch_size
     }
     // The training generator is re-seeded every step, so this draw does not disturb it.
     Ok(total / n_batches as f64)
+}
+
+/// One closed-loop evaluation with `cfg.eval`'s protocol (`train.eval_episodes` episodes), on
+/// the EMA weights when the run uses EMA, copied into `eval_policy`. It draws from libtorch's
+/// generator after seeding it with `eval.seed`; training re-seeds every step, so its stream is
+/// unchanged and a resumed run evaluates identically.
+fn evaluate_in_loop(
+    cfg: &RunConfig,
+    policy: &Policy,
+    ema: &Ema,
+    eval_policy: &mut Policy,
+    step: usize,
+    elapsed_s: f64,
+    quiet: bool,
+) -> anyhow::Result<metrics::EvalRecord> {
+    let t0 = Instant::now();
+    if cfg.train.use_ema {
+        ema.copy_to(eval_policy.vs_mut())?;
+    } else {
+        eval_policy.vs_mut().copy(policy.vs())?;
+    }
+    eval_policy.set_training(false);
+    let episodes = if cfg.train.eval_episodes > 0 { cfg.train.eval_episodes } else { cfg.eval.episodes };
+    let mut opts = EvalOptions::from_config(cfg, episodes, None, quiet);
+    opts.title = format!("@{step}");
+    tch::manual_seed(cfg.eval.seed as i64);
+    let score = evaluate_task(eval_policy, cfg, &opts, &mut TorchNoise)?;
+    Ok(metrics::EvalRecord {
+        step,
+        mean_score: score.mean_score,
+        success_rate: score.success_rate,
+        episodes,
+        eval_s: t0.elapsed().as_secs_f64(),
+        elapsed_s,
+    })
 }

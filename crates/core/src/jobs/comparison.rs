@@ -1,0 +1,220 @@
+//! The Push-T comparison of the paper (Chi et al., RSS 2023, Table 1, state-based): train
+//! several policies on the same data, evaluate each last (EMA) checkpoint with the same
+//! protocol and seeds, and write the table, a bar chart and per-run curves.
+//!
+//! A diffusion run is evaluated once per listed sampler setting (e.g. DDPM-100, DDIM-16,
+//! DDIM-8) from the same checkpoint. Every row also carries the batch-1 latency of one policy
+//! call (one action chunk), the number a robot cares about.
+//!
+//! Runs are resumable: a run folder whose checkpoint reached its last step is not retrained.
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use plotters::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{PolicyKind, RunConfig};
+use crate::diffusion::{SamplerKind, TorchNoise};
+use crate::eval::obstacle::write_json;
+use crate::policy::Policy;
+use crate::train::{saved, TrainOptions};
+
+/// One row of the table: one checkpoint evaluated with one inference setting.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct Row {
+    pub method: String,
+    pub preset: String,
+    pub params: i64,
+    pub train_steps: usize,
+    /// Training wall time, including in-loop evaluations.
+    pub train_wall_s: f64,
+    /// `ddpm-100`, `ddim-16`, … for diffusion; `-` otherwise.
+    pub inference: String,
+    pub mean_score: f64,
+    pub success_rate: f64,
+    /// Median wall time of one batch-1 policy call (one chunk), milliseconds.
+    pub latency_ms: f64,
+    pub checkpoint: PathBuf,
+    pub eval_json: PathBuf,
+}
+
+/// What to run.
+pub struct ComparisonOptions {
+    /// (preset name, config) per policy.
+    pub runs: Vec<(String, RunConfig)>,
+    /// Sampler settings for diffusion runs, e.g. `[(Ddpm, 100), (Ddim, 16), (Ddim, 8)]`.
+    pub samplers: Vec<(SamplerKind, usize)>,
+    pub quiet: bool,
+}
+
+/// Trains (or resumes) and evaluates every run into `out_dir/<preset>/`, then writes
+/// `out_dir/summary.{json,md}` and `out_dir/scores.png` (keeping the rows of other presets
+/// already in `summary.json`).
+pub fn run(opts: &ComparisonOptions, out_dir: &Path) -> anyhow::Result<Vec<Row>> {
+    let mut rows = Vec::new();
+    for (preset, cfg) in &opts.runs {
+        let run_dir = out_dir.join(preset);
+        if !opts.quiet {
+            eprintln!("== {preset}: {} ==", super::quickstart::policy_name(cfg.policy.kind));
+        }
+        let train_opts = TrainOptions { resume: true, quiet: opts.quiet, ..Default::default() };
+        let outcome = super::prepare_and_train(cfg, &run_dir, &train_opts)?;
+        let (mut policy, cfg, _) = saved::load_policy(&outcome.checkpoint, true)?;
+        let settings: Vec<Option<(SamplerKind, usize)>> =
+            if cfg.policy.kind == PolicyKind::Diffusion && !opts.samplers.is_empty() { opts.samplers.iter().copied().map(Some).collect() } else { vec![None] };
+        for setting in settings {
+            let mut cfg = cfg.clone();
+            let (inference, eval_dir) = match setting {
+                Some((kind, steps)) => {
+                    cfg.policy.scheduler.sampler = kind;
+                    cfg.eval.num_inference_steps = steps;
+                    policy.set_scheduler(&cfg.policy.scheduler)?;
+                    let name = format!("{}-{steps}", sampler_name(kind));
+                    let dir = run_dir.join(format!("eval-{name}"));
+                    (name, dir)
+                }
+                None => ("-".to_string(), run_dir.join("eval")),
+            };
+            let report = super::evaluate_checkpoint(&policy, &outcome.checkpoint, &eval_dir, &cfg, opts.quiet)?;
+            let score = report.score();
+            let latency_ms = chunk_latency_ms(&policy, cfg.eval.num_inference_steps, 21)?;
+            if !opts.quiet {
+                eprintln!("{preset} {inference}: {}; batch-1 chunk {latency_ms:.1} ms", report.summary());
+            }
+            rows.push(Row {
+                method: super::quickstart::policy_name(cfg.policy.kind).into(),
+                preset: preset.clone(),
+                params: outcome.num_params,
+                train_steps: outcome.step,
+                train_wall_s: outcome.wall_s,
+                inference,
+                mean_score: score.mean_score,
+                success_rate: score.success_rate,
+                latency_ms,
+                checkpoint: outcome.checkpoint.clone(),
+                eval_json: eval_dir.join("eval.json"),
+            });
+        }
+    }
+    let rows = merge_with_previous(&out_dir.join("summary.json"), rows, &opts.runs)?;
+    write_json(&out_dir.join("summary.json"), &rows)?;
+    std::fs::write(out_dir.join("summary.md"), table(&rows)).with_context(|| format!("cannot write {}", out_dir.display()))?;
+    bar_chart(&out_dir.join("scores.png"), &rows)?;
+    Ok(rows)
+}
+
+/// The rows of an earlier `summary.json` in the same folder for presets this invocation did not
+/// run, followed by this invocation's rows: one policy of the table can be rerun alone, and
+/// invocations over disjoint presets build one table.
+fn merge_with_previous(path: &Path, rows: Vec<Row>, runs: &[(String, RunConfig)]) -> anyhow::Result<Vec<Row>> {
+    let mut merged: Vec<Row> = match std::fs::read_to_string(path) {
+        Ok(text) => serde_json::from_str(&text).with_context(|| format!("{} is not a comparison summary", path.display()))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+    };
+    merged.retain(|r| !runs.iter().any(|(p, _)| *p == r.preset));
+    merged.extend(rows);
+    Ok(merged)
+}
+
+fn sampler_name(kind: SamplerKind) -> &'static str {
+    match kind {
+        SamplerKind::Ddpm => "ddpm",
+        SamplerKind::Ddim => "ddim",
+    }
+}
+
+/// Parses `ddpm-100,ddim-16,ddim-8`.
+pub fn parse_samplers(list: &str) -> anyhow::Result<Vec<(SamplerKind, usize)>> {
+    list.split(',')
+        .filter(|s| !s.trim().is_empty())
+        .map(|item| {
+            let (kind, steps) = item.trim().split_once('-').with_context(|| format!("sampler `{item}`: expected ddpm-N or ddim-N"))?;
+            let kind = match kind {
+                "ddpm" => SamplerKind::Ddpm,
+                "ddim" => SamplerKind::Ddim,
+                other => anyhow::bail!("sampler `{item}`: `{other}` is not ddpm or ddim"),
+            };
+            let steps: usize = steps.parse().with_context(|| format!("sampler `{item}`: `{steps}` is not a step count"))?;
+            anyhow::ensure!(steps >= 1, "sampler `{item}`: needs at least one step");
+            Ok((kind, steps))
+        })
+        .collect()
+}
+
+/// Median wall time (ms) of one batch-1 policy call on a fixed observation window.
+pub fn chunk_latency_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> anyhow::Result<f64> {
+    let _rng = crate::torch_rng_lock();
+    tch::manual_seed(0);
+    let obs = tch::Tensor::f_zeros([1, policy.cfg.n_obs_steps as i64, policy.obs_dim as i64], (tch::Kind::Float, policy.device()))?;
+    let mut times = Vec::with_capacity(reps);
+    for _ in 0..reps.max(1) + 1 {
+        let t0 = Instant::now();
+        let chunk = policy.predict_action(&obs, num_inference_steps, &mut TorchNoise)?;
+        let _ = chunk.action.f_sum(tch::Kind::Float)?.double_value(&[]);
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    times.remove(0); // warm-up
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+/// The comparison as a Markdown table.
+pub fn table(rows: &[Row]) -> String {
+    let mut s = String::from(
+        "| method | preset | params | train steps | train time | inference | mean score | success | chunk latency (b=1) |\n|---|---|---:|---:|---:|---|---:|---:|---:|\n",
+    );
+    for r in rows {
+        s += &format!(
+            "| {} | {} | {:.2}M | {} | {:.0} min | {} | {:.3} | {:.0}% | {:.1} ms |\n",
+            r.method,
+            r.preset,
+            r.params as f64 / 1e6,
+            r.train_steps,
+            r.train_wall_s / 60.0,
+            r.inference,
+            r.mean_score,
+            100.0 * r.success_rate,
+            r.latency_ms
+        );
+    }
+    s
+}
+
+/// A bar per row: mean score (blue) and success rate (red).
+pub fn bar_chart(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
+    if rows.is_empty() {
+        return Ok(());
+    }
+    let root = BitMapBackend::new(path, (200 + 140 * rows.len() as u32, 540)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let n = rows.len() as f64;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Push-T (keypoints): mean score and success rate", ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(70)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0f64..n, 0f64..1.05)?;
+    let labels: Vec<String> = rows.iter().map(|r| if r.inference == "-" { r.preset.clone() } else { format!("{} {}", r.preset, r.inference) }).collect();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(rows.len() * 2 + 1)
+        .x_label_formatter(&|x| {
+            let i = x.floor() as usize;
+            if (x - i as f64 - 0.5).abs() < 1e-6 && i < labels.len() { labels[i].clone() } else { String::new() }
+        })
+        .y_desc("score")
+        .draw()?;
+    for (i, r) in rows.iter().enumerate() {
+        let x = i as f64;
+        chart.draw_series([Rectangle::new([(x + 0.1, 0.0), (x + 0.5, r.mean_score)], BLUE.filled())])?;
+        chart.draw_series([Rectangle::new([(x + 0.5, 0.0), (x + 0.9, r.success_rate)], RED.filled())])?;
+    }
+    chart.draw_series([Rectangle::new([(0.0, 0.0), (0.0, 0.0)], BLUE.filled())])?.label("mean score").legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], BLUE.filled()));
+    chart.draw_series([Rectangle::new([(0.0, 0.0), (0.0, 0.0)], RED.filled())])?.label("success rate").legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], RED.filled()));
+    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    root.present().with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
