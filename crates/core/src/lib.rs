@@ -10,6 +10,7 @@
 //! - [`config`]: TOML run configs with presets and `key=value` overrides.
 pub mod config;
 pub mod bench;
+pub mod consistency;
 pub mod data;
 pub mod diffusion;
 pub mod eval;
