@@ -11,7 +11,7 @@
 //!   `boundary` scaling and σ₀ = 0 for `no_boundary`:
 //!   c_skip = σ_d² / ((σ − σ₀)² + σ_d²), c_out = (σ − σ₀)·σ_d / √(σ² + σ_d²),
 //!   c_in = 1 / √(σ² + σ_d²). With `boundary`, c_skip(σ_min) = 1 and c_out(σ_min) = 0, so
-//!   D(x, σ_min) = x: the consistency models' boundary condition (Song et al. 2023, eq. 6).
+//!   D(x, σ_min) = x: the consistency models' boundary condition (Song et al., ICML 2023).
 //! - **Denoiser**: D(x, σ) = c_skip·x + c_out·F(c_in·x, c_noise(σ)), with the network time input
 //!   c_noise(σ) = 1000 · ¼·ln(σ + 1e−44) = 250·ln(σ + 1e−44): EDM's ¼·ln σ, scaled by 1000 as the
 //!   reference does, so that it spans the DDPM-like range the sinusoidal step embedding expects.

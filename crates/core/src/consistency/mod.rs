@@ -22,11 +22,15 @@
 //! reference (the consistency loss's gradient, the chaining times), the item's docs say so.
 use tch::Tensor;
 
+pub mod ctm;
+pub mod distill;
 pub mod edm;
 pub mod loss;
 #[cfg(test)]
 mod testing;
 
+pub use ctm::{ChainTimes, StudentSamplingConfig};
+pub use distill::{CtmBins, DistillConfig, DistillLosses, DistillNets};
 pub use edm::{Karras, KarrasConfig, Scaling, Scalings};
 pub use loss::{ict_delta, pseudo_huber};
 

@@ -39,3 +39,13 @@ pub(crate) fn exact_net<'a>(k: &'a Karras, x0: &'a Tensor) -> impl FnMut(&Tensor
         Ok(f.f_mul(&c_out.f_abs()?.f_gt(1e-12)?.f_to_kind(f.kind())?)?)
     }
 }
+
+/// A student F with g = x₀ at every t (the exact jump for single-point data), from
+/// [`exact_net`]; the stop time is not needed.
+///
+/// # Shapes
+/// (B, T, D), (B,) and (B,) ↦ (B, T, D).
+pub(crate) fn exact_student<'a>(k: &'a Karras, x0: &'a Tensor) -> impl FnMut(&Tensor, &Tensor, &Tensor) -> anyhow::Result<Tensor> + 'a {
+    let mut f = exact_net(k, x0);
+    move |xin: &Tensor, tin: &Tensor, _sin: &Tensor| f(xin, tin)
+}
