@@ -575,4 +575,38 @@ mod tests {
         let scaled = Karras::new(&KarrasConfig { scale_initial_noise: true, ..KarrasConfig::default() }).unwrap();
         assert_eq!(scaled.initial_sample(&[1, 2, 1], Device::Cpu, &mut replay).unwrap().double_value(&[0, 0, 0]), 80.0);
     }
+
+    #[test]
+    fn the_dp_unet_takes_the_float_time_input() {
+        // ConditionalUnet1D's sinusoidal embedding casts any timestep dtype to float32, so the
+        // teacher's 250·ln σ ∈ [−978, 1096] goes in as is (no rounding to integer steps).
+        use crate::nn::{ConditionalUnet1D, ConditionalUnet1DConfig};
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(1);
+        let mut cfg = ConditionalUnet1DConfig::new(2, Some(6));
+        cfg.diffusion_step_embed_dim = 16;
+        cfg.down_dims = vec![16, 32];
+        let vs = tch::nn::VarStore::new(Device::Cpu);
+        let unet = ConditionalUnet1D::new(&vs.root(), &cfg).unwrap();
+        let obs = Tensor::randn([3, 6], (Kind::Float, Device::Cpu));
+        let mut net = |xin: &Tensor, tin: &Tensor| -> anyhow::Result<Tensor> {
+            assert_eq!(tin.kind(), Kind::Float);
+            Ok(unet.forward(xin, tin, Some(&obs))?)
+        };
+        let k = karras();
+        let x0 = Tensor::rand([3, 8, 2], (Kind::Float, Device::Cpu)).f_mul_scalar(2.0).unwrap().f_sub_scalar(1.0).unwrap();
+        let loss = k.training_loss(&mut net, &x0).unwrap();
+        loss.backward();
+        let grads: f64 = vs.trainable_variables().iter().map(|v| v.grad().abs().sum(Kind::Double).double_value(&[])).sum();
+        assert!(loss.double_value(&[]).is_finite() && grads > 0.0);
+        // A fractional time input changes the output: no rounding to integer steps.
+        let x = Tensor::randn([1, 8, 2], (Kind::Float, Device::Cpu));
+        let obs1 = obs.narrow(0, 0, 1);
+        let a = unet.forward(&x, &Tensor::from_slice(&[-200.0f32]), Some(&obs1)).unwrap();
+        let b = unet.forward(&x, &Tensor::from_slice(&[-200.4f32]), Some(&obs1)).unwrap();
+        assert!(!a.allclose(&b, 0.0, 1e-9, false));
+        let mut net1 = |xin: &Tensor, tin: &Tensor| -> anyhow::Result<Tensor> { Ok(unet.forward(xin, tin, Some(&obs1))?) };
+        let y = k.sample(&mut net1, &x).unwrap();
+        assert!(y.abs().max().double_value(&[]) <= 1.0, "clamped");
+    }
 }
