@@ -10,7 +10,8 @@
 //! - [`loss`]: the pseudo-Huber loss of the reference, with iCT's δ rule (Song & Dhariwal 2023);
 //! - [`ctm`]: the student G(x, t, s) = (s/t)·x + (1 − s/t)·g and its 1-step and chained inference;
 //! - [`distill`]: the (t, s, u) bin draws, the teacher's Heun step t → u, and the distillation
-//!   losses (consistency + DSM).
+//!   losses (consistency + DSM);
+//! - [`warm_start`]: the student's initial weights from the teacher's (zero stop-time columns).
 //!
 //! The networks are closures, so the maths works with any module that can map
 //! (c_in·x, time input[, stop-time input]) to an output of x's shape: a [`Network`] F for the
@@ -28,11 +29,13 @@ pub mod edm;
 pub mod loss;
 #[cfg(test)]
 mod testing;
+pub mod warm_start;
 
 pub use ctm::{ChainTimes, StudentSamplingConfig};
 pub use distill::{CtmBins, DistillConfig, DistillLosses, DistillNets};
 pub use edm::{Karras, KarrasConfig, Scaling, Scalings};
 pub use loss::{ict_delta, pseudo_huber};
+pub use warm_start::student_state_from_teacher;
 
 /// The teacher's raw network F: (c_in·x, time input) ↦ output, with
 /// D(x, σ) = c_skip(σ)·x + c_out(σ)·F(c_in(σ)·x, 250·ln σ).
