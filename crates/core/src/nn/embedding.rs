@@ -8,6 +8,22 @@
 use super::NnError;
 use tch::{Device, Kind, Tensor};
 
+/// Broadcasts a diffusion timestep to the batch, as the reference networks' `forward` does: a 0-d
+/// or (1,) tensor is expanded to (B,); a (B,) tensor is kept. The result is on `device`.
+pub(crate) fn broadcast_timestep(timestep: &Tensor, b: i64, device: Device) -> Result<Tensor, NnError> {
+    let bad = || NnError::Shape { name: "timestep", expected: format!("(B,) = ({b},), (1,) or 0-d"), got: timestep.size() };
+    let ts = match timestep.dim() {
+        0 => timestep.f_reshape([1])?,
+        1 => timestep.shallow_clone(),
+        _ => return Err(bad()),
+    };
+    let n = ts.size()[0];
+    if n != b && n != 1 {
+        return Err(bad());
+    }
+    Ok(ts.f_to_device(device)?.f_expand([b], false)?)
+}
+
 /// The parameter-free sinusoidal embedding of a (B,) timestep vector.
 #[derive(Debug)]
 pub struct SinusoidalPosEmb {

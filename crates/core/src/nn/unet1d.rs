@@ -40,7 +40,7 @@
 //! # Ok::<(), diffpolicy::nn::NnError>(())
 //! ```
 use super::conv1d_block::{Conv1dBlock, Downsample1d, Upsample1d};
-use super::embedding::SinusoidalPosEmb;
+use super::embedding::{broadcast_timestep, SinusoidalPosEmb};
 use super::layers::{Conv1d, Linear};
 use super::residual_block::ConditionalResidualBlock1D;
 use super::{check_rank, NnError};
@@ -279,16 +279,7 @@ impl ConditionalUnet1D {
         }
 
         // Timestep: 0-d or (1,) broadcast to (B,), else exactly (B,).
-        let ts = match timestep.dim() {
-            0 => timestep.f_reshape([1])?,
-            1 => timestep.shallow_clone(),
-            _ => return Err(NnError::Shape { name: "timestep", expected: format!("(B,) = ({b},), (1,) or 0-d"), got: timestep.size() }),
-        };
-        let n = ts.size()[0];
-        if n != b && n != 1 {
-            return Err(NnError::Shape { name: "timestep", expected: format!("(B,) = ({b},), (1,) or 0-d"), got: timestep.size() });
-        }
-        let ts = ts.f_to_device(sample.device())?.f_expand([b], false)?;
+        let ts = broadcast_timestep(timestep, b, sample.device())?;
 
         // cond = [step MLP(SinEmb(t)) ‖ global_cond].
         let emb = self.step_emb.forward(&ts)?.f_to_kind(self.step_fc1.weight.kind())?;
