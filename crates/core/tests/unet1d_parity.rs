@@ -1,7 +1,7 @@
 //! Parity of `ConditionalUnet1D` with `diffusion_policy`'s PyTorch module, on the golden fixture
 //! `unet1d_small.{json,safetensors}` (config read from the JSON, weights under `model.`), plus
 //! parameter counts for the Push-T low-dim network and input-validation errors.
-use diffpolicy::fixtures::fixture;
+use diffpolicy::fixtures::{check_parity, fixture};
 use diffpolicy::nn::{count_parameters, load_into, read_safetensors, ConditionalUnet1D, ConditionalUnet1DConfig, NnError};
 use std::collections::BTreeMap;
 use tch::nn::VarStore;
@@ -27,15 +27,6 @@ fn get<'a>(f: &'a Fixture, k: &str) -> R<&'a Tensor> {
     f.tensors.get(k).ok_or_else(|| format!("fixture lacks `{k}`").into())
 }
 
-/// (max |a − b|, max |a − b| / max |b|, max elementwise |a − b| / (|b| + 1e-6)).
-fn errors(a: &Tensor, b: &Tensor) -> R<(f64, f64, f64)> {
-    let d = (a - b).abs();
-    let max_abs = d.max().double_value(&[]);
-    let scale = b.abs().max().double_value(&[]);
-    let elem_rel = (&d / (b.abs() + 1e-6)).max().double_value(&[]);
-    Ok((max_abs, max_abs / scale, elem_rel))
-}
-
 fn build(f: &Fixture) -> R<(VarStore, ConditionalUnet1D)> {
     let mut vs = VarStore::new(Device::Cpu);
     let net = ConditionalUnet1D::new(&vs.root(), &f.cfg)?;
@@ -52,11 +43,7 @@ fn unet1d_small_matches_reference_output() -> R<()> {
     let (sample, ts, gc, want) = (get(&f, "io.sample")?, get(&f, "io.timestep")?, get(&f, "io.global_cond")?, get(&f, "io.output")?);
     assert_eq!(ts.kind(), Kind::Int64);
     let got = tch::no_grad(|| net.forward(sample, ts, Some(gc)))?;
-    assert_eq!(got.size(), want.size());
-    let (max_abs, rel_to_max, elem_rel) = errors(&got, want)?;
-    println!("unet1d_small parity: max |err| = {max_abs:.3e}, max |err| / max |ref| = {rel_to_max:.3e}, max elementwise rel = {elem_rel:.3e}");
-    assert!(rel_to_max < 1e-5, "relative error {rel_to_max:e} (max abs {max_abs:e}) exceeds 1e-5");
-    assert!(got.allclose(want, 1e-5, 1e-6, false), "not allclose(rtol 1e-5, atol 1e-6): max abs {max_abs:e}");
+    check_parity("unet1d_small", &got, want)?;
     Ok(())
 }
 
