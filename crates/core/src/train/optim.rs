@@ -28,6 +28,20 @@ impl Default for AdamWConfig {
     }
 }
 
+/// Linear LR warm-up steps of diffusion_policy's transformer workspaces (the U-Net's use 500).
+pub const TRANSFORMER_LR_WARMUP_STEPS: u64 = 1000;
+
+impl AdamWConfig {
+    /// `TransformerForDiffusion.configure_optimizers`' defaults: lr 1e-4, betas (0.9, 0.95),
+    /// eps 1e-8 (torch's) and weight decay 1e-3 for the decayed group (the Push-T low-dim yaml
+    /// raises it to 1e-1). Pair it with `AdamW::for_var_store_with` and the network's
+    /// `optim_groups`, so biases, LayerNorm weights and positional embeddings are not decayed,
+    /// and with [`TRANSFORMER_LR_WARMUP_STEPS`].
+    pub fn transformer() -> Self {
+        Self { lr: 1e-4, betas: [0.9, 0.95], eps: 1e-8, weight_decay: 1e-3 }
+    }
+}
+
 struct Slot {
     name: String,
     param: Tensor,
@@ -62,11 +76,21 @@ impl AdamW {
     /// All trainable variables of a VarStore, with weight decay on all of them (as
     /// diffusion_policy's U-Net workspaces configure it).
     pub fn for_var_store(cfg: AdamWConfig, vs: &tch::nn::VarStore) -> Self {
+        Self::for_var_store_with(cfg, vs, |_| true)
+    }
+
+    /// All trainable variables of a VarStore, with weight decay on those whose name `decays`
+    /// accepts (two parameter groups, decayed at `cfg.weight_decay` and not at all, as
+    /// `TransformerForDiffusion.get_optim_groups` builds them).
+    pub fn for_var_store_with(cfg: AdamWConfig, vs: &tch::nn::VarStore, decays: impl Fn(&str) -> bool) -> Self {
         let params = vs
             .variables()
             .into_iter()
             .filter(|(_, t)| t.requires_grad())
-            .map(|(n, t)| (n, t, true))
+            .map(|(n, t)| {
+                let d = decays(&n);
+                (n, t, d)
+            })
             .collect();
         Self::new(cfg, params)
     }
@@ -221,5 +245,25 @@ mod tests {
             }
         }
         assert_eq!(opt.step_count(), 3);
+    }
+
+    /// `for_var_store_with` decays only the accepted names: with zero gradients, Adam's step is
+    /// zero, so a decayed parameter shrinks by exactly (1 − lr·λ) and the other stays put.
+    #[test]
+    fn per_parameter_weight_decay() {
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let w = vs.root().ones("w", &[3]);
+        let b = vs.root().ones("b", &[3]);
+        let cfg = AdamWConfig { weight_decay: 0.1, ..AdamWConfig::default() };
+        let mut opt = AdamW::for_var_store_with(cfg, &vs, |n| n == "w");
+        (&w * 0.0 + &b * 0.0).sum(Kind::Float).backward();
+        opt.step(0.5);
+        assert_eq!(Vec::<f32>::try_from(&w.detach()).unwrap(), vec![0.95f32; 3]);
+        assert_eq!(Vec::<f32>::try_from(&b.detach()).unwrap(), vec![1.0f32; 3]);
+        // The default constructor decays every parameter.
+        let mut all = AdamW::for_var_store(AdamWConfig { weight_decay: 0.1, ..AdamWConfig::default() }, &vs);
+        all.step(0.5);
+        assert_eq!(Vec::<f32>::try_from(&b.detach()).unwrap(), vec![0.95f32; 3]);
+        assert_eq!(AdamWConfig::transformer().betas, [0.9, 0.95]);
     }
 }
