@@ -7,9 +7,11 @@
 //!   length (T − 1)·s − 2p + k.
 //! - `GroupNorm(G, C)` (Wu & He 2018): normalise each of G channel groups over (C/G, T), ε = 1e-5,
 //!   then a per-channel affine γ (`weight`), β (`bias`).
+//! - `LayerNorm(C)` (Ba et al. 2016): normalise each position over its last dimension C, ε = 1e-5,
+//!   then γ (`weight`), β (`bias`).
 //!
 //! Initialisation follows PyTorch's `reset_parameters`: weights and biases ~ U(−1/√fan_in, 1/√fan_in)
-//! (kaiming_uniform with a = √5), GroupNorm γ = 1, β = 0. Loading a state dict overwrites them.
+//! (kaiming_uniform with a = √5), GroupNorm and LayerNorm γ = 1, β = 0. Loading a state dict overwrites them.
 use super::NnError;
 use tch::nn::{Init, Path};
 use tch::Tensor;
@@ -36,12 +38,18 @@ pub struct Linear {
 }
 
 impl Linear {
-    /// Creates the layer's parameters under `p`.
+    /// Creates the layer's parameters under `p`, with PyTorch's default init.
     pub fn new(p: &Path, in_dim: i64, out_dim: i64) -> Result<Self, NnError> {
+        let init = uniform_bound(in_dim);
+        Self::with_init(p, in_dim, out_dim, init, init)
+    }
+
+    /// Creates the layer's parameters under `p` with the given weight and bias initialisations
+    /// (e.g. GPT-style N(0, 0.02) weights and zero biases).
+    pub fn with_init(p: &Path, in_dim: i64, out_dim: i64, weight: Init, bias: Init) -> Result<Self, NnError> {
         positive("Linear in_features", in_dim)?;
         positive("Linear out_features", out_dim)?;
-        let init = uniform_bound(in_dim);
-        Ok(Self { weight: p.f_var("weight", &[out_dim, in_dim], init)?, bias: p.f_var("bias", &[out_dim], init)? })
+        Ok(Self { weight: p.f_var("weight", &[out_dim, in_dim], weight)?, bias: p.f_var("bias", &[out_dim], bias)? })
     }
 
     /// # Shapes
@@ -149,5 +157,29 @@ impl GroupNorm {
     /// (B, C, T) → (B, C, T).
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor, NnError> {
         Ok(xs.f_group_norm(self.num_groups, Some(&self.weight), Some(&self.bias), 1e-5, true)?)
+    }
+}
+
+/// `torch.nn.LayerNorm(C)` over the last dimension with ε = 1e-5: `weight` (C) = 1, `bias` (C) = 0.
+#[derive(Debug)]
+pub struct LayerNorm {
+    /// γ, (C,).
+    pub weight: Tensor,
+    /// β, (C,).
+    pub bias: Tensor,
+    dim: i64,
+}
+
+impl LayerNorm {
+    /// Creates the layer's parameters under `p`.
+    pub fn new(p: &Path, dim: i64) -> Result<Self, NnError> {
+        positive("LayerNorm normalized_shape", dim)?;
+        Ok(Self { weight: p.f_ones("weight", &[dim])?, bias: p.f_zeros("bias", &[dim])?, dim })
+    }
+
+    /// # Shapes
+    /// (…, C) → (…, C).
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor, NnError> {
+        Ok(xs.f_layer_norm([self.dim], Some(&self.weight), Some(&self.bias), 1e-5, true)?)
     }
 }

@@ -9,21 +9,29 @@
 //! - [`unet1d`]: the `ConditionalUnet1D` (a U-Net, Ronneberger et al. 2015, over time);
 //! - [`state_dict`]: safetensors reading/writing and name-checked loading into a `VarStore`.
 //!
+//! And those of its transformer variant:
+//! - [`attention`]: multi-head attention and pre-norm Transformer layers (Vaswani et al. 2017);
+//! - [`transformer`]: the `TransformerForDiffusion` (time-series diffusion transformer).
+//!
 //! Every parameter is created through a [`tch::nn::Path`] whose components mirror PyTorch's module
 //! tree, so the `VarStore` keys equal `diffusion_policy`'s `state_dict()` keys exactly
 //! (`down_modules.0.0.blocks.0.block.0.weight`, …) and checkpoints load by name.
+pub mod attention;
 pub mod conv1d_block;
 pub mod layers;
 pub mod embedding;
 pub mod residual_block;
 pub mod state_dict;
+pub mod transformer;
 pub mod unet1d;
 
 pub use conv1d_block::{Conv1dBlock, Downsample1d, Upsample1d};
 pub use layers::{Conv1d, ConvTranspose1d, GroupNorm, Linear};
+pub use layers::LayerNorm;
 pub use embedding::SinusoidalPosEmb;
 pub use residual_block::ConditionalResidualBlock1D;
 pub use state_dict::{load_into, read_safetensors, save_safetensors_atomic, LoadReport, StateDictError};
+pub use transformer::{causal_mask, memory_mask, transformer_param_decays, TransformerForDiffusion, TransformerForDiffusionConfig};
 pub use unet1d::{count_parameters, ConditionalUnet1D, ConditionalUnet1DConfig};
 
 /// Errors raised while building or running the networks in this module.

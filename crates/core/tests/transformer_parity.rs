@@ -1,0 +1,338 @@
+//! Parity of `TransformerForDiffusion` with `diffusion_policy`'s PyTorch module, on the golden
+//! fixture `transformer_small.{json,safetensors}` (config read from the JSON, weights and the
+//! `mask`/`memory_mask` buffers under `model.`), plus its masks, optimizer groups, parameter
+//! count, dropout modes, variants and input-validation errors.
+use diffpolicy::fixtures::{check_parity, fixture};
+use diffpolicy::nn::{
+    causal_mask, load_into, memory_mask, read_safetensors, NnError, StateDictError, TransformerForDiffusion, TransformerForDiffusionConfig,
+};
+use diffpolicy::train::optim::{AdamW, AdamWConfig};
+use std::collections::BTreeMap;
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+type R<T> = Result<T, Box<dyn std::error::Error>>;
+
+struct Fixture {
+    cfg: TransformerForDiffusionConfig,
+    tensors: BTreeMap<String, Tensor>,
+}
+
+fn load_fixture(stem: &str) -> R<Fixture> {
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture(&format!("{stem}.json"))?)?)?;
+    let cfg: TransformerForDiffusionConfig = serde_json::from_value(json["config"].clone())?;
+    let tensors = read_safetensors(fixture(&format!("{stem}.safetensors"))?)?;
+    Ok(Fixture { cfg, tensors })
+}
+
+fn get<'a>(f: &'a Fixture, k: &str) -> R<&'a Tensor> {
+    f.tensors.get(k).ok_or_else(|| format!("fixture lacks `{k}`").into())
+}
+
+fn build(f: &Fixture) -> R<(VarStore, TransformerForDiffusion)> {
+    let mut vs = VarStore::new(Device::Cpu);
+    let net = TransformerForDiffusion::new(&vs.root(), &f.cfg)?;
+    let report = load_into(&mut vs, &f.tensors, "model.")?;
+    assert_eq!(report.loaded, vs.variables().len());
+    assert!(report.ignored.iter().all(|k| k.starts_with("io.")), "ignored non-io keys: {:?}", report.ignored);
+    Ok((vs, net))
+}
+
+fn cond_of(f: &Fixture) -> R<Option<&Tensor>> {
+    Ok(if f.cfg.cond_dim > 0 { Some(get(f, "io.cond")?) } else { None })
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+    (a - b).abs().max().double_value(&[])
+}
+
+#[test]
+fn transformer_small_matches_reference_output() -> R<()> {
+    let f = load_fixture("transformer_small")?;
+    let (_vs, net) = build(&f)?;
+    let (sample, ts, want) = (get(&f, "io.sample")?, get(&f, "io.timestep")?, get(&f, "io.output")?);
+    let cond = cond_of(&f)?;
+    let got = tch::no_grad(|| net.forward(sample, ts, cond))?;
+    check_parity("transformer_small", &got, want)?;
+    Ok(())
+}
+
+#[test]
+fn names_and_shapes_equal_the_fixture() -> R<()> {
+    let f = load_fixture("transformer_small")?;
+    let vs = VarStore::new(Device::Cpu);
+    let _net = TransformerForDiffusion::new(&vs.root(), &f.cfg)?;
+    let ours: BTreeMap<String, Vec<i64>> = vs.variables().into_iter().map(|(k, v)| (k, v.size())).collect();
+    let theirs: BTreeMap<String, Vec<i64>> =
+        f.tensors.iter().filter_map(|(k, v)| k.strip_prefix("model.").map(|k| (k.to_string(), v.size()))).collect();
+    assert_eq!(ours, theirs);
+    // The buffers are in the VarStore but not trainable.
+    let vars = vs.variables();
+    for buf in ["mask", "memory_mask"] {
+        assert!(!vars[buf].requires_grad(), "{buf} must not be trainable");
+    }
+    assert!(vars["pos_emb"].requires_grad());
+    Ok(())
+}
+
+/// The masks built from the config equal the reference's buffers exactly (0 and −∞).
+#[test]
+fn masks_equal_the_fixture_buffers() -> R<()> {
+    let f = load_fixture("transformer_small")?;
+    let (t, tc) = (f.cfg.trunk_tokens(), f.cfg.cond_tokens());
+    let vs = VarStore::new(Device::Cpu);
+    let _net = TransformerForDiffusion::new(&vs.root(), &f.cfg)?;
+    let vars = vs.variables();
+    for (name, built) in [("mask", causal_mask(t, Device::Cpu)?), ("memory_mask", memory_mask(t, tc, Device::Cpu)?)] {
+        let want = get(&f, &format!("model.{name}"))?;
+        assert_eq!(&built, want, "{name} differs from the fixture");
+        assert_eq!(&vars[name], want, "the network's {name} differs from the fixture");
+    }
+    // Row 0 of the memory mask sees the time token and the first observation only.
+    let m = memory_mask(4, 3, Device::Cpu)?;
+    let row0: Vec<f32> = Vec::try_from(&m.get(0))?;
+    assert_eq!(row0, vec![0.0, 0.0, f32::NEG_INFINITY]);
+    Ok(())
+}
+
+#[test]
+fn wrong_shaped_weight_is_a_clear_error() -> R<()> {
+    let f = load_fixture("transformer_small")?;
+    let mut tensors: BTreeMap<String, Tensor> = f.tensors.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect();
+    let key = "model.decoder.layers.0.self_attn.in_proj_weight";
+    let d = f.cfg.n_emb;
+    tensors.insert(key.into(), Tensor::zeros([3 * d, d + 1], (Kind::Float, Device::Cpu)));
+    tensors.remove("model.ln_f.bias");
+    let mut vs = VarStore::new(Device::Cpu);
+    let _net = TransformerForDiffusion::new(&vs.root(), &f.cfg)?;
+    let before = vs.variables()["decoder.layers.0.self_attn.in_proj_weight"].copy();
+    match load_into(&mut vs, &tensors, "model.") {
+        Err(e @ StateDictError::Mismatch { .. }) => {
+            let msg = e.to_string();
+            assert!(msg.contains("shape mismatch for decoder.layers.0.self_attn.in_proj_weight"), "{msg}");
+            assert!(msg.contains(&format!("model has [{}, {d}], source has [{}, {}]", 3 * d, 3 * d, d + 1)), "{msg}");
+            assert!(msg.contains("missing key: ln_f.bias"), "{msg}");
+        }
+        other => panic!("expected a mismatch error, got {other:?}"),
+    }
+    // Nothing was written.
+    assert_eq!(vs.variables()["decoder.layers.0.self_attn.in_proj_weight"], before);
+    Ok(())
+}
+
+/// The reference's `get_optim_groups`: Linear and attention weights decayed; biases, LayerNorm
+/// weights, positional embeddings and `_dummy_variable` not; buffers in neither.
+#[test]
+fn optim_groups_match_the_reference() -> R<()> {
+    let f = load_fixture("transformer_small")?;
+    let vs = VarStore::new(Device::Cpu);
+    let net = TransformerForDiffusion::new(&(vs.root() / "model"), &f.cfg)?;
+    let groups = net.optim_groups(&vs)?;
+    let trainable = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).count();
+    assert_eq!(groups.len(), trainable, "every parameter is in exactly one group");
+    let decayed: Vec<&str> = groups.iter().filter(|(_, d)| **d).map(|(k, _)| k.as_str()).collect();
+    let mut want = vec![
+        "model.cond_obs_emb.weight",
+        "model.encoder.0.weight",
+        "model.encoder.2.weight",
+        "model.head.weight",
+        "model.input_emb.weight",
+    ];
+    let per_layer = [
+        "linear1.weight",
+        "linear2.weight",
+        "multihead_attn.in_proj_weight",
+        "multihead_attn.out_proj.weight",
+        "self_attn.in_proj_weight",
+        "self_attn.out_proj.weight",
+    ];
+    let layer_names: Vec<String> =
+        (0..f.cfg.n_layer).flat_map(|l| per_layer.iter().map(move |n| format!("model.decoder.layers.{l}.{n}"))).collect();
+    want.extend(layer_names.iter().map(String::as_str));
+    want.sort();
+    assert_eq!(decayed, want);
+    for k in [
+        "model.pos_emb",
+        "model.cond_pos_emb",
+        "model._dummy_variable",
+        "model.ln_f.weight",
+        "model.decoder.layers.0.norm3.weight",
+        "model.decoder.layers.0.self_attn.in_proj_bias",
+    ] {
+        assert_eq!(groups.get(k), Some(&false), "{k}");
+    }
+    assert!(!groups.contains_key("model.mask") && !groups.contains_key("model.memory_mask"));
+    // Wired into AdamW: a no-decay parameter is untouched by a zero-gradient step, a decayed
+    // one shrinks by (1 − lr·λ).
+    let vars = vs.variables();
+    let (pos, w) = (vars["model.pos_emb"].copy(), vars["model.head.weight"].copy());
+    let mut opt = AdamW::for_var_store_with(AdamWConfig { weight_decay: 0.1, ..AdamWConfig::transformer() }, &vs, |n| {
+        groups.get(n).copied().unwrap_or(true)
+    });
+    let zero =
+        vs.trainable_variables().iter().map(|t| t.sum(Kind::Float) * 0.0).fold(Tensor::zeros([], (Kind::Float, Device::Cpu)), |a, b| a + b);
+    zero.backward();
+    opt.step(0.5);
+    assert_eq!(vars["model.pos_emb"], pos);
+    assert!(max_diff(&vars["model.head.weight"], &(w * 0.95)) < 1e-7);
+    Ok(())
+}
+
+/// SPEC §1.2: the Push-T low-dim transformer has 8,965,122 parameters (buffers excluded).
+#[test]
+fn pusht_lowdim_param_count() -> R<()> {
+    let vs = VarStore::new(Device::Cpu);
+    let _net = TransformerForDiffusion::new(&vs.root(), &TransformerForDiffusionConfig::pusht_lowdim())?;
+    let n: i64 = vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
+    assert_eq!(n, 8_965_122);
+    assert_eq!(vs.variables()["memory_mask"].size(), vec![16, 3]);
+    Ok(())
+}
+
+/// Eval mode is deterministic; train mode with dropout changes the output from call to call.
+#[test]
+fn dropout_only_in_train_mode() -> R<()> {
+    let f = load_fixture("transformer_small")?;
+    let mut cfg = f.cfg.clone();
+    (cfg.p_drop_emb, cfg.p_drop_attn) = (0.1, 0.3);
+    let mut vs = VarStore::new(Device::Cpu);
+    let net = TransformerForDiffusion::new(&vs.root(), &cfg)?;
+    load_into(&mut vs, &f.tensors, "model.")?;
+    let (sample, ts, cond) = (get(&f, "io.sample")?, get(&f, "io.timestep")?, cond_of(&f)?);
+    tch::no_grad(|| -> R<()> {
+        let e1 = net.forward(sample, ts, cond)?;
+        let e2 = net.forward_t(sample, ts, cond, false)?;
+        assert_eq!(e1, e2);
+        // With the fixture's weights, eval mode still matches the reference: dropout rates do not
+        // change the eval-mode function.
+        assert!(max_diff(&e1, get(&f, "io.output")?) < 1e-4);
+        let t1 = net.forward_t(sample, ts, cond, true)?;
+        let t2 = net.forward_t(sample, ts, cond, true)?;
+        assert!(max_diff(&t1, &t2) > 1e-4, "train-mode dropout must make two calls differ");
+        assert!(max_diff(&t1, &e1) > 1e-4);
+        Ok(())
+    })
+}
+
+#[test]
+fn bad_inputs_are_clear_errors() -> R<()> {
+    let f = load_fixture("transformer_small")?;
+    let (_vs, net) = build(&f)?;
+    let (sample, ts, cond) = (get(&f, "io.sample")?, get(&f, "io.timestep")?, get(&f, "io.cond")?);
+    let (b, h, da, to, dc) = (sample.size()[0], f.cfg.horizon, f.cfg.input_dim, f.cfg.obs_steps(), f.cfg.cond_dim);
+    let z = |s: &[i64]| Tensor::zeros(s, (Kind::Float, Device::Cpu));
+    let shape_err = |r: Result<Tensor, NnError>| match r {
+        Err(NnError::Shape { name, .. }) => name,
+        other => panic!("expected a shape error, got {other:?}"),
+    };
+    assert_eq!(shape_err(net.forward(&z(&[b, h + 1, da]), ts, Some(cond))), "sample");
+    assert_eq!(shape_err(net.forward(&z(&[b, h, da + 1]), ts, Some(cond))), "sample");
+    assert_eq!(shape_err(net.forward(&z(&[b * h, da]), ts, Some(cond))), "sample");
+    assert_eq!(shape_err(net.forward(sample, &Tensor::zeros([b + 1], (Kind::Int64, Device::Cpu)), Some(cond))), "timestep");
+    assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b, to + 1, dc])))), "cond");
+    assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b, to, dc + 1])))), "cond");
+    assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b + 1, to, dc])))), "cond");
+    assert!(matches!(net.forward(sample, ts, None), Err(NnError::Config(_))));
+    // Shorter sequences: the first positions and the top-left mask block, still causal, so the
+    // first outputs equal those of the full sequence.
+    tch::no_grad(|| -> R<()> {
+        let full = net.forward(sample, ts, Some(cond))?;
+        let short = net.forward(&sample.narrow(1, 0, h - 2), ts, Some(&cond.narrow(1, 0, 1)))?;
+        assert_eq!(short.size(), vec![b, h - 2, f.cfg.output_dim]);
+        let short_full_cond = net.forward(&sample.narrow(1, 0, h - 2), ts, Some(cond))?;
+        assert!(max_diff(&short_full_cond, &full.narrow(1, 0, h - 2)) < 1e-5, "causal: later actions do not affect earlier outputs");
+        // Timestep broadcast: 0-d, (1,) and (B,) agree.
+        let t7 = net.forward(sample, &Tensor::from(7i64), Some(cond))?;
+        assert_eq!(t7, net.forward(sample, &Tensor::full([b], 7, (Kind::Int64, Device::Cpu)), Some(cond))?);
+        assert_eq!(t7, net.forward(sample, &Tensor::from_slice(&[7i64]), Some(cond))?);
+        Ok(())
+    })
+}
+
+#[test]
+fn config_json_defaults_and_unknown_fields() -> R<()> {
+    let cfg: TransformerForDiffusionConfig = serde_json::from_str(r#"{"input_dim": 2, "output_dim": 2, "horizon": 16}"#)?;
+    assert_eq!(cfg, TransformerForDiffusionConfig::new(2, 2, 16));
+    assert_eq!(
+        (
+            cfg.n_layer,
+            cfg.n_head,
+            cfg.n_emb,
+            cfg.p_drop_emb,
+            cfg.p_drop_attn,
+            cfg.causal_attn,
+            cfg.time_as_cond,
+            cfg.obs_as_cond,
+            cfg.n_cond_layers
+        ),
+        (8, 4, 256, 0.0, 0.3, true, true, true, 0)
+    );
+    assert_eq!((cfg.obs_steps(), cfg.trunk_tokens(), cfg.cond_tokens()), (16, 16, 1));
+    assert!(serde_json::from_str::<TransformerForDiffusionConfig>(r#"{"input_dim": 2, "output_dim": 2, "horizon": 16, "n_layers": 4}"#)
+        .is_err());
+    let vs = VarStore::new(Device::Cpu);
+    let bad = |edit: &dyn Fn(&mut TransformerForDiffusionConfig)| {
+        let mut c = TransformerForDiffusionConfig::pusht_lowdim();
+        edit(&mut c);
+        matches!(TransformerForDiffusion::new(&vs.root(), &c), Err(NnError::Config(_)))
+    };
+    assert!(bad(&|c| c.n_head = 3), "256 is not divisible by 3 heads");
+    assert!(bad(&|c| c.p_drop_attn = 1.0));
+    assert!(bad(&|c| c.obs_as_cond = false), "cond_dim > 0 with obs_as_cond false");
+    assert!(bad(&|c| c.time_as_cond = false), "the encoder-only model takes no cond");
+    assert!(bad(&|c| c.horizon = 0));
+    Ok(())
+}
+
+/// The other variants build with the reference's names and run: the encoder-only BERT model
+/// (time_as_cond false), no observation condition, a Transformer condition encoder, non-causal.
+#[test]
+fn variants_build_and_run() -> R<()> {
+    let base = {
+        let mut c = TransformerForDiffusionConfig::new(3, 4, 6);
+        (c.n_layer, c.n_emb, c.p_drop_attn) = (2, 16, 0.1);
+        c
+    };
+    let sample = Tensor::randn([2, 6, 3], (Kind::Float, Device::Cpu));
+    let t = Tensor::from_slice(&[3i64, 40]);
+    let run = |cfg: &TransformerForDiffusionConfig, cond: Option<&Tensor>| -> R<(VarStore, Tensor)> {
+        let vs = VarStore::new(Device::Cpu);
+        let net = TransformerForDiffusion::new(&vs.root(), cfg)?;
+        let out = net.forward(&sample, &t, cond)?;
+        assert_eq!(out.size(), vec![2, 6, 4]);
+        // Gradients reach every trainable parameter but the unused `_dummy_variable`.
+        net.forward_t(&sample, &t, cond, true)?.square().mean(Kind::Float).backward();
+        for (k, v) in vs.variables() {
+            if v.requires_grad() && k != "_dummy_variable" {
+                assert!(v.grad().defined(), "no gradient for {k}");
+            }
+        }
+        assert_eq!(net.optim_groups(&vs)?.len(), vs.trainable_variables().len());
+        Ok((vs, out))
+    };
+
+    // Encoder-only BERT: T + 1 tokens, encoder.layers.*, a (T+1, T+1) causal mask, no cond tokens.
+    let bert = TransformerForDiffusionConfig { time_as_cond: false, ..base.clone() };
+    let (vs, _) = run(&bert, None)?;
+    let v = vs.variables();
+    assert_eq!(v["pos_emb"].size(), vec![1, 7, 16]);
+    assert_eq!(v["mask"], causal_mask(7, Device::Cpu)?);
+    assert!(v.contains_key("encoder.layers.1.norm2.weight") && v.contains_key("encoder.layers.0.self_attn.in_proj_weight"));
+    assert!(!v.contains_key("cond_pos_emb") && !v.contains_key("memory_mask") && !v.contains_key("decoder.layers.0.norm3.weight"));
+
+    // Time as the only condition token: cond_pos_emb (1, 1, d) zero-initialised, no memory mask.
+    let (vs, _) = run(&base, None)?;
+    let v = vs.variables();
+    assert_eq!(v["cond_pos_emb"], Tensor::zeros([1, 1, 16], (Kind::Float, Device::Cpu)));
+    assert!(v.contains_key("mask") && !v.contains_key("memory_mask") && !v.contains_key("cond_obs_emb.weight"));
+
+    // Observations with a 2-layer Transformer condition encoder, non-causal: no masks at all.
+    let enc = TransformerForDiffusionConfig { n_obs_steps: Some(3), cond_dim: 5, n_cond_layers: 2, causal_attn: false, ..base.clone() };
+    let cond = Tensor::randn([2, 3, 5], (Kind::Float, Device::Cpu));
+    let (vs, _) = run(&enc, Some(&cond))?;
+    let v = vs.variables();
+    assert!(v.contains_key("encoder.layers.1.linear2.bias") && !v.contains_key("encoder.0.weight"));
+    assert!(!v.contains_key("mask") && !v.contains_key("memory_mask"));
+    assert_eq!(v["cond_pos_emb"].size(), vec![1, 4, 16]);
+    Ok(())
+}
