@@ -1,7 +1,9 @@
 //! Parity of `TransformerForDiffusion` with `diffusion_policy`'s PyTorch module, on the golden
 //! fixture `transformer_small.{json,safetensors}` (config read from the JSON, weights and the
 //! `mask`/`memory_mask` buffers under `model.`), plus its masks, optimizer groups, parameter
-//! count, dropout modes, variants and input-validation errors.
+//! count, dropout modes, variants and input-validation errors. Every fixture-driven test follows
+//! the variant the fixture's JSON describes (encoder-only, with or without observations, causal
+//! or not, MLP or Transformer condition encoder), so the suite runs on other fixtures of the form.
 use diffpolicy::fixtures::{check_parity, fixture};
 use diffpolicy::nn::{
     causal_mask, load_into, memory_mask, read_safetensors, NnError, StateDictError, TransformerForDiffusion, TransformerForDiffusionConfig,
@@ -66,16 +68,15 @@ fn names_and_shapes_equal_the_fixture() -> R<()> {
     let theirs: BTreeMap<String, Vec<i64>> =
         f.tensors.iter().filter_map(|(k, v)| k.strip_prefix("model.").map(|k| (k.to_string(), v.size()))).collect();
     assert_eq!(ours, theirs);
-    // The buffers are in the VarStore but not trainable.
-    let vars = vs.variables();
-    for buf in ["mask", "memory_mask"] {
-        assert!(!vars[buf].requires_grad(), "{buf} must not be trainable");
+    // The buffers are in the VarStore but not trainable; everything else is a parameter.
+    for (k, v) in vs.variables() {
+        assert_eq!(v.requires_grad(), k != "mask" && k != "memory_mask", "{k}");
     }
-    assert!(vars["pos_emb"].requires_grad());
     Ok(())
 }
 
-/// The masks built from the config equal the reference's buffers exactly (0 and −∞).
+/// The masks built from the config equal the reference's buffers exactly (0 and −∞), for
+/// whichever of `mask` and `memory_mask` the fixture's variant has.
 #[test]
 fn masks_equal_the_fixture_buffers() -> R<()> {
     let f = load_fixture("transformer_small")?;
@@ -83,11 +84,15 @@ fn masks_equal_the_fixture_buffers() -> R<()> {
     let vs = VarStore::new(Device::Cpu);
     let _net = TransformerForDiffusion::new(&vs.root(), &f.cfg)?;
     let vars = vs.variables();
+    let mut checked = 0;
     for (name, built) in [("mask", causal_mask(t, Device::Cpu)?), ("memory_mask", memory_mask(t, tc, Device::Cpu)?)] {
-        let want = get(&f, &format!("model.{name}"))?;
+        let Some(want) = f.tensors.get(&format!("model.{name}")) else { continue };
         assert_eq!(&built, want, "{name} differs from the fixture");
         assert_eq!(&vars[name], want, "the network's {name} differs from the fixture");
+        checked += 1;
     }
+    let expected = usize::from(f.cfg.causal_attn) + usize::from(f.cfg.causal_attn && f.cfg.has_obs_cond());
+    assert_eq!(checked, expected, "the fixture's buffers do not match its config");
     // Row 0 of the memory mask sees the time token and the first observation only.
     let m = memory_mask(4, 3, Device::Cpu)?;
     let row0: Vec<f32> = Vec::try_from(&m.get(0))?;
@@ -99,24 +104,26 @@ fn masks_equal_the_fixture_buffers() -> R<()> {
 fn wrong_shaped_weight_is_a_clear_error() -> R<()> {
     let f = load_fixture("transformer_small")?;
     let mut tensors: BTreeMap<String, Tensor> = f.tensors.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect();
-    let key = "model.decoder.layers.0.self_attn.in_proj_weight";
+    // The first layer's packed self-attention projection (decoder, or encoder-only's encoder).
+    let layers = if f.cfg.time_as_cond { "decoder" } else { "encoder" };
+    let name = format!("{layers}.layers.0.self_attn.in_proj_weight");
     let d = f.cfg.n_emb;
-    tensors.insert(key.into(), Tensor::zeros([3 * d, d + 1], (Kind::Float, Device::Cpu)));
+    tensors.insert(format!("model.{name}"), Tensor::zeros([3 * d, d + 1], (Kind::Float, Device::Cpu)));
     tensors.remove("model.ln_f.bias");
     let mut vs = VarStore::new(Device::Cpu);
     let _net = TransformerForDiffusion::new(&vs.root(), &f.cfg)?;
-    let before = vs.variables()["decoder.layers.0.self_attn.in_proj_weight"].copy();
+    let before = vs.variables()[&name].copy();
     match load_into(&mut vs, &tensors, "model.") {
         Err(e @ StateDictError::Mismatch { .. }) => {
             let msg = e.to_string();
-            assert!(msg.contains("shape mismatch for decoder.layers.0.self_attn.in_proj_weight"), "{msg}");
+            assert!(msg.contains(&format!("shape mismatch for {name}")), "{msg}");
             assert!(msg.contains(&format!("model has [{}, {d}], source has [{}, {}]", 3 * d, 3 * d, d + 1)), "{msg}");
             assert!(msg.contains("missing key: ln_f.bias"), "{msg}");
         }
         other => panic!("expected a mismatch error, got {other:?}"),
     }
     // Nothing was written.
-    assert_eq!(vs.variables()["decoder.layers.0.self_attn.in_proj_weight"], before);
+    assert_eq!(vs.variables()[&name], before);
     Ok(())
 }
 
@@ -131,34 +138,32 @@ fn optim_groups_match_the_reference() -> R<()> {
     let trainable = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).count();
     assert_eq!(groups.len(), trainable, "every parameter is in exactly one group");
     let decayed: Vec<&str> = groups.iter().filter(|(_, d)| **d).map(|(k, _)| k.as_str()).collect();
-    let mut want = vec![
-        "model.cond_obs_emb.weight",
-        "model.encoder.0.weight",
-        "model.encoder.2.weight",
-        "model.head.weight",
-        "model.input_emb.weight",
-    ];
-    let per_layer = [
-        "linear1.weight",
-        "linear2.weight",
-        "multihead_attn.in_proj_weight",
-        "multihead_attn.out_proj.weight",
-        "self_attn.in_proj_weight",
-        "self_attn.out_proj.weight",
-    ];
-    let layer_names: Vec<String> =
-        (0..f.cfg.n_layer).flat_map(|l| per_layer.iter().map(move |n| format!("model.decoder.layers.{l}.{n}"))).collect();
-    want.extend(layer_names.iter().map(String::as_str));
+    // The decayed group, enumerated from the module tree the config describes: every Linear
+    // weight and every attention in_proj / out_proj weight.
+    let cfg = &f.cfg;
+    let mut want: Vec<String> = vec!["model.input_emb.weight".into(), "model.head.weight".into()];
+    if cfg.has_obs_cond() {
+        want.push("model.cond_obs_emb.weight".into());
+    }
+    if cfg.time_as_cond && cfg.n_cond_layers == 0 {
+        want.extend(["model.encoder.0.weight".into(), "model.encoder.2.weight".into()]);
+    }
+    let encoder_layer = ["linear1.weight", "linear2.weight", "self_attn.in_proj_weight", "self_attn.out_proj.weight"];
+    let decoder_layer = [&encoder_layer[..], &["multihead_attn.in_proj_weight", "multihead_attn.out_proj.weight"]].concat();
+    let (encoder_layers, decoder_layers) = if cfg.time_as_cond { (cfg.n_cond_layers, cfg.n_layer) } else { (cfg.n_layer, 0) };
+    for (stack, n, names) in [("encoder", encoder_layers, &encoder_layer[..]), ("decoder", decoder_layers, &decoder_layer[..])] {
+        want.extend((0..n).flat_map(|l| names.iter().map(move |k| format!("model.{stack}.layers.{l}.{k}"))));
+    }
     want.sort();
     assert_eq!(decayed, want);
-    for k in [
-        "model.pos_emb",
-        "model.cond_pos_emb",
-        "model._dummy_variable",
-        "model.ln_f.weight",
-        "model.decoder.layers.0.norm3.weight",
-        "model.decoder.layers.0.self_attn.in_proj_bias",
-    ] {
+    let first = if cfg.time_as_cond { "model.decoder.layers.0" } else { "model.encoder.layers.0" };
+    let mut no_decay =
+        vec!["model.pos_emb".to_string(), "model._dummy_variable".into(), "model.ln_f.weight".into(), "model.head.bias".into()];
+    no_decay.extend([format!("{first}.norm1.weight"), format!("{first}.self_attn.in_proj_bias")]);
+    if cfg.time_as_cond {
+        no_decay.push("model.cond_pos_emb".into());
+    }
+    for k in &no_decay {
         assert_eq!(groups.get(k), Some(&false), "{k}");
     }
     assert!(!groups.contains_key("model.mask") && !groups.contains_key("model.memory_mask"));
@@ -218,33 +223,42 @@ fn dropout_only_in_train_mode() -> R<()> {
 fn bad_inputs_are_clear_errors() -> R<()> {
     let f = load_fixture("transformer_small")?;
     let (_vs, net) = build(&f)?;
-    let (sample, ts, cond) = (get(&f, "io.sample")?, get(&f, "io.timestep")?, get(&f, "io.cond")?);
+    let (sample, ts, cond) = (get(&f, "io.sample")?, get(&f, "io.timestep")?, cond_of(&f)?);
     let (b, h, da, to, dc) = (sample.size()[0], f.cfg.horizon, f.cfg.input_dim, f.cfg.obs_steps(), f.cfg.cond_dim);
     let z = |s: &[i64]| Tensor::zeros(s, (Kind::Float, Device::Cpu));
     let shape_err = |r: Result<Tensor, NnError>| match r {
         Err(NnError::Shape { name, .. }) => name,
         other => panic!("expected a shape error, got {other:?}"),
     };
-    assert_eq!(shape_err(net.forward(&z(&[b, h + 1, da]), ts, Some(cond))), "sample");
-    assert_eq!(shape_err(net.forward(&z(&[b, h, da + 1]), ts, Some(cond))), "sample");
-    assert_eq!(shape_err(net.forward(&z(&[b * h, da]), ts, Some(cond))), "sample");
-    assert_eq!(shape_err(net.forward(sample, &Tensor::zeros([b + 1], (Kind::Int64, Device::Cpu)), Some(cond))), "timestep");
-    assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b, to + 1, dc])))), "cond");
-    assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b, to, dc + 1])))), "cond");
-    assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b + 1, to, dc])))), "cond");
-    assert!(matches!(net.forward(sample, ts, None), Err(NnError::Config(_))));
-    // Shorter sequences: the first positions and the top-left mask block, still causal, so the
-    // first outputs equal those of the full sequence.
+    assert_eq!(shape_err(net.forward(&z(&[b, h + 1, da]), ts, cond)), "sample");
+    assert_eq!(shape_err(net.forward(&z(&[b, h, da + 1]), ts, cond)), "sample");
+    assert_eq!(shape_err(net.forward(&z(&[b * h, da]), ts, cond)), "sample");
+    assert_eq!(shape_err(net.forward(sample, &Tensor::zeros([b + 1], (Kind::Int64, Device::Cpu)), cond)), "timestep");
+    if cond.is_some() {
+        assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b, to + 1, dc])))), "cond");
+        assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b, to, dc + 1])))), "cond");
+        assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b + 1, to, dc])))), "cond");
+        assert!(matches!(net.forward(sample, ts, None), Err(NnError::Config(_))));
+    } else {
+        assert_eq!(shape_err(net.forward(sample, ts, Some(&z(&[b, to, 3])))), "cond");
+    }
     tch::no_grad(|| -> R<()> {
-        let full = net.forward(sample, ts, Some(cond))?;
-        let short = net.forward(&sample.narrow(1, 0, h - 2), ts, Some(&cond.narrow(1, 0, 1)))?;
+        // Shorter sequences use the first positions and the top-left mask block; with causal
+        // attention the first outputs then equal those of the full sequence.
+        let full = net.forward(sample, ts, cond)?;
+        let short_sample = sample.narrow(1, 0, h - 2);
+        let short = net.forward(&short_sample, ts, cond)?;
         assert_eq!(short.size(), vec![b, h - 2, f.cfg.output_dim]);
-        let short_full_cond = net.forward(&sample.narrow(1, 0, h - 2), ts, Some(cond))?;
-        assert!(max_diff(&short_full_cond, &full.narrow(1, 0, h - 2)) < 1e-5, "causal: later actions do not affect earlier outputs");
+        if f.cfg.causal_attn {
+            assert!(max_diff(&short, &full.narrow(1, 0, h - 2)) < 1e-5, "causal: later actions do not affect earlier outputs");
+        }
+        if let Some(c) = cond {
+            assert_eq!(net.forward(&short_sample, ts, Some(&c.narrow(1, 0, 1)))?.size(), short.size());
+        }
         // Timestep broadcast: 0-d, (1,) and (B,) agree.
-        let t7 = net.forward(sample, &Tensor::from(7i64), Some(cond))?;
-        assert_eq!(t7, net.forward(sample, &Tensor::full([b], 7, (Kind::Int64, Device::Cpu)), Some(cond))?);
-        assert_eq!(t7, net.forward(sample, &Tensor::from_slice(&[7i64]), Some(cond))?);
+        let t7 = net.forward(sample, &Tensor::from(7i64), cond)?;
+        assert_eq!(t7, net.forward(sample, &Tensor::full([b], 7, (Kind::Int64, Device::Cpu)), cond)?);
+        assert_eq!(t7, net.forward(sample, &Tensor::from_slice(&[7i64]), cond)?);
         Ok(())
     })
 }

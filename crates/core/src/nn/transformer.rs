@@ -1,5 +1,5 @@
 //! `TransformerForDiffusion`: Diffusion Policy's transformer noise-prediction network (Chi et al.,
-//! "Diffusion Policy: Visuomotor Policy Learning via Action Diffusion", RSS 2023, §3.2 "time-series
+//! "Diffusion Policy: Visuomotor Policy Learning via Action Diffusion", RSS 2023: its "time-series
 //! diffusion transformer"), after minGPT and the Transformer of Vaswani et al. (2017).
 //!
 //! With d = n_emb, T = horizon and T_o = n_obs_steps, in the default encoder–decoder form
@@ -371,7 +371,8 @@ impl TransformerForDiffusion {
     /// under this network's path, its full name and whether it gets weight decay (see
     /// [`transformer_param_decays`]). Buffers (`mask`, `memory_mask`) are not trainable and not
     /// listed. Fails on a trainable name the rule does not know, as the reference asserts that
-    /// every parameter is in exactly one group.
+    /// every parameter is in exactly one group (so a network built at the root of `vs` must be
+    /// its only trainable content; build it under `model` beside other modules).
     pub fn optim_groups(&self, vs: &VarStore) -> Result<BTreeMap<String, bool>, NnError> {
         let mut out = BTreeMap::new();
         for (name, t) in vs.variables() {
@@ -400,9 +401,9 @@ impl TransformerForDiffusion {
 
     /// As [`forward`](Self::forward); with `train`, dropout is active (PyTorch's training mode).
     ///
-    /// Sequences shorter than those the network was built for use the first positional
-    /// embeddings and the top-left block of each mask (the reference fails there with a causal
-    /// mask; the first T outputs do not depend on later tokens either way).
+    /// Fewer action tokens than the horizon (or observation tokens than n_obs_steps) use the first
+    /// positional embeddings, as the reference does, and the top-left block of each mask (where
+    /// the reference, with its fixed-size masks, fails).
     ///
     /// # Shapes
     /// As `forward`.
