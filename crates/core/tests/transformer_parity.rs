@@ -6,7 +6,8 @@
 //! or not, MLP or Transformer condition encoder), so the suite runs on other fixtures of the form.
 use diffpolicy::fixtures::{check_parity, fixture};
 use diffpolicy::nn::{
-    causal_mask, load_into, memory_mask, read_safetensors, NnError, StateDictError, TransformerForDiffusion, TransformerForDiffusionConfig,
+    causal_mask, load_into, memory_mask, read_safetensors, save_safetensors_atomic, NnError, StateDictError, TransformerForDiffusion,
+    TransformerForDiffusionConfig,
 };
 use diffpolicy::train::optim::{AdamW, AdamWConfig};
 use std::collections::BTreeMap;
@@ -349,4 +350,27 @@ fn variants_build_and_run() -> R<()> {
     assert!(!v.contains_key("mask") && !v.contains_key("memory_mask"));
     assert_eq!(v["cond_pos_emb"].size(), vec![1, 4, 16]);
     Ok(())
+}
+
+/// A checkpoint round trip: every variable (the empty `_dummy_variable` and the −∞ masks
+/// included) is written with `save_safetensors_atomic`, read back and loaded by name into a
+/// fresh network, which then gives the same output.
+#[test]
+fn state_dict_round_trip() -> R<()> {
+    let f = load_fixture("transformer_small")?;
+    let (vs, net) = build(&f)?;
+    let path = std::env::temp_dir().join(format!("transformer_round_trip_{}.safetensors", std::process::id()));
+    let named: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(k, v)| (format!("model.{k}"), v)).collect();
+    save_safetensors_atomic(&path, &named)?;
+    let back = read_safetensors(&path);
+    std::fs::remove_file(&path)?;
+    let mut vs2 = VarStore::new(Device::Cpu);
+    let net2 = TransformerForDiffusion::new(&vs2.root(), &f.cfg)?;
+    let report = load_into(&mut vs2, &back?, "model.")?;
+    assert_eq!(report.loaded, vs.variables().len());
+    let (sample, ts, cond) = (get(&f, "io.sample")?, get(&f, "io.timestep")?, cond_of(&f)?);
+    tch::no_grad(|| -> R<()> {
+        assert_eq!(net2.forward(sample, ts, cond)?, net.forward(sample, ts, cond)?);
+        Ok(())
+    })
 }
