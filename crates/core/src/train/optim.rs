@@ -29,7 +29,7 @@ impl Default for AdamWConfig {
 }
 
 /// Linear LR warm-up steps of diffusion_policy's transformer workspaces (the U-Net's use 500).
-pub const TRANSFORMER_LR_WARMUP_STEPS: u64 = 1000;
+pub const TRANSFORMER_LR_WARMUP_STEPS: usize = 1000;
 
 impl AdamWConfig {
     /// `TransformerForDiffusion.configure_optimizers`' defaults: lr 1e-4, betas (0.9, 0.95),
