@@ -3,6 +3,7 @@
 //! - `Linear(in, out)`: y = x Wᵀ + b, W (out, in), b (out).
 //! - `Conv1d(in, out, k, stride s, padding p)`: y[o, t] = b[o] + Σᵢ Σⱼ W[o, i, j] · x[i, s·t + j − p],
 //!   W (out, in, k).
+//! - `Conv2d(in, out, k, s, p)`: the same over two spatial axes, W (out, in, k, k), bias optional.
 //! - `ConvTranspose1d(in, out, k, s, p)`: the adjoint of the strided conv, W (in, out, k); output
 //!   length (T − 1)·s − 2p + k.
 //! - `GroupNorm(G, C)` (Wu & He 2018): normalise each of G channel groups over (C/G, T), ε = 1e-5,
@@ -149,5 +150,45 @@ impl GroupNorm {
     /// (B, C, T) → (B, C, T).
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor, NnError> {
         Ok(xs.f_group_norm(self.num_groups, Some(&self.weight), Some(&self.bias), 1e-5, true)?)
+    }
+}
+
+/// `torch.nn.Conv2d` (groups 1, dilation 1, zero padding, square kernel): `weight`
+/// (out, in, k, k) and, when built with a bias, `bias` (out).
+///
+/// y[o, i, j] = b[o] + Σ_c Σ_{u,v} W[o, c, u, v] · x[c, s·i + u − p, s·j + v − p].
+#[derive(Debug)]
+pub struct Conv2d {
+    /// (out, in, k, k).
+    pub weight: Tensor,
+    /// (out,), absent for `bias=False` convolutions (as in torchvision's ResNets).
+    pub bias: Option<Tensor>,
+    stride: i64,
+    padding: i64,
+}
+
+impl Conv2d {
+    /// Creates the layer's parameters under `p` with PyTorch's default init (weight and bias
+    /// ~ U(−1/√fan_in, 1/√fan_in), fan_in = in·k²).
+    pub fn new(p: &Path, in_ch: i64, out_ch: i64, kernel: i64, stride: i64, padding: i64, bias: bool) -> Result<Self, NnError> {
+        Self::with_init(p, in_ch, out_ch, kernel, stride, padding, bias, uniform_bound(in_ch * kernel * kernel))
+    }
+
+    /// As [`Conv2d::new`] with another weight init (e.g. torchvision's kaiming-normal fan-out for
+    /// ResNets); the bias, if any, keeps PyTorch's default.
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_init(p: &Path, in_ch: i64, out_ch: i64, kernel: i64, stride: i64, padding: i64, bias: bool, weight_init: Init) -> Result<Self, NnError> {
+        positive("Conv2d in_channels", in_ch)?;
+        positive("Conv2d out_channels", out_ch)?;
+        positive("Conv2d kernel_size", kernel)?;
+        positive("Conv2d stride", stride)?;
+        let bias = if bias { Some(p.f_var("bias", &[out_ch], uniform_bound(in_ch * kernel * kernel))?) } else { None };
+        Ok(Self { weight: p.f_var("weight", &[out_ch, in_ch, kernel, kernel], weight_init)?, bias, stride, padding })
+    }
+
+    /// # Shapes
+    /// (B, in, H, W) → (B, out, ⌊(H + 2p − k)/s⌋ + 1, ⌊(W + 2p − k)/s⌋ + 1).
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor, NnError> {
+        Ok(xs.f_conv2d(&self.weight, self.bias.as_ref(), [self.stride, self.stride], [self.padding, self.padding], [1, 1], 1)?)
     }
 }

@@ -7,6 +7,8 @@
 //! - [`conv1d_block`]: Conv1d → GroupNorm → Mish, plus the strided down/up samplers;
 //! - [`residual_block`]: the FiLM-conditioned residual block (Perez et al. 2018);
 //! - [`unet1d`]: the `ConditionalUnet1D` (a U-Net, Ronneberger et al. 2015, over time);
+//! - [`resnet`], [`spatial_softmax`], [`rgb_encoder`]: the image encoder (ResNet-18, keypoints, LeRobot's
+//!   `DiffusionRgbEncoder`);
 //! - [`state_dict`]: safetensors reading/writing and name-checked loading into a `VarStore`.
 //!
 //! Every parameter is created through a [`tch::nn::Path`] whose components mirror PyTorch's module
@@ -16,13 +18,20 @@ pub mod conv1d_block;
 pub mod layers;
 pub mod embedding;
 pub mod residual_block;
+pub mod resnet;
+pub mod rgb_encoder;
+pub mod spatial_softmax;
 pub mod state_dict;
 pub mod unet1d;
 
 pub use conv1d_block::{Conv1dBlock, Downsample1d, Upsample1d};
 pub use layers::{Conv1d, ConvTranspose1d, GroupNorm, Linear};
+pub use layers::Conv2d;
 pub use embedding::SinusoidalPosEmb;
 pub use residual_block::ConditionalResidualBlock1D;
+pub use resnet::{ResNet18, ResNetNorm};
+pub use rgb_encoder::{RgbEncoder, RgbEncoderConfig};
+pub use spatial_softmax::SpatialSoftmax;
 pub use state_dict::{load_into, read_safetensors, save_safetensors_atomic, LoadReport, StateDictError};
 pub use unet1d::{count_parameters, ConditionalUnet1D, ConditionalUnet1DConfig};
 
