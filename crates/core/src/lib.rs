@@ -7,6 +7,7 @@
 //! - [`train`]: optimizer, LR schedule, EMA, checkpoints and the training loop;
 //! - [`policy`]: policies (diffusion, BC-MSE) and receding-horizon inference;
 //! - [`tasks`] and [`eval`]: where demonstrations come from, and closed-loop evaluation;
+//! - [`interop`]: LeRobot checkpoints and `diffpolicy predict`;
 //! - [`config`]: TOML run configs with presets and `key=value` overrides.
 pub mod config;
 pub mod bench;
@@ -14,6 +15,7 @@ pub mod data;
 pub mod diffusion;
 pub mod eval;
 pub mod fixtures;
+pub mod interop;
 pub mod jobs;
 pub mod nn;
 pub mod policy;

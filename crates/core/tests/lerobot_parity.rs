@@ -1,0 +1,164 @@
+//! LeRobot checkpoint parity: from `lerobot_diffusion_small/pretrained_model` and the raw windows
+//! and initial noise in `io.safetensors`, reproduce lerobot 0.4.4's `expected.actions` to 1e-4.
+//! Also: the older layout (statistics inside model.safetensors) and clear errors for an
+//! unsupported config value and a missing weight.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use diffpolicy::diffusion::TorchNoise;
+use diffpolicy::fixtures::fixture;
+use diffpolicy::interop::{InteropError, LeRobotDiffusion};
+use diffpolicy::nn::{read_safetensors, save_safetensors_atomic};
+use tch::{Device, Tensor};
+
+const TOL: f64 = 1e-4;
+
+fn model_dir() -> PathBuf {
+    fixture("lerobot_diffusion_small/pretrained_model").expect("the LeRobot fixture is required")
+}
+
+/// The raw `observation.*` windows (the `raw.` prefix dropped), the noise and the fixture's io.
+fn io() -> (BTreeMap<String, Tensor>, Tensor, BTreeMap<String, Tensor>) {
+    let io = read_safetensors(fixture("lerobot_diffusion_small/io.safetensors").expect("io.safetensors is required")).unwrap();
+    let obs = io.iter().filter_map(|(k, t)| k.strip_prefix("raw.").map(|k| (k.to_string(), t.shallow_clone()))).collect();
+    let noise = io["noise"].shallow_clone();
+    (obs, noise, io)
+}
+
+fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
+    assert_eq!(a.size(), b.size());
+    (a - b).abs().max().double_value(&[])
+}
+
+fn predict(dir: &Path) -> Result<Tensor, InteropError> {
+    let (obs, noise, _) = io();
+    let policy = LeRobotDiffusion::load(dir, Device::Cpu)?;
+    policy.predict(&obs, Some(&noise), None, &mut TorchNoise)
+}
+
+#[test]
+fn reproduces_lerobot_actions() {
+    let (_, _, io) = io();
+    let got = predict(&model_dir()).unwrap();
+    let expected = &io["expected.actions"];
+    let err = max_abs(&got, expected);
+    println!("lerobot_diffusion_small: max |actions - expected.actions| = {err:.3e} over {:?}", got.size());
+    assert!(err < TOL, "max abs error {err:e} >= {TOL:e}");
+
+    // Not vacuous: other initial noise gives other actions.
+    let (obs, noise, _) = self::io();
+    let policy = LeRobotDiffusion::load(&model_dir(), Device::Cpu).unwrap();
+    let other = policy.predict(&obs, Some(&noise.flip([1])), None, &mut TorchNoise).unwrap();
+    assert!(max_abs(&other, expected) > 1e-2, "actions should depend on the noise");
+}
+
+#[test]
+fn normalized_chunk_matches_too() {
+    let (obs, noise, io) = io();
+    let policy = LeRobotDiffusion::load(&model_dir(), Device::Cpu).unwrap();
+    let cond = policy.global_cond(&policy.normalize_inputs(&obs).unwrap()).unwrap();
+    // (B, To·(2 + 64)) for Push-T's state and one camera.
+    assert_eq!(cond.size()[1], policy.config.unet.global_cond_dim.unwrap());
+    let x0 = policy.sample_normalized(&cond, Some(&noise), policy.config.num_inference_steps(), &mut TorchNoise).unwrap();
+    let chunk = x0.narrow(1, policy.config.n_obs_steps - 1, policy.config.n_action_steps);
+    let err = max_abs(&chunk, &io["expected.actions_normalized"]);
+    println!("normalized chunk: max abs error {err:.3e}");
+    assert!(err < TOL, "max abs error {err:e}");
+}
+
+/// A writable copy of the checkpoint directory.
+fn copy_dir(src: &Path) -> tempfile::TempDir {
+    let tmp = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), tmp.path().join(e.file_name())).unwrap();
+    }
+    tmp
+}
+
+fn edit_config(dir: &Path, field: &str, value: serde_json::Value) {
+    let p = dir.join("config.json");
+    let mut cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    cfg[field] = value;
+    std::fs::write(&p, serde_json::to_string_pretty(&cfg).unwrap()).unwrap();
+}
+
+fn write_weights(dir: &Path, tensors: &BTreeMap<String, Tensor>) {
+    let named: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
+    save_safetensors_atomic(dir.join("model.safetensors"), &named).unwrap();
+}
+
+/// The older layout: no processor files, the statistics as `normalize_inputs.buffer_*` and
+/// `unnormalize_outputs.buffer_*` inside model.safetensors. Same actions.
+#[test]
+fn older_layout_with_buffers_in_model_file() {
+    let tmp = copy_dir(&model_dir());
+    let stats = read_safetensors(tmp.path().join("policy_preprocessor_step_3_normalizer_processor.safetensors")).unwrap();
+    for e in std::fs::read_dir(tmp.path()).unwrap() {
+        let name = e.unwrap().file_name().to_string_lossy().into_owned();
+        if name.starts_with("policy_") {
+            std::fs::remove_file(tmp.path().join(name)).unwrap();
+        }
+    }
+    let mut weights = read_safetensors(tmp.path().join("model.safetensors")).unwrap();
+    for (k, t) in &stats {
+        let (feat, stat) = k.rsplit_once('.').unwrap();
+        let buf = format!("buffer_{}.{stat}", feat.replace('.', "_"));
+        if feat == "action" {
+            weights.insert(format!("normalize_targets.{buf}"), t.shallow_clone());
+            weights.insert(format!("unnormalize_outputs.{buf}"), t.shallow_clone());
+        } else {
+            weights.insert(format!("normalize_inputs.{buf}"), t.shallow_clone());
+        }
+    }
+    write_weights(tmp.path(), &weights);
+    let (_, _, io) = io();
+    let err = max_abs(&predict(tmp.path()).unwrap(), &io["expected.actions"]);
+    println!("older layout: max abs error {err:.3e}");
+    assert!(err < TOL, "max abs error {err:e}");
+}
+
+#[test]
+fn unsupported_config_value_names_the_field() {
+    for (field, value) in [
+        ("vision_backbone", serde_json::json!("resnet50")),
+        ("noise_scheduler_type", serde_json::json!("DPMSolver")),
+        ("resize_shape", serde_json::json!([128, 128])),
+        ("beta_schedule", serde_json::json!("scaled_linear")),
+        ("some_future_field", serde_json::json!(1)),
+    ] {
+        let tmp = copy_dir(&model_dir());
+        edit_config(tmp.path(), field, value);
+        let err = LeRobotDiffusion::load(tmp.path(), Device::Cpu).unwrap_err();
+        let msg = err.to_string();
+        assert!(matches!(err, InteropError::Unsupported { .. }), "{field}: {msg}");
+        assert!(msg.contains(&format!("`{field}`")), "the error should name `{field}`: {msg}");
+    }
+}
+
+#[test]
+fn missing_weight_is_named_in_lerobot_terms() {
+    let tmp = copy_dir(&model_dir());
+    let mut weights = read_safetensors(tmp.path().join("model.safetensors")).unwrap();
+    for k in ["diffusion.unet.down_modules.1.0.conv1.block.0.weight", "diffusion.rgb_encoder.pool.nets.bias"] {
+        assert!(weights.remove(k).is_some(), "{k} is in the fixture");
+    }
+    write_weights(tmp.path(), &weights);
+    let err = LeRobotDiffusion::load(tmp.path(), Device::Cpu).unwrap_err();
+    let msg = format!("{err}: {}", std::error::Error::source(&err).map(|s| s.to_string()).unwrap_or_default());
+    assert!(matches!(err, InteropError::Weights { .. }), "{msg}");
+    assert!(msg.contains("missing key: diffusion.unet.down_modules.1.0.conv1.block.0.weight"), "{msg}");
+    assert!(msg.contains("missing key: diffusion.rgb_encoder.pool.nets.bias"), "{msg}");
+}
+
+#[test]
+fn missing_input_and_bad_noise_are_clear_errors() {
+    let (mut obs, noise, _) = io();
+    let policy = LeRobotDiffusion::load(&model_dir(), Device::Cpu).unwrap();
+    let bad_noise = noise.narrow(1, 0, 8);
+    let e = policy.predict(&obs, Some(&bad_noise), None, &mut TorchNoise).unwrap_err().to_string();
+    assert!(e.contains("noise") && e.contains("horizon"), "{e}");
+    obs.remove("observation.image");
+    let e = policy.predict(&obs, Some(&noise), None, &mut TorchNoise).unwrap_err().to_string();
+    assert!(e.contains("observation.image") && e.contains("missing"), "{e}");
+}
