@@ -92,6 +92,25 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// Run a policy offline on recorded observation windows: a LeRobot pretrained_model/ folder or a
+    /// diffusion_policy .ckpt; IN holds `observation.*` (or `obs`) windows and optional `noise`, OUT gets `actions`.
+    Predict {
+        /// A LeRobot `pretrained_model/` directory or a diffusion_policy `.ckpt`.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Input safetensors: (B, n_obs_steps, ...) windows named like the policy's features, plus optional `noise`.
+        #[arg(long)]
+        input: PathBuf,
+        /// Output safetensors, holding `actions` (B, n_action_steps, action_dim), unnormalized.
+        #[arg(long)]
+        output: PathBuf,
+        /// Seed for the noise that the input does not supply.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Denoising steps (default: the checkpoint's).
+        #[arg(long)]
+        inference_steps: Option<usize>,
+    },
     /// The Push-T environment: replay recorded actions, render episode videos, generate expert demos.
     Pusht {
         #[command(subcommand)]
@@ -308,6 +327,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Config { config } => print!("{}", config.resolve()?.to_toml()),
         Command::Pusht { command } => pusht(command)?,
+        Command::Predict { checkpoint, input, output, seed, inference_steps } => {
+            let opts = diffpolicy::interop::PredictOptions { seed, num_inference_steps: inference_steps, ..Default::default() };
+            let s = diffpolicy::interop::predict_file(&checkpoint, &input, &output, &opts)?;
+            println!("{}: wrote actions {:?} to {}{}", s.format, s.actions_shape, output.display(), if s.noise_from_input { "" } else { " (noise drawn from the seed)" });
+        }
         Command::Bench { command: BenchCommand::Unet { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, no_python, json } } => {
             let mut o = diffpolicy::bench::BenchOptions { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, ..Default::default() };
             if no_python {
