@@ -162,3 +162,23 @@ fn missing_input_and_bad_noise_are_clear_errors() {
     let e = policy.predict(&obs, Some(&noise), None, &mut TorchNoise).unwrap_err().to_string();
     assert!(e.contains("observation.image") && e.contains("missing"), "{e}");
 }
+
+/// `use_separate_rgb_encoder_per_camera` with one camera: the encoder's weights move to
+/// `diffusion.rgb_encoder.0.*` and the actions stay the same.
+#[test]
+fn separate_encoder_per_camera_layout() {
+    let tmp = copy_dir(&model_dir());
+    edit_config(tmp.path(), "use_separate_rgb_encoder_per_camera", serde_json::json!(true));
+    let weights = read_safetensors(tmp.path().join("model.safetensors")).unwrap();
+    let moved = weights
+        .into_iter()
+        .map(|(k, t)| match k.strip_prefix("diffusion.rgb_encoder.") {
+            Some(rest) => (format!("diffusion.rgb_encoder.0.{rest}"), t),
+            None => (k, t),
+        })
+        .collect();
+    write_weights(tmp.path(), &moved);
+    let (_, _, io) = io();
+    let err = max_abs(&predict(tmp.path()).unwrap(), &io["expected.actions"]);
+    assert!(err < TOL, "max abs error {err:e}");
+}

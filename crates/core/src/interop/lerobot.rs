@@ -596,16 +596,13 @@ impl LeRobotNormalizer {
         self.features.get(key).ok_or_else(|| InteropError::Input { key: key.to_string(), msg: "no normalization statistics for this feature".into() })
     }
 
-    fn stat(&self, f: &FeatureNorm, name: &str, device: Device) -> Result<Tensor, InteropError> {
-        Ok(f.stats
-            .get(name)
-            .map(|t| t.f_to_device(device))
-            .transpose()?
-            .ok_or_else(|| InteropError::Input { key: name.into(), msg: "missing statistic".into() })?)
+    fn stat(f: &FeatureNorm, name: &str, device: Device) -> Result<Tensor, InteropError> {
+        let t = f.stats.get(name).ok_or_else(|| InteropError::Input { key: name.into(), msg: "missing statistic".into() })?;
+        Ok(t.f_to_device(device)?)
     }
 
     fn min_max_denominator(&self, f: &FeatureNorm, device: Device, normalizing: bool) -> Result<(Tensor, Tensor), InteropError> {
-        let (min, max) = (self.stat(f, "min", device)?, self.stat(f, "max", device)?);
+        let (min, max) = (Self::stat(f, "min", device)?, Self::stat(f, "max", device)?);
         let range = max.f_sub(&min)?;
         let d = match self.rule {
             EpsRule::Processor(eps) => range.f_where_scalarother(&range.f_ne(0.0)?, eps)?,
@@ -636,7 +633,7 @@ impl LeRobotNormalizer {
                     EpsRule::Processor(e) => e,
                     EpsRule::Legacy => 1e-8,
                 };
-                x.f_sub(&self.stat(f, "mean", dev)?)?.f_div(&self.stat(f, "std", dev)?.f_add_scalar(eps)?)?
+                x.f_sub(&Self::stat(f, "mean", dev)?)?.f_div(&Self::stat(f, "std", dev)?.f_add_scalar(eps)?)?
             }
         })
     }
@@ -654,7 +651,7 @@ impl LeRobotNormalizer {
                 let (min, d) = self.min_max_denominator(f, dev, false)?;
                 x.f_add_scalar(1.0)?.f_div_scalar(2.0)?.f_mul(&d)?.f_add(&min)?
             }
-            NormMode::MeanStd => x.f_mul(&self.stat(f, "std", dev)?)?.f_add(&self.stat(f, "mean", dev)?)?,
+            NormMode::MeanStd => x.f_mul(&Self::stat(f, "std", dev)?)?.f_add(&Self::stat(f, "mean", dev)?)?,
         })
     }
 }
