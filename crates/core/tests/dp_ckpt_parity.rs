@@ -25,3 +25,50 @@ fn reproduces_diffusion_policy_actions() {
     let (again, _) = predict_tensors(&ckpt, &io, &PredictOptions::default()).unwrap();
     assert_eq!((&again - &got).abs().max().double_value(&[]), 0.0);
 }
+
+/// A hybrid-image policy's encoder keys (robomimic's VisualCore, with its duplicated `nets.*`
+/// copies), built from one of our encoders, map back onto a fresh encoder with equal features.
+#[test]
+fn dp_hybrid_encoder_keys_map_onto_rgb_encoder() {
+    use diffpolicy::interop::diffusion_policy::rgb_encoder_from_dp_hybrid;
+    use diffpolicy::nn::{load_into, RgbEncoder, RgbEncoderConfig};
+    use std::collections::BTreeMap;
+    use tch::{nn::VarStore, Kind, Tensor};
+
+    let cfg = RgbEncoderConfig::default();
+    let vs = VarStore::new(Device::Cpu);
+    let enc = RgbEncoder::new(&vs.root(), &cfg).unwrap();
+    let p = "obs_encoder.obs_nets.image.";
+    let mut dp: BTreeMap<String, Tensor> = BTreeMap::new();
+    for (k, t) in vs.variables() {
+        if let Some(r) = k.strip_prefix("backbone.") {
+            dp.insert(format!("{p}backbone.nets.{r}"), t.copy());
+            dp.insert(format!("{p}nets.0.nets.{r}"), t.copy());
+        } else if let Some(r) = k.strip_prefix("pool.nets.") {
+            dp.insert(format!("{p}pool.nets.{r}"), t.copy());
+            dp.insert(format!("{p}nets.1.nets.{r}"), t.copy());
+        } else if k == "pool.pos_grid" {
+            for (i, axis) in ["x", "y"].iter().enumerate() {
+                dp.insert(format!("{p}pool.pos_{axis}"), t.select(1, i as i64).reshape([1, -1]));
+                dp.insert(format!("{p}nets.1.pos_{axis}"), t.select(1, i as i64).reshape([1, -1]));
+            }
+        } else if let Some(r) = k.strip_prefix("out.") {
+            dp.insert(format!("{p}nets.3.{r}"), t.copy());
+        }
+    }
+    dp.insert(format!("{p}pool.temperature"), Tensor::ones([1], (Kind::Float, Device::Cpu)));
+    dp.insert("obs_encoder.obs_nets.agent_pos.unused".into(), Tensor::zeros([1], (Kind::Float, Device::Cpu)));
+
+    let mapped = rgb_encoder_from_dp_hybrid(&dp, "image").unwrap();
+    let mut vs2 = VarStore::new(Device::Cpu);
+    let enc2 = RgbEncoder::new(&vs2.root(), &cfg).unwrap();
+    load_into(&mut vs2, &mapped, "").unwrap();
+    let x = Tensor::rand([2, 3, 96, 96], (Kind::Float, Device::Cpu));
+    assert_eq!((enc.forward(&x, false).unwrap() - enc2.forward(&x, false).unwrap()).abs().max().double_value(&[]), 0.0);
+
+    // A differing duplicate is refused.
+    let k = format!("{p}nets.0.nets.0.weight");
+    let _ = dp.get_mut(&k).unwrap().fill_(0.5);
+    let e = rgb_encoder_from_dp_hybrid(&dp, "image").unwrap_err().to_string();
+    assert!(e.contains("backbone.0.weight"), "{e}");
+}

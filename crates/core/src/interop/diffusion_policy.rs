@@ -294,3 +294,58 @@ impl DpLowdimPolicy {
         })
     }
 }
+
+/// Maps one camera's image encoder of a diffusion_policy hybrid-image policy (robomimic's
+/// VisualCore, SPEC §2.1 and §2.3) onto [`RgbEncoder`](crate::nn::RgbEncoder) key names, for
+/// the state dict of a policy (keys `obs_encoder.obs_nets.<camera>.*`):
+/// - `backbone.nets.N.*` → `backbone.N.*`, and its duplicate `nets.0.nets.N.*` must be equal;
+/// - `pool.nets.*` → `pool.nets.*` (duplicate `nets.1.nets.*`);
+/// - `pool.pos_x`, `pool.pos_y` (1, H·W) → `pool.pos_grid` (H·W, 2) (duplicates `nets.1.pos_*`);
+///   `pool.temperature` must be 1 (LeRobot's head has none);
+/// - `nets.3.*` (the Linear) → `out.*`; robomimic's feature activation is the encoder's ReLU.
+///
+/// The image goes first in diffusion_policy's per-step condition (`[image, agent_pos]`) and the
+/// crop randomizer draws one corner per sample in training, unlike LeRobot; the mapping covers
+/// the weights only.
+pub fn rgb_encoder_from_dp_hybrid(state: &BTreeMap<String, Tensor>, camera: &str) -> Result<BTreeMap<String, Tensor>, InteropError> {
+    let prefix = format!("obs_encoder.obs_nets.{camera}.");
+    let bad = |k: &str, msg: &str| InteropError::Input { key: format!("{prefix}{k}"), msg: msg.to_string() };
+    let mut out = BTreeMap::new();
+    let mut copies: Vec<(String, &Tensor)> = Vec::new();
+    let (mut pos_x, mut pos_y) = (None, None);
+    for (k, t) in state {
+        let Some(rest) = k.strip_prefix(&prefix) else { continue };
+        if let Some(r) = rest.strip_prefix("backbone.nets.") {
+            out.insert(format!("backbone.{r}"), t.shallow_clone());
+        } else if let Some(r) = rest.strip_prefix("nets.0.nets.") {
+            copies.push((format!("backbone.{r}"), t));
+        } else if let Some(r) = rest.strip_prefix("pool.nets.") {
+            out.insert(format!("pool.nets.{r}"), t.shallow_clone());
+        } else if let Some(r) = rest.strip_prefix("nets.1.nets.") {
+            copies.push((format!("pool.nets.{r}"), t));
+        } else if let Some(r) = rest.strip_prefix("nets.3.") {
+            out.insert(format!("out.{r}"), t.shallow_clone());
+        } else {
+            match rest {
+                "pool.pos_x" => pos_x = Some(t),
+                "pool.pos_y" => pos_y = Some(t),
+                "nets.1.pos_x" | "nets.1.pos_y" => {}
+                "pool.temperature" | "nets.1.temperature" => {
+                    if (t.f_to_kind(Kind::Double)?.f_sub_scalar(1.0)?.f_abs()?.f_max()?.f_double_value(&[])?) != 0.0 {
+                        return Err(bad(rest, "a SpatialSoftmax temperature other than 1 is not supported"));
+                    }
+                }
+                _ => return Err(bad(rest, "not a key of robomimic's VisualCore")),
+            }
+        }
+    }
+    for (k, t) in copies {
+        let same = out.get(&k).map(|o| o.size() == t.size() && o.f_equal(t).unwrap_or(false)).unwrap_or(false);
+        if !same {
+            return Err(bad(&k, "the duplicated `nets.*` copy differs from (or lacks) its `backbone`/`pool` original"));
+        }
+    }
+    let (Some(x), Some(y)) = (pos_x, pos_y) else { return Err(bad("pool.pos_x", "missing (with pool.pos_y)")) };
+    out.insert("pool.pos_grid".into(), Tensor::f_cat(&[x.f_reshape([-1, 1])?, y.f_reshape([-1, 1])?], 1)?);
+    Ok(out)
+}
