@@ -182,3 +182,15 @@ fn separate_encoder_per_camera_layout() {
     let err = max_abs(&predict(tmp.path()).unwrap(), &io["expected.actions"]);
     assert!(err < TOL, "max abs error {err:e}");
 }
+
+/// A normalizer setting this port does not implement is refused, naming the step's field.
+#[test]
+fn unsupported_processor_setting_names_the_field() {
+    let tmp = copy_dir(&model_dir());
+    let p = tmp.path().join("policy_preprocessor.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    v["steps"][3]["config"]["normalize_observation_keys"] = serde_json::json!(["observation.state"]);
+    std::fs::write(&p, serde_json::to_string(&v).unwrap()).unwrap();
+    let msg = LeRobotDiffusion::load(tmp.path(), Device::Cpu).unwrap_err().to_string();
+    assert!(msg.contains("`steps[3].config.normalize_observation_keys`"), "{msg}");
+}

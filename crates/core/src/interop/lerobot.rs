@@ -660,6 +660,8 @@ impl LeRobotNormalizer {
 struct ProcessorStep {
     eps: f64,
     norm_map: Option<BTreeMap<FeatureType, NormMode>>,
+    /// The feature keys the step handles (`config.features`); others pass through unchanged.
+    features: Option<Vec<String>>,
     state_file: PathBuf,
     rename_map: BTreeMap<String, String>,
 }
@@ -676,7 +678,7 @@ fn read_processor(dir: &Path, pipeline: &str, registry: &str) -> Result<Option<P
             .map_err(|source| InteropError::Io { op: "listing", path: dir.to_path_buf(), source })?
             .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
             .find(|n| n.starts_with(&prefix) && n.ends_with(&suffix));
-        return Ok(found.map(|n| ProcessorStep { eps: 1e-8, norm_map: None, state_file: dir.join(n), rename_map: BTreeMap::new() }));
+        return Ok(found.map(|n| ProcessorStep { eps: 1e-8, norm_map: None, features: None, state_file: dir.join(n), rename_map: BTreeMap::new() }));
     }
     let text = std::fs::read_to_string(&json_path).map_err(|source| InteropError::Io { op: "reading", path: json_path.clone(), source })?;
     let v: Value = serde_json::from_str(&text).map_err(|e| format(format!("not valid JSON: {e}")))?;
@@ -692,25 +694,39 @@ fn read_processor(dir: &Path, pipeline: &str, registry: &str) -> Result<Option<P
                 rename_map = serde_json::from_value(cfg.get("rename_map").cloned().unwrap_or(Value::Null)).unwrap_or_default();
             }
             n if n == registry => {
+                let unsupported = |field: &str, reason: String| InteropError::Unsupported {
+                    path: json_path.clone(),
+                    field: format!("steps[{i}].config.{field}"),
+                    reason,
+                };
+                if let Some(k) = cfg
+                    .as_object()
+                    .into_iter()
+                    .flatten()
+                    .map(|(k, _)| k)
+                    .find(|k| !["eps", "features", "norm_map", "normalize_observation_keys"].contains(&k.as_str()))
+                {
+                    return Err(unsupported(k, "unknown normalizer setting".into()));
+                }
+                if cfg.get("normalize_observation_keys").is_some_and(|v| !v.is_null()) {
+                    return Err(unsupported("normalize_observation_keys", "only null (normalize every observation feature) is supported".into()));
+                }
                 let eps = cfg.get("eps").and_then(Value::as_f64).unwrap_or(1e-8);
+                let features = cfg.get("features").and_then(Value::as_object).map(|m| m.keys().cloned().collect());
                 let norm_map = match cfg.get("norm_map").and_then(Value::as_object) {
                     None => None,
                     Some(m) => Some(
                         m.iter()
                             .map(|(k, v)| match (FeatureType::parse(k), v.as_str().and_then(NormMode::parse)) {
                                 (Some(t), Some(m)) => Ok((t, m)),
-                                _ => Err(InteropError::Unsupported {
-                                    path: json_path.clone(),
-                                    field: format!("steps[{i}].config.norm_map.{k}"),
-                                    reason: format!("{v} is not supported"),
-                                }),
+                                _ => Err(unsupported(&format!("norm_map.{k}"), format!("{v} is not supported"))),
                             })
                             .collect::<Result<BTreeMap<_, _>, _>>()?,
                     ),
                 };
                 let file =
                     step.get("state_file").and_then(Value::as_str).ok_or_else(|| format(format!("step {i} ({registry}) has no state_file")))?;
-                found = Some(ProcessorStep { eps, norm_map, state_file: dir.join(file), rename_map: BTreeMap::new() });
+                found = Some(ProcessorStep { eps, norm_map, features, state_file: dir.join(file), rename_map: BTreeMap::new() });
             }
             other => {
                 return Err(InteropError::Unsupported {
@@ -782,10 +798,20 @@ impl LeRobotDiffusion {
         load_into(&mut vs, &mapped, "").map_err(|e| InteropError::Weights { path: model_path.clone(), source: in_lerobot_names(e) })?;
         vs.freeze();
 
-        // Which features each normalizer handles, by the config's mapping.
-        let modes = |feats: &mut dyn Iterator<Item = &Feature>, map: &BTreeMap<FeatureType, NormMode>| -> Vec<(String, NormMode)> {
-            feats.map(|x| (x.key.clone(), map.get(&x.ty).copied().unwrap_or(NormMode::Identity))).collect()
+        // Which features each normalizer handles, by its mapping; features outside a processor's
+        // own `features` list pass through (as LeRobot's).
+        let modes_in = |feats: &mut dyn Iterator<Item = &Feature>,
+                        map: &BTreeMap<FeatureType, NormMode>,
+                        only: Option<&Vec<String>>|
+         -> Vec<(String, NormMode)> {
+            feats
+                .map(|x| {
+                    let handled = only.is_none_or(|o| o.contains(&x.key));
+                    (x.key.clone(), if handled { map.get(&x.ty).copied().unwrap_or(NormMode::Identity) } else { NormMode::Identity })
+                })
+                .collect()
         };
+        let modes = |feats: &mut dyn Iterator<Item = &Feature>, map: &BTreeMap<FeatureType, NormMode>| modes_in(feats, map, None);
         let (normalizer, unnormalizer, rename_map) = if legacy.is_empty() {
             let pre = read_processor(dir, "policy_preprocessor", "normalizer_processor")?;
             let post = read_processor(dir, "policy_postprocessor", "unnormalizer_processor")?;
@@ -801,13 +827,13 @@ impl LeRobotDiffusion {
             let post_map = post.norm_map.unwrap_or_else(|| config.normalization_mapping.clone());
             (
                 LeRobotNormalizer::new(
-                    &modes(&mut config.input_features.iter(), &pre_map),
+                    &modes_in(&mut config.input_features.iter(), &pre_map, pre.features.as_ref()),
                     &pre_stats,
                     EpsRule::Processor(pre.eps),
                     &pre.state_file,
                 )?,
                 LeRobotNormalizer::new(
-                    &modes(&mut std::iter::once(&config.action), &post_map),
+                    &modes_in(&mut std::iter::once(&config.action), &post_map, post.features.as_ref()),
                     &post_stats,
                     EpsRule::Processor(post.eps),
                     &post.state_file,
