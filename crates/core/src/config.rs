@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use sha2::Digest;
 
 use crate::diffusion::SchedulerConfig;
-use crate::nn::ConditionalUnet1DConfig;
+use crate::nn::{ConditionalUnet1DConfig, TransformerForDiffusionConfig};
 use crate::policy::ibc::IbcConfig;
 use crate::policy::lstm_gmm::LstmGmmConfig;
 use crate::train::ema::EmaConfig;
@@ -81,6 +81,17 @@ impl PolicyKind {
     }
 }
 
+/// The noise network of a `diffusion` (or `bc_mse`) policy.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseNetKind {
+    /// The CNN `ConditionalUnet1D` with FiLM (`[policy.unet]`): "DP-C".
+    #[default]
+    Unet,
+    /// The `TransformerForDiffusion` (`[policy.transformer]`): "DP-T".
+    Transformer,
+}
+
 /// Policy windows and networks.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -92,10 +103,16 @@ pub struct PolicyConfig {
     pub n_obs_steps: usize,
     /// Actions executed per chunk T_e (receding horizon).
     pub n_action_steps: usize,
-    /// The noise predictor of `diffusion` and `bc_mse`. `input_dim` and `global_cond_dim` are
-    /// filled in from the data.
+    /// The noise network of `diffusion` and `bc_mse`: `unet` (default) or `transformer`.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub network: NoiseNetKind,
+    /// The U-Net of `network = "unet"`. `input_dim` and `global_cond_dim` are filled in from the data.
     #[serde(default)]
     pub unet: ConditionalUnet1DConfig,
+    /// The transformer of `network = "transformer"`. `input_dim`, `output_dim`, `horizon`,
+    /// `n_obs_steps` and `cond_dim` are filled in from the data and the windows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transformer: Option<TransformerForDiffusionConfig>,
     #[serde(default)]
     pub scheduler: SchedulerConfig,
     /// The network of `lstm_gmm` (its windows are this table's `horizon`/`n_obs_steps`/`n_action_steps`).
@@ -104,6 +121,10 @@ pub struct PolicyConfig {
     /// The energy model and optimiser of `ibc`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ibc: Option<IbcConfig>,
+}
+
+fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
 }
 
 impl PolicyConfig {
@@ -187,8 +208,11 @@ pub struct RunConfig {
 pub const PRESETS: &[(&str, &str)] = &[
     ("obstacle", include_str!("../../../configs/obstacle.toml")),
     ("obstacle-tiny", include_str!("../../../configs/obstacle-tiny.toml")),
+    ("obstacle-dpt", include_str!("../../../configs/obstacle-dpt.toml")),
     ("pusht-dp-cpu", include_str!("../../../configs/pusht-dp-cpu.toml")),
     ("pusht-dp", include_str!("../../../configs/pusht-dp.toml")),
+    ("pusht-dpt-cpu", include_str!("../../../configs/pusht-dpt-cpu.toml")),
+    ("pusht-dpt", include_str!("../../../configs/pusht-dpt.toml")),
     ("pusht-bc-cpu", include_str!("../../../configs/pusht-bc-cpu.toml")),
     ("pusht-bc", include_str!("../../../configs/pusht-bc.toml")),
     ("pusht-lstm-gmm-cpu", include_str!("../../../configs/pusht-lstm-gmm-cpu.toml")),
@@ -260,6 +284,12 @@ impl RunConfig {
             );
         }
         match p.kind {
+            PolicyKind::Diffusion | PolicyKind::BcMse if p.network == NoiseNetKind::Transformer => {
+                let t = crate::policy::diffusion::transformer_config_for(p, 1, 1);
+                if let Err(e) = t.validate() {
+                    return invalid("policy.transformer", e.to_string());
+                }
+            }
             PolicyKind::Diffusion | PolicyKind::BcMse => {
                 let levels = p.unet.down_dims.len();
                 if levels == 0 {

@@ -64,6 +64,12 @@ fn diffusion_policy_plumbing() {
 }
 
 #[test]
+fn diffusion_transformer_plumbing() {
+    let net = ["policy.transformer.n_layer=1", "policy.transformer.n_emb=32", "policy.scheduler.sampler=\"ddim\"", "eval.num_inference_steps=4", "train.lr_warmup_steps=5"];
+    plumbing("pusht-dpt-cpu", &net, 3);
+}
+
+#[test]
 fn bc_mse_plumbing() {
     plumbing("pusht-bc-cpu", &["policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16"], 3);
 }

@@ -82,11 +82,15 @@ fn default_true() -> bool {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TransformerForDiffusionConfig {
-    /// Width of each action token of the noisy sample.
+    /// Width of each action token of the noisy sample (a policy fills it in from the data, as
+    /// `output_dim` and `horizon`).
+    #[serde(default)]
     pub input_dim: i64,
     /// Width of each output token (the predicted noise or sample).
+    #[serde(default)]
     pub output_dim: i64,
     /// T, the number of action tokens.
+    #[serde(default)]
     pub horizon: i64,
     /// T_o, the number of observation tokens (`None`: the horizon, as in the reference).
     #[serde(default)]

@@ -13,7 +13,7 @@
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
-use super::diffusion::{ActionChunk, UnetPolicy};
+use super::diffusion::{ActionChunk, DiffusionPolicy};
 use super::ibc::IbcPolicy;
 use super::lstm_gmm::{LstmGmmPolicy, RnnState};
 use crate::config::{PolicyConfig, PolicyKind};
@@ -23,7 +23,7 @@ use crate::diffusion::NoiseSource;
 /// The network of one policy kind.
 pub enum PolicyModel {
     /// `diffusion` and `bc_mse`.
-    Unet(UnetPolicy),
+    Unet(DiffusionPolicy),
     LstmGmm(LstmGmmPolicy),
     Ibc(IbcPolicy),
 }
@@ -48,7 +48,7 @@ impl Policy {
     ) -> anyhow::Result<Self> {
         let (model, cfg) = match cfg.kind {
             PolicyKind::Diffusion | PolicyKind::BcMse => {
-                let p = UnetPolicy::new(cfg, obs_dim, action_dim, normalizer, device)?;
+                let p = DiffusionPolicy::new(cfg, obs_dim, action_dim, normalizer, device)?;
                 let cfg = p.cfg.clone();
                 (PolicyModel::Unet(p), cfg)
             }
@@ -102,7 +102,7 @@ impl Policy {
     }
 
     /// The U-Net policy, for what only it has (the scheduler).
-    pub fn unet(&self) -> Option<&UnetPolicy> {
+    pub fn unet(&self) -> Option<&DiffusionPolicy> {
         match &self.model {
             PolicyModel::Unet(p) => Some(p),
             _ => None,
@@ -121,10 +121,21 @@ impl Policy {
         }
     }
 
-    /// Training mode switches dropout on (IBC's energy MLP; the other kinds have none).
+    /// Training mode switches dropout on (IBC's energy MLP, the diffusion transformer).
     pub fn set_training(&mut self, on: bool) {
-        if let PolicyModel::Ibc(p) = &mut self.model {
-            p.set_training(on);
+        match &mut self.model {
+            PolicyModel::Unet(p) => p.set_training(on),
+            PolicyModel::Ibc(p) => p.set_training(on),
+            PolicyModel::LstmGmm(_) => {}
+        }
+    }
+
+    /// Which parameters get weight decay, by variable name, when the network has optimizer
+    /// groups (the transformer's); `None`: every parameter.
+    pub fn weight_decay_groups(&self) -> anyhow::Result<Option<std::collections::BTreeMap<String, bool>>> {
+        match &self.model {
+            PolicyModel::Unet(p) => p.weight_decay_groups(),
+            _ => Ok(None),
         }
     }
 

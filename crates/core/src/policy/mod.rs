@@ -7,6 +7,6 @@ pub mod ibc;
 pub mod lstm_gmm;
 pub mod runner;
 
-pub use diffusion::{ActionChunk, UnetPolicy};
+pub use diffusion::{ActionChunk, DiffusionPolicy};
 pub use dispatch::{Policy, PolicyModel};
 pub use runner::RecedingHorizon;

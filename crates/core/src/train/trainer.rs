@@ -90,7 +90,10 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     let mut policy = Policy::new(p, data.obs_dim, data.action_dim, normalizer.clone(), device)?;
     policy.set_training(true);
     let adam = AdamWConfig { lr: tc.lr, betas: tc.betas, eps: tc.eps, weight_decay: tc.weight_decay };
-    let mut opt = AdamW::for_var_store(adam, policy.vs());
+    let mut opt = match policy.weight_decay_groups()? {
+        Some(groups) => AdamW::for_var_store_with(adam, policy.vs(), |name| groups.get(name).copied().unwrap_or(true)),
+        None => AdamW::for_var_store(adam, policy.vs()),
+    };
     let mut ema = Ema::new(policy.vs(), tc.ema.clone())?;
     let lr_schedule = LrSchedule::from_name(&tc.lr_scheduler, tc.lr_warmup_steps, tc.steps)?;
     let (mut step, mut pending) = (0usize, Vec::new());
