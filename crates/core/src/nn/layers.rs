@@ -182,6 +182,8 @@ impl LayerNorm {
     /// (…, C) → (…, C).
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor, NnError> {
         Ok(xs.f_layer_norm([self.dim], Some(&self.weight), Some(&self.bias), 1e-5, true)?)
+    }
+}
 
 /// `torch.nn.Conv2d` (groups 1, dilation 1, zero padding, square kernel): `weight`
 /// (out, in, k, k) and, when built with a bias, `bias` (out).
