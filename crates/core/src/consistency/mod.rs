@@ -28,7 +28,7 @@ pub mod distill;
 pub mod edm;
 pub mod loss;
 #[cfg(test)]
-mod testing;
+pub(crate) mod testing;
 pub mod warm_start;
 
 pub use ctm::{ChainTimes, StudentSamplingConfig};

@@ -5,6 +5,7 @@ use tch::Tensor;
 
 use super::edm::{Karras, KarrasConfig, Scaling, TIME_INPUT_SCALE};
 use super::per_sample;
+use crate::nn::ConditionalUnet1DConfig;
 
 /// The reference parameterization (`boundary` scaling).
 pub(crate) fn karras() -> Karras {
@@ -48,4 +49,15 @@ pub(crate) fn exact_net<'a>(k: &'a Karras, x0: &'a Tensor) -> impl FnMut(&Tensor
 pub(crate) fn exact_student<'a>(k: &'a Karras, x0: &'a Tensor) -> impl FnMut(&Tensor, &Tensor, &Tensor) -> anyhow::Result<Tensor> + 'a {
     let mut f = exact_net(k, x0);
     move |xin: &Tensor, tin: &Tensor, _sin: &Tensor| f(xin, tin)
+}
+
+/// A tiny FiLM-scale U-Net config for (B, T, 2) actions, T divisible by 2, with a `global`-wide
+/// condition: step embedding 8, down_dims [8, 16].
+pub(crate) fn tiny_unet(global: i64) -> ConditionalUnet1DConfig {
+    ConditionalUnet1DConfig {
+        diffusion_step_embed_dim: 8,
+        down_dims: vec![8, 16],
+        cond_predict_scale: true,
+        ..ConditionalUnet1DConfig::new(2, Some(global))
+    }
 }

@@ -93,4 +93,29 @@ mod tests {
         teacher.remove("mid_modules.0.cond_encoder.1.weight");
         assert!(student_state_from_teacher(&teacher, 4).is_err());
     }
+
+    #[test]
+    fn a_warm_started_student_unet_equals_the_teacher_for_any_stop_time() {
+        use crate::nn::{load_into, ConditionalUnet1D, ConditionalUnet1DConfig};
+        use tch::nn::VarStore;
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(17);
+        let cfg = crate::consistency::testing::tiny_unet(6);
+        let tvs = VarStore::new(Device::Cpu);
+        let teacher = ConditionalUnet1D::new(&tvs.root(), &cfg).unwrap();
+        let mut svs = VarStore::new(Device::Cpu);
+        let student = ConditionalUnet1D::new(&svs.root(), &ConditionalUnet1DConfig { stop_time_cond: true, ..cfg.clone() }).unwrap();
+        let state = student_state_from_teacher(&tvs.variables().into_iter().collect(), 8).unwrap();
+        load_into(&mut svs, &state, "").unwrap();
+        let x = Tensor::randn([3, 4, 2], (Kind::Float, Device::Cpu));
+        let g = Tensor::randn([3, 6], (Kind::Float, Device::Cpu));
+        let t = Tensor::from_slice(&[250.0f32 * 80f32.ln(), 0.0, -500.0]);
+        let want = teacher.forward(&x, &t, Some(&g)).unwrap();
+        for s in [250.0f32 * 0.02f32.ln(), -3.0, 0.0, 700.0] {
+            let got = student.forward_with_stop_time(&x, &t, &Tensor::from(s), Some(&g)).unwrap();
+            assert!(got.allclose(&want, 1e-5, 1e-6, false), "s = {s}: {}", (&got - &want).abs().max().double_value(&[]));
+        }
+        let per_sample = Tensor::from_slice(&[1.0f32, 2.0, 3.0]);
+        assert!(student.forward_with_stop_time(&x, &t, &per_sample, Some(&g)).unwrap().allclose(&want, 1e-5, 1e-6, false));
+    }
 }

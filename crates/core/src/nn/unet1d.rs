@@ -5,6 +5,12 @@
 //! With `in_out` the consecutive pairs of `[input_dim] + down_dims` and L = len(down_dims):
 //! - cond = [MLP(SinEmb(k)) ‖ global_cond], MLP = Linear(dsed, 4·dsed) → Mish → Linear(4·dsed, dsed)
 //!   (`diffusion_step_encoder.{1,3}`), so cond_dim = dsed + global_cond_dim;
+//! - with `stop_time_cond` (the Consistency Policy student, Prasad et al., RSS 2024, the reference's
+//!   `CTMConditionalUnet1D`): cond = [MLP(SinEmb(t)) ‖ MLP(SinEmb(s)) ‖ global_cond], one shared
+//!   step encoder applied to both the time t and the stop time s, so cond_dim = 2·dsed +
+//!   global_cond_dim and only the FiLM `cond_encoder.1.weight` widths change (every key is the
+//!   same; see [`crate::consistency::warm_start`]). Such a network runs through
+//!   [`ConditionalUnet1D::forward_with_stop_time`] only;
 //! - down level i (`down_modules.i`): ResBlock(dᵢₙ, dₒᵤₜ) → ResBlock(dₒᵤₜ, dₒᵤₜ) → skip → Downsample1d
 //!   (the last level has no downsampling);
 //! - middle (`mid_modules.{0,1}`): 2 × ResBlock(d_{L−1}, d_{L−1});
@@ -89,6 +95,11 @@ pub struct ConditionalUnet1DConfig {
     /// FiLM with scale and bias (true) or bias only (false, the default).
     #[serde(default)]
     pub cond_predict_scale: bool,
+    /// Condition on a stop time s as well as the time t (the Consistency Policy student):
+    /// cond = [emb(t) ‖ emb(s) ‖ global_cond]. Default false; only written out when set, so
+    /// existing configs serialize (and hash) as before.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub stop_time_cond: bool,
 }
 
 impl Default for ConditionalUnet1DConfig {
@@ -110,6 +121,7 @@ impl ConditionalUnet1DConfig {
             kernel_size: default_kernel_size(),
             n_groups: default_n_groups(),
             cond_predict_scale: false,
+            stop_time_cond: false,
         }
     }
 
@@ -118,6 +130,13 @@ impl ConditionalUnet1DConfig {
     /// (`diffusion_policy`'s yaml uses 128; the constructor default is 256).
     pub fn pusht_lowdim(diffusion_step_embed_dim: i64) -> Self {
         Self { diffusion_step_embed_dim, kernel_size: 5, cond_predict_scale: true, ..Self::new(2, Some(40)) }
+    }
+
+    /// The width of the FiLM conditioning vector: dsed (2·dsed with `stop_time_cond`) plus
+    /// global_cond_dim.
+    pub fn cond_dim(&self) -> i64 {
+        let steps = if self.stop_time_cond { 2 } else { 1 };
+        steps * self.diffusion_step_embed_dim + self.global_cond_dim.unwrap_or(0)
     }
 
     /// The total downsampling factor 2^(len(down_dims) − 1) that the horizon must be divisible by.
@@ -189,7 +208,7 @@ impl ConditionalUnet1D {
         cfg.validate()?;
         let dsed = cfg.diffusion_step_embed_dim;
         let (k, g, scale) = (cfg.kernel_size, cfg.n_groups, cfg.cond_predict_scale);
-        let cond_dim = dsed + cfg.global_cond_dim.unwrap_or(0);
+        let cond_dim = cfg.cond_dim();
         let res = |p: &Path, i: i64, o: i64| ConditionalResidualBlock1D::new(p, i, o, cond_dim, k, g, scale);
 
         let step_emb = SinusoidalPosEmb::new(dsed, p.device())?;
@@ -255,6 +274,9 @@ impl ConditionalUnet1D {
     /// - `timestep`: (B,), (1,) or 0-d, integer or floating (broadcast to B);
     /// - `global_cond`: (B, global_cond_dim), required iff the config has a `global_cond_dim`;
     /// - returns (B, T, input_dim).
+    ///
+    /// A `stop_time_cond` network refuses: it runs through
+    /// [`forward_with_stop_time`](Self::forward_with_stop_time).
     pub fn forward(&self, sample: &Tensor, timestep: &Tensor, global_cond: Option<&Tensor>) -> Result<Tensor, NnError> {
         self.forward_with_local_cond(sample, timestep, None, global_cond)
     }
@@ -275,6 +297,41 @@ impl ConditionalUnet1D {
         local_cond: Option<&Tensor>,
         global_cond: Option<&Tensor>,
     ) -> Result<Tensor, NnError> {
+        if self.cfg.stop_time_cond {
+            return Err(NnError::Config("this network conditions on a stop time too (stop_time_cond): call forward_with_stop_time".into()));
+        }
+        let (b, _) = self.check_sample(sample)?;
+        let emb = self.encode_step(timestep, b, sample, "timestep")?;
+        self.forward_cond(sample, emb, local_cond, global_cond)
+    }
+
+    /// The Consistency Policy student's forward (`stop_time_cond` networks only): as
+    /// [`forward`](Self::forward) with cond = [emb(t) ‖ emb(s) ‖ global_cond], both times through
+    /// the one shared `diffusion_step_encoder`.
+    ///
+    /// # Shapes
+    /// - `sample`: (B, T, input_dim), floating, T divisible by 2^(len(down_dims) − 1);
+    /// - `timestep`, `stop_time`: each (B,), (1,) or 0-d, integer or floating (broadcast to B);
+    /// - `global_cond`: (B, global_cond_dim), required iff the config has a `global_cond_dim`;
+    /// - returns (B, T, input_dim).
+    pub fn forward_with_stop_time(
+        &self,
+        sample: &Tensor,
+        timestep: &Tensor,
+        stop_time: &Tensor,
+        global_cond: Option<&Tensor>,
+    ) -> Result<Tensor, NnError> {
+        if !self.cfg.stop_time_cond {
+            return Err(NnError::Config("this network has no stop-time conditioning (stop_time_cond is false): call forward".into()));
+        }
+        let (b, _) = self.check_sample(sample)?;
+        let emb_t = self.encode_step(timestep, b, sample, "timestep")?;
+        let emb_s = self.encode_step(stop_time, b, sample, "stop_time")?;
+        self.forward_cond(sample, Tensor::f_cat(&[emb_t, emb_s], -1)?, None, global_cond)
+    }
+
+    /// Checks `sample` against the config and returns (B, T).
+    fn check_sample(&self, sample: &Tensor) -> Result<(i64, i64), NnError> {
         let size = check_rank(sample, "sample", 3, "(B, T, input_dim)")?;
         let (b, t, c) = (size[0], size[1], size[2]);
         if c != self.cfg.input_dim {
@@ -284,13 +341,33 @@ impl ConditionalUnet1D {
         if t % factor != 0 || t == 0 {
             return Err(NnError::Horizon { horizon: t, factor, levels: self.cfg.down_dims.len() - 1 });
         }
+        Ok((b, t))
+    }
 
-        // Timestep: 0-d or (1,) broadcast to (B,), else exactly (B,).
-        let ts = broadcast_timestep(timestep, b, sample.device())?;
-
-        // cond = [step MLP(SinEmb(t)) ‖ global_cond].
+    /// The step embedding MLP(SinEmb(k)) of a timestep, broadcast to the batch (0-d or (1,) to
+    /// (B,), else exactly (B,)), on `like`'s device.
+    ///
+    /// # Shapes
+    /// - `timestep`: (B,), (1,) or 0-d; returns (B, dsed).
+    fn encode_step(&self, timestep: &Tensor, b: i64, like: &Tensor, name: &'static str) -> Result<Tensor, NnError> {
+        let ts = broadcast_timestep(timestep, b, like.device()).map_err(|e| match e {
+            NnError::Shape { expected, got, .. } => NnError::Shape { name, expected, got },
+            other => other,
+        })?;
         let emb = self.step_emb.forward(&ts)?.f_to_kind(self.step_fc1.weight.kind())?;
-        let emb = self.step_fc2.forward(&self.step_fc1.forward(&emb)?.f_mish()?)?;
+        Ok(self.step_fc2.forward(&self.step_fc1.forward(&emb)?.f_mish()?)?)
+    }
+
+    /// The U-Net body on a checked `sample` and its step embedding(s) `emb` (B, dsed or
+    /// 2·dsed): cond = [step_cond ‖ global_cond], then the FiLM-conditioned levels.
+    fn forward_cond(
+        &self,
+        sample: &Tensor,
+        emb: Tensor,
+        local_cond: Option<&Tensor>,
+        global_cond: Option<&Tensor>,
+    ) -> Result<Tensor, NnError> {
+        let (b, t) = (sample.size()[0], sample.size()[1]);
         let cond = match (self.cfg.global_cond_dim, global_cond) {
             (Some(gd), Some(gc)) => {
                 let gs = gc.size();
@@ -366,4 +443,50 @@ impl ConditionalUnet1D {
 /// The number of scalar parameters in a `VarStore` (trainable or not).
 pub fn count_parameters(vs: &tch::nn::VarStore) -> i64 {
     vs.variables().values().map(|t| t.numel() as i64).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{nn::VarStore, Device, Kind};
+
+    fn tiny(stop_time_cond: bool) -> ConditionalUnet1DConfig {
+        ConditionalUnet1DConfig { stop_time_cond, ..crate::consistency::testing::tiny_unet(6) }
+    }
+
+    #[test]
+    fn stop_time_conditioning_widens_only_the_film_weights_and_has_its_own_forward() {
+        let _rng = crate::torch_rng_lock();
+        let (tvs, svs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
+        let teacher = ConditionalUnet1D::new(&tvs.root(), &tiny(false)).unwrap();
+        let student = ConditionalUnet1D::new(&svs.root(), &tiny(true)).unwrap();
+        assert_eq!((tiny(false).cond_dim(), tiny(true).cond_dim()), (14, 22));
+        let (tv, sv) = (tvs.variables(), svs.variables());
+        let mut tk: Vec<_> = tv.keys().collect();
+        let mut sk: Vec<_> = sv.keys().collect();
+        tk.sort();
+        sk.sort();
+        assert_eq!(tk, sk, "the same key names");
+        for (k, t) in &tv {
+            let (ts, ss) = (t.size(), sv[k].size());
+            if k.ends_with("cond_encoder.1.weight") {
+                assert_eq!((ss[0], ss[1]), (ts[0], ts[1] + 8), "{k}");
+            } else {
+                assert_eq!(ts, ss, "{k}");
+            }
+        }
+        let x = Tensor::randn([3, 4, 2], (Kind::Float, Device::Cpu));
+        let (t, s) = (Tensor::from_slice(&[5.0f32, 1.0, -3.0]), Tensor::from(0.5f32));
+        let g = Tensor::randn([3, 6], (Kind::Float, Device::Cpu));
+        assert_eq!(student.forward_with_stop_time(&x, &t, &s, Some(&g)).unwrap().size(), vec![3, 4, 2]);
+        assert!(matches!(student.forward(&x, &t, Some(&g)), Err(NnError::Config(_))), "forward refuses a student");
+        assert!(matches!(teacher.forward_with_stop_time(&x, &t, &s, Some(&g)), Err(NnError::Config(_))), "and vice versa");
+        let bad_s = Tensor::zeros([2], (Kind::Float, Device::Cpu));
+        assert!(matches!(student.forward_with_stop_time(&x, &t, &bad_s, Some(&g)), Err(NnError::Shape { name: "stop_time", .. })));
+        assert!(matches!(student.forward_with_stop_time(&x, &t, &s, None), Err(NnError::Config(_))));
+        // The flag is written out only when set, so existing configs serialize as before.
+        assert!(!serde_json::to_string(&tiny(false)).unwrap().contains("stop_time_cond"));
+        let back: ConditionalUnet1DConfig = serde_json::from_str(&serde_json::to_string(&tiny(true)).unwrap()).unwrap();
+        assert_eq!(back, tiny(true));
+    }
 }
