@@ -1,8 +1,10 @@
 //! Policies and their execution: the U-Net diffusion policy (and BC-MSE on the same network),
 //! the LSTM-GMM and IBC baselines, [`Policy`] over all four, and the receding-horizon runner
 //! that turns predictions into a stream of actions.
+pub mod consistency;
 pub mod diffusion;
 pub mod dispatch;
+pub mod edm;
 pub mod ibc;
 pub mod lstm_gmm;
 pub mod runner;
