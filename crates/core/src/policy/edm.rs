@@ -48,8 +48,11 @@ impl ChunkWindows {
         let (t, to, te) = (self.horizon, self.n_obs_steps, self.n_action_steps);
         anyhow::ensure!(to >= 1 && te >= 1, "n_obs_steps and n_action_steps must be >= 1");
         anyhow::ensure!(t >= to - 1 + te, "horizon {t} must be >= n_obs_steps - 1 + n_action_steps = {}", to - 1 + te);
-        let factor = unet.horizon_factor() as usize;
-        anyhow::ensure!(t % factor == 0, "horizon {t} must be divisible by the U-Net's downsampling factor {factor}");
+        // More levels than the U-Net supports: its constructor says so.
+        if (1..=30).contains(&unet.down_dims.len()) {
+            let factor = unet.horizon_factor() as usize;
+            anyhow::ensure!(t % factor == 0, "horizon {t} must be divisible by the U-Net's downsampling factor {factor}");
+        }
         Ok(())
     }
 
