@@ -287,7 +287,7 @@ impl ConsistencyPolicy {
 mod tests {
     use super::*;
     use crate::diffusion::{ReplayNoise, TorchNoise};
-    use crate::policy::edm::tests::{tiny_cfg, tiny_task, tiny_teacher};
+    use crate::policy::edm::tests::{adamw_steps, fixed_draw_loss, tiny_cfg, tiny_task, tiny_teacher};
     use crate::train::optim::{AdamW, AdamWConfig};
     use tch::Kind;
 
@@ -346,6 +346,26 @@ mod tests {
         assert!(max_diff(&sv[key], &tv[key]) > 0.0);
         p.after_step().unwrap();
         assert!(p.vs.variables().iter().all(|(k, v)| v.equal(&p.target_vs.variables()[k])));
+    }
+
+    #[test]
+    fn distillation_lowers_the_loss_with_the_target_refreshed_every_step() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(9);
+        let mut p = student();
+        let (obs, action, _) = tiny_task();
+        let (obs, action) = (obs.narrow(0, 0, 24), action.narrow(0, 0, 24));
+        let eval = |p: &ConsistencyPolicy| fixed_draw_loss(&|| p.compute_loss(&obs, &action), 4);
+        let before = eval(&p);
+        let mut opt = AdamW::for_var_store(AdamWConfig::default(), &p.vs);
+        // after_step refreshes the target with the previous step's update, as the trainer does.
+        adamw_steps(&mut opt, 40, &mut || {
+            p.after_step()?;
+            p.compute_loss(&obs, &action)
+        });
+        p.after_step().unwrap();
+        let after = eval(&p);
+        assert!(before.is_finite() && after < 0.7 * before, "loss {before} -> {after}");
     }
 
     #[test]

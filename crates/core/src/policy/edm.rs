@@ -275,6 +275,19 @@ pub(crate) mod tests {
             / reps as f64
     }
 
+    /// `steps` AdamW steps at lr 3e-3 (the optimizer's own lr is not used) on `loss`, seeded
+    /// with the step index; every loss must be finite.
+    pub(crate) fn adamw_steps(opt: &mut AdamW, steps: i64, loss: &mut dyn FnMut() -> anyhow::Result<Tensor>) {
+        for step in 0..steps {
+            tch::manual_seed(step);
+            let l = loss().unwrap();
+            assert!(l.double_value(&[]).is_finite(), "step {step}");
+            opt.zero_grad();
+            l.backward();
+            opt.step(3e-3);
+        }
+    }
+
     #[test]
     fn config_parses_with_defaults_and_checks_its_ranges() {
         let c: EdmConfig = toml::from_str("[karras]\nbins = 40").unwrap();
@@ -305,15 +318,8 @@ pub(crate) mod tests {
         let (obs, action, _) = tiny_task();
         let eval = || fixed_draw_loss(&|| p.compute_loss(&obs, &action), 8);
         let before = eval();
-        let mut opt = AdamW::for_var_store(AdamWConfig { lr: 3e-3, ..AdamWConfig::default() }, &p.vs);
-        for step in 0..100 {
-            tch::manual_seed(step);
-            let loss = p.compute_loss(&obs, &action).unwrap();
-            assert!(loss.double_value(&[]).is_finite(), "step {step}");
-            opt.zero_grad();
-            loss.backward();
-            opt.step(3e-3);
-        }
+        let mut opt = AdamW::for_var_store(AdamWConfig::default(), &p.vs);
+        adamw_steps(&mut opt, 100, &mut || p.compute_loss(&obs, &action));
         let after = eval();
         assert!(before.is_finite() && after < 0.7 * before, "loss {before} -> {after}");
     }
