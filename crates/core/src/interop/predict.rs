@@ -18,7 +18,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use super::diffusion_policy::{DpLowdimPolicy, OBS_KEY};
 use super::lerobot::{LeRobotDiffusion, CONFIG_FILE, MODEL_FILE};
@@ -68,6 +68,8 @@ pub enum CheckpointFormat {
     DiffusionPolicyCkpt,
     /// A folder written by `python/convert_dp_ckpt.py`.
     DiffusionPolicyConverted,
+    /// One of our own training checkpoints (`checkpoints/latest.safetensors`), any policy kind.
+    Diffpolicy,
 }
 
 impl CheckpointFormat {
@@ -77,6 +79,7 @@ impl CheckpointFormat {
             Self::LeRobot => "LeRobot diffusion pretrained_model",
             Self::DiffusionPolicyCkpt => "diffusion_policy workspace checkpoint (.ckpt)",
             Self::DiffusionPolicyConverted => "converted diffusion_policy checkpoint",
+            Self::Diffpolicy => "diffpolicy training checkpoint (.safetensors)",
         }
     }
 
@@ -85,6 +88,9 @@ impl CheckpointFormat {
     pub fn detect(path: &Path) -> Result<Self, InteropError> {
         if path.is_file() && path.extension().is_some_and(|e| e == "ckpt") {
             return Ok(Self::DiffusionPolicyCkpt);
+        }
+        if path.is_file() && path.extension().is_some_and(|e| e == "safetensors") {
+            return Ok(Self::Diffpolicy);
         }
         let cfg = path.join(CONFIG_FILE);
         if path.is_dir() && cfg.is_file() && path.join(MODEL_FILE).is_file() {
@@ -95,7 +101,7 @@ impl CheckpointFormat {
         }
         Err(InteropError::Format {
             path: path.to_path_buf(),
-            msg: format!("not a checkpoint `predict` can read: expected a LeRobot pretrained_model/ directory (with {CONFIG_FILE} and {MODEL_FILE}) or a diffusion_policy .ckpt"),
+            msg: format!("not a checkpoint `predict` can read: expected a LeRobot pretrained_model/ directory (with {CONFIG_FILE} and {MODEL_FILE}), a diffusion_policy .ckpt or a diffpolicy .safetensors checkpoint"),
         })
     }
 }
@@ -137,6 +143,20 @@ pub fn predict_tensors(
             })?;
             run(&mut |rng| policy.predict(obs, noise, steps, rng))?
         }
+        CheckpointFormat::Diffpolicy => {
+            let bad = |e: anyhow::Error| InteropError::Format { path: checkpoint.to_path_buf(), msg: format!("{e:#}") };
+            let (policy, _, _) = crate::train::saved::load_policy(checkpoint, true).map_err(bad)?;
+            let obs = inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input {
+                key: OBS_KEY.into(),
+                msg: format!("missing from the input (a diffpolicy checkpoint reads `obs`, (B, {}, {}))", policy.cfg.n_obs_steps, policy.obs_dim),
+            })?;
+            let obs = obs.f_to_kind(Kind::Float)?.f_to_device(policy.device())?;
+            run(&mut |rng| {
+                let mut source = FirstDraw { first: noise.map(Tensor::shallow_clone), rest: rng };
+                let chunk = policy.predict_action(&obs, steps.unwrap_or(0), &mut source).map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
+                Ok(chunk.action)
+            })?
+        }
     };
     Ok((actions, format))
 }
@@ -147,4 +167,20 @@ pub fn predict_file(checkpoint: &Path, input: &Path, output: &Path, opts: &Predi
     let (actions, format) = predict_tensors(checkpoint, &inputs, opts)?;
     save_safetensors_atomic(output, &[(ACTIONS_KEY, &actions)])?;
     Ok(PredictSummary { format: format.describe(), actions_shape: actions.size(), noise_from_input: inputs.contains_key(NOISE_KEY) })
+}
+
+/// The given initial noise x_T for the first draw (when there is one), then `rest`.
+struct FirstDraw<'a> {
+    first: Option<Tensor>,
+    rest: &'a mut TorchNoise,
+}
+
+impl crate::diffusion::NoiseSource for FirstDraw<'_> {
+    fn randn(&mut self, shape: &[i64], kind: Kind, device: tch::Device) -> Result<Tensor, crate::diffusion::DiffusionError> {
+        match self.first.take() {
+            Some(n) if n.size() == shape => Ok(n.f_to_kind(kind)?.f_to_device(device)?),
+            Some(n) => Err(crate::diffusion::DiffusionError::Shape { what: "input `noise`", expected: format!("{shape:?}"), got: n.size() }),
+            None => self.rest.randn(shape, kind, device),
+        }
+    }
 }
