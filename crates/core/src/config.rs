@@ -11,6 +11,8 @@ use sha2::Digest;
 
 use crate::diffusion::SchedulerConfig;
 use crate::nn::{ConditionalUnet1DConfig, TransformerForDiffusionConfig};
+use crate::policy::consistency::ConsistencyConfig;
+use crate::policy::edm::{ChunkWindows, EdmConfig};
 use crate::policy::ibc::IbcConfig;
 use crate::policy::lstm_gmm::LstmGmmConfig;
 use crate::train::ema::EmaConfig;
@@ -62,6 +64,10 @@ pub enum PolicyKind {
     LstmGmm,
     /// Implicit BC: an energy MLP with derivative-free optimisation (`[policy.ibc]`).
     Ibc,
+    /// The EDM (Karras) teacher of Consistency Policy on the U-Net (`[policy.edm]`).
+    Edm,
+    /// Consistency Policy: a student distilled from an EDM teacher (`[policy.consistency]`).
+    Consistency,
 }
 
 impl PolicyKind {
@@ -77,6 +83,8 @@ impl PolicyKind {
             PolicyKind::BcMse => "bc_mse",
             PolicyKind::LstmGmm => "lstm_gmm",
             PolicyKind::Ibc => "ibc",
+            PolicyKind::Edm => "edm",
+            PolicyKind::Consistency => "consistency",
         }
     }
 }
@@ -121,6 +129,12 @@ pub struct PolicyConfig {
     /// The energy model and optimiser of `ibc`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ibc: Option<IbcConfig>,
+    /// The EDM parameterization of `edm`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub edm: Option<EdmConfig>,
+    /// The teacher checkpoint, distillation and sampling of `consistency`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub consistency: Option<ConsistencyConfig>,
 }
 
 fn is_default<T: Default + PartialEq>(v: &T) -> bool {
@@ -132,6 +146,24 @@ impl PolicyConfig {
     pub fn lstm_gmm_config(&self) -> LstmGmmConfig {
         let mut c = self.lstm_gmm.clone().unwrap_or_default();
         (c.horizon, c.n_obs_steps, c.n_action_steps) = (self.horizon, self.n_obs_steps, self.n_action_steps);
+        c
+    }
+
+    fn windows(&self) -> ChunkWindows {
+        ChunkWindows { horizon: self.horizon, n_obs_steps: self.n_obs_steps, n_action_steps: self.n_action_steps }
+    }
+
+    /// The `edm` teacher config, with this table's windows and U-Net.
+    pub fn edm_config(&self) -> EdmConfig {
+        let mut c = self.edm.clone().unwrap_or_default();
+        (c.windows, c.unet) = (self.windows(), self.unet.clone());
+        c
+    }
+
+    /// The `consistency` student config, with this table's windows and U-Net.
+    pub fn consistency_config(&self) -> ConsistencyConfig {
+        let mut c = self.consistency.clone().unwrap_or_default();
+        (c.windows, c.unet) = (self.windows(), self.unet.clone());
         c
     }
 
@@ -213,6 +245,8 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("pusht-dp", include_str!("../../../configs/pusht-dp.toml")),
     ("pusht-dpt-cpu", include_str!("../../../configs/pusht-dpt-cpu.toml")),
     ("pusht-dpt", include_str!("../../../configs/pusht-dpt.toml")),
+    ("pusht-edm-cpu", include_str!("../../../configs/pusht-edm-cpu.toml")),
+    ("pusht-cp-cpu", include_str!("../../../configs/pusht-cp-cpu.toml")),
     ("pusht-bc-cpu", include_str!("../../../configs/pusht-bc-cpu.toml")),
     ("pusht-bc", include_str!("../../../configs/pusht-bc.toml")),
     ("pusht-lstm-gmm-cpu", include_str!("../../../configs/pusht-lstm-gmm-cpu.toml")),
@@ -317,6 +351,20 @@ impl RunConfig {
             PolicyKind::Ibc => {
                 if let Err(e) = p.ibc_config().validate() {
                     return invalid("policy.ibc", format!("{e:#}"));
+                }
+            }
+            PolicyKind::Edm => {
+                if let Err(e) = p.edm_config().validate() {
+                    return invalid("policy.edm", format!("{e:#}"));
+                }
+            }
+            PolicyKind::Consistency => {
+                let c = p.consistency_config();
+                if let Err(e) = c.validate() {
+                    return invalid("policy.consistency", format!("{e:#}"));
+                }
+                if c.teacher_checkpoint.is_empty() {
+                    return invalid("policy.consistency.teacher_checkpoint", "the student needs the EDM teacher's checkpoint".into());
                 }
             }
         }

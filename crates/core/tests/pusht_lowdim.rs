@@ -8,7 +8,7 @@ use diffpolicy::train::metrics::{self, EvalRecord, Record};
 use diffpolicy::train::TrainOptions;
 
 /// Trains `preset`, shrunk by `overrides`, on 12 training episodes and evaluates 3 episodes.
-fn plumbing(preset: &str, overrides: &[&str], calls_per_24_steps: usize) {
+fn plumbing(preset: &str, overrides: &[&str], calls_per_24_steps: usize) -> tempfile::TempDir {
     let zarr = diffpolicy::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
     assert!(zarr.is_dir(), "{} is missing", zarr.display());
     let mut all: Vec<String> = vec![
@@ -55,34 +55,45 @@ fn plumbing(preset: &str, overrides: &[&str], calls_per_24_steps: usize) {
     assert_eq!(json["episodes"].as_array().unwrap().len(), 3);
     assert_eq!(json["episodes"][0]["seed"], 100000);
     assert!(json["config_hash"].is_string() && json["checkpoint"].is_string() && json["mean_score"].is_number());
+    dir
 }
 
 #[test]
 fn diffusion_policy_plumbing() {
     let net = ["policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16", "policy.scheduler.sampler=\"ddim\"", "eval.num_inference_steps=4"];
-    plumbing("pusht-dp-cpu", &net, 3); // 24 steps at T_e = 8
+    let _ = plumbing("pusht-dp-cpu", &net, 3); // 24 steps at T_e = 8
 }
 
 #[test]
 fn diffusion_transformer_plumbing() {
     let net = ["policy.transformer.n_layer=1", "policy.transformer.n_emb=32", "policy.scheduler.sampler=\"ddim\"", "eval.num_inference_steps=4", "train.lr_warmup_steps=5"];
-    plumbing("pusht-dpt-cpu", &net, 3);
+    let _ = plumbing("pusht-dpt-cpu", &net, 3);
+}
+
+#[test]
+fn edm_teacher_and_consistency_student_plumbing() {
+    let net = ["policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16", "eval.num_inference_steps=4"];
+    let teacher = plumbing("pusht-edm-cpu", &net, 3);
+    let ckpt = teacher.path().join("checkpoints/latest.safetensors");
+    let from = format!("policy.consistency.teacher_checkpoint=\"{}\"", ckpt.display());
+    let student = ["policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16", "eval.num_inference_steps=0", from.as_str()];
+    plumbing("pusht-cp-cpu", &student, 3);
 }
 
 #[test]
 fn bc_mse_plumbing() {
-    plumbing("pusht-bc-cpu", &["policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16"], 3);
+    let _ = plumbing("pusht-bc-cpu", &["policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16"], 3);
 }
 
 #[test]
 fn lstm_gmm_plumbing() {
-    plumbing("pusht-lstm-gmm-cpu", &["policy.lstm_gmm.rnn_hidden_dim=32", "train.lr_warmup_steps=0"], 24); // one step per call
+    let _ = plumbing("pusht-lstm-gmm-cpu", &["policy.lstm_gmm.rnn_hidden_dim=32", "train.lr_warmup_steps=0"], 24); // one step per call
 }
 
 #[test]
 fn ibc_plumbing() {
     let net = ["policy.ibc.hidden_dim=64", "policy.ibc.train_n_neg=32", "policy.ibc.pred_n_samples=32"];
-    plumbing("pusht-ibc-cpu", &net, 24);
+    let _ = plumbing("pusht-ibc-cpu", &net, 24);
 }
 
 #[test]

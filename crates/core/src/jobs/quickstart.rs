@@ -49,6 +49,8 @@ pub fn policy_name(kind: PolicyKind) -> &'static str {
         PolicyKind::BcMse => "BC-MSE (same U-Net)",
         PolicyKind::LstmGmm => "LSTM-GMM (BC-RNN)",
         PolicyKind::Ibc => "IBC (energy MLP, DFO)",
+        PolicyKind::Edm => "EDM teacher (Heun, U-Net)",
+        PolicyKind::Consistency => "Consistency Policy (U-Net)",
     }
 }
 

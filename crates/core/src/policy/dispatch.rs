@@ -7,13 +7,17 @@
 //! | `bc_mse` | the same U-Net, regressing the chunk | T_e of a T-long chunk |
 //! | `lstm_gmm` | robomimic BC-RNN with a GMM head | 1, LSTM state carried across steps |
 //! | `ibc` | energy MLP + derivative-free optimisation | T_a (1) |
+//! | `edm` | ConditionalUnet1D, EDM (Karras) Heun sampler | T_e of a T-long chunk |
+//! | `consistency` | the U-Net with stop-time input, 1–3 jumps | T_e of a T-long chunk |
 //!
 //! Every kind reads raw (unnormalized) windows and owns its [`LinearNormalizer`] with fields
 //! `obs` and `action`; parameter names are the reference's state-dict names of each kind.
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
+use super::consistency::ConsistencyPolicy;
 use super::diffusion::{ActionChunk, DiffusionPolicy};
+use super::edm::EdmPolicy;
 use super::ibc::IbcPolicy;
 use super::lstm_gmm::{LstmGmmPolicy, RnnState};
 use crate::config::{PolicyConfig, PolicyKind};
@@ -26,6 +30,21 @@ pub enum PolicyModel {
     Unet(DiffusionPolicy),
     LstmGmm(LstmGmmPolicy),
     Ibc(IbcPolicy),
+    Edm(EdmPolicy),
+    Consistency(ConsistencyPolicy),
+}
+
+/// Calls `$body` with `$p` bound to the inner policy, whatever its kind.
+macro_rules! each {
+    ($model:expr, $p:ident => $body:expr) => {
+        match $model {
+            PolicyModel::Unet($p) => $body,
+            PolicyModel::LstmGmm($p) => $body,
+            PolicyModel::Ibc($p) => $body,
+            PolicyModel::Edm($p) => $body,
+            PolicyModel::Consistency($p) => $body,
+        }
+    };
 }
 
 /// A policy of any kind, with its windows and data dimensions.
@@ -60,6 +79,15 @@ impl Policy {
                 let p = IbcPolicy::new(&cfg.ibc_config(), obs_dim, action_dim, normalizer, device)?;
                 (PolicyModel::Ibc(p), cfg.clone())
             }
+            PolicyKind::Edm => {
+                let p = EdmPolicy::new(&cfg.edm_config(), obs_dim, action_dim, normalizer, device)?;
+                (PolicyModel::Edm(p), cfg.clone())
+            }
+            // The teacher is attached by the trainer ([`Self::attach_teacher`]); inference needs none.
+            PolicyKind::Consistency => {
+                let p = ConsistencyPolicy::new(&cfg.consistency_config(), obs_dim, action_dim, normalizer, device)?;
+                (PolicyModel::Consistency(p), cfg.clone())
+            }
         };
         Ok(Self { cfg, obs_dim, action_dim, model })
     }
@@ -69,27 +97,15 @@ impl Policy {
     }
 
     pub fn vs(&self) -> &VarStore {
-        match &self.model {
-            PolicyModel::Unet(p) => &p.vs,
-            PolicyModel::LstmGmm(p) => &p.vs,
-            PolicyModel::Ibc(p) => &p.vs,
-        }
+        each!(&self.model, p => &p.vs)
     }
 
     pub fn vs_mut(&mut self) -> &mut VarStore {
-        match &mut self.model {
-            PolicyModel::Unet(p) => &mut p.vs,
-            PolicyModel::LstmGmm(p) => &mut p.vs,
-            PolicyModel::Ibc(p) => &mut p.vs,
-        }
+        each!(&mut self.model, p => &mut p.vs)
     }
 
     pub fn normalizer(&self) -> &LinearNormalizer {
-        match &self.model {
-            PolicyModel::Unet(p) => &p.normalizer,
-            PolicyModel::LstmGmm(p) => &p.normalizer,
-            PolicyModel::Ibc(p) => &p.normalizer,
-        }
+        each!(&self.model, p => &p.normalizer)
     }
 
     pub fn device(&self) -> Device {
@@ -126,7 +142,7 @@ impl Policy {
         match &mut self.model {
             PolicyModel::Unet(p) => p.set_training(on),
             PolicyModel::Ibc(p) => p.set_training(on),
-            PolicyModel::LstmGmm(_) => {}
+            PolicyModel::LstmGmm(_) | PolicyModel::Edm(_) | PolicyModel::Consistency(_) => {}
         }
     }
 
@@ -145,11 +161,36 @@ impl Policy {
     /// - `obs`: (B, T, Do), raw; `action`: (B, T, Da), raw (T = `horizon`)
     /// - returns a scalar
     pub fn compute_loss(&self, obs: &Tensor, action: &Tensor) -> anyhow::Result<Tensor> {
-        match &self.model {
-            PolicyModel::Unet(p) => p.compute_loss(obs, action),
-            PolicyModel::LstmGmm(p) => p.compute_loss(obs, action),
-            PolicyModel::Ibc(p) => p.compute_loss(obs, action),
+        each!(&self.model, p => p.compute_loss(obs, action))
+    }
+
+    /// What the trainer does after every optimizer step: the consistency student refreshes its
+    /// target network (the reference's target EMA decay is 0); the other kinds do nothing.
+    pub fn after_step(&mut self) -> anyhow::Result<()> {
+        match &mut self.model {
+            PolicyModel::Consistency(p) => p.after_step(),
+            _ => Ok(()),
         }
+    }
+
+    /// The consistency student's EDM teacher: loads `policy.consistency.teacher_checkpoint`
+    /// (EMA weights when `teacher_ema`) and attaches it; `warm_start` also copies its weights
+    /// into the student (a fresh run, not a resume). Other kinds need no teacher. The caller holds
+    /// [`crate::torch_rng_lock`] (the trainer does).
+    pub fn attach_teacher(&mut self, warm_start: bool) -> anyhow::Result<()> {
+        let PolicyModel::Consistency(student) = &mut self.model else { return Ok(()) };
+        let c = self.cfg.consistency_config();
+        let path = std::path::Path::new(&c.teacher_checkpoint);
+        let (teacher, _, _) = crate::train::saved::load_policy_holding_rng_lock(path, c.teacher_ema)
+            .map_err(|e| anyhow::anyhow!("policy.consistency.teacher_checkpoint: {e:#}"))?;
+        let PolicyModel::Edm(teacher) = teacher.model else {
+            anyhow::bail!("policy.consistency.teacher_checkpoint {}: a {} policy, not an EDM teacher", path.display(), teacher.cfg.kind.name());
+        };
+        student.set_teacher(teacher)?;
+        if warm_start {
+            student.warm_start()?;
+        }
+        student.after_step()
     }
 
     /// Whether the policy carries a recurrent state across environment steps
@@ -169,11 +210,7 @@ impl Policy {
         num_inference_steps: usize,
         noise: &mut dyn NoiseSource,
     ) -> anyhow::Result<ActionChunk> {
-        match &self.model {
-            PolicyModel::Unet(p) => p.predict_action(obs, num_inference_steps, noise),
-            PolicyModel::LstmGmm(p) => p.predict_action(obs, num_inference_steps, noise),
-            PolicyModel::Ibc(p) => p.predict_action(obs, num_inference_steps, noise),
-        }
+        each!(&self.model, p => p.predict_action(obs, num_inference_steps, noise))
     }
 
     /// One closed-loop step of a recurrent policy; `state` starts as `None` and is created (and

@@ -111,16 +111,20 @@ pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut Policy, ema: &mut Ema,
 /// A policy loaded from a checkpoint for inference, with its EMA weights when the run used
 /// EMA (and `prefer_ema`), and the run's config and state.
 pub fn load_policy(path: &Path, prefer_ema: bool) -> anyhow::Result<(Policy, RunConfig, LoopState)> {
+    // Building draws initial weights from libtorch's global generator: hold the lock so that a
+    // concurrent training run in this process keeps its random stream.
+    let _rng = crate::torch_rng_lock();
+    load_policy_holding_rng_lock(path, prefer_ema)
+}
+
+/// [`load_policy`] for a caller that already holds [`crate::torch_rng_lock`] (the trainer,
+/// loading a distillation teacher); the lock is not re-entrant.
+pub fn load_policy_holding_rng_lock(path: &Path, prefer_ema: bool) -> anyhow::Result<(Policy, RunConfig, LoopState)> {
     let ck = Checkpoint::load(path)?;
     let (cfg, state) = read_header(&ck, path)?;
     let normalizer = LinearNormalizer::from_named_tensors(&ck.tensors)
         .map_err(|e| anyhow::anyhow!("checkpoint {}: normalizer: {e}", path.display()))?;
-    // Building draws initial weights from libtorch's global generator: hold the lock so that a
-    // concurrent training run in this process keeps its random stream.
-    let mut policy = {
-        let _rng = crate::torch_rng_lock();
-        Policy::new(&cfg.policy, state.obs_dim, state.action_dim, normalizer, tch::Device::cuda_if_available())?
-    };
+    let mut policy = Policy::new(&cfg.policy, state.obs_dim, state.action_dim, normalizer, tch::Device::cuda_if_available())?;
     policy.set_training(false);
     let model = model_weights(&ck, prefer_ema && cfg.train.use_ema);
     state_dict::load_into(policy.vs_mut(), &model, "").with_context(|| format!("checkpoint {}", path.display()))?;

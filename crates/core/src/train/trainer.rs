@@ -89,6 +89,8 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     tch::manual_seed(tc.seed as i64);
     let mut policy = Policy::new(p, data.obs_dim, data.action_dim, normalizer.clone(), device)?;
     policy.set_training(true);
+    let resuming = opts.resume && ckpt_path.exists();
+    policy.attach_teacher(!resuming)?; // consistency distillation only
     let adam = AdamWConfig { lr: tc.lr, betas: tc.betas, eps: tc.eps, weight_decay: tc.weight_decay };
     let mut opt = match policy.weight_decay_groups()? {
         Some(groups) => AdamW::for_var_store_with(adam, policy.vs(), |name| groups.get(name).copied().unwrap_or(true)),
@@ -97,8 +99,9 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     let mut ema = Ema::new(policy.vs(), tc.ema.clone())?;
     let lr_schedule = LrSchedule::from_name(&tc.lr_scheduler, tc.lr_warmup_steps, tc.steps)?;
     let (mut step, mut pending) = (0usize, Vec::new());
-    if opts.resume && ckpt_path.exists() {
+    if resuming {
         let state = saved::restore(&ckpt_path, cfg, &mut policy, &mut ema, &mut opt)?;
+        policy.after_step()?;
         (step, pending) = (state.step, state.pending_losses);
         tracing::info!("resumed from {} at step {step}", ckpt_path.display());
     }
@@ -130,6 +133,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         let lr = tc.lr * lr_schedule.lr_factor(step);
         opt.step(lr);
         ema.update(policy.vs())?;
+        policy.after_step()?;
         step += 1;
 
         let l = loss.double_value(&[]);
