@@ -135,6 +135,20 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Batch-1 latency of one policy call (one action chunk) of a checkpoint, per sampler setting.
+    Policy {
+        /// A diffpolicy checkpoint (.safetensors).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Sampler settings for a diffusion checkpoint (ignored for the other kinds).
+        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8")]
+        samplers: String,
+        #[arg(long, default_value_t = 2)]
+        threads: i32,
+        /// Timed calls per setting (the median is reported).
+        #[arg(long, default_value_t = 21)]
+        reps: usize,
+    },
     /// The Push-T lowdim ConditionalUnet1D (dims 256/512/1024): batch-1 forward, DDIM-10 chunk, b64 training step.
     Unet {
         #[arg(long, default_value_t = 2)]
@@ -329,6 +343,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let opts = diffpolicy::interop::PredictOptions { seed, num_inference_steps: inference_steps, ..Default::default() };
             let s = diffpolicy::interop::predict_file(&checkpoint, &input, &output, &opts)?;
             println!("{}: wrote actions {:?} to {}{}", s.format, s.actions_shape, output.display(), if s.noise_from_input { "" } else { " (noise drawn from the seed)" });
+        }
+        Command::Bench { command: BenchCommand::Policy { checkpoint, samplers, threads, reps } } => {
+            tch::set_num_threads(threads);
+            let (mut policy, cfg, _) = saved::load_policy(&checkpoint, true)?;
+            let settings = if cfg.policy.kind == diffpolicy::config::PolicyKind::Diffusion {
+                diffpolicy::jobs::comparison::parse_samplers(&samplers)?.into_iter().map(Some).collect()
+            } else {
+                vec![None]
+            };
+            println!("{} policy, {} threads, batch 1, median of {reps} calls", cfg.policy.kind.name(), threads);
+            for setting in settings {
+                let (name, steps) = match setting {
+                    Some((kind, steps)) => {
+                        let mut sc = cfg.policy.scheduler.clone();
+                        sc.sampler = kind;
+                        policy.set_scheduler(&sc)?;
+                        (format!("{kind:?}-{steps}").to_lowercase(), steps)
+                    }
+                    None => ("-".to_string(), cfg.eval.num_inference_steps),
+                };
+                let ms = diffpolicy::jobs::comparison::chunk_latency_ms(&policy, steps, reps)?;
+                let per_s = 1e3 / ms * cfg.policy.n_action_steps as f64;
+                println!("{name:>10}: {ms:8.2} ms per chunk of {} actions (up to {per_s:.0} actions/s)", cfg.policy.n_action_steps);
+            }
         }
         Command::Bench { command: BenchCommand::Unet { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, no_python, json } } => {
             let mut o = diffpolicy::bench::BenchOptions { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, ..Default::default() };
