@@ -474,7 +474,7 @@ fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow:
 fn inspect(path: &Path, list: bool) -> anyhow::Result<()> {
     let ck = Checkpoint::load(path)?;
     let (cfg, state) = saved::read_header(&ck, path)?;
-    let model: i64 = ck.tensors.iter().filter(|(k, _)| !["ema.", "optim.", "normalizer."].iter().any(|p| k.starts_with(p))).map(|(_, t)| t.numel() as i64).sum();
+    let model: i64 = ck.tensors.iter().filter(|(k, _)| saved::is_policy_weight(k)).map(|(_, t)| t.numel() as i64).sum();
     println!("checkpoint  {}", path.display());
     println!("policy      {}  (T={}, T_o={}, T_e={})", cfg.policy.kind.name(), cfg.policy.horizon, cfg.policy.n_obs_steps, cfg.policy.n_action_steps);
     println!("step        {} of {}", state.step, cfg.train.steps);

@@ -23,6 +23,8 @@ pub struct EvalOptions<'a> {
     pub out_dir: Option<&'a Path>,
     pub quiet: bool,
     pub title: String,
+    /// The checkpoint and run config evaluated, recorded in `eval.json` (path and config hash).
+    pub source: Option<(&'a Path, &'a RunConfig)>,
 }
 
 impl<'a> EvalOptions<'a> {
@@ -38,6 +40,7 @@ impl<'a> EvalOptions<'a> {
             out_dir,
             quiet,
             title: cfg.policy.kind.name().to_string(),
+            source: None,
         }
     }
 }
@@ -50,18 +53,53 @@ pub struct Score {
     pub success_rate: f64,
 }
 
-/// Evaluates `policy` on `cfg.task`'s environment with `opts`, returning its score.
-/// The caller seeds libtorch's generator (and holds [`crate::torch_rng_lock`]).
-pub fn evaluate_task(policy: &Policy, cfg: &RunConfig, opts: &EvalOptions, noise: &mut dyn NoiseSource) -> anyhow::Result<Score> {
+/// The `eval.json` of one evaluation, by task.
+#[derive(Clone, Debug)]
+pub enum TaskReport {
+    Obstacle(obstacle::EvalReport),
+    PushT(pusht::PushTReport),
+}
+
+impl TaskReport {
+    pub fn score(&self) -> Score {
+        match self {
+            TaskReport::Obstacle(r) => Score { mean_score: r.success_rate, success_rate: r.success_rate },
+            TaskReport::PushT(r) => Score { mean_score: r.mean_score, success_rate: r.success_rate },
+        }
+    }
+
+    pub fn run(&self) -> &RunInfo {
+        match self {
+            TaskReport::Obstacle(r) => &r.run,
+            TaskReport::PushT(r) => &r.run,
+        }
+    }
+
+    /// One line for the terminal.
+    pub fn summary(&self) -> String {
+        let run = self.run();
+        let per_call = 1e3 * run.policy_s / run.policy_calls.max(1) as f64;
+        let tail = format!("({} episodes, {:.1} s, {} policy calls of {per_call:.1} ms)", run.n_episodes, run.wall_s, run.policy_calls);
+        match self {
+            TaskReport::Obstacle(r) => format!(
+                "success {:.1}%  collided {:.1}%  left {:.1}%  right {:.1}%  {tail}",
+                100.0 * r.success_rate,
+                100.0 * r.collision_rate,
+                100.0 * r.left_share,
+                100.0 * r.right_share
+            ),
+            TaskReport::PushT(r) => format!("mean score {:.3}  success {:.1}%  {tail}", r.mean_score, 100.0 * r.success_rate),
+        }
+    }
+}
+
+/// Evaluates `policy` on `cfg.task`'s environment with `opts` (writing `eval.json` and plots or
+/// videos into `opts.out_dir` when given). The caller seeds libtorch's generator (and holds
+/// [`crate::torch_rng_lock`]).
+pub fn evaluate_task(policy: &Policy, cfg: &RunConfig, opts: &EvalOptions, noise: &mut dyn NoiseSource) -> anyhow::Result<TaskReport> {
     match cfg.task.name.as_str() {
-        "obstacle" => {
-            let r = obstacle::evaluate(policy, &cfg.task.obstacle, opts, noise)?;
-            Ok(Score { mean_score: r.success_rate, success_rate: r.success_rate })
-        }
-        "pusht_lowdim" => {
-            let r = pusht::evaluate(policy, opts, noise)?;
-            Ok(Score { mean_score: r.mean_score, success_rate: r.success_rate })
-        }
+        "obstacle" => Ok(TaskReport::Obstacle(obstacle::evaluate(policy, &cfg.task.obstacle, opts, noise)?)),
+        "pusht_lowdim" => Ok(TaskReport::PushT(pusht::evaluate(policy, opts, noise)?)),
         other => anyhow::bail!("task `{other}` has no evaluation"),
     }
 }
@@ -88,8 +126,8 @@ impl RunInfo {
     pub fn new(task: &str, policy: &Policy, opts: &EvalOptions, runner: &RecedingHorizon, wall_s: f64) -> Self {
         Self {
             task: task.into(),
-            checkpoint: None,
-            config_hash: None,
+            checkpoint: opts.source.map(|(checkpoint, _)| checkpoint.display().to_string()),
+            config_hash: opts.source.map(|(_, cfg)| cfg.hash()),
             policy_kind: policy.kind().name().into(),
             num_inference_steps: opts.num_inference_steps,
             n_episodes: opts.episodes,
@@ -99,9 +137,4 @@ impl RunInfo {
         }
     }
 
-    /// Records the checkpoint and config a report belongs to.
-    pub fn set_source(&mut self, checkpoint: &std::path::Path, cfg: &crate::config::RunConfig) {
-        self.checkpoint = Some(checkpoint.display().to_string());
-        self.config_hash = Some(cfg.hash());
-    }
 }

@@ -131,15 +131,21 @@ pub fn load_policy_holding_rng_lock(path: &Path, prefer_ema: bool) -> anyhow::Re
     Ok((policy, cfg, state))
 }
 
+/// Whether a checkpoint tensor is one of the policy's live weights: every tensor outside the
+/// `ema.`, `optim.` and `normalizer.` groups.
+pub fn is_policy_weight(name: &str) -> bool {
+    !["ema.", "optim.", "normalizer."].iter().any(|p| name.starts_with(p))
+}
+
 /// The policy's weights by variable name: the EMA copy (`ema.*`, prefix removed), or the
-/// live weights (every tensor outside the `ema.`, `optim.` and `normalizer.` groups).
+/// live weights ([`is_policy_weight`]).
 fn model_weights(ck: &Checkpoint, ema: bool) -> BTreeMap<String, tch::Tensor> {
     if ema {
         return ck.group("ema");
     }
     ck.tensors
         .iter()
-        .filter(|(k, _)| !["ema.", "optim.", "normalizer."].iter().any(|p| k.starts_with(p)))
+        .filter(|(k, _)| is_policy_weight(k))
         .map(|(k, t)| (k.clone(), t.shallow_clone()))
         .collect()
 }

@@ -218,7 +218,7 @@ fn evaluate_in_loop(
     let mut opts = EvalOptions::from_config(cfg, episodes, None, quiet);
     opts.title = format!("@{step}");
     tch::manual_seed(cfg.eval.seed as i64);
-    let score = evaluate_task(eval_policy, cfg, &opts, &mut TorchNoise)?;
+    let score = evaluate_task(eval_policy, cfg, &opts, &mut TorchNoise)?.score();
     Ok(metrics::EvalRecord {
         step,
         mean_score: score.mean_score,
