@@ -8,6 +8,7 @@ use clap::{Args, Parser, Subcommand};
 use diffpolicy::config::RunConfig;
 use diffpolicy::eval::obstacle::write_json;
 use diffpolicy::jobs::quickstart;
+use diffpolicy::policy::Sampling;
 use diffpolicy::train::{checkpoint::Checkpoint, saved, TrainOptions};
 
 #[derive(Parser)]
@@ -47,8 +48,9 @@ enum Command {
         /// Comma-separated presets, one run each.
         #[arg(long, default_value = "pusht-dp-cpu,pusht-bc-cpu,pusht-lstm-gmm-cpu,pusht-ibc-cpu")]
         presets: String,
-        /// Sampler settings for the diffusion runs, evaluated from the same checkpoint.
-        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8")]
+        /// Inference settings, each evaluated from the same checkpoint for the runs it applies to:
+        /// ddpm-N, ddim-N (diffusion), cm-1, cm-3 (consistency), heun (edm).
+        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3")]
         samplers: String,
         /// Overrides applied to every run (--set train.steps=2000), or to one preset
         /// (--set pusht-ibc-cpu:train.eval_every=0)
@@ -72,7 +74,8 @@ enum Command {
         /// Denoising steps (default: the scheduler's).
         #[arg(long)]
         inference_steps: Option<usize>,
-        /// Sampler: ddpm or ddim (default: the checkpoint's).
+        /// Sampler: ddpm or ddim (with the checkpoint's or --inference-steps' step count), or a
+        /// named setting: ddpm-N, ddim-N, cm-1, cm-3, heun (default: the checkpoint's).
         #[arg(long)]
         sampler: Option<String>,
         /// Use the raw weights even if the run kept EMA weights.
@@ -135,19 +138,49 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
-    /// Batch-1 latency of one policy call (one action chunk) of a checkpoint, per sampler setting.
+    /// Batch-1 latency of one policy call (one action chunk), for one or more checkpoints and
+    /// inference settings side by side, with speed-ups against the first row.
     Policy {
-        /// A diffpolicy checkpoint (.safetensors).
-        #[arg(long)]
-        checkpoint: PathBuf,
-        /// Sampler settings for a diffusion checkpoint (ignored for the other kinds).
-        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8")]
+        /// diffpolicy checkpoints (.safetensors); repeat the flag to time several side by side.
+        #[arg(long, required = true)]
+        checkpoint: Vec<PathBuf>,
+        /// Inference settings, each timed for the checkpoints it applies to: ddpm-N, ddim-N
+        /// (diffusion), cm-1, cm-3 (consistency), heun (edm); other kinds run their own.
+        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3")]
         samplers: String,
         #[arg(long, default_value_t = 2)]
         threads: i32,
-        /// Timed calls per setting (the median is reported).
+        /// Timed calls per setting and round (each round's median is kept).
         #[arg(long, default_value_t = 21)]
         reps: usize,
+        /// Rounds over all settings, alternating (the report takes the median over rounds).
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// End-to-end control rate of a closed Push-T loop (batch 1) that asks for a chunk every T_e
+    /// steps: mean, synchronous (1/p99 step) and pipelined (T_e/chunk) rates, per setting.
+    Control {
+        /// A diffpolicy checkpoint trained on keypoint Push-T.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Inference settings that apply to the checkpoint's kind (as for `bench policy`).
+        #[arg(long, default_value = "ddpm-100,ddim-10,cm-1,cm-3")]
+        samplers: String,
+        #[arg(long, default_value_t = 2)]
+        threads: i32,
+        /// Episodes per setting (reset seeds from --seed).
+        #[arg(long, default_value_t = 2)]
+        episodes: usize,
+        #[arg(long, default_value_t = 300)]
+        max_steps: usize,
+        #[arg(long, default_value_t = 100000)]
+        seed: u64,
+        /// Write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// The Push-T lowdim ConditionalUnet1D (dims 256/512/1024): batch-1 forward, DDIM-10 chunk, b64 training step.
     Unet {
@@ -313,7 +346,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     .collect();
                 runs.push((name.to_string(), RunConfig::preset(name)?.with_overrides(&mine)?));
             }
-            let opts = diffpolicy::jobs::comparison::ComparisonOptions { runs, samplers: diffpolicy::jobs::comparison::parse_samplers(&samplers)?, quiet: false };
+            let opts = diffpolicy::jobs::comparison::ComparisonOptions { runs, samplers: Sampling::parse_list(&samplers)?, quiet: false };
             let rows = diffpolicy::jobs::comparison::run(&opts, &out)?;
             println!("\n{}", diffpolicy::jobs::comparison::table(&rows));
             println!("Wrote {0}/summary.md, {0}/summary.json and {0}/scores.png", out.display());
@@ -344,28 +377,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let s = diffpolicy::interop::predict_file(&checkpoint, &input, &output, &opts)?;
             println!("{}: wrote actions {:?} to {}{}", s.format, s.actions_shape, output.display(), if s.noise_from_input { "" } else { " (noise drawn from the seed)" });
         }
-        Command::Bench { command: BenchCommand::Policy { checkpoint, samplers, threads, reps } } => {
+        Command::Bench { command: BenchCommand::Policy { checkpoint, samplers, threads, reps, rounds, json } } => {
+            tch::set_num_threads(threads);
+            let opts = diffpolicy::bench::policy::LatencyOptions { checkpoints: checkpoint, samplers: Sampling::parse_list(&samplers)?, rounds, reps };
+            let rows = diffpolicy::bench::policy::run(&opts)?;
+            println!("batch 1, {threads} threads, median over {rounds} rounds of the median of {reps} calls\n");
+            print!("{}", diffpolicy::bench::policy::table(&rows));
+            if let Some(path) = json {
+                write_json(&path, &rows)?;
+            }
+        }
+        Command::Bench { command: BenchCommand::Control { checkpoint, samplers, threads, episodes, max_steps, seed, json } } => {
             tch::set_num_threads(threads);
             let (mut policy, cfg, _) = saved::load_policy(&checkpoint, true)?;
-            let settings = if cfg.policy.kind == diffpolicy::config::PolicyKind::Diffusion {
-                diffpolicy::jobs::comparison::parse_samplers(&samplers)?.into_iter().map(Some).collect()
-            } else {
-                vec![None]
-            };
-            println!("{} policy, {} threads, batch 1, median of {reps} calls", cfg.policy.kind.name(), threads);
-            for setting in settings {
-                let (name, steps) = match setting {
-                    Some((kind, steps)) => {
-                        let mut sc = cfg.policy.scheduler.clone();
-                        sc.sampler = kind;
-                        policy.set_scheduler(&sc)?;
-                        (format!("{kind:?}-{steps}").to_lowercase(), steps)
-                    }
-                    None => ("-".to_string(), cfg.eval.num_inference_steps),
-                };
-                let ms = diffpolicy::jobs::comparison::chunk_latency_ms(&policy, steps, reps)?;
-                let per_s = 1e3 / ms * cfg.policy.n_action_steps as f64;
-                println!("{name:>10}: {ms:8.2} ms per chunk of {} actions (up to {per_s:.0} actions/s)", cfg.policy.n_action_steps);
+            anyhow::ensure!(cfg.task.name == "pusht_lowdim", "bench control runs keypoint Push-T; {} is a {} policy", checkpoint.display(), cfg.task.name);
+            let mut rows = Vec::new();
+            for s in Sampling::for_kind(&Sampling::parse_list(&samplers)?, cfg.policy.kind) {
+                let r = diffpolicy::bench::control::run(&mut policy, &s, episodes, max_steps, seed)?;
+                eprintln!("{}: {:.0} Hz mean, {:.0} Hz synchronous, chunk {:.2} ms", r.sampler, r.mean_hz, r.sync_hz, r.chunk_ms);
+                rows.push(r);
+            }
+            println!("closed-loop keypoint Push-T, batch 1, {threads} threads, {episodes} episodes per setting\n");
+            print!("{}", diffpolicy::bench::control::table(&rows));
+            if let Some(path) = json {
+                write_json(&path, &rows)?;
             }
         }
         Command::Bench { command: BenchCommand::Unet { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, no_python, json } } => {
@@ -464,9 +499,16 @@ fn default_eval_dir(checkpoint: &Path) -> PathBuf {
 
 fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow::Result<(diffpolicy::policy::Policy, RunConfig)> {
     let (mut policy, mut cfg, _) = saved::load_policy(checkpoint, ema)?;
-    if let Some(s) = sampler {
-        cfg = cfg.with_overrides(&[format!("policy.scheduler.sampler=\"{s}\"")])?;
-        policy.set_scheduler(&cfg.policy.scheduler)?;
+    match sampler {
+        Some(s @ ("ddpm" | "ddim")) => {
+            cfg = cfg.with_overrides(&[format!("policy.scheduler.sampler=\"{s}\"")])?;
+            policy.set_scheduler(&cfg.policy.scheduler)?;
+        }
+        Some(s) => {
+            cfg.eval.num_inference_steps = policy.apply_sampling(&Sampling::parse(s)?, cfg.eval.num_inference_steps)?;
+            (cfg.policy.scheduler, cfg.policy.consistency) = (policy.cfg.scheduler.clone(), policy.cfg.consistency.clone());
+        }
+        None => {}
     }
     Ok((policy, cfg))
 }

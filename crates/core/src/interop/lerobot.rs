@@ -406,6 +406,7 @@ impl LeRobotConfig {
             n_groups: f.positive("n_groups", 8)?,
             cond_predict_scale: f.get("use_film_scale_modulation", true, "a boolean")?,
             stop_time_cond: false,
+            dropout: 0.0,
         };
         unet.validate().map_err(|e| f.unsupported("down_dims", e.to_string()))?;
         if horizon % unet.horizon_factor() != 0 {

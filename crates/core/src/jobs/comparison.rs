@@ -2,22 +2,21 @@
 //! several policies on the same data, evaluate each last (EMA) checkpoint with the same
 //! protocol and seeds, and write the table, a bar chart and per-run curves.
 //!
-//! A diffusion run is evaluated once per listed sampler setting (e.g. DDPM-100, DDIM-16,
-//! DDIM-8) from the same checkpoint. Every row also carries the batch-1 latency of one policy
+//! A run is evaluated once per listed inference setting that applies to its kind (e.g. DDPM-100,
+//! DDIM-16 and DDIM-8 for a diffusion run, `cm-1` and `cm-3` for a consistency student; see
+//! [`Sampling`]) from the same checkpoint. Every row also carries the batch-1 latency of one policy
 //! call (one action chunk), the number a robot cares about.
 //!
 //! Runs are resumable: a run folder whose checkpoint reached its last step is not retrained.
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::Context;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{PolicyKind, RunConfig};
-use crate::diffusion::{SamplerKind, TorchNoise};
+use crate::config::RunConfig;
 use crate::eval::obstacle::write_json;
-use crate::policy::Policy;
+use crate::policy::Sampling;
 use crate::train::{saved, TrainOptions};
 
 /// One row of the table: one checkpoint evaluated with one inference setting.
@@ -29,7 +28,7 @@ pub struct Row {
     pub train_steps: usize,
     /// Training wall time, including in-loop evaluations.
     pub train_wall_s: f64,
-    /// `ddpm-100`, `ddim-16`, … for diffusion; `-` otherwise.
+    /// `ddpm-100`, `ddim-16`, `cm-1`, `heun`, …; `-` for a kind's only (configured) inference.
     pub inference: String,
     pub mean_score: f64,
     pub success_rate: f64,
@@ -43,8 +42,9 @@ pub struct Row {
 pub struct ComparisonOptions {
     /// (preset name, config) per policy.
     pub runs: Vec<(String, RunConfig)>,
-    /// Sampler settings for diffusion runs, e.g. `[(Ddpm, 100), (Ddim, 16), (Ddim, 8)]`.
-    pub samplers: Vec<(SamplerKind, usize)>,
+    /// Inference settings, each used by the runs whose kind it applies to (e.g. DDPM-100,
+    /// DDIM-16 and DDIM-8 for diffusion runs).
+    pub samplers: Vec<Sampling>,
     pub quiet: bool,
 }
 
@@ -61,20 +61,13 @@ pub fn run(opts: &ComparisonOptions, out_dir: &Path) -> anyhow::Result<Vec<Row>>
         let train_opts = TrainOptions { resume: true, quiet: opts.quiet, ..Default::default() };
         let outcome = super::prepare_and_train(cfg, &run_dir, &train_opts)?;
         let (mut policy, cfg, _) = saved::load_policy(&outcome.checkpoint, true)?;
-        let settings: Vec<Option<(SamplerKind, usize)>> =
-            if cfg.policy.kind == PolicyKind::Diffusion && !opts.samplers.is_empty() { opts.samplers.iter().copied().map(Some).collect() } else { vec![None] };
-        for setting in settings {
+        for setting in Sampling::for_kind(&opts.samplers, cfg.policy.kind) {
             let mut cfg = cfg.clone();
+            cfg.eval.num_inference_steps = policy.apply_sampling(&setting, cfg.eval.num_inference_steps)?;
+            (cfg.policy.scheduler, cfg.policy.consistency) = (policy.cfg.scheduler.clone(), policy.cfg.consistency.clone());
             let (inference, eval_dir) = match setting {
-                Some((kind, steps)) => {
-                    cfg.policy.scheduler.sampler = kind;
-                    cfg.eval.num_inference_steps = steps;
-                    policy.set_scheduler(&cfg.policy.scheduler)?;
-                    let name = format!("{}-{steps}", sampler_name(kind));
-                    let dir = run_dir.join(format!("eval-{name}"));
-                    (name, dir)
-                }
-                None => ("-".to_string(), run_dir.join("eval")),
+                Sampling::Default => ("-".to_string(), run_dir.join("eval")),
+                s => (s.name(), run_dir.join(format!("eval-{}", s.name()))),
             };
             let report = super::evaluate_checkpoint(&policy, &outcome.checkpoint, &eval_dir, &cfg, opts.quiet)?;
             let score = report.score();
@@ -118,47 +111,7 @@ fn merge_with_previous(path: &Path, rows: Vec<Row>, runs: &[(String, RunConfig)]
     Ok(merged)
 }
 
-fn sampler_name(kind: SamplerKind) -> &'static str {
-    match kind {
-        SamplerKind::Ddpm => "ddpm",
-        SamplerKind::Ddim => "ddim",
-    }
-}
-
-/// Parses `ddpm-100,ddim-16,ddim-8`.
-pub fn parse_samplers(list: &str) -> anyhow::Result<Vec<(SamplerKind, usize)>> {
-    list.split(',')
-        .filter(|s| !s.trim().is_empty())
-        .map(|item| {
-            let (kind, steps) = item.trim().split_once('-').with_context(|| format!("sampler `{item}`: expected ddpm-N or ddim-N"))?;
-            let kind = match kind {
-                "ddpm" => SamplerKind::Ddpm,
-                "ddim" => SamplerKind::Ddim,
-                other => anyhow::bail!("sampler `{item}`: `{other}` is not ddpm or ddim"),
-            };
-            let steps: usize = steps.parse().with_context(|| format!("sampler `{item}`: `{steps}` is not a step count"))?;
-            anyhow::ensure!(steps >= 1, "sampler `{item}`: needs at least one step");
-            Ok((kind, steps))
-        })
-        .collect()
-}
-
-/// Median wall time (ms) of one batch-1 policy call on a fixed observation window.
-pub fn chunk_latency_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> anyhow::Result<f64> {
-    let _rng = crate::torch_rng_lock();
-    tch::manual_seed(0);
-    let obs = tch::Tensor::f_zeros([1, policy.cfg.n_obs_steps as i64, policy.obs_dim as i64], (tch::Kind::Float, policy.device()))?;
-    let mut times = Vec::with_capacity(reps);
-    for _ in 0..reps.max(1) + 1 {
-        let t0 = Instant::now();
-        let chunk = policy.predict_action(&obs, num_inference_steps, &mut TorchNoise)?;
-        let _ = chunk.action.f_sum(tch::Kind::Float)?.double_value(&[]);
-        times.push(t0.elapsed().as_secs_f64() * 1e3);
-    }
-    times.remove(0); // warm-up
-    times.sort_by(f64::total_cmp);
-    Ok(times[times.len() / 2])
-}
+pub use crate::bench::policy::chunk_latency_ms;
 
 /// The comparison as a Markdown table.
 pub fn table(rows: &[Row]) -> String {

@@ -69,7 +69,7 @@ fn default_n_groups() -> i64 {
 
 /// The constructor arguments of `diffusion_policy`'s `ConditionalUnet1D`, with its defaults.
 /// Field names are the reference's keyword names (and the fixtures' JSON keys).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ConditionalUnet1DConfig {
     /// Channels of the denoised sequence (the action dimension, or action + obs when inpainting).
@@ -100,6 +100,15 @@ pub struct ConditionalUnet1DConfig {
     /// existing configs serialize (and hash) as before.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub stop_time_cond: bool,
+    /// Dropout probability inside every residual block, active in training mode only (Consistency
+    /// Policy's `diffusion_unet_with_dropout`, 0.2 for its student). Default 0 (diffusion_policy's
+    /// network, which has none); only written out when set, so existing configs hash as before.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub dropout: f64,
+}
+
+fn is_zero(p: &f64) -> bool {
+    *p == 0.0
 }
 
 impl Default for ConditionalUnet1DConfig {
@@ -122,6 +131,7 @@ impl ConditionalUnet1DConfig {
             n_groups: default_n_groups(),
             cond_predict_scale: false,
             stop_time_cond: false,
+            dropout: 0.0,
         }
     }
 
@@ -169,6 +179,9 @@ impl ConditionalUnet1DConfig {
                 return bad(format!("local_cond_dim must be positive, got {l}"));
             }
         }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout must be in [0, 1), got {}", self.dropout));
+        }
         Ok(())
     }
 }
@@ -200,6 +213,8 @@ pub struct ConditionalUnet1D {
     up_modules: Vec<UpLevel>,
     final_block: Conv1dBlock,
     final_proj: Conv1d,
+    /// Training mode: the residual blocks' dropout is active.
+    training: bool,
 }
 
 impl ConditionalUnet1D {
@@ -209,7 +224,7 @@ impl ConditionalUnet1D {
         let dsed = cfg.diffusion_step_embed_dim;
         let (k, g, scale) = (cfg.kernel_size, cfg.n_groups, cfg.cond_predict_scale);
         let cond_dim = cfg.cond_dim();
-        let res = |p: &Path, i: i64, o: i64| ConditionalResidualBlock1D::new(p, i, o, cond_dim, k, g, scale);
+        let res = |p: &Path, i: i64, o: i64| Ok::<_, NnError>(ConditionalResidualBlock1D::new(p, i, o, cond_dim, k, g, scale)?.with_dropout(cfg.dropout));
 
         let step_emb = SinusoidalPosEmb::new(dsed, p.device())?;
         let enc = p / "diffusion_step_encoder";
@@ -259,12 +274,30 @@ impl ConditionalUnet1D {
         let final_block = Conv1dBlock::new(&(&fp / "0"), d0, d0, k, 8)?;
         let final_proj = Conv1d::new(&(&fp / "1"), d0, cfg.input_dim, 1, 1, 0)?;
 
-        Ok(Self { cfg: cfg.clone(), step_emb, step_fc1, step_fc2, local_cond_encoder, down_modules, mid_modules, up_modules, final_block, final_proj })
+        Ok(Self {
+            cfg: cfg.clone(),
+            step_emb,
+            step_fc1,
+            step_fc2,
+            local_cond_encoder,
+            down_modules,
+            mid_modules,
+            up_modules,
+            final_block,
+            final_proj,
+            training: false,
+        })
     }
 
     /// The configuration the network was built from.
     pub fn config(&self) -> &ConditionalUnet1DConfig {
         &self.cfg
+    }
+
+    /// Training mode switches the residual blocks' dropout on (`cfg.dropout` > 0); off (the
+    /// default) every forward is deterministic.
+    pub fn set_training(&mut self, on: bool) {
+        self.training = on;
     }
 
     /// Predicts the noise (or the clean sample) for a noisy action sequence.
@@ -397,7 +430,7 @@ impl ConditionalUnet1D {
                 if ls.len() != 3 || ls[0] != b || ls[1] != t || ls[2] != ld {
                     return Err(NnError::Shape { name: "local_cond", expected: format!("(B, T, L) = ({b}, {t}, {ld})"), got: ls });
                 }
-                Some(enc[0].forward_activated(&lc.f_transpose(1, 2)?, &cond)?)
+                Some(enc[0].forward_activated_t(&lc.f_transpose(1, 2)?, &cond, self.training)?)
             }
             (None, Some(lc)) => {
                 return Err(NnError::Shape { name: "local_cond", expected: "nothing (the network has no local_cond_dim)".into(), got: lc.size() })
@@ -407,13 +440,13 @@ impl ConditionalUnet1D {
 
         let mut skips = Vec::with_capacity(self.down_modules.len());
         for (i, level) in self.down_modules.iter().enumerate() {
-            x = level.res[0].forward_activated(&x, &cond)?;
+            x = level.res[0].forward_activated_t(&x, &cond, self.training)?;
             if i == 0 {
                 if let Some(hl) = &h_local {
                     x = x.f_add(hl)?;
                 }
             }
-            x = level.res[1].forward_activated(&x, &cond)?;
+            x = level.res[1].forward_activated_t(&x, &cond, self.training)?;
             match &level.down {
                 Some(d) => {
                     let next = d.forward(&x)?;
@@ -424,14 +457,14 @@ impl ConditionalUnet1D {
             }
         }
         for m in &self.mid_modules {
-            x = m.forward_activated(&x, &cond)?;
+            x = m.forward_activated_t(&x, &cond, self.training)?;
         }
         for level in &self.up_modules {
             // `skips` has one more entry than there are up levels; the first is never popped.
             let skip = skips.pop().ok_or_else(|| NnError::Config("internal: U-Net skip stack underflow".into()))?;
             x = Tensor::f_cat(&[&x, &skip], 1)?;
-            x = level.res[0].forward_activated(&x, &cond)?;
-            x = level.res[1].forward_activated(&x, &cond)?;
+            x = level.res[0].forward_activated_t(&x, &cond, self.training)?;
+            x = level.res[1].forward_activated_t(&x, &cond, self.training)?;
             x = level.up.forward(&x)?;
         }
         let x = self.final_proj.forward(&self.final_block.forward(&x)?)?;
@@ -488,5 +521,37 @@ mod tests {
         assert!(!serde_json::to_string(&tiny(false)).unwrap().contains("stop_time_cond"));
         let back: ConditionalUnet1DConfig = serde_json::from_str(&serde_json::to_string(&tiny(true)).unwrap()).unwrap();
         assert_eq!(back, tiny(true));
+    }
+
+    #[test]
+    fn dropout_is_active_only_in_training_mode_and_leaves_the_keys_alone() {
+        let _rng = crate::torch_rng_lock();
+        tch::manual_seed(0);
+        let plain = tiny(false);
+        let with = ConditionalUnet1DConfig { dropout: 0.2, ..plain.clone() };
+        let (pvs, dvs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
+        let _a = ConditionalUnet1D::new(&pvs.root(), &plain).unwrap();
+        let mut net = ConditionalUnet1D::new(&dvs.root(), &with).unwrap();
+        let mut pk: Vec<_> = pvs.variables().into_keys().collect();
+        let mut dk: Vec<_> = dvs.variables().into_keys().collect();
+        pk.sort();
+        dk.sort();
+        assert_eq!(pk, dk, "dropout adds no parameters");
+        let x = Tensor::randn([3, 4, 2], (Kind::Float, Device::Cpu));
+        let t = Tensor::from_slice(&[5i64, 1, 30]);
+        let g = Tensor::randn([3, 6], (Kind::Float, Device::Cpu));
+        let run = |n: &ConditionalUnet1D| n.forward(&x, &t, Some(&g)).unwrap();
+        let (e1, e2) = (run(&net), run(&net));
+        assert_eq!(f64::try_from((&e1 - &e2).abs().max()).unwrap(), 0.0, "eval mode is deterministic");
+        net.set_training(true);
+        let (t1, t2) = (run(&net), run(&net));
+        assert!(f64::try_from((&t1 - &t2).abs().max()).unwrap() > 1e-4, "training mode drops units");
+        net.set_training(false);
+        assert_eq!(f64::try_from((&run(&net) - &e1).abs().max()).unwrap(), 0.0);
+        // Written out only when set; out-of-range rates are refused.
+        assert!(!serde_json::to_string(&plain).unwrap().contains("dropout"));
+        assert!(serde_json::to_string(&with).unwrap().contains("\"dropout\":0.2"));
+        assert!(ConditionalUnet1DConfig { dropout: 1.0, ..plain.clone() }.validate().is_err());
+        assert!(ConditionalUnet1DConfig { dropout: -0.1, ..plain }.validate().is_err());
     }
 }

@@ -164,7 +164,8 @@ impl ConsistencyPolicy {
             sw.horizon,
             sw.n_obs_steps
         );
-        let student_unet = ConditionalUnet1DConfig { stop_time_cond: false, ..self.cfg.unet.clone() };
+        // Dropout has no parameters: a student may use it where its teacher did not.
+        let student_unet = ConditionalUnet1DConfig { stop_time_cond: false, dropout: t.unet.dropout, ..self.cfg.unet.clone() };
         anyhow::ensure!(t.unet == student_unet, "the teacher's U-Net {:?} differs from the student's {:?}", t.unet, student_unet);
         anyhow::ensure!(
             t.karras == self.cfg.karras,
@@ -209,6 +210,13 @@ impl ConsistencyPolicy {
         self.chain = sampling.sigmas(&self.karras)?;
         self.cfg.sampling = sampling.clone();
         Ok(())
+    }
+
+    /// Training mode switches the student's dropout on (where `unet.dropout` > 0); the target
+    /// network and the teacher always run in evaluation mode, so the distillation targets are
+    /// deterministic given the noise.
+    pub fn set_training(&mut self, on: bool) {
+        self.net.set_training(on);
     }
 
     /// The σ parameterization.

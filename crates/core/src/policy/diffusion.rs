@@ -82,9 +82,12 @@ impl DiffusionPolicy {
         Ok(Self { cfg, obs_dim, action_dim, vs, net, scheduler, normalizer, training: false })
     }
 
-    /// Training mode switches the transformer's dropout on.
+    /// Training mode switches dropout on (the transformer's; the U-Net's where `unet.dropout` > 0).
     pub fn set_training(&mut self, on: bool) {
         self.training = on;
+        if let NoiseNet::Unet(u) = &mut self.net {
+            u.set_training(on);
+        }
     }
 
     /// Which parameters get weight decay, by variable name, where the network has optimizer

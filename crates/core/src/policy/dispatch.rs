@@ -137,12 +137,15 @@ impl Policy {
         }
     }
 
-    /// Training mode switches dropout on (IBC's energy MLP, the diffusion transformer).
+    /// Training mode switches dropout on (IBC's energy MLP, the diffusion transformer, a U-Net
+    /// with `unet.dropout`).
     pub fn set_training(&mut self, on: bool) {
         match &mut self.model {
             PolicyModel::Unet(p) => p.set_training(on),
             PolicyModel::Ibc(p) => p.set_training(on),
-            PolicyModel::LstmGmm(_) | PolicyModel::Edm(_) | PolicyModel::Consistency(_) => {}
+            PolicyModel::Edm(p) => p.set_training(on),
+            PolicyModel::Consistency(p) => p.set_training(on),
+            PolicyModel::LstmGmm(_) => {}
         }
     }
 

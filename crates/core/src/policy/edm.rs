@@ -168,6 +168,11 @@ impl EdmPolicy {
         &self.karras
     }
 
+    /// Training mode switches the U-Net's dropout on (where `unet.dropout` > 0).
+    pub fn set_training(&mut self, on: bool) {
+        self.net.set_training(on);
+    }
+
     pub fn device(&self) -> Device {
         self.vs.device()
     }

@@ -8,7 +8,9 @@ pub mod edm;
 pub mod ibc;
 pub mod lstm_gmm;
 pub mod runner;
+pub mod sampling;
 
 pub use diffusion::{ActionChunk, DiffusionPolicy};
 pub use dispatch::{Policy, PolicyModel};
 pub use runner::RecedingHorizon;
+pub use sampling::Sampling;

@@ -1,0 +1,158 @@
+//! Batch-1 latency of one policy call (one action chunk), for several checkpoints and inference
+//! settings measured side by side in one run, as a robot's control loop sees it.
+//!
+//! Each (checkpoint, setting) pair is timed in `rounds` alternating rounds of `reps` calls after
+//! one warm-up call, on a fixed all-zero observation window, with libtorch's generator seeded;
+//! the reported figure is the median over rounds of each round's median, so a change of machine
+//! load hits every row alike. The first row is the baseline: every row carries
+//! `baseline_ms / ms` (above 1 means faster than the baseline).
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::diffusion::TorchNoise;
+use crate::policy::{Policy, Sampling};
+use crate::train::saved;
+
+/// Median wall time (ms) of one batch-1 policy call on a fixed observation window, after one
+/// warm-up call.
+pub fn chunk_latency_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> anyhow::Result<f64> {
+    Ok(median(&chunk_times_ms(policy, num_inference_steps, reps)?))
+}
+
+/// The wall times (ms) of `reps` batch-1 calls after one warm-up call, in call order.
+fn chunk_times_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> anyhow::Result<Vec<f64>> {
+    let _rng = crate::torch_rng_lock();
+    tch::manual_seed(0);
+    let obs = tch::Tensor::f_zeros([1, policy.cfg.n_obs_steps as i64, policy.obs_dim as i64], (tch::Kind::Float, policy.device()))?;
+    let mut times = Vec::with_capacity(reps + 1);
+    for _ in 0..reps.max(1) + 1 {
+        let t0 = Instant::now();
+        let chunk = policy.predict_action(&obs, num_inference_steps, &mut TorchNoise)?;
+        let _ = chunk.action.f_sum(tch::Kind::Float)?.double_value(&[]);
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    times.remove(0); // warm-up
+    Ok(times)
+}
+
+/// The median of a non-empty list (the upper one of an even count), NaN when empty.
+pub fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// One timed (checkpoint, inference setting) pair.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct LatencyRow {
+    pub checkpoint: PathBuf,
+    /// The policy kind (`diffusion`, `consistency`, …).
+    pub kind: String,
+    /// The inference setting (`ddim-10`, `cm-1`, …; `default` for a kind's configured one).
+    pub sampler: String,
+    pub params: i64,
+    /// Median over rounds of each round's median, milliseconds per call.
+    pub ms: f64,
+    /// The fastest call seen, milliseconds.
+    pub ms_min: f64,
+    /// Actions one call yields (T_e for chunked policies, 1 for the recurrent one).
+    pub actions_per_call: usize,
+    /// The first row's `ms` divided by this row's.
+    pub speedup_vs_first: f64,
+}
+
+/// What to time.
+pub struct LatencyOptions {
+    pub checkpoints: Vec<PathBuf>,
+    /// Settings per checkpoint, each used where it applies (see [`Sampling::for_kind`]).
+    pub samplers: Vec<Sampling>,
+    pub rounds: usize,
+    pub reps: usize,
+}
+
+/// Loads every checkpoint (EMA weights where kept) and times each applicable setting.
+///
+/// # Errors
+/// A checkpoint that does not load, or a policy call that fails.
+pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
+    anyhow::ensure!(!opts.checkpoints.is_empty(), "bench policy: give at least one --checkpoint");
+    let mut cases: Vec<(PathBuf, Policy, Sampling, usize)> = Vec::new();
+    for path in &opts.checkpoints {
+        let (_, cfg, _) = saved::load_policy(path, true)?;
+        for s in Sampling::for_kind(&opts.samplers, cfg.policy.kind) {
+            // One policy per setting, so that switching settings between rounds costs nothing.
+            let (mut policy, _, _) = saved::load_policy(path, true)?;
+            let steps = policy.apply_sampling(&s, cfg.eval.num_inference_steps)?;
+            cases.push((path.clone(), policy, s, steps));
+        }
+    }
+    let mut round_medians = vec![Vec::new(); cases.len()];
+    let mut mins = vec![f64::INFINITY; cases.len()];
+    for _ in 0..opts.rounds.max(1) {
+        for (k, (_, policy, _, steps)) in cases.iter().enumerate() {
+            let times = chunk_times_ms(policy, *steps, opts.reps)?;
+            mins[k] = times.iter().copied().fold(mins[k], f64::min);
+            round_medians[k].push(median(&times));
+        }
+    }
+    let ms: Vec<f64> = round_medians.iter().map(|m| median(m)).collect();
+    Ok(cases
+        .iter()
+        .enumerate()
+        .map(|(k, (path, policy, s, _))| LatencyRow {
+            checkpoint: path.clone(),
+            kind: policy.kind().name().to_string(),
+            sampler: s.name(),
+            params: policy.num_params(),
+            ms: ms[k],
+            ms_min: mins[k],
+            actions_per_call: if policy.is_recurrent() { 1 } else { policy.cfg.n_action_steps },
+            speedup_vs_first: ms[0] / ms[k],
+        })
+        .collect())
+}
+
+/// The rows as a Markdown table.
+pub fn table(rows: &[LatencyRow]) -> String {
+    let mut s = String::from(
+        "| checkpoint | kind | sampler | params | ms per call (median) | min | actions per call | speed-up vs first row |\n|---|---|---|---:|---:|---:|---:|---:|\n",
+    );
+    for r in rows {
+        s += &format!(
+            "| {} | {} | {} | {:.2}M | {:.2} | {:.2} | {} | {:.1}× |\n",
+            short(&r.checkpoint),
+            r.kind,
+            r.sampler,
+            r.params as f64 / 1e6,
+            r.ms,
+            r.ms_min,
+            r.actions_per_call,
+            r.speedup_vs_first
+        );
+    }
+    s
+}
+
+/// `runs/NAME/checkpoints/latest.safetensors` → `runs/NAME`; other paths as they are.
+pub(crate) fn short(p: &Path) -> String {
+    match (p.file_name().and_then(|f| f.to_str()), p.parent()) {
+        (Some(_), Some(dir)) if dir.ends_with("checkpoints") => dir.parent().unwrap_or(dir).display().to_string(),
+        _ => p.display().to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median_and_short_names() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 3.0);
+        assert!(median(&[]).is_nan());
+        assert_eq!(short(Path::new("runs/a/checkpoints/latest.safetensors")), "runs/a");
+        assert_eq!(short(Path::new("x/model.safetensors")), "x/model.safetensors");
+    }
+}
