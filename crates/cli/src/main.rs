@@ -110,6 +110,26 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// Write a checkpoint in another framework's format: `--format lerobot` writes a LeRobot
+    /// diffusion `pretrained_model/` folder (config.json, model.safetensors, processors).
+    Export {
+        /// A diffpolicy checkpoint (.safetensors) of a U-Net diffusion policy.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Output format (only `lerobot` for now).
+        #[arg(long, default_value = "lerobot")]
+        format: String,
+        /// The new folder to write (it must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// How many trailing observation features are the robot state (observation.state); the
+        /// rest become observation.environment_state. Default: 2 for keypoint Push-T.
+        #[arg(long)]
+        state_dims: Option<usize>,
+        /// Export the raw weights even if the run kept EMA weights.
+        #[arg(long)]
+        no_ema: bool,
+    },
     /// Run a policy offline on recorded observation windows: a LeRobot pretrained_model/ folder or a
     /// diffusion_policy .ckpt; IN holds `observation.*` (or `obs`) windows and optional `noise`, OUT gets `actions`.
     Predict {
@@ -372,6 +392,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Config { config } => print!("{}", config.resolve()?.to_toml()),
         Command::Pusht { command } => pusht(command)?,
+        Command::Export { checkpoint, format, out, state_dims, no_ema } => {
+            anyhow::ensure!(format == "lerobot", "--format {format}: only `lerobot` is supported");
+            let (policy, cfg, _) = saved::load_policy(&checkpoint, !no_ema)?;
+            let opts = diffpolicy::interop::ExportOptions { state_dims };
+            let s = diffpolicy::interop::export_lerobot(&policy, &cfg, &out, &opts)
+                .with_context(|| format!("exporting {} as a LeRobot pretrained_model", checkpoint.display()))?;
+            println!(
+                "wrote {} ({} tensors; observation.state = the last {} observation features, observation.environment_state = the first {})",
+                s.dir.display(),
+                s.tensors,
+                s.state_dims,
+                s.env_dims
+            );
+        }
         Command::Predict { checkpoint, input, output, seed, inference_steps } => {
             let opts = diffpolicy::interop::PredictOptions { seed, num_inference_steps: inference_steps, ..Default::default() };
             let s = diffpolicy::interop::predict_file(&checkpoint, &input, &output, &opts)?;

@@ -145,7 +145,9 @@ pub fn predict_tensors(
         }
         CheckpointFormat::Diffpolicy => {
             let bad = |e: anyhow::Error| InteropError::Format { path: checkpoint.to_path_buf(), msg: format!("{e:#}") };
-            let (policy, _, _) = crate::train::saved::load_policy(checkpoint, true).map_err(bad)?;
+            let (policy, cfg, _) = crate::train::saved::load_policy(checkpoint, true).map_err(bad)?;
+            // The checkpoint's own step count is the one its evaluation used.
+            let steps = steps.unwrap_or(cfg.eval.num_inference_steps);
             let obs = inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input {
                 key: OBS_KEY.into(),
                 msg: format!("missing from the input (a diffpolicy checkpoint reads `obs`, (B, {}, {}))", policy.cfg.n_obs_steps, policy.obs_dim),
@@ -153,7 +155,7 @@ pub fn predict_tensors(
             let obs = obs.f_to_kind(Kind::Float)?.f_to_device(policy.device())?;
             run(&mut |rng| {
                 let mut source = FirstDraw { first: noise.map(Tensor::shallow_clone), rest: rng };
-                let chunk = policy.predict_action(&obs, steps.unwrap_or(0), &mut source).map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
+                let chunk = policy.predict_action(&obs, steps, &mut source).map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
                 Ok(chunk.action)
             })?
         }
