@@ -43,6 +43,17 @@ pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) 
     })
 }
 
+/// The method name of a policy config: as [`policy_name`], with the transformer noise network
+/// named (DP-T) where `policy.network` selects it.
+pub fn method_name(p: &crate::config::PolicyConfig) -> &'static str {
+    match (p.kind, p.network) {
+        (PolicyKind::Diffusion, crate::config::NoiseNetKind::Transformer) => "DP-T (DDPM, transformer)",
+        (PolicyKind::BcMse, crate::config::NoiseNetKind::Transformer) => "BC-MSE (transformer)",
+        (kind, _) => policy_name(kind),
+    }
+}
+
+/// The method name of a policy kind, for tables and progress bars.
 pub fn policy_name(kind: PolicyKind) -> &'static str {
     match kind {
         PolicyKind::Diffusion => "diffusion (DDPM, U-Net)",
