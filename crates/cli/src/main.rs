@@ -539,8 +539,7 @@ fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow:
             policy.set_scheduler(&cfg.policy.scheduler)?;
         }
         Some(s) => {
-            cfg.eval.num_inference_steps = policy.apply_sampling(&Sampling::parse(s)?, cfg.eval.num_inference_steps)?;
-            (cfg.policy.scheduler, cfg.policy.consistency) = (policy.cfg.scheduler.clone(), policy.cfg.consistency.clone());
+            policy.apply_sampling_to(&Sampling::parse(s)?, &mut cfg)?;
         }
         None => {}
     }

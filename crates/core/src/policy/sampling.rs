@@ -123,6 +123,17 @@ impl Policy {
     }
 }
 
+impl Policy {
+    /// [`apply_sampling`](Policy::apply_sampling), with the run config `cfg` (which must be the
+    /// one the policy was loaded with) following: its scheduler, consistency chain and
+    /// `eval.num_inference_steps` describe the setting, so an evaluation records it.
+    pub fn apply_sampling_to(&mut self, s: &Sampling, cfg: &mut crate::config::RunConfig) -> anyhow::Result<()> {
+        cfg.eval.num_inference_steps = self.apply_sampling(s, cfg.eval.num_inference_steps)?;
+        (cfg.policy.scheduler, cfg.policy.consistency) = (self.cfg.scheduler.clone(), self.cfg.consistency.clone());
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
