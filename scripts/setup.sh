@@ -2,7 +2,8 @@
 # Sets everything up on a fresh Debian/Ubuntu machine, idempotently:
 #   1. system packages the build needs (C/C++ compiler, fontconfig for plots), via apt when missing;
 #   2. a Python venv with pip's torch==2.15.0 (libtorch for tch), numpy, safetensors and zarr,
-#      kept outside the clone in ~/.cache/diffpolicy/venv-torch-2.15.0;
+#      and grpcio/protobuf for the Python client, kept outside the clone in
+#      ~/.cache/diffpolicy/venv-torch-2.15.0;
 #   3. the `.libtorch` link that .cargo/config.toml points LIBTORCH at;
 #   4. a release build of the `diffpolicy` binary.
 # Options: --no-build skips step 4.
@@ -31,6 +32,12 @@ if [ ! -f "$VENV/.complete" ]; then
   "$PY" -m pip install -q --upgrade pip
   "$PY" -m pip install -q "torch==$TORCH_VERSION" numpy safetensors "zarr==2.18.7" numcodecs
   touch "$VENV/.complete"
+fi
+# The Python client's runtime (clients/python) and its code generator, in the same venv.
+if [ ! -f "$VENV/.complete-grpc" ]; then
+  echo "setup: installing grpcio and protobuf for the Python client"
+  "$PY" -m pip install -q "grpcio>=1.86.0" "protobuf>=7.35.1" "grpcio-tools>=1.86.0"
+  touch "$VENV/.complete-grpc"
 fi
 TORCH_DIR="$("$PY" -c 'import os, torch; print(os.path.dirname(torch.__file__))')"
 ln -sfn "$TORCH_DIR" "$ROOT/.libtorch"

@@ -4,7 +4,7 @@
 //!
 //! With `DIFFPOLICY_CUDA=1`, `libtorch_cuda.so` is linked even though no symbol of it is used
 //! directly (otherwise `--as-needed` drops it and libtorch sees no CUDA device).
-fn main() {
+pub fn main() {
     println!("cargo:rerun-if-env-changed=DIFFPOLICY_CUDA");
     if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{lib}");

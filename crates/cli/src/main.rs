@@ -149,6 +149,9 @@ enum Command {
         #[arg(long)]
         inference_steps: Option<usize>,
     },
+    /// Serve a policy over gRPC (proto/diffpolicy/v1/policy.proto): sessions with receding-horizon
+    /// queues, batched network calls, optional temporal ensembling. Stops cleanly on SIGINT/SIGTERM.
+    Serve(ServeArgs),
     /// The Push-T environment: replay recorded actions, render episode videos, generate expert demos.
     Pusht {
         #[command(subcommand)]
@@ -317,6 +320,80 @@ impl ConfigArgs {
     }
 }
 
+/// `diffpolicy serve`'s flags (defaults: [`diffpolicy_serve::ServeConfig::default`]).
+#[derive(clap::Args, Debug)]
+struct ServeArgs {
+    /// A diffpolicy .safetensors checkpoint, a LeRobot `pretrained_model/` directory or a diffusion_policy `.ckpt`.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Address to listen on (port 0: any free port; the bound address is printed).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: std::net::SocketAddr,
+    /// Denoising steps per chunk (default: the checkpoint's).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Named inference setting for diffpolicy checkpoints: ddpm-N, ddim-N, cm-1, cm-3, heun.
+    #[arg(long)]
+    sampler: Option<String>,
+    /// Most requests served by one network call.
+    #[arg(long, default_value_t = 32)]
+    max_batch: usize,
+    /// Longest wait, in milliseconds, for requests already arriving before a partial batch runs.
+    #[arg(long, default_value_t = 2.0)]
+    batch_wait_ms: f64,
+    /// Requests allowed to wait for the model; more get RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = 256)]
+    max_queue: usize,
+    /// Open sessions allowed (sessions idle for 10 minutes are evicted to make room).
+    #[arg(long, default_value_t = 1024)]
+    max_sessions: usize,
+    /// Largest request decoded, in bytes.
+    #[arg(long, default_value_t = 4 << 20)]
+    max_message_bytes: usize,
+    /// ACT-style temporal ensembling with this coefficient (ACT uses 0.01): predict at every step
+    /// and average the overlapping chunks. Off by default.
+    #[arg(long)]
+    temporal_ensemble: Option<f64>,
+    /// Seed of the noise for requests that bring none.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// libtorch threads for the network.
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(a.batch_wait_ms >= 0.0 && a.batch_wait_ms.is_finite(), "--batch-wait-ms must be a non-negative number");
+    anyhow::ensure!(a.max_batch >= 1 && a.max_queue >= 1 && a.max_sessions >= 1, "--max-batch, --max-queue and --max-sessions must be at least 1");
+    let cfg = diffpolicy_serve::ServeConfig {
+        checkpoint: a.checkpoint,
+        listen: a.listen,
+        num_inference_steps: a.steps,
+        sampler: a.sampler,
+        max_batch: a.max_batch,
+        batch_wait: std::time::Duration::from_secs_f64(a.batch_wait_ms / 1000.0),
+        max_queue: a.max_queue,
+        max_sessions: a.max_sessions,
+        max_message_bytes: a.max_message_bytes,
+        temporal_ensemble: a.temporal_ensemble,
+        seed: a.seed,
+        threads: a.threads,
+        ..Default::default()
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(diffpolicy_serve::serve(
+        cfg,
+        |addr, info| {
+            let feats: Vec<String> = info.features.iter().map(|f| format!("{} {:?} {}", f.key, f.shape, f.dtype)).collect();
+            println!("serving {} ({}), {} steps per chunk; features: {}", info.policy, info.format, info.num_inference_steps, feats.join(", "));
+            println!("listening on {addr}");
+        },
+        diffpolicy_serve::service::shutdown_signal(),
+    ))?;
+    println!("server stopped");
+    Ok(())
+}
+
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
@@ -406,6 +483,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.env_dims
             );
         }
+        Command::Serve(args) => serve(args)?,
         Command::Predict { checkpoint, input, output, seed, inference_steps } => {
             let opts = diffpolicy::interop::PredictOptions { seed, num_inference_steps: inference_steps, ..Default::default() };
             let s = diffpolicy::interop::predict_file(&checkpoint, &input, &output, &opts)?;

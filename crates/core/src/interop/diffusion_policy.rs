@@ -277,6 +277,22 @@ impl DpLowdimPolicy {
         num_inference_steps: Option<usize>,
         step_noise: &mut dyn NoiseSource,
     ) -> Result<Tensor, InteropError> {
+        let seq = self.predict_sequence(obs, noise, num_inference_steps, step_noise)?;
+        Ok(seq.f_narrow(1, self.config.first_action_step(), self.config.n_action_steps)?)
+    }
+
+    /// The whole unnormalized denoised sequence (`predict_action(...)["action_pred"]`);
+    /// [`Self::predict`] keeps its executable steps.
+    ///
+    /// # Shapes
+    /// as [`Self::predict`], but returns (B, horizon, Da).
+    pub fn predict_sequence(
+        &self,
+        obs: &Tensor,
+        noise: Option<&Tensor>,
+        num_inference_steps: Option<usize>,
+        step_noise: &mut dyn NoiseSource,
+    ) -> Result<Tensor, InteropError> {
         let c = &self.config;
         let size = obs.size();
         if size.len() != 3 || size[1] < c.n_obs_steps || size[2] != c.obs_dim {
@@ -289,8 +305,7 @@ impl DpLowdimPolicy {
             let cond = self.normalizer.normalize("obs", &obs).map_err(norm_err)?.f_reshape([b, -1])?;
             let steps = num_inference_steps.unwrap_or(c.scheduler.default_inference_steps());
             let x = sample_chunk(&self.scheduler, &self.unet, &cond, noise, [b, c.horizon, c.action_dim], steps, step_noise)?;
-            let chunk = x.f_narrow(1, c.first_action_step(), c.n_action_steps)?;
-            self.normalizer.unnormalize("action", &chunk).map_err(norm_err)
+            self.normalizer.unnormalize("action", &x).map_err(norm_err)
         })
     }
 }

@@ -977,12 +977,27 @@ impl LeRobotDiffusion {
         num_inference_steps: Option<usize>,
         step_noise: &mut dyn NoiseSource,
     ) -> Result<Tensor, InteropError> {
+        let seq = self.predict_sequence(obs, noise, num_inference_steps, step_noise)?;
+        Ok(seq.f_narrow(1, self.config.n_obs_steps - 1, self.config.n_action_steps)?)
+    }
+
+    /// The whole unnormalized predicted sequence; [`Self::predict`] keeps its executable
+    /// steps `[n_obs_steps − 1, n_obs_steps − 1 + n_action_steps)`.
+    ///
+    /// # Shapes
+    /// as [`Self::predict`], but returns (B, horizon, Da).
+    pub fn predict_sequence(
+        &self,
+        obs: &BTreeMap<String, Tensor>,
+        noise: Option<&Tensor>,
+        num_inference_steps: Option<usize>,
+        step_noise: &mut dyn NoiseSource,
+    ) -> Result<Tensor, InteropError> {
         tch::no_grad(|| {
             let normalized = self.normalize_inputs(obs)?;
             let cond = self.global_cond(&normalized)?;
             let x0 = self.sample_normalized(&cond, noise, num_inference_steps.unwrap_or(self.config.num_inference_steps()), step_noise)?;
-            let chunk = x0.f_narrow(1, self.config.n_obs_steps - 1, self.config.n_action_steps)?;
-            self.unnormalizer.unnormalize(ACTION_KEY, &chunk)
+            self.unnormalizer.unnormalize(ACTION_KEY, &x0)
         })
     }
 }

@@ -13,11 +13,13 @@ use std::path::PathBuf;
 pub mod diffusion_policy;
 pub mod lerobot;
 pub mod lerobot_export;
+pub mod loaded;
 pub mod predict;
 
 pub use diffusion_policy::{DpLowdimConfig, DpLowdimPolicy};
 pub use lerobot::{LeRobotConfig, LeRobotDiffusion, LeRobotNormalizer};
 pub use lerobot_export::{export_lerobot, ExportOptions, ExportSummary};
+pub use loaded::{FeatureDtype, FeatureSpec, LoadedPolicy, PolicySpec, Prediction};
 pub use predict::{predict_file, predict_tensors, CheckpointFormat, PredictOptions, PredictSummary};
 
 /// Errors from reading a foreign checkpoint or running it.

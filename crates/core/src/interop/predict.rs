@@ -20,8 +20,8 @@ use std::path::Path;
 
 use tch::{Device, Kind, Tensor};
 
-use super::diffusion_policy::{DpLowdimPolicy, OBS_KEY};
-use super::lerobot::{LeRobotDiffusion, CONFIG_FILE, MODEL_FILE};
+use super::lerobot::{CONFIG_FILE, MODEL_FILE};
+use super::loaded::LoadedPolicy;
 use super::InteropError;
 use crate::diffusion::TorchNoise;
 use crate::nn::{read_safetensors, save_safetensors_atomic};
@@ -116,51 +116,14 @@ pub fn predict_tensors(
     inputs: &BTreeMap<String, Tensor>,
     opts: &PredictOptions,
 ) -> Result<(Tensor, CheckpointFormat), InteropError> {
-    let format = CheckpointFormat::detect(checkpoint)?;
-    let noise = inputs.get(NOISE_KEY);
-    let steps = opts.num_inference_steps;
-    let run = |f: &mut dyn FnMut(&mut TorchNoise) -> Result<Tensor, InteropError>| {
-        let _rng = crate::torch_rng_lock();
-        tch::manual_seed(opts.seed as i64);
-        f(&mut TorchNoise)
-    };
-    let actions = match format {
-        CheckpointFormat::LeRobot => {
-            let policy = LeRobotDiffusion::load(checkpoint, opts.device)?;
-            let obs: BTreeMap<String, Tensor> =
-                inputs.iter().filter(|(k, _)| k.as_str() != NOISE_KEY).map(|(k, t)| (k.clone(), t.shallow_clone())).collect();
-            run(&mut |rng| policy.predict(&obs, noise, steps, rng))?
-        }
-        CheckpointFormat::DiffusionPolicyCkpt | CheckpointFormat::DiffusionPolicyConverted => {
-            let policy = if format == CheckpointFormat::DiffusionPolicyCkpt {
-                DpLowdimPolicy::load_ckpt(checkpoint, opts.device)?
-            } else {
-                DpLowdimPolicy::load_converted(checkpoint, opts.device)?
-            };
-            let obs = inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input {
-                key: OBS_KEY.into(),
-                msg: "missing from the input (a diffusion_policy low-dim policy reads `obs`)".into(),
-            })?;
-            run(&mut |rng| policy.predict(obs, noise, steps, rng))?
-        }
-        CheckpointFormat::Diffpolicy => {
-            let bad = |e: anyhow::Error| InteropError::Format { path: checkpoint.to_path_buf(), msg: format!("{e:#}") };
-            let (policy, cfg, _) = crate::train::saved::load_policy(checkpoint, true).map_err(bad)?;
-            // The checkpoint's own step count is the one its evaluation used.
-            let steps = steps.unwrap_or(cfg.eval.num_inference_steps);
-            let obs = inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input {
-                key: OBS_KEY.into(),
-                msg: format!("missing from the input (a diffpolicy checkpoint reads `obs`, (B, {}, {}))", policy.cfg.n_obs_steps, policy.obs_dim),
-            })?;
-            let obs = obs.f_to_kind(Kind::Float)?.f_to_device(policy.device())?;
-            run(&mut |rng| {
-                let mut source = FirstDraw { first: noise.map(Tensor::shallow_clone), rest: rng };
-                let chunk = policy.predict_action(&obs, steps, &mut source).map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
-                Ok(chunk.action)
-            })?
-        }
-    };
-    Ok((actions, format))
+    let policy = LoadedPolicy::load(checkpoint, opts.device, opts.num_inference_steps)?;
+    let obs: BTreeMap<String, Tensor> =
+        inputs.iter().filter(|(k, _)| k.as_str() != NOISE_KEY).map(|(k, t)| (k.clone(), t.shallow_clone())).collect();
+    let _rng = crate::torch_rng_lock();
+    tch::manual_seed(opts.seed as i64);
+    let mut source = FirstDraw { first: inputs.get(NOISE_KEY).map(Tensor::shallow_clone), rest: &mut TorchNoise };
+    let prediction = policy.predict(&obs, &mut source)?;
+    Ok((prediction.action, policy.spec().format))
 }
 
 /// Reads `input`, predicts, and writes `actions` to `output` (atomically).

@@ -1,0 +1,139 @@
+"""`Client`: sessions, actions and chunks from a diffpolicy server, with numpy in and out."""
+from __future__ import annotations
+
+import uuid
+from typing import Mapping, Optional, Sequence
+
+import grpc
+import numpy as np
+
+from ._proto import policy_pb2 as pb
+from ._proto import policy_pb2_grpc as pb_grpc
+
+
+class PolicyError(RuntimeError):
+    """A request the server refused; `code` is the grpc.StatusCode, `details` names the field."""
+
+    def __init__(self, code: grpc.StatusCode, details: str):
+        super().__init__(f"{code.name}: {details}")
+        self.code = code
+        self.details = details
+
+
+def _call(fn, request, timeout):
+    try:
+        return fn(request, timeout=timeout)
+    except grpc.RpcError as e:  # a status from the server, or the connection failing
+        raise PolicyError(e.code(), e.details()) from None
+
+
+def _tensor(a: np.ndarray) -> pb.Tensor:
+    if a.dtype == np.uint8:
+        dtype, data = pb.DTYPE_UINT8, a
+    elif a.dtype == np.float64:
+        dtype, data = pb.DTYPE_FLOAT64, a.astype("<f8", copy=False)
+    else:
+        dtype, data = pb.DTYPE_FLOAT32, a.astype("<f4", copy=False)
+    return pb.Tensor(shape=list(a.shape), dtype=dtype, data=np.ascontiguousarray(data).tobytes())
+
+
+def _array(t: pb.Tensor) -> np.ndarray:
+    kinds = {pb.DTYPE_FLOAT32: "<f4", pb.DTYPE_FLOAT64: "<f8", pb.DTYPE_UINT8: "u1"}
+    return np.frombuffer(t.data, dtype=kinds[t.dtype]).reshape(tuple(t.shape)).copy()
+
+
+class Client:
+    """One connection to a policy server, and one session on it.
+
+    Observations are dicts of numpy arrays keyed as `info()["features"]` lists them, in raw
+    units. Images may be uint8 HWC arrays (sent as raw bytes), JPEG bytes, or float CHW arrays
+    in [0, 1]; vectors are float arrays of the feature's shape.
+    """
+
+    def __init__(self, addr: str = "127.0.0.1:50051", session: Optional[str] = None,
+                 timeout: Optional[float] = 30.0, max_message_bytes: int = 64 << 20):
+        self.addr = addr
+        self.session = session or uuid.uuid4().hex
+        self.timeout = timeout
+        opts = [("grpc.max_send_message_length", max_message_bytes),
+                ("grpc.max_receive_message_length", max_message_bytes)]
+        self._channel = grpc.insecure_channel(addr, options=opts)
+        self._stub = pb_grpc.PolicyServiceStub(self._channel)
+        self._info: Optional[dict] = None
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def info(self) -> dict:
+        """The policy's features (key, shape, dtype), action shape, windows and model hash."""
+        r = _call(self._stub.Info, pb.InfoRequest(), self.timeout)
+        self._info = {
+            "features": [{"key": f.key, "shape": tuple(f.shape), "dtype": f.dtype} for f in r.features],
+            "action_shape": tuple(r.action_shape),
+            "n_obs_steps": r.n_obs_steps,
+            "horizon": r.horizon,
+            "n_action_steps": r.n_action_steps,
+            "num_inference_steps": r.num_inference_steps,
+            "model_hash": r.model_hash,
+            "format": r.format,
+            "policy": r.policy,
+            "temporal_ensemble_coeff": r.temporal_ensemble_coeff,
+            "max_batch": r.max_batch,
+            "max_message_bytes": r.max_message_bytes,
+        }
+        return self._info
+
+    def reset(self, session: Optional[str] = None) -> None:
+        """Starts a new episode: the server empties this session's queues."""
+        if session is not None:
+            self.session = session
+        _call(self._stub.Reset, pb.ResetRequest(session=self.session), self.timeout)
+
+    def act(self, obs: Mapping[str, object], seed: Optional[int] = None) -> np.ndarray:
+        """Sends this step's observation; returns the action to execute now, (action_dim,)."""
+        req = pb.ActRequest(session=self.session, observation=self._observation(obs))
+        if seed is not None:
+            req.seed = seed
+        r = _call(self._stub.Act, req, self.timeout)
+        self.last_response = r
+        return np.asarray(r.action, dtype=np.float32)
+
+    def predict_chunk(self, window: Sequence[Mapping[str, object]], seed: Optional[int] = None,
+                      noise: Optional[np.ndarray] = None, full: bool = False):
+        """Stateless: the chunk for n_obs_steps observations (oldest first), (n_action_steps,
+        action_dim); with `full`, also the whole predicted sequence (horizon, action_dim)."""
+        req = pb.PredictChunkRequest(window=[self._observation(o) for o in window])
+        if seed is not None:
+            req.seed = seed
+        if noise is not None:
+            req.noise.CopyFrom(_tensor(np.asarray(noise, dtype=np.float32)))
+        r = _call(self._stub.PredictChunk, req, self.timeout)
+        self.last_response = r
+        actions = _array(r.actions)
+        return (actions, _array(r.action_pred)) if full else actions
+
+    def _observation(self, obs: Mapping[str, object]) -> pb.Observation:
+        if self._info is None:
+            self.info()
+        images = {f["key"]: f["shape"] for f in self._info["features"] if f["dtype"] == "image"}
+        out = pb.Observation()
+        for key, value in obs.items():
+            v = out.features[key]
+            if isinstance(value, (bytes, bytearray)):  # a JPEG file
+                v.image.jpeg = bytes(value)
+                continue
+            a = np.asarray(value)
+            if key in images and a.dtype == np.uint8 and a.ndim == 3 and a.shape[-1] == images[key][0] \
+                    and a.shape[:2] == tuple(images[key][1:]):
+                h, w, c = a.shape
+                v.image.height, v.image.width, v.image.channels = h, w, c
+                v.image.data = np.ascontiguousarray(a).tobytes()
+            else:
+                v.tensor.CopyFrom(_tensor(a))
+        return out

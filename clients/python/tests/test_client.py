@@ -1,0 +1,122 @@
+"""The Python client against a real `diffpolicy serve`, started here on a free port.
+
+Needs DIFFPOLICY_BIN (the `diffpolicy` binary; `cargo test` sets it) and the shared fixtures
+(DIFFPOLICY_FIXTURES, default ../shared/fixtures beside the repository). The policy is the
+LeRobot fixture checkpoint (state + one 96x96 camera, DDIM 10 steps).
+"""
+import os
+import subprocess
+import sys
+import threading
+import unittest
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from diffpolicy_client import Client, PolicyError  # noqa: E402
+
+import grpc  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[3]
+FIXTURES = Path(os.environ.get("DIFFPOLICY_FIXTURES", ROOT.parent / "shared" / "fixtures"))
+CHECKPOINT = FIXTURES / "lerobot_diffusion_small" / "pretrained_model"
+IO = FIXTURES / "lerobot_diffusion_small" / "io.safetensors"
+
+
+def start_server(*extra):
+    binary = os.environ.get("DIFFPOLICY_BIN")
+    if not binary:
+        raise RuntimeError("set DIFFPOLICY_BIN to the diffpolicy binary (cargo test does)")
+    if not CHECKPOINT.is_dir():
+        raise FileNotFoundError(f"fixture missing: {CHECKPOINT}")
+    proc = subprocess.Popen([binary, "serve", "--checkpoint", str(CHECKPOINT), "--listen", "127.0.0.1:0",
+                             "--threads", "1", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith("listening on "):
+            addr = line.split()[-1]
+            # Keep draining stdout so the server never blocks on a full pipe.
+            threading.Thread(target=proc.stdout.read, daemon=True).start()
+            return proc, addr
+    raise RuntimeError(f"the server exited before listening: {proc.stderr.read()}")
+
+
+class ClientTest(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.proc, cls.addr = start_server()
+        from safetensors.numpy import load_file
+        cls.io = load_file(str(IO))
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.proc.terminate()
+        cls.proc.wait(timeout=30)
+
+    def obs(self, step=1):
+        return {"observation.state": self.io["raw.observation.state"][0, step],
+                "observation.image": self.io["raw.observation.image"][0, step]}
+
+    def test_info(self):
+        with Client(self.addr) as c:
+            info = c.info()
+        keys = {f["key"]: f for f in info["features"]}
+        self.assertEqual(keys["observation.state"]["shape"], (2,))
+        self.assertEqual(keys["observation.image"]["dtype"], "image")
+        self.assertEqual((info["n_obs_steps"], info["horizon"], info["n_action_steps"]), (2, 16, 8))
+        self.assertEqual(info["action_shape"], (2,))
+        self.assertEqual(len(info["model_hash"]), 64)
+
+    def test_chunk_reproduces_the_reference_actions(self):
+        window = [self.obs(0), self.obs(1)]
+        with Client(self.addr) as c:
+            actions = c.predict_chunk(window, noise=self.io["noise"][0])
+        # Pixels (~400): float32 at batch 1 lands within a few ulp of the reference's batch.
+        np.testing.assert_allclose(actions, self.io["expected.actions"][0], rtol=1e-5, atol=1e-4)
+        # Not vacuous: other noise, other actions.
+        other = Client(self.addr).predict_chunk(window, noise=self.io["noise"][0][::-1])
+        self.assertGreater(np.abs(other - actions).max(), 1e-2)
+
+    def test_act_keeps_the_receding_horizon(self):
+        with Client(self.addr) as c:
+            c.reset()
+            predicted = []
+            for _ in range(9):
+                a = c.act(self.obs(), seed=3)
+                self.assertEqual(a.shape, (2,))
+                predicted.append(c.last_response.predicted)
+            self.assertEqual(predicted, [True] + [False] * 7 + [True])
+
+    def test_seeded_act_matches_the_chunk_of_the_first_window(self):
+        with Client(self.addr) as c:
+            c.reset()
+            first = [c.act(self.obs(), seed=11) for _ in range(8)]
+            chunk = c.predict_chunk([self.obs(), self.obs()], seed=11)
+        np.testing.assert_allclose(np.stack(first), chunk, atol=1e-6)
+
+    def test_uint8_hwc_images_equal_their_float_chw_values(self):
+        img = (self.io["raw.observation.image"][0, 1] * 255).round().astype(np.uint8)  # CHW
+        hwc = np.ascontiguousarray(img.transpose(1, 2, 0))
+        state = self.io["raw.observation.state"][0, 1]
+        noise = self.io["noise"][0]
+        with Client(self.addr) as c:
+            a = c.predict_chunk([{"observation.state": state, "observation.image": hwc}] * 2, noise=noise)
+            b = c.predict_chunk([{"observation.state": state, "observation.image": img.astype(np.float32) / 255}] * 2, noise=noise)
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+    def test_errors_name_the_field_and_the_server_keeps_serving(self):
+        with Client(self.addr) as c:
+            with self.assertRaises(PolicyError) as e:
+                c.act(self.obs())  # this session was never reset
+            self.assertEqual(e.exception.code, grpc.StatusCode.NOT_FOUND)
+            c.reset()
+            bad = dict(self.obs(), **{"observation.state": np.zeros(3, np.float32)})
+            with self.assertRaises(PolicyError) as e:
+                c.act(bad)
+            self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
+            self.assertIn("observation.state", e.exception.details)
+            self.assertEqual(c.act(self.obs()).shape, (2,))
+
+
+if __name__ == "__main__":
+    unittest.main()

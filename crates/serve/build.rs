@@ -1,0 +1,15 @@
+//! Compiles `proto/diffpolicy/v1/policy.proto` with protox (a pure-Rust protobuf compiler, so
+//! no `protoc` is needed) and generates the tonic server and client.
+//! It also bakes libtorch's rpath into the tests, as the other crates do (core's build.rs).
+#[path = "../core/build.rs"]
+mod libtorch_rpath;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    libtorch_rpath::main();
+    let proto_dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../proto");
+    let file = proto_dir.join("diffpolicy/v1/policy.proto");
+    println!("cargo:rerun-if-changed={}", file.display());
+    let fds = protox::compile([&file], [&proto_dir])?;
+    tonic_prost_build::configure().btree_map(".").compile_fds(fds)?;
+    Ok(())
+}

@@ -1,0 +1,260 @@
+//! The model thread and its bounded request queue.
+//!
+//! libtorch calls block, so the policy lives on one OS thread. Handlers hand it a
+//! [`ChunkRequest`] through a bounded channel (a full queue is RESOURCE_EXHAUSTED, never
+//! unbounded memory) and await the reply. The thread takes the first waiting request, every
+//! request already queued behind it, and, while more requests are being received by the
+//! handlers, waits up to `batch_wait` for them; then it stacks the windows into one batch
+//! (≤ `max_batch`) and makes one network call.
+//!
+//! Each request carries its own seed: the noise of item i is drawn from its own ChaCha stream,
+//! so a seeded request gets the same actions alone or in any batch.
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use diffpolicy::diffusion::{DiffusionError, NoiseSource};
+use diffpolicy::interop::{LoadedPolicy, PolicySpec};
+use diffpolicy::policy::sampling::Sampling;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use tch::{Device, Kind, Tensor};
+use tokio::sync::oneshot;
+use tonic::Status;
+
+use crate::config::ServeConfig;
+
+/// One window to predict from.
+pub struct ChunkRequest {
+    /// Each feature's window, (T_o, …), raw.
+    pub inputs: BTreeMap<String, Tensor>,
+    /// Seeds this item's noise.
+    pub seed: u64,
+    /// This item's x_T, (horizon·Da) values, when the request brings it.
+    pub initial_noise: Option<Vec<f32>>,
+    reply: oneshot::Sender<Result<ChunkReply, Status>>,
+}
+
+/// One window's prediction.
+#[derive(Debug, Clone)]
+pub struct ChunkReply {
+    /// (n_action_steps, Da), row-major, raw.
+    pub action: Vec<f32>,
+    /// (horizon, Da), row-major, raw.
+    pub action_pred: Vec<f32>,
+    /// How many requests the network call served.
+    pub batch_size: usize,
+    /// How long the call took, in microseconds.
+    pub compute_us: u64,
+}
+
+/// What the model thread reports once it has loaded the checkpoint.
+#[derive(Debug, Clone)]
+pub struct Loaded {
+    pub spec: PolicySpec,
+}
+
+/// The handlers' side of the model thread.
+pub struct Batcher {
+    tx: SyncSender<ChunkRequest>,
+    max_queue: usize,
+    /// Requests being received by handlers (entered, not yet answered): the model thread waits
+    /// for them to join a batch.
+    pub in_flight: Arc<AtomicUsize>,
+    next_seed: AtomicU64,
+    base_seed: u64,
+}
+
+impl Batcher {
+    /// Loads the checkpoint on a new model thread and starts serving it.
+    ///
+    /// # Errors
+    /// The checkpoint cannot be loaded, or `cfg.sampler` does not apply to it.
+    pub fn start(cfg: &ServeConfig) -> anyhow::Result<(Self, Loaded)> {
+        let (tx, rx) = sync_channel::<ChunkRequest>(cfg.max_queue);
+        let (ready_tx, ready_rx) = sync_channel::<anyhow::Result<Loaded>>(1);
+        let in_flight = Arc::new(AtomicUsize::new(0));
+        let worker = Worker { max_batch: cfg.max_batch.max(1), batch_wait: cfg.batch_wait, in_flight: in_flight.clone() };
+        let cfg2 = cfg.clone();
+        std::thread::Builder::new().name("diffpolicy-model".into()).spawn(move || {
+            if let Some(n) = cfg2.threads {
+                tch::set_num_threads(n as i32);
+            }
+            match load(&cfg2) {
+                Ok(policy) => {
+                    let _ = ready_tx.send(Ok(Loaded { spec: policy.spec().clone() }));
+                    worker.run(&policy, &rx);
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                }
+            }
+        })?;
+        let loaded = ready_rx.recv().map_err(|_| anyhow::anyhow!("the model thread stopped while loading"))??;
+        Ok((Self { tx, max_queue: cfg.max_queue, in_flight, next_seed: AtomicU64::new(0), base_seed: cfg.seed }, loaded))
+    }
+
+    /// A seed for a request that brings none: the server's seed and a counter, mixed.
+    pub fn fresh_seed(&self) -> u64 {
+        splitmix64(self.base_seed ^ splitmix64(self.next_seed.fetch_add(1, Ordering::Relaxed)))
+    }
+
+    /// Predicts from one window (each feature (T_o, …)).
+    ///
+    /// # Errors
+    /// RESOURCE_EXHAUSTED when `max_queue` requests already wait; UNAVAILABLE when the model
+    /// thread has stopped; INTERNAL when the network call fails.
+    pub async fn predict(&self, inputs: BTreeMap<String, Tensor>, seed: u64, initial_noise: Option<Vec<f32>>) -> Result<ChunkReply, Status> {
+        let (reply, rx) = oneshot::channel();
+        match self.tx.try_send(ChunkRequest { inputs, seed, initial_noise, reply }) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => {
+                return Err(Status::resource_exhausted(format!(
+                    "server busy: {} requests already wait for the model (--max-queue); retry later",
+                    self.max_queue
+                )))
+            }
+            Err(TrySendError::Disconnected(_)) => return Err(Status::unavailable("the model thread has stopped")),
+        }
+        rx.await.map_err(|_| Status::unavailable("the model thread dropped the request"))?
+    }
+}
+
+fn load(cfg: &ServeConfig) -> anyhow::Result<LoadedPolicy> {
+    let mut policy = LoadedPolicy::load(&cfg.checkpoint, Device::cuda_if_available(), cfg.num_inference_steps)?;
+    if let Some(name) = &cfg.sampler {
+        let s = Sampling::parse(name)?;
+        let configured = policy.spec().num_inference_steps;
+        let p = policy
+            .diffpolicy_mut()
+            .ok_or_else(|| anyhow::anyhow!("--sampler applies to diffpolicy checkpoints; use --steps for {}", cfg.checkpoint.display()))?;
+        let steps = p.apply_sampling(&s, configured)?;
+        policy.set_num_inference_steps(cfg.num_inference_steps.unwrap_or(steps));
+    }
+    Ok(policy)
+}
+
+struct Worker {
+    max_batch: usize,
+    batch_wait: Duration,
+    in_flight: Arc<AtomicUsize>,
+}
+
+impl Worker {
+    fn run(&self, policy: &LoadedPolicy, rx: &Receiver<ChunkRequest>) {
+        while let Ok(first) = rx.recv() {
+            let mut batch = vec![first];
+            let deadline = Instant::now() + self.batch_wait;
+            while batch.len() < self.max_batch {
+                if let Ok(r) = rx.try_recv() {
+                    batch.push(r);
+                    continue;
+                }
+                // Nobody else is being received: run now rather than wait for nothing.
+                let now = Instant::now();
+                if self.in_flight.load(Ordering::Acquire) <= batch.len() || now >= deadline {
+                    break;
+                }
+                match rx.recv_timeout((deadline - now).min(Duration::from_micros(100))) {
+                    Ok(r) => batch.push(r),
+                    Err(RecvTimeoutError::Timeout) => {}
+                    Err(RecvTimeoutError::Disconnected) => break,
+                }
+            }
+            // Requests whose caller went away need no work.
+            batch.retain(|r| !r.reply.is_closed());
+            if batch.is_empty() {
+                continue;
+            }
+            let t0 = Instant::now();
+            let result = predict_batch(policy, &batch);
+            let compute_us = t0.elapsed().as_micros() as u64;
+            let n = batch.len();
+            match result {
+                Ok(replies) => {
+                    for (r, (action, action_pred)) in batch.into_iter().zip(replies) {
+                        let _ = r.reply.send(Ok(ChunkReply { action, action_pred, batch_size: n, compute_us }));
+                    }
+                }
+                Err(e) => {
+                    tracing::warn!("policy call failed for a batch of {n}: {e:#}");
+                    for r in batch {
+                        let _ = r.reply.send(Err(Status::internal(format!("the policy failed: {e:#}"))));
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One network call over the batch; each item's (action, action_pred).
+fn predict_batch(policy: &LoadedPolicy, batch: &[ChunkRequest]) -> anyhow::Result<Vec<(Vec<f32>, Vec<f32>)>> {
+    let spec = policy.spec();
+    let mut inputs = BTreeMap::new();
+    for f in &spec.features {
+        let items: Vec<&Tensor> = batch.iter().filter_map(|r| r.inputs.get(&f.key)).collect();
+        anyhow::ensure!(items.len() == batch.len(), "feature `{}` is missing from a request", f.key);
+        inputs.insert(f.key.clone(), Tensor::f_stack(&items, 0)?);
+    }
+    let mut noise = PerItemNoise {
+        rngs: batch.iter().map(|r| ChaCha8Rng::seed_from_u64(r.seed)).collect(),
+        first: Some(batch.iter().map(|r| r.initial_noise.clone()).collect()),
+    };
+    let pred = policy.predict(&inputs, &mut noise)?;
+    let action = to_vec(&pred.action)?;
+    let action_pred = to_vec(&pred.action_pred)?;
+    let (na, np) = (action.len() / batch.len(), action_pred.len() / batch.len());
+    Ok((0..batch.len()).map(|i| (action[i * na..(i + 1) * na].to_vec(), action_pred[i * np..(i + 1) * np].to_vec())).collect())
+}
+
+/// Noise whose item i (the first dimension) comes from its own generator, so a sample does not
+/// depend on the rest of its batch; the first draw (x_T) of an item may be given instead.
+pub struct PerItemNoise {
+    pub rngs: Vec<ChaCha8Rng>,
+    /// Per item, the values of the first draw, if given (taken by the first draw).
+    pub first: Option<Vec<Option<Vec<f32>>>>,
+}
+
+impl NoiseSource for PerItemNoise {
+    fn randn(&mut self, shape: &[i64], kind: Kind, device: Device) -> Result<Tensor, DiffusionError> {
+        let b = self.rngs.len();
+        let total: i64 = shape.iter().product();
+        let mut values = Vec::with_capacity(total.max(0) as usize);
+        if shape.first().is_some_and(|&d| d as usize == b) && b > 0 {
+            let per = total as usize / b;
+            let mut given = self.first.take().unwrap_or_default();
+            given.resize(b, None);
+            for (rng, first) in self.rngs.iter_mut().zip(given) {
+                match first {
+                    Some(v) if v.len() == per => values.extend(v),
+                    Some(v) => {
+                        return Err(DiffusionError::Shape { what: "request `noise`", expected: format!("{per} values ({shape:?} per item)"), got: vec![v.len() as i64] })
+                    }
+                    None => values.extend((0..per).map(|_| -> f32 { StandardNormal.sample(rng) })),
+                }
+            }
+        } else if let Some(rng) = self.rngs.first_mut() {
+            // Not batch-major: one stream for the whole draw.
+            values.extend((0..total).map(|_| -> f32 { StandardNormal.sample(rng) }));
+        }
+        Ok(Tensor::from_slice(&values).f_reshape(shape)?.f_to_kind(kind)?.f_to_device(device)?)
+    }
+}
+
+fn to_vec(t: &Tensor) -> anyhow::Result<Vec<f32>> {
+    let a = t.f_to_device(Device::Cpu)?.f_to_kind(Kind::Float)?.f_contiguous()?;
+    let mut v = vec![0f32; a.numel()];
+    a.f_copy_data(&mut v, a.numel())?;
+    Ok(v)
+}
+
+/// SplitMix64's finalizer: spreads a counter over 64 bits.
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}

@@ -1,0 +1,59 @@
+//! [`ServeConfig`]: what `diffpolicy serve` is started with.
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// The server's settings; [`Default`] holds the documented defaults.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// A diffpolicy `.safetensors` checkpoint, a LeRobot `pretrained_model/` directory or a
+    /// diffusion_policy `.ckpt`.
+    pub checkpoint: PathBuf,
+    /// Where to listen (port 0 picks a free port; the bound address is logged and printed).
+    pub listen: SocketAddr,
+    /// Denoising steps per chunk (default: the checkpoint's).
+    pub num_inference_steps: Option<usize>,
+    /// A named inference setting for diffpolicy checkpoints (`ddim-10`, `cm-1`, …).
+    pub sampler: Option<String>,
+    /// The most requests one network call serves.
+    pub max_batch: usize,
+    /// How long the model thread waits for requests that are already being received before it
+    /// runs a partial batch. A lone client is never delayed.
+    pub batch_wait: Duration,
+    /// Requests waiting for the model beyond this are refused with RESOURCE_EXHAUSTED.
+    pub max_queue: usize,
+    /// Sessions beyond this are refused (idle sessions are evicted first).
+    pub max_sessions: usize,
+    /// Sessions unused this long may be evicted to make room.
+    pub session_idle: Duration,
+    /// The largest request message decoded, in bytes (OUT_OF_RANGE beyond).
+    pub max_message_bytes: usize,
+    /// ACT-style temporal ensembling of overlapping chunks: `Some(coeff)` predicts a chunk at
+    /// every step and averages the overlapping predictions of the current step with weights
+    /// exp(−coeff·i), i = 0 for the oldest (ACT's 0.01). Off (`None`) by default.
+    pub temporal_ensemble: Option<f64>,
+    /// Seeds the noise of requests that bring no seed of their own.
+    pub seed: u64,
+    /// libtorch intra-op threads (default: libtorch's).
+    pub threads: Option<usize>,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        Self {
+            checkpoint: PathBuf::new(),
+            listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            num_inference_steps: None,
+            sampler: None,
+            max_batch: 32,
+            batch_wait: Duration::from_millis(2),
+            max_queue: 256,
+            max_sessions: 1024,
+            session_idle: Duration::from_secs(600),
+            max_message_bytes: 4 << 20,
+            temporal_ensemble: None,
+            seed: 0,
+            threads: None,
+        }
+    }
+}

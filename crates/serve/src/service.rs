@@ -1,0 +1,235 @@
+//! The gRPC service (`diffpolicy.v1.PolicyService`) and [`serve`].
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use sha2::{Digest, Sha256};
+use tonic::{Request, Response, Status};
+
+use crate::batcher::{Batcher, Loaded};
+use crate::config::ServeConfig;
+use crate::convert::{f32_tensor, noise_to_f32, observation_to_tensors, window_to_tensors};
+use crate::ensemble::TemporalEnsembler;
+use crate::proto::policy_service_server::{PolicyService, PolicyServiceServer};
+use crate::proto::{
+    ActRequest, ActResponse, FeatureInfo, InfoRequest, InfoResponse, PredictChunkRequest, PredictChunkResponse, ResetRequest, ResetResponse,
+};
+use crate::session::Session;
+
+type Sessions = Mutex<BTreeMap<String, Arc<tokio::sync::Mutex<Session>>>>;
+
+/// The service: the model thread's queue, the sessions and what `Info` says.
+pub struct Server {
+    cfg: ServeConfig,
+    batcher: Batcher,
+    loaded: Loaded,
+    model_hash: String,
+    sessions: Sessions,
+}
+
+/// Counts a request as being received until it is answered (see [`Batcher::in_flight`]).
+struct InFlight<'a>(&'a std::sync::atomic::AtomicUsize);
+
+impl<'a> InFlight<'a> {
+    fn enter(c: &'a std::sync::atomic::AtomicUsize) -> Self {
+        c.fetch_add(1, Ordering::AcqRel);
+        Self(c)
+    }
+}
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl Server {
+    /// Loads the checkpoint and starts the model thread.
+    ///
+    /// # Errors
+    /// The checkpoint cannot be loaded or hashed.
+    pub fn new(cfg: ServeConfig) -> anyhow::Result<Self> {
+        let model_hash = hash_checkpoint(&cfg.checkpoint)?;
+        let (batcher, loaded) = Batcher::start(&cfg)?;
+        Ok(Self { cfg, batcher, loaded, model_hash, sessions: Mutex::new(BTreeMap::new()) })
+    }
+
+    /// The `Info` answer.
+    pub fn info(&self) -> InfoResponse {
+        let s = &self.loaded.spec;
+        InfoResponse {
+            features: s.features.iter().map(|f| FeatureInfo { key: f.key.clone(), shape: f.shape.clone(), dtype: f.dtype.name().into() }).collect(),
+            action_shape: vec![s.action_dim],
+            n_obs_steps: s.n_obs_steps as u32,
+            horizon: s.horizon as u32,
+            n_action_steps: s.n_action_steps as u32,
+            num_inference_steps: s.num_inference_steps as u32,
+            model_hash: self.model_hash.clone(),
+            format: s.format.describe().into(),
+            policy: s.policy.clone(),
+            temporal_ensemble_coeff: self.cfg.temporal_ensemble.unwrap_or(0.0),
+            max_batch: self.cfg.max_batch as u32,
+            max_message_bytes: self.cfg.max_message_bytes as u64,
+        }
+    }
+
+    fn session(&self, id: &str) -> Result<Arc<tokio::sync::Mutex<Session>>, Status> {
+        let sessions = self.sessions.lock().map_err(|_| Status::internal("session table poisoned"))?;
+        sessions.get(id).cloned().ok_or_else(|| Status::not_found(format!("session: unknown session \"{id}\"; call Reset first")))
+    }
+
+    fn new_session(&self) -> Session {
+        let s = &self.loaded.spec;
+        let tail = s.horizon.saturating_sub(s.first_action_step).max(1);
+        Session::new(s.n_obs_steps, self.cfg.temporal_ensemble.map(|c| TemporalEnsembler::new(c, tail)))
+    }
+
+    fn seed(&self, seed: Option<u64>) -> u64 {
+        seed.unwrap_or_else(|| self.batcher.fresh_seed())
+    }
+}
+
+#[tonic::async_trait]
+impl PolicyService for Server {
+    async fn info(&self, _req: Request<InfoRequest>) -> Result<Response<InfoResponse>, Status> {
+        Ok(Response::new(Server::info(self)))
+    }
+
+    async fn reset(&self, req: Request<ResetRequest>) -> Result<Response<ResetResponse>, Status> {
+        let id = req.into_inner().session;
+        if id.is_empty() {
+            return Err(Status::invalid_argument("session: empty; name the session"));
+        }
+        let fresh = self.new_session();
+        let mut sessions = self.sessions.lock().map_err(|_| Status::internal("session table poisoned"))?;
+        if !sessions.contains_key(&id) && sessions.len() >= self.cfg.max_sessions {
+            // Make room from sessions nobody has used for a while (and nobody holds now).
+            let idle = self.cfg.session_idle;
+            sessions.retain(|_, s| s.try_lock().map_or(true, |s| s.last_used.elapsed() < idle));
+            if sessions.len() >= self.cfg.max_sessions {
+                return Err(Status::resource_exhausted(format!(
+                    "session: {} sessions are open (--max-sessions) and none has been idle for {} s",
+                    self.cfg.max_sessions,
+                    idle.as_secs()
+                )));
+            }
+        }
+        sessions.insert(id, Arc::new(tokio::sync::Mutex::new(fresh)));
+        Ok(Response::new(ResetResponse {}))
+    }
+
+    async fn act(&self, req: Request<ActRequest>) -> Result<Response<ActResponse>, Status> {
+        let _guard = InFlight::enter(&self.batcher.in_flight);
+        let req = req.into_inner();
+        let session = self.session(&req.session)?;
+        let obs = req.observation.as_ref().ok_or_else(|| Status::invalid_argument("observation: missing"))?;
+        let obs = observation_to_tensors(obs, &self.loaded.spec, "observation")?;
+        let mut s = session.lock().await;
+        s.observe(obs);
+        let mut out = ActResponse { predicted: false, ..Default::default() };
+        if s.needs_chunk() {
+            let reply = self.batcher.predict(s.window(), self.seed(req.seed), None).await?;
+            let spec = &self.loaded.spec;
+            let da = spec.action_dim as usize;
+            let tail = &reply.action_pred[spec.first_action_step.min(spec.horizon) * da..];
+            if let Some(a) = s.push_chunk(&reply.action, tail, da) {
+                out.action = a;
+            }
+            (out.predicted, out.batch_size, out.compute_us) = (true, reply.batch_size as u32, reply.compute_us);
+        }
+        if out.action.is_empty() {
+            out.action = s.pop_action().ok_or_else(|| Status::internal("the policy returned an empty chunk"))?;
+        }
+        Ok(Response::new(out))
+    }
+
+    async fn predict_chunk(&self, req: Request<PredictChunkRequest>) -> Result<Response<PredictChunkResponse>, Status> {
+        let _guard = InFlight::enter(&self.batcher.in_flight);
+        let req = req.into_inner();
+        let inputs = window_to_tensors(&req.window, &self.loaded.spec, "window")?;
+        let noise = req.noise.as_ref().map(|t| noise_to_f32(t, &self.loaded.spec, "noise")).transpose()?;
+        let reply = self.batcher.predict(inputs, self.seed(req.seed), noise).await?;
+        let spec = &self.loaded.spec;
+        let da = spec.action_dim;
+        Ok(Response::new(PredictChunkResponse {
+            actions: Some(f32_tensor(&reply.action, &[reply.action.len() as i64 / da, da])),
+            action_pred: Some(f32_tensor(&reply.action_pred, &[reply.action_pred.len() as i64 / da, da])),
+            batch_size: reply.batch_size as u32,
+            compute_us: reply.compute_us,
+        }))
+    }
+}
+
+/// SHA-256 over the checkpoint: the file, or a directory's files in sorted order (name, then
+/// bytes), so that `Info` identifies exactly what is served.
+pub fn hash_checkpoint(path: &Path) -> anyhow::Result<String> {
+    let mut h = Sha256::new();
+    let read = |p: &Path| std::fs::read(p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()));
+    if path.is_dir() {
+        let mut files: Vec<_> = std::fs::read_dir(path)
+            .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?
+            .filter_map(Result::ok)
+            .map(|e| e.path())
+            .filter(|p| p.is_file())
+            .collect();
+        files.sort();
+        for f in files {
+            h.update(f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default().as_bytes());
+            h.update(read(&f)?);
+        }
+    } else {
+        h.update(read(path)?);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Binds `cfg.listen`, calls `on_bound` with the bound address (port 0 picks one), and serves
+/// until `shutdown` resolves; requests in progress are finished first.
+///
+/// # Errors
+/// The checkpoint cannot be loaded, or the address cannot be bound.
+pub async fn serve<F>(cfg: ServeConfig, on_bound: impl FnOnce(SocketAddr, &InfoResponse), shutdown: F) -> anyhow::Result<()>
+where
+    F: Future<Output = ()> + Send,
+{
+    let max_message_bytes = cfg.max_message_bytes;
+    let listen = cfg.listen;
+    let t0 = Instant::now();
+    let server = tokio::task::spawn_blocking(move || Server::new(cfg)).await??;
+    tracing::info!("loaded the policy in {:.1} s", t0.elapsed().as_secs_f64());
+    let incoming = tonic::transport::server::TcpIncoming::bind(listen)
+        .map_err(|e| anyhow::anyhow!("binding {listen}: {e}"))?
+        .with_nodelay(Some(true));
+    let bound = incoming.local_addr()?;
+    on_bound(bound, &server.info());
+    let svc = PolicyServiceServer::new(server).max_decoding_message_size(max_message_bytes);
+    tonic::transport::Server::builder().add_service(svc).serve_with_incoming_shutdown(incoming, shutdown).await?;
+    Ok(())
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {},
+        () = term => {},
+    }
+    tracing::info!("shutting down: finishing requests in progress");
+}
