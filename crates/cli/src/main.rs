@@ -205,6 +205,37 @@ enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// The policy server over loopback: round-trip overhead beyond the model's compute (p50/p99),
+    /// then a load test of concurrent closed-loop clients (throughput, latency, batch sizes, memory).
+    Serve {
+        /// Any checkpoint `serve` reads (e.g. the two-camera one from python/make_two_camera_lerobot.py).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Named inference setting for diffpolicy checkpoints (ddim-10, cm-1, …).
+        #[arg(long)]
+        sampler: Option<String>,
+        /// Denoising steps per chunk (default: the checkpoint's).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// libtorch threads of the server's model thread.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Sequential requests timed for the overhead (after 20 warm-up requests).
+        #[arg(long, default_value_t = 300)]
+        requests: usize,
+        /// Concurrent clients of the load test (0: skip it).
+        #[arg(long, default_value_t = 32)]
+        clients: usize,
+        /// Seconds the load test runs.
+        #[arg(long, default_value_t = 60.0)]
+        duration: f64,
+        /// Longest batch wait of the server, in milliseconds.
+        #[arg(long, default_value_t = 2.0)]
+        batch_wait_ms: f64,
+        /// Write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// The Push-T lowdim ConditionalUnet1D (dims 256/512/1024): batch-1 forward, DDIM-10 chunk, b64 training step.
     Unet {
         #[arg(long, default_value_t = 2)]
@@ -497,6 +528,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", diffpolicy::bench::policy::table(&rows));
             if let Some(path) = json {
                 write_json(&path, &rows)?;
+            }
+        }
+        Command::Bench { command: BenchCommand::Serve { checkpoint, sampler, steps, threads, requests, clients, duration, batch_wait_ms, json } } => {
+            anyhow::ensure!(duration > 0.0 && batch_wait_ms >= 0.0, "--duration must be positive and --batch-wait-ms non-negative");
+            let opts = diffpolicy_serve::bench::BenchOptions {
+                server: diffpolicy_serve::ServeConfig {
+                    checkpoint,
+                    sampler,
+                    num_inference_steps: steps,
+                    threads: Some(threads),
+                    batch_wait: std::time::Duration::from_secs_f64(batch_wait_ms / 1000.0),
+                    ..Default::default()
+                },
+                requests,
+                warmup: 20,
+                clients,
+                duration: std::time::Duration::from_secs_f64(duration),
+            };
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+            let report = rt.block_on(diffpolicy_serve::bench::run(&opts))?;
+            println!("loopback, server and clients in one process, {threads} libtorch threads\n");
+            print!("{}", diffpolicy_serve::bench::table(&report));
+            if let Some(path) = json {
+                write_json(&path, &report)?;
             }
         }
         Command::Bench { command: BenchCommand::Control { checkpoint, samplers, threads, episodes, max_steps, seed, json } } => {

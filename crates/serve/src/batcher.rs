@@ -132,7 +132,8 @@ fn load(cfg: &ServeConfig) -> anyhow::Result<LoadedPolicy> {
             .diffpolicy_mut()
             .ok_or_else(|| anyhow::anyhow!("--sampler applies to diffpolicy checkpoints; use --steps for {}", cfg.checkpoint.display()))?;
         let steps = p.apply_sampling(&s, configured)?;
-        policy.set_num_inference_steps(cfg.num_inference_steps.unwrap_or(steps));
+        let description = format!("{} with {}", diffpolicy::jobs::quickstart::method_name(&p.cfg), s.name());
+        policy.set_sampling(cfg.num_inference_steps.unwrap_or(steps), description);
     }
     Ok(policy)
 }

@@ -16,6 +16,7 @@
 //! observation queue starts as T_o copies of a session's first observation, and a chunk's T_e
 //! actions from step `first_action_step` are executed before the next prediction.
 pub mod batcher;
+pub mod bench;
 
 pub mod config;
 pub mod convert;

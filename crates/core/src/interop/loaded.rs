@@ -165,7 +165,7 @@ impl LoadedPolicy {
                     horizon: c.horizon,
                     n_action_steps: c.n_action_steps,
                     first_action_step: c.n_obs_steps.saturating_sub(1),
-                    num_inference_steps: num_inference_steps.unwrap_or(cfg.eval.num_inference_steps),
+                    num_inference_steps: resolve_steps(&policy, num_inference_steps.unwrap_or(cfg.eval.num_inference_steps)),
                     format,
                     policy: crate::jobs::quickstart::method_name(c).to_string(),
                 };
@@ -188,9 +188,13 @@ impl LoadedPolicy {
         }
     }
 
-    /// Sets the denoising steps of later calls.
-    pub fn set_num_inference_steps(&mut self, steps: usize) {
-        self.spec.num_inference_steps = steps;
+    /// Sets the denoising steps of later calls, and how the policy is described.
+    pub fn set_sampling(&mut self, steps: usize, description: String) {
+        self.spec.num_inference_steps = match &self.inner {
+            Inner::Diffpolicy(p) => resolve_steps(p, steps),
+            _ => steps,
+        };
+        self.spec.policy = description;
     }
 
     /// Predicts from raw observation windows. `noise` supplies x_T as its first draw and any
@@ -225,6 +229,14 @@ impl LoadedPolicy {
         };
         let action = seq.f_narrow(1, self.spec.first_action_step as i64, self.spec.n_action_steps as i64)?;
         Ok(Prediction { action, action_pred: seq })
+    }
+}
+
+/// A diffusion policy's step count, with 0 (its scheduler's own setting) made explicit.
+fn resolve_steps(policy: &Policy, steps: usize) -> usize {
+    match (steps, policy.unet()) {
+        (0, Some(p)) if policy.kind() == crate::config::PolicyKind::Diffusion => p.scheduler().config().default_inference_steps(),
+        _ => steps,
     }
 }
 
