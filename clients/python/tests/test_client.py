@@ -118,5 +118,14 @@ class ClientTest(unittest.TestCase):
             self.assertEqual(c.act(self.obs()).shape, (2,))
 
 
+class ShutdownTest(unittest.TestCase):
+    def test_sigterm_stops_the_server_cleanly(self):
+        proc, addr = start_server()
+        with Client(addr) as c:
+            c.info()
+        proc.terminate()  # SIGTERM
+        self.assertEqual(proc.wait(timeout=30), 0)
+
+
 if __name__ == "__main__":
     unittest.main()

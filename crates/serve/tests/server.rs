@@ -316,3 +316,36 @@ async fn a_missing_checkpoint_fails_at_start_naming_the_path() {
     let e = diffpolicy_serve::serve(cfg, |_, _| {}, async {}).await.unwrap_err();
     assert!(format!("{e:#}").contains("/nonexistent/model"), "{e:#}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jpeg_and_raw_images_are_the_same_input() {
+    let server = start(ServeConfig::default()).await;
+    let mut c = server.client().await;
+    let io = io();
+    // The fixture's frame as uint8 HWC, then JPEG-encoded; the raw twin is the JPEG's decoded pixels.
+    let chw = values(&io["raw.observation.image"].get(0).get(1));
+    let mut hwc = vec![0u8; 96 * 96 * 3];
+    for y in 0..96 {
+        for x in 0..96 {
+            for ch in 0..3 {
+                hwc[(y * 96 + x) * 3 + ch] = (chw[(ch * 96 + y) * 96 + x] * 255.0).round() as u8;
+            }
+        }
+    }
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90).encode(&hwc, 96, 96, image::ExtendedColorType::Rgb8).unwrap();
+    let decoded = image::load_from_memory(&jpeg).unwrap().into_rgb8().into_raw();
+    let with_image = |img: Image| {
+        let mut o = observation(&io, 0, 1);
+        o.features.insert("observation.image".into(), Value { kind: Some(value::Kind::Image(img)) });
+        o
+    };
+    let raw = Image { height: 96, width: 96, channels: 3, data: decoded, jpeg: vec![] };
+    let jpg = Image { height: 96, width: 96, channels: 3, data: vec![], jpeg };
+    let noise = Some(f32_tensor(&values(&io["noise"].get(0)), &[16, 2]));
+    let chunk = |img: Image| PredictChunkRequest { window: vec![with_image(img.clone()), with_image(img)], seed: None, noise: noise.clone() };
+    let a = from_wire(&c.predict_chunk(chunk(raw)).await.unwrap().into_inner().actions.unwrap());
+    let b = from_wire(&c.predict_chunk(chunk(jpg)).await.unwrap().into_inner().actions.unwrap());
+    assert!(max_abs_diff(&a, &b) < 1e-6, "JPEG and its decoded pixels give the same chunk");
+    server.stop().await;
+}
