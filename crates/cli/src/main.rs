@@ -152,6 +152,11 @@ enum Command {
     /// Serve a policy over gRPC (proto/diffpolicy/v1/policy.proto): sessions with receding-horizon
     /// queues, batched network calls, optional temporal ensembling. Stops cleanly on SIGINT/SIGTERM.
     Serve(ServeArgs),
+    /// LeRobot datasets (v3.0): print what one holds, or write the windowed items LeRobotDataset returns.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
     /// The Push-T environment: replay recorded actions, render episode videos, generate expert demos.
     Pusht {
         #[command(subcommand)]
@@ -261,6 +266,35 @@ enum BenchCommand {
         /// Write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Episodes, frames, fps, features and stats of a LeRobot dataset.
+    Info {
+        /// The dataset root (the folder with meta/info.json).
+        path: PathBuf,
+    },
+    /// The items `LeRobotDataset(root, delta_timestamps)[i]` returns for the given frames, as
+    /// safetensors: `{i}.{feature}` and `{i}.{feature}_is_pad` for every observation feature and the action.
+    Items {
+        #[arg(long)]
+        root: PathBuf,
+        /// Observation offsets, in frames (`-1,0`), ranges (`0..16`) or seconds (`-0.1s,0s`).
+        #[arg(long, allow_hyphen_values = true)]
+        obs_offsets: String,
+        /// Action offsets, the same syntax.
+        #[arg(long, allow_hyphen_values = true)]
+        action_offsets: String,
+        /// Global frame indices, comma-separated.
+        #[arg(long)]
+        indices: String,
+        #[arg(long)]
+        output: PathBuf,
+        /// Leave out video features (their frames are not decoded yet) instead of failing.
+        #[arg(long)]
+        skip_video: bool,
     },
 }
 
@@ -425,6 +459,55 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
+    use diffpolicy_lerobot_dataset as lr;
+    match command {
+        DatasetCommand::Info { path } => {
+            let ds = lr::LeRobotDataset::open(&path)?;
+            let i = &ds.info;
+            println!("{}: LeRobot {} dataset, {} episodes, {} frames at {} fps", path.display(), i.codebase_version, ds.episodes.len(), ds.len(), i.fps);
+            let lengths: Vec<i64> = ds.episodes.iter().map(|e| e.length).collect();
+            if let (Some(min), Some(max)) = (lengths.iter().min(), lengths.iter().max()) {
+                println!("episode length: min {min}, max {max}, mean {:.1}", lengths.iter().sum::<i64>() as f64 / lengths.len() as f64);
+            }
+            println!("\n| feature | dtype | shape | min | max | mean | std |\n|---|---|---|---|---|---|---|");
+            for (key, f) in i.features.iter() {
+                let st = &ds.stats[key];
+                let fmt = |name: &str| match &st[name] {
+                    serde_json::Value::Array(a) if a.iter().all(serde_json::Value::is_number) => {
+                        format!("[{}]", a.iter().map(|x| format!("{:.4}", x.as_f64().unwrap_or(f64::NAN))).collect::<Vec<_>>().join(", "))
+                    }
+                    serde_json::Value::Null => "-".into(),
+                    _ => "(per channel)".into(),
+                };
+                println!("| {key} | {} | {:?} | {} | {} | {} | {} |", f.dtype, f.shape, fmt("min"), fmt("max"), fmt("mean"), fmt("std"));
+            }
+        }
+        DatasetCommand::Items { root, obs_offsets, action_offsets, indices, output, skip_video } => {
+            let ds = lr::LeRobotDataset::open(&root)?;
+            let fps = ds.info.fps;
+            let parse = |flag: &str, t: &str| lr::parse_offsets(t, fps, lr::DEFAULT_TOLERANCE_S).map_err(|e| anyhow::anyhow!("{flag}: {e}"));
+            let indices = indices
+                .split(',')
+                .map(|x| x.trim().parse::<i64>().map_err(|_| anyhow::anyhow!("--indices: `{x}` is not an integer")))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let req = lr::ItemsRequest {
+                obs: lr::Window::frames(parse("--obs-offsets", &obs_offsets)?),
+                action: lr::Window::frames(parse("--action-offsets", &action_offsets)?),
+                indices,
+                skip_video,
+            };
+            let items = lr::items(&ds, &req).map_err(|e| match e {
+                lr::DatasetError::Unsupported { .. } if !skip_video => anyhow::anyhow!("{e} (pass --skip-video to write the other features)"),
+                e => e.into(),
+            })?;
+            lr::write_items(&items, &output)?;
+            println!("wrote {} windows of {} frames to {}", items.len(), req.indices.len(), output.display());
+        }
+    }
+    Ok(())
+}
+
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
@@ -500,6 +583,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Config { config } => print!("{}", config.resolve()?.to_toml()),
         Command::Pusht { command } => pusht(command)?,
+        Command::Dataset { command } => dataset(command)?,
         Command::Export { checkpoint, format, out, state_dims, no_ema } => {
             anyhow::ensure!(format == "lerobot", "--format {format}: only `lerobot` is supported");
             let (policy, cfg, _) = saved::load_policy(&checkpoint, !no_ema)?;

@@ -8,7 +8,8 @@
 //! (≤ `max_batch`) and makes one network call.
 //!
 //! Each request carries its own seed: the noise of item i is drawn from its own ChaCha stream,
-//! so a seeded request gets the same actions alone or in any batch.
+//! so a seeded request gets the same actions alone or in any batch. Batches are padded to a
+//! power of two ([`padded_batch`]) so that the network sees few distinct shapes.
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
@@ -171,7 +172,7 @@ impl Worker {
                 continue;
             }
             let t0 = Instant::now();
-            let result = predict_batch(policy, &batch);
+            let result = predict_batch(policy, &batch, self.max_batch);
             let compute_us = t0.elapsed().as_micros() as u64;
             let n = batch.len();
             match result {
@@ -191,23 +192,35 @@ impl Worker {
     }
 }
 
-/// One network call over the batch; each item's (action, action_pred).
-fn predict_batch(policy: &LoadedPolicy, batch: &[ChunkRequest]) -> anyhow::Result<Vec<(Vec<f32>, Vec<f32>)>> {
+/// The batch size a call of `n` requests runs at: the next power of two, at most `max_batch`.
+///
+/// The network sees a handful of shapes instead of every size from 1 to `max_batch`, so
+/// libtorch's kernel caches (oneDNN's primitive cache) stop growing after warm-up; each padded row
+/// repeats the first request and is dropped. Items are independent (GroupNorm, per-item noise),
+/// so padding does not change any request's actions.
+pub fn padded_batch(n: usize, max_batch: usize) -> usize {
+    n.next_power_of_two().min(max_batch.max(n))
+}
+
+/// One network call over the batch (padded to [`padded_batch`]); each item's (action, action_pred).
+fn predict_batch(policy: &LoadedPolicy, batch: &[ChunkRequest], max_batch: usize) -> anyhow::Result<Vec<(Vec<f32>, Vec<f32>)>> {
     let spec = policy.spec();
+    let padded = padded_batch(batch.len(), max_batch);
     let mut inputs = BTreeMap::new();
     for f in &spec.features {
-        let items: Vec<&Tensor> = batch.iter().filter_map(|r| r.inputs.get(&f.key)).collect();
+        let mut items: Vec<&Tensor> = batch.iter().filter_map(|r| r.inputs.get(&f.key)).collect();
         anyhow::ensure!(items.len() == batch.len(), "feature `{}` is missing from a request", f.key);
+        let first = items[0];
+        items.resize(padded, first);
         inputs.insert(f.key.clone(), Tensor::f_stack(&items, 0)?);
     }
-    let mut noise = PerItemNoise {
-        rngs: batch.iter().map(|r| ChaCha8Rng::seed_from_u64(r.seed)).collect(),
-        first: Some(batch.iter().map(|r| r.initial_noise.clone()).collect()),
-    };
+    let mut rngs: Vec<ChaCha8Rng> = batch.iter().map(|r| ChaCha8Rng::seed_from_u64(r.seed)).collect();
+    rngs.resize_with(padded, || ChaCha8Rng::seed_from_u64(0));
+    let mut noise = PerItemNoise { rngs, first: Some(batch.iter().map(|r| r.initial_noise.clone()).collect()) };
     let pred = policy.predict(&inputs, &mut noise)?;
     let action = to_vec(&pred.action)?;
     let action_pred = to_vec(&pred.action_pred)?;
-    let (na, np) = (action.len() / batch.len(), action_pred.len() / batch.len());
+    let (na, np) = (action.len() / padded, action_pred.len() / padded);
     Ok((0..batch.len()).map(|i| (action[i * na..(i + 1) * na].to_vec(), action_pred[i * np..(i + 1) * np].to_vec())).collect())
 }
 
@@ -258,4 +271,17 @@ fn splitmix64(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn batches_pad_to_powers_of_two_within_the_limit() {
+        let got: Vec<usize> = [1, 2, 3, 5, 9, 17, 31, 32].iter().map(|&n| padded_batch(n, 32)).collect();
+        assert_eq!(got, [1, 2, 4, 8, 16, 32, 32, 32]);
+        assert_eq!(padded_batch(20, 24), 24);
+        assert_eq!(padded_batch(3, 3), 3);
+    }
 }

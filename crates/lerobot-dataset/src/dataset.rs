@@ -1,0 +1,289 @@
+//! [`LeRobotDataset`]: a v3.0 dataset's episodes and frames, and the windowed items
+//! `lerobot.datasets.lerobot_dataset.LeRobotDataset(root, delta_timestamps)[i]` returns.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::error::{DatasetError, Result};
+use crate::info::Info;
+use crate::table::{read_columns, Column, Values};
+use crate::window::Window;
+
+/// Where one episode's frames of one camera sit in its (concatenated) video file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoSpan {
+    pub chunk_index: i64,
+    pub file_index: i64,
+    pub from_timestamp: f64,
+    pub to_timestamp: f64,
+}
+
+/// One row of `meta/episodes/*/*.parquet`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    pub episode_index: i64,
+    pub length: i64,
+    /// Global frame indices `[dataset_from_index, dataset_to_index)`.
+    pub dataset_from_index: i64,
+    pub dataset_to_index: i64,
+    pub data_chunk_index: i64,
+    pub data_file_index: i64,
+    /// By video feature.
+    pub videos: BTreeMap<String, VideoSpan>,
+}
+
+/// One windowed feature of an item: `offsets.len()` frames, with LeRobot's edge padding.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WindowValue {
+    /// (T, …feature shape).
+    pub shape: Vec<usize>,
+    pub values: Values,
+    /// `{key}_is_pad`: frame t lies outside the episode (its value repeats the edge frame).
+    pub is_pad: Vec<bool>,
+}
+
+/// A LeRobot v3.0 dataset, its frames in memory (videos are not read here).
+#[derive(Debug, Clone)]
+pub struct LeRobotDataset {
+    pub root: PathBuf,
+    pub info: Info,
+    /// In episode order.
+    pub episodes: Vec<Episode>,
+    /// Every non-video column of the data files, by name, concatenated in global index order.
+    pub columns: BTreeMap<String, Column>,
+    /// `meta/stats.json`, as written.
+    pub stats: serde_json::Value,
+}
+
+/// Columns every v3.0 data file has.
+const INDEX_COLUMNS: [&str; 5] = ["timestamp", "frame_index", "episode_index", "index", "task_index"];
+
+impl LeRobotDataset {
+    /// Opens the dataset at `root` (a folder with `meta/info.json`).
+    ///
+    /// # Errors
+    /// Not a v3.0 dataset; an unreadable or truncated metadata or data file; a feature of
+    /// `info.json` missing from the data; frame counts or indices that disagree.
+    pub fn open(root: &Path) -> Result<Self> {
+        let info = Info::read(root)?;
+        if !info.codebase_version.starts_with("v3") {
+            return Err(DatasetError::Unsupported {
+                path: root.join("meta/info.json"),
+                what: format!("codebase_version {} (this reader reads v3.0 datasets)", info.codebase_version),
+            });
+        }
+        let episodes = read_episodes(root, &info)?;
+        let mut files: Vec<(i64, i64)> = episodes.iter().map(|e| (e.data_chunk_index, e.data_file_index)).collect();
+        files.sort_unstable();
+        files.dedup();
+        let wanted: Vec<&str> = info.features.iter().filter(|(_, f)| !f.is_video() && f.dtype != "string").map(|(k, _)| k).collect();
+        let mut columns: BTreeMap<String, Column> = BTreeMap::new();
+        for (chunk, file) in files {
+            let path = root.join(info.data_file(chunk, file));
+            if !path.is_file() {
+                return Err(DatasetError::Io { path, source: std::io::Error::new(std::io::ErrorKind::NotFound, "data file listed by meta/episodes is missing") });
+            }
+            let present = read_columns(&path, None)?;
+            for key in &wanted {
+                if !present.contains_key(*key) {
+                    return Err(DatasetError::MissingFeature { path: path.clone(), feature: (*key).to_string() });
+                }
+            }
+            for (k, c) in present {
+                match columns.get_mut(&k) {
+                    Some(acc) => {
+                        if acc.width != c.width || !acc.values.extend(c.values) {
+                            return Err(DatasetError::Field { path: path.clone(), field: k, msg: "differs in type or width from the previous data file".into() });
+                        }
+                    }
+                    None => {
+                        columns.insert(k, c);
+                    }
+                }
+            }
+        }
+        let ds = Self { root: root.to_path_buf(), stats: read_stats(root)?, info, episodes, columns };
+        ds.check()?;
+        Ok(ds)
+    }
+
+    fn check(&self) -> Result<()> {
+        let data = self.root.join("data");
+        for k in INDEX_COLUMNS {
+            if !self.columns.contains_key(k) {
+                return Err(DatasetError::MissingFeature { path: data.clone(), feature: k.into() });
+            }
+        }
+        let n = self.len();
+        for (k, c) in &self.columns {
+            if c.rows() != n {
+                return Err(DatasetError::Field { path: data.clone(), field: k.clone(), msg: format!("{} rows, but `index` has {n}", c.rows()) });
+            }
+        }
+        if n != self.info.total_frames {
+            return Err(DatasetError::Format {
+                path: self.root.join("meta/info.json"),
+                msg: format!("total_frames is {} but the data files hold {n} frames", self.info.total_frames),
+            });
+        }
+        let index = self.columns["index"].as_i64().unwrap_or(&[]);
+        if let Some(i) = (0..n).find(|&i| index.get(i) != Some(&(i as i64))) {
+            return Err(DatasetError::Field { path: data, field: "index".into(), msg: format!("row {i} holds {:?}, not {i}", index.get(i)) });
+        }
+        Ok(())
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.columns.get("index").map_or(0, Column::rows)
+    }
+
+    /// Whether the dataset has no frames.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The episode that frame `index` belongs to.
+    ///
+    /// # Errors
+    /// `index` is outside the dataset, or its `episode_index` is not in `meta/episodes`.
+    pub fn episode_of(&self, index: i64) -> Result<&Episode> {
+        let n = self.len();
+        if index < 0 || index as usize >= n {
+            return Err(DatasetError::IndexOutOfRange { index, len: n });
+        }
+        let ep = self.columns["episode_index"].as_i64().map_or(-1, |v| v[index as usize]);
+        self.episodes.iter().find(|e| e.episode_index == ep).ok_or_else(|| DatasetError::Field {
+            path: self.root.join("meta/episodes"),
+            field: "episode_index".into(),
+            msg: format!("frame {index} belongs to episode {ep}, which meta/episodes does not list"),
+        })
+    }
+
+    /// The windowed values of feature `key` around frame `index`, as LeRobot's
+    /// `_get_query_indices`: frame `index + offset`, clamped into the episode, padded where it
+    /// falls outside.
+    ///
+    /// # Errors
+    /// An index out of range, an unknown feature, or a video feature (not decoded yet).
+    pub fn window(&self, index: i64, key: &str, window: &Window) -> Result<WindowValue> {
+        let ep = self.episode_of(index)?;
+        let feature = self.info.features.get(key).ok_or_else(|| DatasetError::Field {
+            path: self.root.join("meta/info.json"),
+            field: key.into(),
+            msg: format!("no such feature (the dataset has {})", self.info.features.iter().map(|(k, _)| k).collect::<Vec<_>>().join(", ")),
+        })?;
+        let (rows, is_pad) = window.query(index, ep.dataset_from_index, ep.dataset_to_index);
+        if feature.is_video() {
+            let span = ep.videos.get(key);
+            let file = span.and_then(|s| self.info.video_file(key, s.chunk_index, s.file_index)).map(|f| self.root.join(f));
+            return match file {
+                Some(f) if !f.is_file() => Err(DatasetError::Io { path: f, source: std::io::Error::new(std::io::ErrorKind::NotFound, "video file missing") }),
+                Some(f) => Err(DatasetError::Unsupported { path: f, what: format!("decoding video frames of `{key}` (AV1)") }),
+                None => Err(DatasetError::Field { path: self.root.join("meta/episodes"), field: format!("videos/{key}/chunk_index"), msg: format!("missing for episode {}", ep.episode_index) }),
+            };
+        }
+        let col = self.columns.get(key).ok_or_else(|| DatasetError::MissingFeature { path: self.root.join("data"), feature: key.into() })?;
+        let w = col.width;
+        let values = match &col.values {
+            Values::F32(v) => Values::F32(pick_rows(v, &rows, w)),
+            Values::F64(v) => Values::F64(pick_rows(v, &rows, w)),
+            Values::I64(v) => Values::I64(pick_rows(v, &rows, w)),
+            Values::Bool(v) => Values::Bool(pick_rows(v, &rows, w)),
+        };
+        // (T, …shape); a scalar feature (shape [1]) windows to (T,), as LeRobot stacks scalars.
+        let mut shape = vec![rows.len()];
+        if !(w == 1 && feature.shape == [1]) {
+            shape.extend(&feature.shape);
+        }
+        Ok(WindowValue { shape, values, is_pad })
+    }
+}
+
+/// Rows `rows` (of `w` values each) of `v`.
+fn pick_rows<T: Copy>(v: &[T], rows: &[i64], w: usize) -> Vec<T> {
+    rows.iter().flat_map(|&r| v[r as usize * w..(r as usize + 1) * w].iter().copied()).collect()
+}
+
+/// `meta/stats.json` (absent: `null`).
+fn read_stats(root: &Path) -> Result<serde_json::Value> {
+    let path = root.join("meta").join("stats.json");
+    if !path.is_file() {
+        return Ok(serde_json::Value::Null);
+    }
+    let text = std::fs::read_to_string(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
+    serde_json::from_str(&text).map_err(|e| DatasetError::Format { path, msg: format!("not valid JSON: {e}") })
+}
+
+/// Every row of `meta/episodes/chunk-*/file-*.parquet`, in episode order.
+fn read_episodes(root: &Path, info: &Info) -> Result<Vec<Episode>> {
+    let dir = root.join("meta").join("episodes");
+    let mut files = Vec::new();
+    let read_dir = |d: &Path| std::fs::read_dir(d).map_err(|source| DatasetError::Io { path: d.to_path_buf(), source });
+    for chunk in read_dir(&dir)? {
+        let chunk = chunk.map_err(|source| DatasetError::Io { path: dir.clone(), source })?.path();
+        if chunk.is_dir() {
+            for f in read_dir(&chunk)? {
+                let f = f.map_err(|source| DatasetError::Io { path: chunk.clone(), source })?.path();
+                if f.extension().is_some_and(|e| e == "parquet") {
+                    files.push(f);
+                }
+            }
+        }
+    }
+    files.sort();
+    if files.is_empty() {
+        return Err(DatasetError::Format { path: dir, msg: "no episode metadata files (chunk-*/file-*.parquet)".into() });
+    }
+    let videos: Vec<&str> = info.features.iter().filter(|(_, f)| f.is_video()).map(|(k, _)| k).collect();
+    let mut episodes = Vec::new();
+    for path in files {
+        let cols = read_columns(&path, None)?;
+        let int = |name: &str| -> Result<&[i64]> {
+            cols.get(name).and_then(Column::as_i64).ok_or_else(|| DatasetError::Field { path: path.clone(), field: name.into(), msg: "missing, or not an integer column".into() })
+        };
+        let float = |name: &str| -> Result<Vec<f64>> {
+            let c = cols.get(name).ok_or_else(|| DatasetError::Field { path: path.clone(), field: name.into(), msg: "missing".into() })?;
+            Ok((0..c.rows()).map(|i| c.row_f64(i)[0]).collect())
+        };
+        let (idx, len, from, to) = (int("episode_index")?, int("length")?, int("dataset_from_index")?, int("dataset_to_index")?);
+        let (chunk, file) = (int("data/chunk_index")?, int("data/file_index")?);
+        let mut spans = BTreeMap::new();
+        for key in &videos {
+            let c = int(&format!("videos/{key}/chunk_index"))?;
+            let f = int(&format!("videos/{key}/file_index"))?;
+            let a = float(&format!("videos/{key}/from_timestamp"))?;
+            let b = float(&format!("videos/{key}/to_timestamp"))?;
+            spans.insert(*key, (c.to_vec(), f.to_vec(), a, b));
+        }
+        for r in 0..idx.len() {
+            if to[r] - from[r] != len[r] {
+                return Err(DatasetError::Field {
+                    path: path.clone(),
+                    field: "length".into(),
+                    msg: format!("episode {}: length {} but [{}, {}) spans {}", idx[r], len[r], from[r], to[r], to[r] - from[r]),
+                });
+            }
+            let videos = spans
+                .iter()
+                .map(|(k, (c, f, a, b))| (k.to_string(), VideoSpan { chunk_index: c[r], file_index: f[r], from_timestamp: a[r], to_timestamp: b[r] }))
+                .collect();
+            episodes.push(Episode {
+                episode_index: idx[r],
+                length: len[r],
+                dataset_from_index: from[r],
+                dataset_to_index: to[r],
+                data_chunk_index: chunk[r],
+                data_file_index: file[r],
+                videos,
+            });
+        }
+    }
+    episodes.sort_by_key(|e| e.episode_index);
+    if episodes.len() != info.total_episodes {
+        return Err(DatasetError::Format {
+            path: root.join("meta/info.json"),
+            msg: format!("total_episodes is {} but meta/episodes lists {}", info.total_episodes, episodes.len()),
+        });
+    }
+    Ok(episodes)
+}

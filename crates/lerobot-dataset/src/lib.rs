@@ -1,0 +1,31 @@
+//! LeRobot datasets, read as `lerobot.datasets.lerobot_dataset.LeRobotDataset` reads them.
+//!
+//! v3.0 layout (SPEC.md §5):
+//! ```text
+//! meta/info.json                         version, fps, features (dtype, shape, names), path templates
+//! meta/stats.json                        global stats
+//! meta/tasks.parquet
+//! meta/episodes/chunk-*/file-*.parquet   per episode: length, [dataset_from_index, dataset_to_index),
+//!                                        data/{chunk,file}_index, videos/{key}/{chunk,file}_index, {from,to}_timestamp
+//! data/chunk-*/file-*.parquet            many episodes per file: features + timestamp, frame_index,
+//!                                        episode_index, index, task_index
+//! videos/{key}/chunk-*/file-*.mp4        episodes concatenated
+//! ```
+//! [`LeRobotDataset::window`] gives `delta_timestamps` windows with LeRobot's edge padding and
+//! `{key}_is_pad` flags ([`window`]). Video frames are not decoded yet: a window over a video
+//! feature is a clear error naming the file.
+//!
+//! No tensor engine here: values are plain vectors.
+pub mod dataset;
+pub mod error;
+pub mod info;
+pub mod items;
+pub mod table;
+pub mod window;
+
+pub use dataset::{Episode, LeRobotDataset, VideoSpan, WindowValue};
+pub use error::{DatasetError, Result};
+pub use info::{FeatureInfo, Features, Info};
+pub use items::{items, write_items, ItemsRequest};
+pub use table::{Column, Values};
+pub use window::{parse_offsets, Window, DEFAULT_TOLERANCE_S};
