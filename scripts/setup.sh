@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sets everything up on a fresh Debian/Ubuntu machine, idempotently:
-#   1. system packages the build needs (C/C++ compiler, fontconfig for plots), via apt when missing;
+#   1. system packages the build needs (C/C++ compiler, fontconfig for plots, libdav1d for AV1
+#      video), via apt when missing;
 #   2. a Python venv with pip's torch==2.15.0 (libtorch for tch), numpy, safetensors and zarr,
 #      and grpcio/protobuf for the Python client, kept outside the clone in
 #      ~/.cache/diffpolicy/venv-torch-2.15.0;
@@ -17,6 +18,7 @@ command -v pkg-config >/dev/null || need_apt+=(pkg-config)
 [ -e /usr/include/fontconfig/fontconfig.h ] || need_apt+=(libfontconfig1-dev)
 [ -e /usr/include/freetype2/ft2build.h ] || need_apt+=(libfreetype-dev)
 fc-list 2>/dev/null | grep -qi dejavu || need_apt+=(fonts-dejavu-core)
+pkg-config --exists dav1d 2>/dev/null || need_apt+=(libdav1d-dev)   # AV1 video of LeRobot datasets
 if [ ${#need_apt[@]} -gt 0 ]; then
   echo "setup: installing system packages: ${need_apt[*]}"
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"

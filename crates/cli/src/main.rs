@@ -292,7 +292,7 @@ enum DatasetCommand {
         indices: String,
         #[arg(long)]
         output: PathBuf,
-        /// Leave out video features (their frames are not decoded yet) instead of failing.
+        /// Leave out video features (faster when only state and action are wanted).
         #[arg(long)]
         skip_video: bool,
     },
@@ -497,10 +497,7 @@ fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
                 indices,
                 skip_video,
             };
-            let items = lr::items(&ds, &req).map_err(|e| match e {
-                lr::DatasetError::Unsupported { .. } if !skip_video => anyhow::anyhow!("{e} (pass --skip-video to write the other features)"),
-                e => e.into(),
-            })?;
+            let items = lr::items(&ds, &req)?;
             lr::write_items(&items, &output)?;
             println!("wrote {} windows of {} frames to {}", items.len(), req.indices.len(), output.display());
         }

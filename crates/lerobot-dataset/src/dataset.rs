@@ -52,6 +52,8 @@ pub struct LeRobotDataset {
     pub columns: BTreeMap<String, Column>,
     /// `meta/stats.json`, as written.
     pub stats: serde_json::Value,
+    /// How far a video frame may be from its query timestamp (LeRobot's `tolerance_s`).
+    pub tolerance_s: f64,
 }
 
 /// Columns every v3.0 data file has.
@@ -101,7 +103,7 @@ impl LeRobotDataset {
                 }
             }
         }
-        let ds = Self { root: root.to_path_buf(), stats: read_stats(root)?, info, episodes, columns };
+        let ds = Self { root: root.to_path_buf(), stats: read_stats(root)?, info, episodes, columns, tolerance_s: crate::window::DEFAULT_TOLERANCE_S };
         ds.check()?;
         Ok(ds)
     }
@@ -164,7 +166,8 @@ impl LeRobotDataset {
     /// falls outside.
     ///
     /// # Errors
-    /// An index out of range, an unknown feature, or a video feature (not decoded yet).
+    /// An index out of range, an unknown feature, a missing or undecodable video, or a video
+    /// frame further than `tolerance_s` from its timestamp.
     pub fn window(&self, index: i64, key: &str, window: &Window) -> Result<WindowValue> {
         let ep = self.episode_of(index)?;
         let feature = self.info.features.get(key).ok_or_else(|| DatasetError::Field {
@@ -176,11 +179,35 @@ impl LeRobotDataset {
         if feature.is_video() {
             let span = ep.videos.get(key);
             let file = span.and_then(|s| self.info.video_file(key, s.chunk_index, s.file_index)).map(|f| self.root.join(f));
-            return match file {
-                Some(f) if !f.is_file() => Err(DatasetError::Io { path: f, source: std::io::Error::new(std::io::ErrorKind::NotFound, "video file missing") }),
-                Some(f) => Err(DatasetError::Unsupported { path: f, what: format!("decoding video frames of `{key}` (AV1)") }),
-                None => Err(DatasetError::Field { path: self.root.join("meta/episodes"), field: format!("videos/{key}/chunk_index"), msg: format!("missing for episode {}", ep.episode_index) }),
+            let (Some(f), Some(span)) = (file, span) else {
+                return Err(DatasetError::Field {
+                    path: self.root.join("meta/episodes"),
+                    field: format!("videos/{key}/chunk_index"),
+                    msg: format!("missing for episode {}", ep.episode_index),
+                });
             };
+            if !f.is_file() {
+                return Err(DatasetError::Io { path: f, source: std::io::Error::new(std::io::ErrorKind::NotFound, "video file missing") });
+            }
+            // LeRobot's `_query_videos`: the frames' own timestamps, shifted by where the
+            // episode starts in the concatenated file.
+            let ts = &self.columns["timestamp"];
+            let query: Vec<f64> = rows.iter().map(|&r| span.from_timestamp + ts.row_f64(r as usize)[0]).collect();
+            let frames = crate::video::frames_at(&f, &query, self.tolerance_s)?;
+            let &[h, w, c] = feature.shape.as_slice() else {
+                return Err(DatasetError::Field { path: self.root.join("meta/info.json"), field: format!("features.{key}.shape"), msg: format!("a video feature's shape is (H, W, C); got {:?}", feature.shape) });
+            };
+            let mut values = Vec::with_capacity(frames.len() * c * h * w);
+            for fr in &frames {
+                if (fr.height, fr.width) != (h, w) {
+                    return Err(DatasetError::Format { path: f, msg: format!("frames are {}x{}, info.json says {h}x{w}", fr.height, fr.width) });
+                }
+                // HWC uint8 → CHW float in [0, 1].
+                for ch in 0..c {
+                    values.extend((0..h * w).map(|p| f32::from(fr.rgb[p * 3 + ch]) / 255.0));
+                }
+            }
+            return Ok(WindowValue { shape: vec![frames.len(), c, h, w], values: Values::F32(values), is_pad });
         }
         let col = self.columns.get(key).ok_or_else(|| DatasetError::MissingFeature { path: self.root.join("data"), feature: key.into() })?;
         let w = col.width;

@@ -16,14 +16,14 @@ pub struct ItemsRequest {
     pub obs: Window,
     pub action: Window,
     pub indices: Vec<i64>,
-    /// Leave out video features instead of failing on them (they are not decoded yet).
+    /// Leave out video features.
     pub skip_video: bool,
 }
 
 /// The windows of every requested frame: (`{i}.{feature}`, value), in index then feature order.
 ///
 /// # Errors
-/// An index out of range, or a video feature without `skip_video`.
+/// An index out of range, or a video that cannot be read.
 pub fn items(ds: &LeRobotDataset, req: &ItemsRequest) -> Result<Vec<(String, WindowValue)>> {
     let mut out = Vec::new();
     for &i in &req.indices {

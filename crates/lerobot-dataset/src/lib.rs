@@ -12,8 +12,7 @@
 //! videos/{key}/chunk-*/file-*.mp4        episodes concatenated
 //! ```
 //! [`LeRobotDataset::window`] gives `delta_timestamps` windows with LeRobot's edge padding and
-//! `{key}_is_pad` flags ([`window`]). Video frames are not decoded yet: a window over a video
-//! feature is a clear error naming the file.
+//! `{key}_is_pad` flags ([`window`]); video features are decoded from AV1 ([`video`]).
 //!
 //! No tensor engine here: values are plain vectors.
 pub mod dataset;
@@ -21,6 +20,7 @@ pub mod error;
 pub mod info;
 pub mod items;
 pub mod table;
+pub mod video;
 pub mod window;
 
 pub use dataset::{Episode, LeRobotDataset, VideoSpan, WindowValue};

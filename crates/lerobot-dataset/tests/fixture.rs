@@ -67,6 +67,31 @@ fn windows_match_lerobot_exactly() {
     assert_eq!(checked, 2 * exp["indices"].as_array().unwrap().len());
 }
 
+#[test]
+fn video_frames_match_lerobot_within_one_level() {
+    let dir = fixture_dir();
+    let ds = LeRobotDataset::open(&dir.join("dataset")).unwrap();
+    let exp = expected_json();
+    let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let key = "observation.image";
+    let w = Window::seconds(key, &seconds(&exp["delta_timestamps"][key]), ds.info.fps, DEFAULT_TOLERANCE_S).unwrap();
+    let mut worst: f64 = 0.0;
+    for i in exp["indices"].as_array().unwrap().iter().map(|x| x.as_i64().unwrap()) {
+        let got = ds.window(i, key, &w).unwrap();
+        let want = st.tensor(&format!("{i}.{key}")).unwrap();
+        assert_eq!(got.shape, want.shape(), "{i}.{key} shape");
+        let Values::F32(got_vals) = &got.values else { panic!("images are float32") };
+        let want_vals: Vec<f32> = want.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let mad = got_vals.iter().zip(&want_vals).map(|(a, b)| f64::from((a - b).abs())).sum::<f64>() / want_vals.len() as f64 * 255.0;
+        println!("{i}.{key}: mean |ours - lerobot| = {mad:.3} levels");
+        worst = worst.max(mad);
+        let pad = st.tensor(&format!("{i}.{key}_is_pad")).unwrap();
+        assert_eq!(got.is_pad, pad.data().iter().map(|&b| b != 0).collect::<Vec<_>>(), "{i}.{key}_is_pad");
+    }
+    assert!(worst < 1.0, "mean absolute difference {worst:.3} levels (must be < 1)");
+}
+
 /// A writable copy of the fixture dataset.
 fn copy() -> tempfile::TempDir {
     fn cp(src: &Path, dst: &Path) {
