@@ -41,6 +41,10 @@ enum Command {
         /// Also evaluate the final checkpoint (into OUT/eval).
         #[arg(long)]
         eval: bool,
+        /// Train on this dataset: a LeRobot v3.0 root (its low-dimensional features; no
+        /// evaluation) or a zarr replay buffer (keypoint Push-T), detected from its layout.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
     },
     /// The Push-T comparison table: train (or resume) and evaluate each preset with the same
     /// data and protocol; writes OUT/summary.{md,json}, OUT/scores.png and each run's curves.
@@ -459,6 +463,26 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Points `cfg` at the dataset at `path`, detecting its layout: a LeRobot root (meta/info.json)
+/// becomes task `lerobot`, a zarr replay buffer (.zgroup) task `pusht_lowdim`.
+fn use_dataset(cfg: &mut diffpolicy::config::RunConfig, path: &std::path::Path, eval: bool) -> anyhow::Result<()> {
+    if path.join("meta").join("info.json").is_file() {
+        anyhow::ensure!(!eval, "--eval: a LeRobot dataset comes with no simulator to evaluate in");
+        cfg.task.name = "lerobot".into();
+        if cfg.train.eval_every > 0 {
+            eprintln!("note: {} is a LeRobot dataset, which has no simulator: in-loop evaluation is off", path.display());
+            cfg.train.eval_every = 0;
+        }
+    } else if path.join(".zgroup").is_file() {
+        cfg.task.name = "pusht_lowdim".into();
+    } else {
+        anyhow::bail!("--dataset {}: neither a LeRobot dataset (no meta/info.json) nor a zarr replay buffer (no .zgroup)", path.display());
+    }
+    cfg.task.dataset = path.display().to_string();
+    cfg.validate()?;
+    Ok(())
+}
+
 fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
     use diffpolicy_lerobot_dataset as lr;
     match command {
@@ -524,8 +548,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("\n{}", quickstart::table(&rows));
             println!("Wrote {}/summary.md; rollout plots in {}/*/eval/rollouts.png", out.display(), out.display());
         }
-        Command::Train { config, out, resume, eval } => {
-            let cfg = config.resolve()?;
+        Command::Train { config, out, resume, eval, dataset } => {
+            let mut cfg = config.resolve()?;
+            if let Some(path) = dataset {
+                use_dataset(&mut cfg, &path, eval)?;
+            }
             let opts = TrainOptions { resume, ..Default::default() };
             if eval {
                 let (o, report) = diffpolicy::jobs::train_and_evaluate(&cfg, &out, &opts)?;

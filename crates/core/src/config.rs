@@ -38,9 +38,11 @@ pub enum ConfigError {
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TaskConfig {
-    /// `obstacle` (the built-in multimodal 2-D task) or `pusht_lowdim` (keypoint Push-T).
+    /// `obstacle` (the built-in multimodal 2-D task), `pusht_lowdim` (keypoint Push-T) or
+    /// `lerobot` (the low-dimensional features of a LeRobot v3.0 dataset; no evaluation).
     pub name: String,
-    /// The dataset of tasks that train from a file: a zarr replay buffer (`pusht_lowdim`).
+    /// The dataset of tasks that train from a file: a zarr replay buffer (`pusht_lowdim`) or a
+    /// LeRobot dataset root (`lerobot`).
     #[serde(default)]
     pub dataset: String,
     /// Number of scripted demonstrations to generate when the task makes its own data.
@@ -50,6 +52,9 @@ pub struct TaskConfig {
     /// Geometry and dynamics of the obstacle task (defaults: the documented layout).
     #[serde(default)]
     pub obstacle: diffpolicy_obstacle::ObstacleConfig,
+    /// `lerobot`: train on the low-dimensional features alone, leaving the cameras out.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub skip_video: bool,
 }
 
 /// The kind of policy head trained on the windows.
@@ -253,6 +258,7 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("pusht-lstm-gmm", include_str!("../../../configs/pusht-lstm-gmm.toml")),
     ("pusht-ibc-cpu", include_str!("../../../configs/pusht-ibc-cpu.toml")),
     ("pusht-ibc", include_str!("../../../configs/pusht-ibc.toml")),
+    ("lerobot-lowdim-tiny", include_str!("../../../configs/lerobot-lowdim-tiny.toml")),
 ];
 
 impl RunConfig {
@@ -384,7 +390,12 @@ impl RunConfig {
             "obstacle" => {}
             "pusht_lowdim" if !self.task.dataset.is_empty() => {}
             "pusht_lowdim" => return invalid("task.dataset", "pusht_lowdim needs a zarr replay buffer path".into()),
-            other => return invalid("task.name", format!("unknown task `{other}` (available: obstacle, pusht_lowdim)")),
+            "lerobot" if self.task.dataset.is_empty() => return invalid("task.dataset", "lerobot needs a LeRobot dataset root".into()),
+            "lerobot" if self.train.eval_every > 0 => {
+                return invalid("train.eval_every", "a LeRobot dataset comes with no simulator to evaluate in: set it to 0 (serve the checkpoint to your robot or simulator)".into())
+            }
+            "lerobot" => {}
+            other => return invalid("task.name", format!("unknown task `{other}` (available: obstacle, pusht_lowdim, lerobot)")),
         }
         Ok(())
     }

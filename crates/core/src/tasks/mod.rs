@@ -1,17 +1,19 @@
 //! Tasks: where a run's demonstrations come from, and how the data is laid out for training.
+pub mod lerobot;
 pub mod obstacle;
 pub mod pusht;
 
 use crate::config::RunConfig;
 use crate::data::EpisodeData;
 
-/// The training data of `cfg.task`: generated demonstrations (`obstacle`) or a replay buffer
-/// on disk (`pusht_lowdim`, `task.dataset`).
+/// The training data of `cfg.task`: generated demonstrations (`obstacle`), a replay buffer on
+/// disk (`pusht_lowdim`, `task.dataset`) or a LeRobot dataset root (`lerobot`, `task.dataset`).
 pub fn episodes_for(cfg: &RunConfig) -> anyhow::Result<EpisodeData> {
     let t = &cfg.task;
     match t.name.as_str() {
         "obstacle" => Ok(obstacle::demo_episodes(&t.obstacle, t.n_demos, t.demo_seed)),
         "pusht_lowdim" => pusht::keypoint_episodes(std::path::Path::new(&t.dataset)),
-        other => anyhow::bail!("unknown task `{other}` (available: obstacle, pusht_lowdim)"),
+        "lerobot" => lerobot::lowdim_episodes(std::path::Path::new(&t.dataset), t.skip_video),
+        other => anyhow::bail!("unknown task `{other}` (available: obstacle, pusht_lowdim, lerobot)"),
     }
 }
