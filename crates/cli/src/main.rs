@@ -300,6 +300,31 @@ enum DatasetCommand {
         #[arg(long)]
         skip_video: bool,
     },
+    /// Loader throughput (samples/s): shuffled batches of windows (every observation feature
+    /// and the action), built by worker threads with prefetch and a bounded frame cache.
+    Bench {
+        #[arg(long)]
+        root: PathBuf,
+        #[arg(long, allow_hyphen_values = true, default_value = "-1,0")]
+        obs_offsets: String,
+        #[arg(long, allow_hyphen_values = true, default_value = "0..16")]
+        action_offsets: String,
+        #[arg(long, default_value_t = 64)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        /// Batches timed (after one warm-up batch).
+        #[arg(long, default_value_t = 50)]
+        batches: usize,
+        /// Decoded frames kept (0: decode every frame every time).
+        #[arg(long, default_value_t = diffpolicy_lerobot_dataset::DEFAULT_FRAME_CACHE)]
+        frame_cache: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Write {samples_per_s, ...} here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -524,6 +549,50 @@ fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
             let items = lr::items(&ds, &req)?;
             lr::write_items(&items, &output)?;
             println!("wrote {} windows of {} frames to {}", items.len(), req.indices.len(), output.display());
+        }
+        DatasetCommand::Bench { root, obs_offsets, action_offsets, batch_size, workers, batches, frame_cache, seed, json } => {
+            let mut ds = lr::LeRobotDataset::open(&root)?;
+            ds.set_frame_cache(frame_cache);
+            let fps = ds.info.fps;
+            let parse = |flag: &str, t: &str| lr::parse_offsets(t, fps, lr::DEFAULT_TOLERANCE_S).map_err(|e| anyhow::anyhow!("{flag}: {e}"));
+            let (obs, act) = (lr::Window::frames(parse("--obs-offsets", &obs_offsets)?), lr::Window::frames(parse("--action-offsets", &action_offsets)?));
+            let windows: Vec<(String, lr::Window)> = ds
+                .info
+                .features
+                .iter()
+                .filter_map(|(k, _)| match k {
+                    "action" => Some((k.to_string(), act.clone())),
+                    k if k.starts_with("observation.") => Some((k.to_string(), obs.clone())),
+                    _ => None,
+                })
+                .collect();
+            let ds = std::sync::Arc::new(ds);
+            let cfg = lr::LoaderConfig { batch_size, workers, prefetch: 2 * workers.max(1), seed, windows };
+            let (mut done, mut samples, mut epoch) = (0usize, 0usize, 0u64);
+            let mut t0 = std::time::Instant::now();
+            anyhow::ensure!(batch_size > 0 && batches > 0, "--batch-size and --batches must be at least 1");
+            anyhow::ensure!(!ds.is_empty(), "{}: the dataset has no frames", root.display());
+            'outer: loop {
+                for b in lr::Loader::epoch(ds.clone(), &cfg, epoch) {
+                    let b = b?;
+                    if done == 0 {
+                        t0 = std::time::Instant::now(); // the first batch warms up
+                    } else {
+                        samples += b.indices.len();
+                    }
+                    done += 1;
+                    if done > batches {
+                        break 'outer;
+                    }
+                }
+                epoch += 1;
+            }
+            let secs = t0.elapsed().as_secs_f64();
+            let rate = samples as f64 / secs;
+            println!("{rate:.0} samples/s ({samples} samples in {secs:.2} s; batch {batch_size}, {workers} workers, frame cache {frame_cache})");
+            if let Some(path) = json {
+                write_json(&path, &serde_json::json!({"samples_per_s": rate, "samples": samples, "seconds": secs, "batch_size": batch_size, "workers": workers, "frame_cache": frame_cache}))?;
+            }
         }
     }
     Ok(())

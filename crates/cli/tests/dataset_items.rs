@@ -42,3 +42,31 @@ fn dataset_items_writes_what_lerobot_returns() {
         }
     }
 }
+
+/// `diffpolicy dataset bench` runs the loader over the fixture and reports what it timed: the
+/// sample count is the batches asked for times the batch size (the dataset wraps into a second
+/// epoch), and a bad path is named.
+#[test]
+fn dataset_bench_reports_what_it_timed() {
+    let fx = diffpolicy::fixtures::fixture("lerobot_dataset_v3").expect("fixture lerobot_dataset_v3");
+    let tmp = tempfile::tempdir().unwrap();
+    let json = tmp.path().join("bench.json");
+    let run = Command::new(env!("CARGO_BIN_EXE_diffpolicy"))
+        .args(["dataset", "bench", "--root"])
+        .arg(fx.join("dataset"))
+        .args(["--batch-size", "32", "--batches", "12", "--workers", "2", "--frame-cache", "64", "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    // 313 frames in batches of 32: 10 per epoch, the last one short (25); 12 timed batches after
+    // the warm-up are batches 2..=10 of epoch 0 and 1..=3 of epoch 1.
+    assert_eq!(v["samples"], 8 * 32 + 25 + 3 * 32, "{v}");
+    assert!(v["samples_per_s"].as_f64().unwrap() > 0.0, "{v}");
+
+    let bad = Command::new(env!("CARGO_BIN_EXE_diffpolicy")).args(["dataset", "bench", "--root", "/nonexistent/ds"]).output().unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("/nonexistent/ds/meta/info.json") && err.matches("No such file").count() == 1, "{err}");
+}

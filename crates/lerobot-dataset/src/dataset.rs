@@ -41,8 +41,9 @@ pub struct WindowValue {
     pub is_pad: Vec<bool>,
 }
 
-/// A LeRobot v3.0 dataset, its frames in memory (videos are not read here).
-#[derive(Debug, Clone)]
+/// A LeRobot v3.0 dataset: its frames in memory, its videos demuxed on first use and decoded on
+/// demand through a bounded frame cache. Safe to share between threads.
+#[derive(Debug)]
 pub struct LeRobotDataset {
     pub root: PathBuf,
     pub info: Info,
@@ -54,7 +55,14 @@ pub struct LeRobotDataset {
     pub stats: serde_json::Value,
     /// How far a video frame may be from its query timestamp (LeRobot's `tolerance_s`).
     pub tolerance_s: f64,
+    /// Demuxed video files, opened on first use.
+    videos: std::sync::Mutex<BTreeMap<PathBuf, std::sync::Arc<crate::video::VideoFile>>>,
+    /// Decoded frames, bounded ([`Self::set_frame_cache`]).
+    frame_cache: crate::video::FrameCache,
 }
+
+/// Decoded frames kept by default (about 27 MiB of 96×96 RGB).
+pub const DEFAULT_FRAME_CACHE: usize = 1024;
 
 /// Columns every v3.0 data file has.
 const INDEX_COLUMNS: [&str; 5] = ["timestamp", "frame_index", "episode_index", "index", "task_index"];
@@ -103,7 +111,16 @@ impl LeRobotDataset {
                 }
             }
         }
-        let ds = Self { root: root.to_path_buf(), stats: read_stats(root)?, info, episodes, columns, tolerance_s: crate::window::DEFAULT_TOLERANCE_S };
+        let ds = Self {
+            root: root.to_path_buf(),
+            stats: read_stats(root)?,
+            info,
+            episodes,
+            columns,
+            tolerance_s: crate::window::DEFAULT_TOLERANCE_S,
+            videos: std::sync::Mutex::new(BTreeMap::new()),
+            frame_cache: crate::video::FrameCache::new(DEFAULT_FRAME_CACHE),
+        };
         ds.check()?;
         Ok(ds)
     }
@@ -132,6 +149,23 @@ impl LeRobotDataset {
             return Err(DatasetError::Field { path: data, field: "index".into(), msg: format!("row {i} holds {:?}, not {i}", index.get(i)) });
         }
         Ok(())
+    }
+
+    /// Keeps at most `frames` decoded frames (0: decode every time).
+    pub fn set_frame_cache(&mut self, frames: usize) {
+        self.frame_cache = crate::video::FrameCache::new(frames);
+    }
+
+    /// The demuxed video file at `path` (opened once).
+    fn video(&self, path: &Path) -> Result<std::sync::Arc<crate::video::VideoFile>> {
+        if let Some(v) = self.videos.lock().ok().and_then(|m| m.get(path).cloned()) {
+            return Ok(v);
+        }
+        let v = std::sync::Arc::new(crate::video::VideoFile::open(path)?);
+        if let Ok(mut m) = self.videos.lock() {
+            m.insert(path.to_path_buf(), v.clone());
+        }
+        Ok(v)
     }
 
     /// Number of frames.
@@ -193,7 +227,8 @@ impl LeRobotDataset {
             // episode starts in the concatenated file.
             let ts = &self.columns["timestamp"];
             let query: Vec<f64> = rows.iter().map(|&r| span.from_timestamp + ts.row_f64(r as usize)[0]).collect();
-            let frames = crate::video::frames_at(&f, &query, self.tolerance_s)?;
+            let video = self.video(&f)?;
+            let frames = self.frame_cache.frames(&video, &query, self.tolerance_s)?;
             let &[h, w, c] = feature.shape.as_slice() else {
                 return Err(DatasetError::Field { path: self.root.join("meta/info.json"), field: format!("features.{key}.shape"), msg: format!("a video feature's shape is (H, W, C); got {:?}", feature.shape) });
             };

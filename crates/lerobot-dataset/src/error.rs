@@ -5,7 +5,7 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
     /// A file could not be read.
-    #[error("reading {path}: {source}")]
+    #[error("reading {path}")]
     Io {
         path: PathBuf,
         #[source]
@@ -29,6 +29,9 @@ pub enum DatasetError {
     /// A layout or feature this reader does not handle yet.
     #[error("{path}: {what} is not supported yet")]
     Unsupported { path: PathBuf, what: String },
+    /// A loader worker thread ended before its batches were done (it panicked).
+    #[error("loader worker {worker} stopped before batch {batch}")]
+    WorkerStopped { worker: usize, batch: usize },
 }
 
 /// Results of this crate.

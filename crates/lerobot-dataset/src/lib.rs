@@ -19,13 +19,15 @@ pub mod dataset;
 pub mod error;
 pub mod info;
 pub mod items;
+pub mod loader;
 pub mod table;
 pub mod video;
 pub mod window;
 
-pub use dataset::{Episode, LeRobotDataset, VideoSpan, WindowValue};
+pub use dataset::{Episode, LeRobotDataset, VideoSpan, WindowValue, DEFAULT_FRAME_CACHE};
 pub use error::{DatasetError, Result};
 pub use info::{FeatureInfo, Features, Info};
 pub use items::{items, write_items, ItemsRequest};
+pub use loader::{Batch, Loader, LoaderConfig};
 pub use table::{Column, Values};
 pub use window::{parse_offsets, Window, DEFAULT_TOLERANCE_S};

@@ -26,77 +26,200 @@ pub struct RgbFrame {
     pub rgb: Vec<u8>,
 }
 
+/// One sample (an AV1 temporal unit) of the video track.
+#[derive(Debug, Clone)]
+struct SampleInfo {
+    pts_s: f64,
+    is_sync: bool,
+    range: std::ops::Range<usize>,
+}
+
+/// An MP4 file, demuxed once: its bytes and the video track's sample table.
+#[derive(Debug)]
+pub struct VideoFile {
+    pub path: std::path::PathBuf,
+    bytes: Vec<u8>,
+    samples: Vec<SampleInfo>,
+}
+
+impl VideoFile {
+    /// Reads and demuxes the AV1 video at `path`.
+    ///
+    /// # Errors
+    /// An unreadable or non-AV1 file.
+    pub fn open(path: &Path) -> Result<Self> {
+        let fmt = |msg: String| DatasetError::Format { path: path.to_path_buf(), msg };
+        let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })?;
+        let mp4 = re_mp4::Mp4::read_bytes(&bytes).map_err(|e| fmt(format!("not a readable MP4 file: {e}")))?;
+        let track = mp4
+            .tracks()
+            .values()
+            .find(|t| t.kind == Some(re_mp4::TrackKind::Video))
+            .ok_or_else(|| fmt("no video track".into()))?;
+        let codec = track.codec_string(&mp4).unwrap_or_default();
+        if !codec.starts_with("av01") {
+            return Err(DatasetError::Unsupported { path: path.to_path_buf(), what: format!("video codec `{codec}` (this reader decodes AV1)") });
+        }
+        let samples: Vec<SampleInfo> = track
+            .samples
+            .iter()
+            .map(|s| SampleInfo { pts_s: s.composition_timestamp as f64 / s.timescale as f64, is_sync: s.is_sync, range: s.byte_range() })
+            .collect();
+        if let Some((i, _)) = samples.iter().enumerate().find(|(_, s)| s.range.end > bytes.len()) {
+            return Err(fmt(format!("sample {i} lies beyond the end of the file (truncated?)")));
+        }
+        if samples.is_empty() {
+            return Err(fmt("the video track has no frames".into()));
+        }
+        Ok(Self { path: path.to_path_buf(), bytes, samples })
+    }
+
+    /// The sample nearest to `q` seconds, within `tolerance_s` (LeRobot's check).
+    ///
+    /// # Errors
+    /// No frame within the tolerance.
+    pub fn nearest(&self, q: f64, tolerance_s: f64) -> Result<usize> {
+        let d = |i: usize| (self.samples[i].pts_s - q).abs();
+        let i = (0..self.samples.len()).min_by(|&a, &b| d(a).total_cmp(&d(b))).unwrap_or(0);
+        if d(i) <= tolerance_s {
+            Ok(i)
+        } else {
+            Err(DatasetError::Format {
+                path: self.path.clone(),
+                msg: format!(
+                    "query timestamp {q:.6} s has no frame within tolerance_s = {tolerance_s} s (nearest: {:.6} s); \
+                     the video and the data's timestamps disagree",
+                    self.samples[i].pts_s
+                ),
+            })
+        }
+    }
+
+    /// Decodes the samples `targets`, each from the last keyframe at or before it (a decoder is
+    /// reused across targets that follow each other).
+    ///
+    /// # Errors
+    /// A decoding failure.
+    pub fn decode(&self, targets: &[usize]) -> Result<std::collections::BTreeMap<usize, RgbFrame>> {
+        let fmt = |msg: String| DatasetError::Format { path: self.path.clone(), msg };
+        let mut order: Vec<usize> = targets.to_vec();
+        order.sort_unstable();
+        order.dedup();
+        let mut decoded = std::collections::BTreeMap::new();
+        let mut dec: Option<(dav1d::Decoder, usize)> = None; // decoder and the next sample it expects
+        for &target in &order {
+            let key = (0..=target).rev().find(|&i| self.samples[i].is_sync).unwrap_or(0);
+            let start = match &dec {
+                Some((_, next)) if *next > key && *next <= target => *next,
+                _ => {
+                    let mut s = dav1d::Settings::new();
+                    s.set_n_threads(1);
+                    s.set_max_frame_delay(1);
+                    dec = Some((dav1d::Decoder::with_settings(&s).map_err(|e| fmt(format!("dav1d: {e}")))?, key));
+                    key
+                }
+            };
+            let Some((d, next)) = dec.as_mut() else { continue };
+            for i in start..=target {
+                let data = self.bytes[self.samples[i].range.clone()].to_vec();
+                for p in send(d, data, i as i64).map_err(|e| fmt(format!("dav1d, sample {i}: {e}")))? {
+                    if p.timestamp() == Some(target as i64) {
+                        decoded.insert(target, to_rgb(&p, self.samples[target].pts_s).map_err(fmt)?);
+                    }
+                }
+                *next = i + 1;
+            }
+            if !decoded.contains_key(&target) {
+                return Err(fmt(format!("dav1d returned no picture for sample {target}")));
+            }
+        }
+        Ok(decoded)
+    }
+}
+
 /// The frames of the video at `path` nearest to each of `timestamps` (seconds in the file).
 ///
 /// # Errors
 /// An unreadable or non-AV1 file, a decoding failure, or a timestamp with no frame within
 /// `tolerance_s` (LeRobot's check).
 pub fn frames_at(path: &Path, timestamps: &[f64], tolerance_s: f64) -> Result<Vec<RgbFrame>> {
-    let fmt = |msg: String| DatasetError::Format { path: path.to_path_buf(), msg };
-    let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })?;
-    let mp4 = re_mp4::Mp4::read_bytes(&bytes).map_err(|e| fmt(format!("not a readable MP4 file: {e}")))?;
-    let track = mp4
-        .tracks()
-        .values()
-        .find(|t| t.kind == Some(re_mp4::TrackKind::Video))
-        .ok_or_else(|| fmt("no video track".into()))?;
-    let codec = track.codec_string(&mp4).unwrap_or_default();
-    if !codec.starts_with("av01") {
-        return Err(DatasetError::Unsupported { path: path.to_path_buf(), what: format!("video codec `{codec}` (this reader decodes AV1)") });
+    let v = VideoFile::open(path)?;
+    let wanted = timestamps.iter().map(|&q| v.nearest(q, tolerance_s)).collect::<Result<Vec<_>>>()?;
+    let decoded = v.decode(&wanted)?;
+    Ok(wanted.iter().map(|i| decoded[i].clone()).collect())
+}
+
+/// A bounded cache of decoded frames, shared by threads: least recently used out first.
+#[derive(Debug)]
+pub struct FrameCache {
+    capacity: usize,
+    inner: std::sync::Mutex<(std::collections::HashMap<(std::path::PathBuf, usize), (u64, std::sync::Arc<RgbFrame>)>, u64)>,
+}
+
+impl FrameCache {
+    /// A cache of at most `capacity` frames (0: no caching).
+    pub fn new(capacity: usize) -> Self {
+        Self { capacity, inner: std::sync::Mutex::new((std::collections::HashMap::new(), 0)) }
     }
-    let samples = &track.samples;
-    let pts = |i: usize| samples[i].composition_timestamp as f64 / samples[i].timescale as f64;
-    // The nearest frame of each query, checked against the tolerance.
-    let mut wanted = Vec::with_capacity(timestamps.len());
-    for &q in timestamps {
-        let best = (0..samples.len()).min_by(|&a, &b| (pts(a) - q).abs().total_cmp(&(pts(b) - q).abs()));
-        match best {
-            Some(i) if (pts(i) - q).abs() <= tolerance_s => wanted.push(i),
-            Some(i) => {
-                return Err(fmt(format!(
-                    "query timestamp {q:.6} s has no frame within tolerance_s = {tolerance_s} s (nearest: {:.6} s); \
-                     the video and the data's timestamps disagree",
-                    pts(i)
-                )))
-            }
-            None => return Err(fmt("the video track has no frames".into())),
+
+    /// Frames cached now.
+    pub fn len(&self) -> usize {
+        self.inner.lock().map_or(0, |g| g.0.len())
+    }
+
+    /// Whether no frame is cached.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn get(&self, key: &(std::path::PathBuf, usize)) -> Option<std::sync::Arc<RgbFrame>> {
+        let mut g = self.inner.lock().ok()?;
+        g.1 += 1;
+        let now = g.1;
+        g.0.get_mut(key).map(|(t, f)| {
+            *t = now;
+            f.clone()
+        })
+    }
+
+    fn put(&self, key: (std::path::PathBuf, usize), frame: std::sync::Arc<RgbFrame>) {
+        if self.capacity == 0 {
+            return;
+        }
+        let Ok(mut g) = self.inner.lock() else { return };
+        g.1 += 1;
+        let now = g.1;
+        g.0.insert(key, (now, frame));
+        while g.0.len() > self.capacity {
+            // Evict the least recently used (a scan: the cache holds thousands at most).
+            let oldest = g.0.iter().min_by_key(|(_, (t, _))| *t).map(|(k, _)| k.clone());
+            match oldest {
+                Some(k) => g.0.remove(&k),
+                None => break,
+            };
         }
     }
-    // Decode each wanted frame from the last keyframe at or before it (in decode order).
-    let mut order: Vec<usize> = wanted.clone();
-    order.sort_unstable();
-    order.dedup();
-    let mut decoded: std::collections::BTreeMap<usize, RgbFrame> = std::collections::BTreeMap::new();
-    let mut dec: Option<(dav1d::Decoder, usize)> = None; // decoder and the next sample it expects
-    for &target in &order {
-        let key = (0..=target).rev().find(|&i| samples[i].is_sync).unwrap_or(0);
-        let start = match &dec {
-            Some((_, next)) if *next > key && *next <= target => *next,
-            _ => {
-                let mut s = dav1d::Settings::new();
-                s.set_n_threads(1);
-                s.set_max_frame_delay(1);
-                dec = Some((dav1d::Decoder::with_settings(&s).map_err(|e| fmt(format!("dav1d: {e}")))?, key));
-                key
-            }
-        };
-        let Some((d, next)) = dec.as_mut() else { continue };
-        for i in start..=target {
-            let data = bytes.get(samples[i].byte_range()).ok_or_else(|| fmt(format!("sample {i} lies beyond the end of the file")))?.to_vec();
-            let pictures = send(d, data, i as i64).map_err(|e| fmt(format!("dav1d, sample {i}: {e}")))?;
-            for p in pictures {
-                let idx = p.timestamp().unwrap_or(-1);
-                if idx == target as i64 {
-                    decoded.insert(target, to_rgb(&p, pts(target)).map_err(fmt)?);
+
+    /// The frames of `video` nearest to `timestamps`, decoding only those not cached.
+    ///
+    /// # Errors
+    /// As [`frames_at`].
+    pub fn frames(&self, video: &VideoFile, timestamps: &[f64], tolerance_s: f64) -> Result<Vec<std::sync::Arc<RgbFrame>>> {
+        let wanted = timestamps.iter().map(|&q| video.nearest(q, tolerance_s)).collect::<Result<Vec<_>>>()?;
+        let mut out: Vec<Option<std::sync::Arc<RgbFrame>>> = wanted.iter().map(|&i| self.get(&(video.path.clone(), i))).collect();
+        let missing: Vec<usize> = wanted.iter().zip(&out).filter(|(_, f)| f.is_none()).map(|(&i, _)| i).collect();
+        if !missing.is_empty() {
+            let decoded = video.decode(&missing)?;
+            for (slot, &i) in out.iter_mut().zip(&wanted) {
+                if slot.is_none() {
+                    let f = std::sync::Arc::new(decoded[&i].clone());
+                    self.put((video.path.clone(), i), f.clone());
+                    *slot = Some(f);
                 }
             }
-            *next = i + 1;
         }
-        if !decoded.contains_key(&target) {
-            return Err(fmt(format!("dav1d returned no picture for sample {target}")));
-        }
+        Ok(out.into_iter().flatten().collect())
     }
-    Ok(wanted.iter().map(|i| decoded[i].clone()).collect())
 }
 
 /// Sends one temporal unit and returns the pictures it completes.

@@ -92,6 +92,35 @@ fn video_frames_match_lerobot_within_one_level() {
     assert!(worst < 1.0, "mean absolute difference {worst:.3} levels (must be < 1)");
 }
 
+#[test]
+fn the_loader_is_seeded_ordered_and_complete() {
+    use diffpolicy_lerobot_dataset::{Loader, LoaderConfig};
+    let ds = std::sync::Arc::new(LeRobotDataset::open(&fixture_dir().join("dataset")).unwrap());
+    let windows = vec![
+        ("observation.image".to_string(), Window::frames(vec![-1, 0])),
+        ("observation.state".to_string(), Window::frames(vec![-1, 0])),
+        ("action".to_string(), Window::frames((0..16).collect())),
+    ];
+    let cfg = |workers| LoaderConfig { batch_size: 32, workers, prefetch: 2, seed: 7, windows: windows.clone() };
+    let one: Vec<_> = Loader::epoch(ds.clone(), &cfg(1), 0).map(Result::unwrap).collect();
+    let three: Vec<_> = Loader::epoch(ds.clone(), &cfg(3), 0).map(Result::unwrap).collect();
+    assert_eq!(one, three, "the same batches whatever the number of workers");
+    let mut seen: Vec<i64> = one.iter().flat_map(|b| b.indices.clone()).collect();
+    seen.sort_unstable();
+    assert_eq!(seen, (0..ds.len() as i64).collect::<Vec<_>>(), "every frame once per epoch");
+    assert_eq!(one.len(), 10); // 313 frames in batches of 32
+    assert_eq!(one[0].values["observation.image"].0, [32, 2, 3, 96, 96]);
+    let other: Vec<_> = Loader::epoch(ds.clone(), &cfg(2), 1).map(Result::unwrap).collect();
+    assert_ne!(one[0].indices, other[0].indices, "another epoch, another order");
+    // A batch holds exactly the items of its indices.
+    let b = &one[3];
+    let i = b.indices[5];
+    let w = ds.window(i, "action", &windows[2].1).unwrap();
+    let Values::F32(want) = w.values else { panic!() };
+    assert_eq!(&b.values["action"].1[5 * 32..6 * 32], &want[..]);
+    assert_eq!(&b.is_pad["action"][5 * 16..6 * 16], &w.is_pad[..]);
+}
+
 /// A writable copy of the fixture dataset.
 fn copy() -> tempfile::TempDir {
     fn cp(src: &Path, dst: &Path) {

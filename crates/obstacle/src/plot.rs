@@ -15,7 +15,7 @@ const OTHER: RGBColor = RGBColor(120, 120, 120);
 /// Errors from writing a plot.
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
-    #[error("cannot create the directory for {path}: {source}")]
+    #[error("cannot create the directory for {path}")]
     Io {
         path: PathBuf,
         source: std::io::Error,

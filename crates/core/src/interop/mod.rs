@@ -63,7 +63,7 @@ pub enum InteropError {
         msg: String,
     },
     /// The weights do not match the network the config describes.
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Weights {
         /// The weights file.
         path: PathBuf,
