@@ -489,7 +489,8 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
 }
 
 /// Points `cfg` at the dataset at `path`, detecting its layout: a LeRobot root (meta/info.json)
-/// becomes task `lerobot`, a zarr replay buffer (.zgroup) task `pusht_lowdim`.
+/// becomes task `lerobot`, a zarr replay buffer (.zgroup) task `pusht_lowdim` (`pusht_image`
+/// when the policy has `[policy.image]`).
 fn use_dataset(cfg: &mut diffpolicy::config::RunConfig, path: &std::path::Path, eval: bool) -> anyhow::Result<()> {
     if path.join("meta").join("info.json").is_file() {
         anyhow::ensure!(!eval, "--eval: a LeRobot dataset comes with no simulator to evaluate in");
@@ -499,7 +500,8 @@ fn use_dataset(cfg: &mut diffpolicy::config::RunConfig, path: &std::path::Path, 
             cfg.train.eval_every = 0;
         }
     } else if path.join(".zgroup").is_file() {
-        cfg.task.name = "pusht_lowdim".into();
+        // Push-T from a replay buffer: keypoints, or the camera for a visuomotor preset.
+        cfg.task.name = if cfg.policy.image.is_some() { "pusht_image" } else { "pusht_lowdim" }.into();
     } else {
         anyhow::bail!("--dataset {}: neither a LeRobot dataset (no meta/info.json) nor a zarr replay buffer (no .zgroup)", path.display());
     }

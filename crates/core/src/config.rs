@@ -14,6 +14,7 @@ use crate::nn::{ConditionalUnet1DConfig, TransformerForDiffusionConfig};
 use crate::policy::consistency::ConsistencyConfig;
 use crate::policy::edm::{ChunkWindows, EdmConfig};
 use crate::policy::ibc::IbcConfig;
+use crate::policy::image_obs::ImageObsConfig;
 use crate::policy::lstm_gmm::LstmGmmConfig;
 use crate::train::ema::EmaConfig;
 
@@ -38,7 +39,8 @@ pub enum ConfigError {
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TaskConfig {
-    /// `obstacle` (the built-in multimodal 2-D task), `pusht_lowdim` (keypoint Push-T) or
+    /// `obstacle` (the built-in multimodal 2-D task), `pusht_lowdim` (keypoint Push-T),
+    /// `pusht_image` (agent position + 96×96 camera; needs `[policy.image]`) or
     /// `lerobot` (the low-dimensional features of a LeRobot v3.0 dataset; no evaluation).
     pub name: String,
     /// The dataset of tasks that train from a file: a zarr replay buffer (`pusht_lowdim`) or a
@@ -140,6 +142,10 @@ pub struct PolicyConfig {
     /// The teacher checkpoint, distillation and sampling of `consistency`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub consistency: Option<ConsistencyConfig>,
+    /// Cameras and their encoder, for image-conditioned `diffusion` and `bc_mse` on the U-Net
+    /// (absent: low-dimensional observations only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<ImageObsConfig>,
 }
 
 fn is_default<T: Default + PartialEq>(v: &T) -> bool {
@@ -258,7 +264,10 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("pusht-lstm-gmm", include_str!("../../../configs/pusht-lstm-gmm.toml")),
     ("pusht-ibc-cpu", include_str!("../../../configs/pusht-ibc-cpu.toml")),
     ("pusht-ibc", include_str!("../../../configs/pusht-ibc.toml")),
+    ("pusht-image", include_str!("../../../configs/pusht-image.toml")),
+    ("pusht-image-cpu", include_str!("../../../configs/pusht-image-cpu.toml")),
     ("lerobot-lowdim-tiny", include_str!("../../../configs/lerobot-lowdim-tiny.toml")),
+    ("lerobot-image-tiny", include_str!("../../../configs/lerobot-image-tiny.toml")),
 ];
 
 impl RunConfig {
@@ -390,12 +399,17 @@ impl RunConfig {
             "obstacle" => {}
             "pusht_lowdim" if !self.task.dataset.is_empty() => {}
             "pusht_lowdim" => return invalid("task.dataset", "pusht_lowdim needs a zarr replay buffer path".into()),
+            "pusht_image" if self.task.dataset.is_empty() => return invalid("task.dataset", "pusht_image needs a zarr replay buffer path".into()),
+            "pusht_image" if self.policy.image.as_ref().is_none_or(|i| i.cameras.len() != 1) => {
+                return invalid("policy.image", "pusht_image needs [policy.image] with one camera (cameras = [\"image\"])".into())
+            }
+            "pusht_image" => {}
             "lerobot" if self.task.dataset.is_empty() => return invalid("task.dataset", "lerobot needs a LeRobot dataset root".into()),
             "lerobot" if self.train.eval_every > 0 => {
                 return invalid("train.eval_every", "a LeRobot dataset comes with no simulator to evaluate in: set it to 0 (serve the checkpoint to your robot or simulator)".into())
             }
             "lerobot" => {}
-            other => return invalid("task.name", format!("unknown task `{other}` (available: obstacle, pusht_lowdim, lerobot)")),
+            other => return invalid("task.name", format!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, lerobot)")),
         }
         Ok(())
     }

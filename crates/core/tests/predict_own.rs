@@ -30,7 +30,7 @@ fn predict_reads_a_diffpolicy_checkpoint() {
     assert_eq!(actions.size(), vec![2, 8, 2]);
 
     let (policy, _, _) = saved::load_policy(&out.checkpoint, true).unwrap();
-    let expected = policy.predict_action(&obs, 4, &mut ReplayNoise::new(vec![noise])).unwrap().action;
+    let expected = policy.predict_action(&obs, None, 4, &mut ReplayNoise::new(vec![noise])).unwrap().action;
     let err = (&actions - &expected).abs().max().double_value(&[]);
     assert!(err == 0.0, "predict differs from the policy by {err}");
 

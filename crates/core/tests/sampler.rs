@@ -162,3 +162,19 @@ fn numpy_rng_raw_outputs_and_tail_shuffle() {
     assert_eq!(&r[497..], &[19816, 19872, 19908]);
     assert_eq!(r.iter().sum::<usize>(), 4954475);
 }
+
+/// `source_row` names the data row that `sample_window` copies, for every row of every window
+/// (padding included), so images can be gathered a few rows at a time.
+#[test]
+fn source_row_agrees_with_sample_window() {
+    let ends = [5usize, 9, 20];
+    let rows: Vec<usize> = (0..20).collect();
+    let s = diffpolicy::data::sampler::SequenceSampler::new(&ends, 16, 1, 7, &[true, true, true]).unwrap();
+    for i in 0..s.len() {
+        let w = s.sample_window(i, &rows, 1);
+        for (r, &want) in w.iter().enumerate() {
+            assert_eq!(s.source_row(i, r).unwrap(), want, "window {i} row {r}");
+        }
+    }
+    assert!(s.source_row(s.len(), 0).is_err());
+}

@@ -211,32 +211,10 @@ impl LeRobotDataset {
         })?;
         let (rows, is_pad) = window.query(index, ep.dataset_from_index, ep.dataset_to_index);
         if feature.is_video() {
-            let span = ep.videos.get(key);
-            let file = span.and_then(|s| self.info.video_file(key, s.chunk_index, s.file_index)).map(|f| self.root.join(f));
-            let (Some(f), Some(span)) = (file, span) else {
-                return Err(DatasetError::Field {
-                    path: self.root.join("meta/episodes"),
-                    field: format!("videos/{key}/chunk_index"),
-                    msg: format!("missing for episode {}", ep.episode_index),
-                });
-            };
-            if !f.is_file() {
-                return Err(DatasetError::Io { path: f, source: std::io::Error::new(std::io::ErrorKind::NotFound, "video file missing") });
-            }
-            // LeRobot's `_query_videos`: the frames' own timestamps, shifted by where the
-            // episode starts in the concatenated file.
-            let ts = &self.columns["timestamp"];
-            let query: Vec<f64> = rows.iter().map(|&r| span.from_timestamp + ts.row_f64(r as usize)[0]).collect();
-            let video = self.video(&f)?;
-            let frames = self.frame_cache.frames(&video, &query, self.tolerance_s)?;
-            let &[h, w, c] = feature.shape.as_slice() else {
-                return Err(DatasetError::Field { path: self.root.join("meta/info.json"), field: format!("features.{key}.shape"), msg: format!("a video feature's shape is (H, W, C); got {:?}", feature.shape) });
-            };
+            let frames = self.video_frames(ep, key, &rows)?;
+            let [c, h, w] = self.video_shape(key)?;
             let mut values = Vec::with_capacity(frames.len() * c * h * w);
             for fr in &frames {
-                if (fr.height, fr.width) != (h, w) {
-                    return Err(DatasetError::Format { path: f, msg: format!("frames are {}x{}, info.json says {h}x{w}", fr.height, fr.width) });
-                }
                 // HWC uint8 → CHW float in [0, 1].
                 for ch in 0..c {
                     values.extend((0..h * w).map(|p| f32::from(fr.rgb[p * 3 + ch]) / 255.0));
@@ -258,6 +236,64 @@ impl LeRobotDataset {
             shape.extend(&feature.shape);
         }
         Ok(WindowValue { shape, values, is_pad })
+    }
+}
+
+impl LeRobotDataset {
+    /// (C, H, W) of video feature `key`, from info.json's (H, W, C).
+    pub fn video_shape(&self, key: &str) -> Result<[usize; 3]> {
+        let bad = |msg: String| DatasetError::Field { path: self.root.join("meta/info.json"), field: format!("features.{key}.shape"), msg };
+        let feature = self.info.features.get(key).ok_or_else(|| bad("no such feature".into()))?;
+        match feature.shape.as_slice() {
+            &[h, w, 3] if feature.is_video() => Ok([3, h, w]),
+            other => Err(bad(format!("an RGB video feature's shape is (H, W, 3); got {other:?}"))),
+        }
+    }
+
+    /// The decoded frames of video feature `key` at dataset rows `rows` of episode `ep`, found
+    /// as LeRobot's `_query_videos`: the frames' own timestamps, shifted by where the episode
+    /// starts in the concatenated file; each checked against info.json's size.
+    fn video_frames(&self, ep: &Episode, key: &str, rows: &[i64]) -> Result<Vec<std::sync::Arc<crate::video::RgbFrame>>> {
+        let span = ep.videos.get(key);
+        let file = span.and_then(|s| self.info.video_file(key, s.chunk_index, s.file_index)).map(|f| self.root.join(f));
+        let (Some(f), Some(span)) = (file, span) else {
+            return Err(DatasetError::Field {
+                path: self.root.join("meta/episodes"),
+                field: format!("videos/{key}/chunk_index"),
+                msg: format!("missing for episode {}", ep.episode_index),
+            });
+        };
+        if !f.is_file() {
+            return Err(DatasetError::Io { path: f, source: std::io::Error::new(std::io::ErrorKind::NotFound, "video file missing") });
+        }
+        let ts = &self.columns["timestamp"];
+        let query: Vec<f64> = rows.iter().map(|&r| span.from_timestamp + ts.row_f64(r as usize)[0]).collect();
+        let video = self.video(&f)?;
+        let frames = self.frame_cache.frames(&video, &query, self.tolerance_s)?;
+        let [_, h, w] = self.video_shape(key)?;
+        if let Some(fr) = frames.iter().find(|fr| (fr.height, fr.width) != (h, w)) {
+            return Err(DatasetError::Format { path: f, msg: format!("frames are {}x{}, info.json says {h}x{w}", fr.height, fr.width) });
+        }
+        Ok(frames)
+    }
+
+    /// Every frame of video feature `key`, in dataset order, as uint8 (N, H, W, 3): what an
+    /// image policy trains on when the dataset fits in memory (N·H·W·3 bytes).
+    pub fn camera_frames(&self, key: &str) -> Result<Vec<u8>> {
+        let [c, h, w] = self.video_shape(key)?;
+        let mut out = Vec::with_capacity(self.len() * c * h * w);
+        let mut episodes: Vec<&Episode> = self.episodes.iter().collect();
+        episodes.sort_by_key(|e| e.dataset_from_index);
+        for ep in episodes {
+            // In slices, so that a long episode never needs more than the cache holds at once.
+            let rows: Vec<i64> = (ep.dataset_from_index..ep.dataset_to_index).collect();
+            for part in rows.chunks(256) {
+                for fr in self.video_frames(ep, key, part)? {
+                    out.extend_from_slice(&fr.rgb);
+                }
+            }
+        }
+        Ok(out)
     }
 }
 

@@ -26,15 +26,24 @@ fn chunk_times_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> a
     let _rng = crate::torch_rng_lock();
     tch::manual_seed(0);
     let obs = tch::Tensor::f_zeros([1, policy.cfg.n_obs_steps as i64, policy.obs_dim as i64], (tch::Kind::Float, policy.device()))?;
+    let images = bench_images(policy)?;
     let mut times = Vec::with_capacity(reps + 1);
     for _ in 0..reps.max(1) + 1 {
         let t0 = Instant::now();
-        let chunk = policy.predict_action(&obs, num_inference_steps, &mut TorchNoise)?;
+        let chunk = policy.predict_action(&obs, images.as_ref(), num_inference_steps, &mut TorchNoise)?;
         let _ = chunk.action.f_sum(tch::Kind::Float)?.double_value(&[]);
         times.push(t0.elapsed().as_secs_f64() * 1e3);
     }
     times.remove(0); // warm-up
     Ok(times)
+}
+
+/// Gray frames (B = 1, T_o, N, C, H, W) for a visuomotor policy, `None` otherwise.
+pub fn bench_images(policy: &Policy) -> anyhow::Result<Option<tch::Tensor>> {
+    let Some(img) = policy.cfg.image.as_ref().filter(|_| policy.is_visuomotor()) else { return Ok(None) };
+    let [c, h, w] = img.encoder.image_shape;
+    let shape = [1, policy.cfg.n_obs_steps as i64, img.cameras.len() as i64, c, h, w];
+    Ok(Some(tch::Tensor::f_full(shape, 0.5, (tch::Kind::Float, policy.device()))?))
 }
 
 /// The median of a non-empty list (the upper one of an even count), NaN when empty.
@@ -61,6 +70,29 @@ pub struct LatencyRow {
     pub actions_per_call: usize,
     /// The first row's `ms` divided by this row's.
     pub speedup_vs_first: f64,
+    /// Visuomotor policies: median milliseconds of a call spent encoding the camera frames
+    /// (once per call) and in the denoising loop after it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder_ms: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub denoise_ms: Option<f64>,
+}
+
+/// Median (encoder, denoising) milliseconds of a visuomotor policy's batch-1 call.
+fn split_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> anyhow::Result<Option<(f64, f64)>> {
+    let (Some(p), Some(images)) = (policy.unet(), bench_images(policy)?) else { return Ok(None) };
+    let _rng = crate::torch_rng_lock();
+    tch::manual_seed(0);
+    let obs = tch::Tensor::f_zeros([1, policy.cfg.n_obs_steps as i64, policy.obs_dim as i64], (tch::Kind::Float, policy.device()))?;
+    let (mut enc, mut den) = (Vec::new(), Vec::new());
+    for _ in 0..reps.max(1) + 1 {
+        let (e, d) = p.time_split(&obs, Some(&images), num_inference_steps, &mut TorchNoise)?;
+        enc.push(e * 1e3);
+        den.push(d * 1e3);
+    }
+    enc.remove(0);
+    den.remove(0); // warm-up
+    Ok(Some((median(&enc), median(&den))))
 }
 
 /// What to time.
@@ -98,10 +130,13 @@ pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
         }
     }
     let ms: Vec<f64> = round_medians.iter().map(|m| median(m)).collect();
+    let splits = cases.iter().map(|(_, policy, _, steps)| split_ms(policy, *steps, opts.reps)).collect::<anyhow::Result<Vec<_>>>()?;
     Ok(cases
         .iter()
         .enumerate()
         .map(|(k, (path, policy, s, _))| LatencyRow {
+            encoder_ms: splits[k].map(|(e, _)| e),
+            denoise_ms: splits[k].map(|(_, d)| d),
             checkpoint: path.clone(),
             kind: policy.kind().name().to_string(),
             sampler: s.name(),
@@ -117,11 +152,15 @@ pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
 /// The rows as a Markdown table.
 pub fn table(rows: &[LatencyRow]) -> String {
     let mut s = String::from(
-        "| checkpoint | kind | sampler | params | ms per call (median) | min | actions per call | speed-up vs first row |\n|---|---|---|---:|---:|---:|---:|---:|\n",
+        "| checkpoint | kind | sampler | params | ms per call (median) | min | actions per call | speed-up vs first row | image encoder / denoising ms |\n|---|---|---|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
+        let split = match (r.encoder_ms, r.denoise_ms) {
+            (Some(e), Some(d)) => format!("{e:.2} / {d:.2}"),
+            _ => "—".into(),
+        };
         s += &format!(
-            "| {} | {} | {} | {:.2}M | {:.2} | {:.2} | {} | {:.1}× |\n",
+            "| {} | {} | {} | {:.2}M | {:.2} | {:.2} | {} | {:.1}× | {split} |\n",
             short(&r.checkpoint),
             r.kind,
             r.sampler,

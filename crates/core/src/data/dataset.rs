@@ -4,6 +4,10 @@
 //! `action` (N, Da), with `episode_ends` (exclusive cumulative ends). Windows follow
 //! diffusion_policy's SequenceSampler: `horizon` consecutive steps, padded before by
 //! T_o − 1 and after by T_e − 1 steps with copies of the episode's first and last frames.
+//!
+//! A visuomotor dataset also holds camera frames ([`CameraFrames`], uint8 HWC as the replay
+//! buffer and the renderer store them); a batch carries the first T_o frames of each window as
+//! float (B, T_o, N, C, H, W) in [0, 1].
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use tch::Tensor;
@@ -29,6 +33,41 @@ pub struct EpisodeData {
     pub action: Vec<f32>,
     pub action_dim: usize,
     pub episode_ends: Vec<usize>,
+    /// Camera frames, one entry per camera (empty for a low-dimensional dataset).
+    pub images: Vec<CameraFrames>,
+}
+
+/// One camera's frames, uint8 (N, H, W, C).
+#[derive(Clone, Debug)]
+pub struct CameraFrames {
+    pub name: String,
+    /// (C, H, W).
+    pub shape: [usize; 3],
+    pub data: Vec<u8>,
+}
+
+impl CameraFrames {
+    /// Values per frame, C·H·W.
+    pub fn frame_len(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+/// One training batch, raw.
+pub struct Batch {
+    /// (B, T, Do)
+    pub obs: Tensor,
+    /// (B, T_o, N, C, H, W) in [0, 1], for a visuomotor dataset.
+    pub images: Option<Tensor>,
+    /// (B, T, Da)
+    pub action: Tensor,
+}
+
+impl Batch {
+    /// The batch on `device`.
+    pub fn to_device(&self, device: tch::Device) -> Batch {
+        Batch { obs: self.obs.to_device(device), images: self.images.as_ref().map(|i| i.to_device(device)), action: self.action.to_device(device) }
+    }
 }
 
 impl EpisodeData {
@@ -63,6 +102,19 @@ impl EpisodeData {
         if self.obs.iter().chain(&self.action).any(|v| !v.is_finite()) {
             return Err(invalid("obs or action holds NaN or Inf".into()));
         }
+        for cam in &self.images {
+            if cam.shape != self.images[0].shape {
+                return Err(invalid(format!("camera `{}` is {:?} but `{}` is {:?}: all cameras need one (C, H, W)", cam.name, cam.shape, self.images[0].name, self.images[0].shape)));
+            }
+            if cam.frame_len() == 0 || cam.data.len() != n * cam.frame_len() {
+                return Err(invalid(format!(
+                    "camera `{}` has {} bytes, expected {n} frames of {:?} (C, H, W)",
+                    cam.name,
+                    cam.data.len(),
+                    cam.shape
+                )));
+            }
+        }
         Ok(())
     }
 
@@ -85,6 +137,8 @@ pub struct WindowDataset<'a> {
     data: &'a EpisodeData,
     sampler: SequenceSampler,
     horizon: usize,
+    /// Camera frames per window (T_o = pad_before + 1).
+    image_steps: usize,
 }
 
 impl<'a> WindowDataset<'a> {
@@ -102,7 +156,7 @@ impl<'a> WindowDataset<'a> {
         if sampler.len() == 0 {
             return Err(DatasetError::Empty { origin: format!("{} (no windows for the selected episodes)", data.origin) });
         }
-        Ok(Self { data, sampler, horizon })
+        Ok(Self { data, sampler, horizon, image_steps: pad_before + 1 })
     }
 
     pub fn len(&self) -> usize {
@@ -116,8 +170,9 @@ impl<'a> WindowDataset<'a> {
     /// The windows at `indices`, stacked.
     ///
     /// # Shapes
-    /// returns obs (B, T, Do) and action (B, T, Da), raw.
-    pub fn batch(&self, indices: &[usize]) -> (Tensor, Tensor) {
+    /// returns obs (B, T, Do), action (B, T, Da), raw, and for a visuomotor dataset the images
+    /// (B, T_o, N, C, H, W) in [0, 1].
+    pub fn batch(&self, indices: &[usize]) -> Batch {
         let (t, dobs, dact) = (self.horizon, self.data.obs_dim, self.data.action_dim);
         let mut obs = Vec::with_capacity(indices.len() * t * dobs);
         let mut act = Vec::with_capacity(indices.len() * t * dact);
@@ -126,10 +181,30 @@ impl<'a> WindowDataset<'a> {
             act.extend(self.sampler.sample_window(i, &self.data.action, dact));
         }
         let b = indices.len() as i64;
-        (
-            Tensor::from_slice(&obs).reshape([b, t as i64, dobs as i64]),
-            Tensor::from_slice(&act).reshape([b, t as i64, dact as i64]),
-        )
+        Batch {
+            obs: Tensor::from_slice(&obs).reshape([b, t as i64, dobs as i64]),
+            images: self.images(indices),
+            action: Tensor::from_slice(&act).reshape([b, t as i64, dact as i64]),
+        }
+    }
+
+    /// The first T_o camera frames of each window, HWC uint8 → CHW float in [0, 1].
+    fn images(&self, indices: &[usize]) -> Option<Tensor> {
+        let cams = &self.data.images;
+        let first = cams.first()?;
+        let [c, h, w] = first.shape;
+        let len = first.frame_len();
+        let mut bytes = Vec::with_capacity(indices.len() * self.image_steps * cams.len() * len);
+        for &i in indices {
+            for r in 0..self.image_steps {
+                let row = self.sampler.source_row(i, r).unwrap_or_else(|e| panic!("{e}"));
+                for cam in cams {
+                    bytes.extend_from_slice(&cam.data[row * len..(row + 1) * len]);
+                }
+            }
+        }
+        let shape = [indices.len() as i64, self.image_steps as i64, cams.len() as i64, h as i64, w as i64, c as i64];
+        Some(Tensor::from_slice(&bytes).reshape(shape).permute([0, 1, 2, 5, 3, 4]).to_kind(tch::Kind::Float) / 255.0)
     }
 
     /// The window indices of optimizer step `step`: each epoch visits the windows in a fresh

@@ -4,4 +4,4 @@ pub mod dataset;
 pub mod normalizer;
 pub mod sampler;
 
-pub use dataset::{DatasetError, EpisodeData, WindowDataset};
+pub use dataset::{Batch, CameraFrames, DatasetError, EpisodeData, WindowDataset};

@@ -176,6 +176,20 @@ impl SequenceSampler {
         Ok(out)
     }
 
+    /// The data row that row `r` of window `idx` copies (edge rows repeat the episode's first or
+    /// last frame), so that a few rows of wide data (images) can be gathered without the whole
+    /// window.
+    pub fn source_row(&self, idx: usize, r: usize) -> Result<usize, SamplerError> {
+        let w = *self.windows.get(idx).ok_or(SamplerError::OutOfRange { idx, len: self.windows.len() })?;
+        Ok(if r < w.sample_start {
+            w.buffer_start
+        } else if r < w.sample_end {
+            w.buffer_start + (r - w.sample_start)
+        } else {
+            w.buffer_end - 1
+        })
+    }
+
     /// [`SequenceSampler::f_sample_window`], panicking on a bad index or short data.
     pub fn sample_window<T: Copy>(&self, idx: usize, data: &[T], dim: usize) -> Vec<T> {
         self.f_sample_window(idx, data, dim).unwrap_or_else(|e| panic!("{e}"))

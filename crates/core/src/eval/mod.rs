@@ -99,7 +99,7 @@ impl TaskReport {
 pub fn evaluate_task(policy: &Policy, cfg: &RunConfig, opts: &EvalOptions, noise: &mut dyn NoiseSource) -> anyhow::Result<TaskReport> {
     match cfg.task.name.as_str() {
         "obstacle" => Ok(TaskReport::Obstacle(obstacle::evaluate(policy, &cfg.task.obstacle, opts, noise)?)),
-        "pusht_lowdim" => Ok(TaskReport::PushT(pusht::evaluate(policy, opts, noise)?)),
+        "pusht_lowdim" | "pusht_image" => Ok(TaskReport::PushT(pusht::evaluate(policy, opts, noise)?)),
         other => anyhow::bail!("task `{other}` has no evaluation"),
     }
 }

@@ -2,6 +2,9 @@
 //! seeds `seed, seed+1, …` (100000–100049 by default), gym-pusht's reset, at most 300 env steps,
 //! per-episode score = the maximum reward reached, success = coverage > 0.95 at any step. All
 //! environments are stepped together, with one batched policy call per re-plan.
+//!
+//! Keypoint Push-T observes the 20-d keypoint vector; image Push-T observes the agent position
+//! and the 96×96 frame of the reference's observation renderer (`PushTImageEnv`).
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -37,17 +40,27 @@ pub struct PushTReport {
 
 /// Runs the protocol; writes `eval.json` and GIFs of the first `videos` episodes to `out_dir`.
 pub fn evaluate(policy: &Policy, opts: &EvalOptions, noise: &mut dyn NoiseSource) -> anyhow::Result<PushTReport> {
+    let pixels = policy.is_visuomotor();
     let t0 = std::time::Instant::now();
     let (n, max_steps, videos) = (opts.episodes, opts.max_steps, opts.videos);
     let seeds: Vec<u64> = (0..n as u64).map(|i| opts.seed + i).collect();
     let mut env = VecPushT::new(n, EnvConfig { max_episode_steps: max_steps, ..Default::default() });
     env.reset(&seeds)?;
     let mut runner = RecedingHorizon::new(n, policy);
+    let mut renderer = diffpolicy_pusht::render::Renderer::new();
     let keypoint_obs = |env: &VecPushT, i: usize| -> Vec<f32> {
-        env.env(i).map(|e| e.keypoint_obs().iter().map(|&v| v as f32).collect()).unwrap_or_default()
+        match env.env(i) {
+            Some(e) if pixels => e.raw_state()[..2].iter().map(|&v| v as f32).collect(),
+            Some(e) => e.keypoint_obs().iter().map(|&v| v as f32).collect(),
+            None => Vec::new(),
+        }
     };
+    let mut frame = |env: &VecPushT, i: usize| -> Vec<u8> { env.env(i).map(|e| renderer.render_obs_96(&e.raw_state())).unwrap_or_default() };
     for i in 0..n {
         runner.reset(i, &keypoint_obs(&env, i));
+        if pixels {
+            runner.reset_images(i, &frame(&env, i));
+        }
     }
     let mut steps = vec![0usize; n];
     let mut tracks: Vec<(Vec<[f64; 5]>, Vec<[f64; 2]>)> = (0..videos.min(n))
@@ -72,6 +85,9 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions, noise: &mut dyn NoiseSource
             if active[i] {
                 steps[i] += 1;
                 runner.observe(i, &keypoint_obs(&env, i));
+                if pixels {
+                    runner.observe_images(i, &frame(&env, i));
+                }
                 if let Some(t) = tracks.get_mut(i) {
                     t.0.push(states[i]);
                     t.1.push(actions[i]);
@@ -86,7 +102,7 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions, noise: &mut dyn NoiseSource
         .map(|i| PushTEpisode { seed: seeds[i], max_reward: env.max_reward()[i], success: env.success()[i], steps: steps[i] })
         .collect();
     let mut report = PushTReport {
-        run: RunInfo::new("pusht_lowdim", policy, opts, &runner, t0.elapsed().as_secs_f64()),
+        run: RunInfo::new(if pixels { "pusht_image" } else { "pusht_lowdim" }, policy, opts, &runner, t0.elapsed().as_secs_f64()),
         mean_score: episodes.iter().map(|e| e.max_reward).sum::<f64>() / n.max(1) as f64,
         success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n.max(1) as f64,
         videos: Vec::new(),

@@ -158,8 +158,13 @@ impl LoadedPolicy {
                     });
                 }
                 let c = &policy.cfg;
+                let mut features = vec![FeatureSpec { key: OBS_KEY.into(), shape: vec![policy.obs_dim as i64], dtype: FeatureDtype::Float32 }];
+                if let Some(img) = c.image.as_ref().filter(|_| policy.is_visuomotor()) {
+                    let shape = img.encoder.image_shape.to_vec();
+                    features.extend(img.cameras.iter().map(|k| FeatureSpec { key: k.clone(), shape: shape.clone(), dtype: FeatureDtype::Image }));
+                }
                 let spec = PolicySpec {
-                    features: vec![FeatureSpec { key: OBS_KEY.into(), shape: vec![policy.obs_dim as i64], dtype: FeatureDtype::Float32 }],
+                    features,
                     action_dim: policy.action_dim as i64,
                     n_obs_steps: c.n_obs_steps,
                     horizon: c.horizon,
@@ -222,7 +227,17 @@ impl LoadedPolicy {
             Inner::DpLowdim(p) => p.predict_sequence(obs()?, None, steps, noise)?,
             Inner::Diffpolicy(p) => {
                 let o = obs()?.f_to_kind(Kind::Float)?.f_to_device(p.device())?;
-                let chunk = tch::no_grad(|| p.predict_action(&o, self.spec.num_inference_steps, noise))
+                // A visuomotor policy's cameras, each (B, T_o, C, H, W), stacked at dim 2.
+                let cams: Vec<Tensor> = self
+                    .spec
+                    .features
+                    .iter()
+                    .filter(|f| f.dtype == FeatureDtype::Image)
+                    .filter_map(|f| inputs.get(&f.key))
+                    .map(|t| t.f_to_kind(Kind::Float).and_then(|t| t.f_to_device(p.device())))
+                    .collect::<Result<_, _>>()?;
+                let images = if cams.is_empty() { None } else { Some(Tensor::f_stack(&cams, 2)?) };
+                let chunk = tch::no_grad(|| p.predict_action(&o, images.as_ref(), self.spec.num_inference_steps, noise))
                     .map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
                 return Ok(Prediction { action: chunk.action, action_pred: chunk.action_pred });
             }

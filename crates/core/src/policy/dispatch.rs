@@ -162,9 +162,22 @@ impl Policy {
     ///
     /// # Shapes
     /// - `obs`: (B, T, Do), raw; `action`: (B, T, Da), raw (T = `horizon`)
+    /// - `images`: (B, T, N, C, H, W) in [0, 1], for a visuomotor policy (`None` otherwise)
     /// - returns a scalar
-    pub fn compute_loss(&self, obs: &Tensor, action: &Tensor) -> anyhow::Result<Tensor> {
-        each!(&self.model, p => p.compute_loss(obs, action))
+    pub fn compute_loss(&self, obs: &Tensor, images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
+        match &self.model {
+            PolicyModel::Unet(p) => p.compute_loss(obs, images, action),
+            _ if images.is_some() => anyhow::bail!("a {} policy takes no images", self.cfg.kind.name()),
+            PolicyModel::LstmGmm(p) => p.compute_loss(obs, action),
+            PolicyModel::Ibc(p) => p.compute_loss(obs, action),
+            PolicyModel::Edm(p) => p.compute_loss(obs, action),
+            PolicyModel::Consistency(p) => p.compute_loss(obs, action),
+        }
+    }
+
+    /// Whether the policy reads camera images (`policy.image`).
+    pub fn is_visuomotor(&self) -> bool {
+        matches!(&self.model, PolicyModel::Unet(p) if p.is_visuomotor())
     }
 
     /// What the trainer does after every optimizer step: the consistency student refreshes its
@@ -205,15 +218,23 @@ impl Policy {
     /// A stateless prediction from a raw observation window.
     ///
     /// # Shapes
-    /// - `obs`: (B, T_o, Do), raw
+    /// - `obs`: (B, T_o, Do), raw; `images`: (B, T_o, N, C, H, W) in [0, 1] for a visuomotor policy
     /// - returns the executable actions (B, T_e, Da) and the whole prediction, raw
     pub fn predict_action(
         &self,
         obs: &Tensor,
+        images: Option<&Tensor>,
         num_inference_steps: usize,
         noise: &mut dyn NoiseSource,
     ) -> anyhow::Result<ActionChunk> {
-        each!(&self.model, p => p.predict_action(obs, num_inference_steps, noise))
+        match &self.model {
+            PolicyModel::Unet(p) => p.predict_action(obs, images, num_inference_steps, noise),
+            _ if images.is_some() => anyhow::bail!("a {} policy takes no images", self.cfg.kind.name()),
+            PolicyModel::LstmGmm(p) => p.predict_action(obs, num_inference_steps, noise),
+            PolicyModel::Ibc(p) => p.predict_action(obs, num_inference_steps, noise),
+            PolicyModel::Edm(p) => p.predict_action(obs, num_inference_steps, noise),
+            PolicyModel::Consistency(p) => p.predict_action(obs, num_inference_steps, noise),
+        }
     }
 
     /// One closed-loop step of a recurrent policy; `state` starts as `None` and is created (and

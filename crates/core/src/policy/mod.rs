@@ -6,6 +6,7 @@ pub mod diffusion;
 pub mod dispatch;
 pub mod edm;
 pub mod ibc;
+pub mod image_obs;
 pub mod lstm_gmm;
 pub mod runner;
 pub mod sampling;

@@ -7,6 +7,9 @@
 //! T_e actions starting at index T_o − 1; all environments that need a plan are sampled in one
 //! batched call.
 //!
+//! A visuomotor policy also keeps T_o camera frames per environment (uint8 HWC, every camera's
+//! frame one after the other), turned into one (B, T_o, N, C, H, W) float batch per call.
+//!
 //! A recurrent policy (LSTM-GMM) instead steps every environment each call with its newest
 //! observation, carrying one batched LSTM state; all environments must then be reset together.
 use std::collections::VecDeque;
@@ -24,6 +27,9 @@ pub struct RecedingHorizon {
     obs_dim: usize,
     action_dim: usize,
     obs: Vec<VecDeque<Vec<f32>>>,
+    /// Camera frames per environment, for a visuomotor policy: (cameras, (C, H, W)).
+    image_layout: Option<(usize, [usize; 3])>,
+    images: Vec<VecDeque<Vec<u8>>>,
     actions: Vec<VecDeque<Vec<f32>>>,
     /// The batched recurrent state (recurrent policies only).
     rnn: Option<RnnState>,
@@ -40,6 +46,11 @@ impl RecedingHorizon {
             obs_dim: policy.obs_dim,
             action_dim: policy.action_dim,
             obs: vec![VecDeque::new(); n_envs],
+            image_layout: policy.cfg.image.as_ref().filter(|_| policy.is_visuomotor()).map(|i| {
+                let [c, h, w] = i.encoder.image_shape;
+                (i.cameras.len(), [c as usize, h as usize, w as usize])
+            }),
+            images: vec![VecDeque::new(); n_envs],
             actions: vec![VecDeque::new(); n_envs],
             rnn: None,
             plans: 0,
@@ -61,6 +72,38 @@ impl RecedingHorizon {
         while q.len() > self.n_obs_steps {
             q.pop_front();
         }
+    }
+
+    /// Starts environment `i`'s camera queue from its first frames (every camera's uint8 HWC
+    /// frame, concatenated), for a visuomotor policy.
+    pub fn reset_images(&mut self, i: usize, first: &[u8]) {
+        self.images[i] = std::iter::repeat(first.to_vec()).take(self.n_obs_steps).collect();
+    }
+
+    /// Records environment `i`'s newest camera frames.
+    pub fn observe_images(&mut self, i: usize, frames: &[u8]) {
+        let q = &mut self.images[i];
+        q.push_back(frames.to_vec());
+        while q.len() > self.n_obs_steps {
+            q.pop_front();
+        }
+    }
+
+    /// The queued frames of environments `envs` as (B, T_o, N, C, H, W) in [0, 1].
+    fn image_batch(&self, envs: &[usize]) -> anyhow::Result<Option<Tensor>> {
+        let Some((n, [c, h, w])) = self.image_layout else { return Ok(None) };
+        let per = n * c * h * w;
+        let mut bytes = Vec::with_capacity(envs.len() * self.n_obs_steps * per);
+        for &i in envs {
+            let q = &self.images[i];
+            anyhow::ensure!(q.len() == self.n_obs_steps, "receding horizon: environment {i} has {} camera frames queued, the policy needs {}", q.len(), self.n_obs_steps);
+            for f in q {
+                anyhow::ensure!(f.len() == per, "receding horizon: a frame of {} bytes, expected {n} camera(s) of {h}x{w}x{c}", f.len());
+                bytes.extend_from_slice(f);
+            }
+        }
+        let shape = [envs.len() as i64, self.n_obs_steps as i64, n as i64, h as i64, w as i64, c as i64];
+        Ok(Some(Tensor::f_from_slice(&bytes)?.f_reshape(shape)?.f_permute([0, 1, 2, 5, 3, 4])?.f_to_kind(Kind::Float)?.f_div_scalar(255.0)?))
     }
 
     /// The next action of every environment marked `active` (`None` for inactive ones),
@@ -115,7 +158,8 @@ impl RecedingHorizon {
             let obs = Tensor::from_slice(&flat)
                 .reshape([need.len() as i64, self.n_obs_steps as i64, self.obs_dim as i64])
                 .to_device(policy.device());
-            let chunk = policy.predict_action(&obs, num_inference_steps, noise)?;
+            let images = self.image_batch(&need)?.map(|t| t.to_device(policy.device()));
+            let chunk = policy.predict_action(&obs, images.as_ref(), num_inference_steps, noise)?;
             let te = chunk.action.size()[1] as usize;
             let vals = to_vec(&chunk.action)?;
             for (k, &i) in need.iter().enumerate() {

@@ -1,27 +1,33 @@
-//! Low-dimensional training data from a LeRobot v3.0 dataset (`task.name = "lerobot"`).
+//! Training data from a LeRobot v3.0 dataset (`task.name = "lerobot"`).
 //!
 //! The observation is every non-video `observation.*` feature of `meta/info.json`, concatenated
 //! per frame in the file's order (LeRobot's `observation.state` before
 //! `observation.environment_state` when it lists them so); the action is `action`; episodes are
-//! `meta/episodes`' frame ranges. Video features are refused unless `task.skip_video` (image
-//! policies train from zarr-free LeRobot data once the image pipeline lands); the min-max
-//! normalizer is then fitted to the data, which for `min`/`max` gives exactly `meta/stats.json`'s
-//! global values (checked in the tests).
+//! `meta/episodes`' frame ranges. The min-max normalizer is fitted to the data, which for
+//! `min`/`max` gives exactly `meta/stats.json`'s global values (checked in the tests).
+//!
+//! Cameras (video features) become the policy's image observations when it has
+//! `[policy.image]`: `policy.image.cameras` must name them (the order is the policy's choice,
+//! e.g. `["observation.image"]`), every frame is decoded once up front into memory (uint8, N·H·W·3
+//! bytes per camera), and `policy.image.encoder.image_shape` must equal their (3, H, W). A
+//! dataset with cameras and a low-dimensional policy is refused unless `task.skip_video`.
 use std::path::Path;
 
 use anyhow::Context;
 use diffpolicy_lerobot_dataset::{LeRobotDataset, Values};
 
-use crate::data::EpisodeData;
+use crate::data::{CameraFrames, EpisodeData};
+use crate::policy::image_obs::ImageObsConfig;
 
-/// Reads the LeRobot dataset at `root` as low-dimensional episodes.
-pub fn lowdim_episodes(root: &Path, skip_video: bool) -> anyhow::Result<EpisodeData> {
+/// Reads the LeRobot dataset at `root` as episodes: low-dimensional, or with the cameras that
+/// `image` names.
+pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>) -> anyhow::Result<EpisodeData> {
     let ds = LeRobotDataset::open(root)?;
     let videos: Vec<&str> = ds.info.features.iter().filter(|(_, f)| f.is_video() || f.dtype == "image").map(|(k, _)| k).collect();
     anyhow::ensure!(
-        videos.is_empty() || skip_video,
-        "{}: the camera features {} cannot be trained on yet (image-conditioned training is not implemented; LeRobot image checkpoints do run with `predict` and `serve`); \
-         set task.skip_video = true to train on the low-dimensional features alone",
+        videos.is_empty() || skip_video || image.is_some(),
+        "{}: the dataset has cameras ({}) but the policy has no [policy.image]: use an image preset (lerobot-image-tiny shows the layout), \
+         or set task.skip_video = true to train on the low-dimensional features alone",
         root.display(),
         videos.join(", ")
     );
@@ -50,7 +56,23 @@ pub fn lowdim_episodes(root: &Path, skip_video: bool) -> anyhow::Result<EpisodeD
     let (action, action_dim) = float("action")?;
     let mut episode_ends: Vec<usize> = ds.episodes.iter().map(|e| e.dataset_to_index as usize).collect();
     episode_ends.sort_unstable();
-    let data = EpisodeData { origin: format!("{} ({})", root.display(), obs_keys.join(" + ")), obs, obs_dim, action, action_dim, episode_ends };
+    let mut images = Vec::new();
+    if let Some(img) = image.filter(|_| !skip_video) {
+        for cam in &img.cameras {
+            anyhow::ensure!(
+                videos.contains(&cam.as_str()),
+                "policy.image.cameras: `{cam}` is not a video feature of {} (it has {})",
+                root.display(),
+                if videos.is_empty() { "none".to_string() } else { videos.join(", ") }
+            );
+            let shape = ds.video_shape(cam)?;
+            let want = img.encoder.image_shape.map(|v| v as usize);
+            anyhow::ensure!(shape == want, "policy.image.encoder.image_shape is {want:?} but {cam} is {shape:?} (C, H, W) in {}", root.display());
+            tracing::info!("decoding every frame of {cam} ({} frames)", ds.len());
+            images.push(CameraFrames { name: cam.clone(), shape, data: ds.camera_frames(cam)? });
+        }
+    }
+    let data = EpisodeData { origin: format!("{} ({})", root.display(), obs_keys.join(" + ")), obs, obs_dim, action, action_dim, episode_ends, images };
     data.validate().with_context(|| format!("LeRobot dataset {}", root.display()))?;
     Ok(data)
 }

@@ -7,13 +7,14 @@ use crate::config::RunConfig;
 use crate::data::EpisodeData;
 
 /// The training data of `cfg.task`: generated demonstrations (`obstacle`), a replay buffer on
-/// disk (`pusht_lowdim`, `task.dataset`) or a LeRobot dataset root (`lerobot`, `task.dataset`).
+/// disk (`pusht_lowdim`, `pusht_image`, `task.dataset`) or a LeRobot dataset root (`lerobot`, `task.dataset`).
 pub fn episodes_for(cfg: &RunConfig) -> anyhow::Result<EpisodeData> {
     let t = &cfg.task;
     match t.name.as_str() {
         "obstacle" => Ok(obstacle::demo_episodes(&t.obstacle, t.n_demos, t.demo_seed)),
         "pusht_lowdim" => pusht::keypoint_episodes(std::path::Path::new(&t.dataset)),
-        "lerobot" => lerobot::lowdim_episodes(std::path::Path::new(&t.dataset), t.skip_video),
-        other => anyhow::bail!("unknown task `{other}` (available: obstacle, pusht_lowdim, lerobot)"),
+        "pusht_image" => pusht::image_episodes(std::path::Path::new(&t.dataset)),
+        "lerobot" => lerobot::episodes(std::path::Path::new(&t.dataset), t.skip_video, cfg.policy.image.as_ref()),
+        other => anyhow::bail!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, lerobot)"),
     }
 }

@@ -1,15 +1,20 @@
-//! Low-dimensional Push-T training data from a diffusion_policy zarr replay buffer.
+//! Push-T training data from a diffusion_policy zarr replay buffer.
 //!
-//! The observation is diffusion_policy's 20-d keypoint vector: the 9 block keypoints
-//! (`data/keypoint`, flattened x0, y0, …, x8, y8) followed by the agent position
-//! (`data/state[:, :2]`), exactly as `PushTLowdimDataset` builds it; the action is
-//! `data/action` (absolute target positions).
+//! Keypoint Push-T (`pusht_lowdim`): the observation is diffusion_policy's 20-d keypoint vector,
+//! the 9 block keypoints (`data/keypoint`, flattened x0, y0, …, x8, y8) followed by the agent
+//! position (`data/state[:, :2]`), exactly as `PushTLowdimDataset` builds it.
+//!
+//! Image Push-T (`pusht_image`): the observation is the agent position (`data/state[:, :2]`,
+//! diffusion_policy's `agent_pos`) and the 96×96 RGB camera frame (`data/img`, uint8 HWC), as
+//! `PushTImageDataset`.
+//!
+//! The action is `data/action` (absolute target positions) in both.
 use std::path::Path;
 
 use anyhow::Context;
 use diffpolicy_replay_buffer::ReplayBuffer;
 
-use crate::data::EpisodeData;
+use crate::data::{CameraFrames, EpisodeData};
 
 /// Observation width of the keypoint observation.
 pub const KEYPOINT_OBS_DIM: usize = 20;
@@ -38,6 +43,38 @@ pub fn keypoint_episodes(path: &Path) -> anyhow::Result<EpisodeData> {
         action,
         action_dim: 2,
         episode_ends: rb.episode_ends().iter().map(|&e| e as usize).collect(),
+        images: Vec::new(),
+    };
+    data.validate().with_context(|| format!("replay buffer {}", path.display()))?;
+    Ok(data)
+}
+
+/// Side of the camera frames of image Push-T.
+pub const IMAGE_SIZE: usize = 96;
+
+/// Reads `path` (a zarr replay buffer with `data/{img,state,action}`) as image episodes: the
+/// agent position as the state, `data/img` as camera `image`.
+pub fn image_episodes(path: &Path) -> anyhow::Result<EpisodeData> {
+    let rb = ReplayBuffer::open(path)?;
+    let state: Vec<f32> = rb.read("state")?;
+    let action: Vec<f32> = rb.read("action")?;
+    let img: Vec<u8> = rb.read("img").with_context(|| format!("{}: image Push-T needs data/img (N, 96, 96, 3) uint8", path.display()))?;
+    let n = rb.n_steps();
+    let frame = IMAGE_SIZE * IMAGE_SIZE * 3;
+    anyhow::ensure!(
+        img.len() == n * frame && state.len() == n * 5 && action.len() == n * 2,
+        "{}: expected data/img (N, 96, 96, 3), data/state (N, 5) and data/action (N, 2) for N = {n}",
+        path.display()
+    );
+    let obs = (0..n).flat_map(|i| [state[i * 5], state[i * 5 + 1]]).collect();
+    let data = EpisodeData {
+        origin: path.display().to_string(),
+        obs,
+        obs_dim: 2,
+        action,
+        action_dim: 2,
+        episode_ends: rb.episode_ends().iter().map(|&e| e as usize).collect(),
+        images: vec![CameraFrames { name: "image".into(), shape: [3, IMAGE_SIZE, IMAGE_SIZE], data: img }],
     };
     data.validate().with_context(|| format!("replay buffer {}", path.display()))?;
     Ok(data)

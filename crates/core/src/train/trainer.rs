@@ -125,8 +125,8 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         let seed = step_seed(tc.seed, step);
         tch::manual_seed(seed as i64);
         let idx = windows.batch_indices(tc.seed, step, tc.batch_size);
-        let (obs, action) = windows.batch(&idx);
-        let loss = policy.compute_loss(&obs.to_device(device), &action.to_device(device))?;
+        let batch = windows.batch(&idx).to_device(device);
+        let loss = policy.compute_loss(&batch.obs, batch.images.as_ref(), &batch.action)?;
         opt.zero_grad();
         loss.f_backward()?;
         let grad_norm = if tc.grad_clip_norm > 0.0 { Some(opt.clip_grad_norm(tc.grad_clip_norm)) } else { None };
@@ -187,8 +187,8 @@ fn validation_loss(policy: &Policy, v: &WindowDataset, seed: u64, batch_size: us
     for k in 0..n_batches {
         tch::manual_seed(step_seed(seed ^ 0x7661_6c00, k) as i64);
         let idx = v.batch_indices(seed, k, batch_size.min(v.len()));
-        let (obs, action) = v.batch(&idx);
-        total += policy.compute_loss(&obs.to_device(device), &action.to_device(device))?.double_value(&[]);
+        let batch = v.batch(&idx).to_device(device);
+        total += policy.compute_loss(&batch.obs, batch.images.as_ref(), &batch.action)?.double_value(&[]);
     }
     // The training generator is re-seeded every step, so this draw does not disturb it.
     Ok(total / n_batches as f64)

@@ -1,0 +1,112 @@
+//! Image Push-T end to end: the shared zarr's `data/img` + agent position → a visuomotor
+//! diffusion policy (ResNet-18 + GroupNorm, random crop, colour jitter) trained a few steps →
+//! exact resume → the pixel-observation protocol (shortened) on our environment → the
+//! checkpoint served through `LoadedPolicy` with a camera input. It checks the plumbing and
+//! exactness, not success rates.
+use std::collections::BTreeMap;
+
+use diffpolicy::config::RunConfig;
+use diffpolicy::diffusion::ReplayNoise;
+use diffpolicy::eval::{evaluate_task, EvalOptions, TaskReport};
+use diffpolicy::interop::{FeatureDtype, LoadedPolicy};
+use diffpolicy::tasks::pusht::image_episodes;
+use diffpolicy::train::checkpoint::Checkpoint;
+use diffpolicy::train::{saved, train, TrainOptions};
+use diffpolicy_replay_buffer::ReplayBuffer;
+use tch::{Device, Kind, Tensor};
+
+fn zarr() -> std::path::PathBuf {
+    let z = diffpolicy::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
+    assert!(z.is_dir(), "{} is missing", z.display());
+    z
+}
+
+fn tiny() -> RunConfig {
+    RunConfig::preset("pusht-image-cpu")
+        .unwrap()
+        .with_overrides(&[
+            format!("task.dataset=\"{}\"", zarr().display()),
+            "train.steps=6".into(),
+            "train.batch_size=4".into(),
+            "train.max_train_episodes=3".into(),
+            "train.log_every=3".into(),
+            "train.checkpoint_every=3".into(),
+            "train.threads=1".into(),
+            "train.lr_warmup_steps=1".into(),
+            "policy.unet.down_dims=[16, 32]".into(),
+            "policy.unet.diffusion_step_embed_dim=16".into(),
+            "policy.image.color_jitter={brightness = 0.3, contrast = 0.3, saturation = 0.5, hue = 0.05}".into(),
+            "eval.episodes=2".into(),
+            "eval.max_steps=16".into(),
+            "eval.num_inference_steps=10".into(),
+            "eval.videos=1".into(),
+        ])
+        .unwrap()
+}
+
+#[test]
+fn image_episodes_are_the_camera_and_the_agent_position() {
+    let data = image_episodes(&zarr()).unwrap();
+    let rb = ReplayBuffer::open(&zarr()).unwrap();
+    let n = rb.n_steps();
+    assert_eq!((data.obs_dim, data.action_dim, data.len()), (2, 2, n));
+    assert_eq!(data.images.len(), 1);
+    assert_eq!((data.images[0].name.as_str(), data.images[0].shape), ("image", [3, 96, 96]));
+    let state: Vec<f32> = rb.read("state").unwrap();
+    let img: Vec<u8> = rb.read("img").unwrap();
+    for i in [0, 1234, n - 1] {
+        assert_eq!(&data.obs[2 * i..2 * i + 2], &state[5 * i..5 * i + 2]);
+    }
+    assert_eq!(data.images[0].data, img);
+}
+
+#[test]
+fn visuomotor_policy_trains_resumes_exactly_evaluates_on_pixels_and_serves() {
+    let cfg = tiny();
+    let data = image_episodes(&zarr()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("straight"), dir.path().join("resumed"));
+    let quiet = |resume, stop_after| TrainOptions { resume, quiet: true, stop_after };
+    let full = train(&cfg, &data, &a, &quiet(false, None)).unwrap();
+    assert_eq!(full.step, 6);
+    assert!(full.final_loss.is_finite());
+    train(&cfg, &data, &b, &quiet(false, Some(3))).unwrap();
+    let rest = train(&cfg, &data, &b, &quiet(true, None)).unwrap();
+    let (ca, cb) = (Checkpoint::load(&full.checkpoint).unwrap(), Checkpoint::load(&rest.checkpoint).unwrap());
+    assert_eq!(ca.tensors.keys().collect::<Vec<_>>(), cb.tensors.keys().collect::<Vec<_>>());
+    for (k, t) in &ca.tensors {
+        assert!(t.equal(&cb.tensors[k]), "{k} differs after resume (random crop and jitter must replay exactly)");
+    }
+    assert!(ca.tensors.contains_key("obs_encoder.rgb_encoder.backbone.4.0.conv1.weight"));
+    assert!(ca.tensors.contains_key("ema.obs_encoder.rgb_encoder.out.weight"));
+
+    // The pixel protocol: agent position + rendered 96x96 frame, batched over both episodes.
+    let (policy, cfg2, _) = saved::load_policy(&full.checkpoint, true).unwrap();
+    assert!(policy.is_visuomotor());
+    let out = dir.path().join("eval");
+    let mut opts = EvalOptions::from_config(&cfg2, cfg2.eval.episodes, Some(&out), true);
+    opts.source = Some((&full.checkpoint, &cfg2));
+    let TaskReport::PushT(report) = evaluate_task(&policy, &cfg2, &opts, &mut diffpolicy::diffusion::TorchNoise).unwrap() else {
+        panic!("not a Push-T report")
+    };
+    assert_eq!(report.run.task, "pusht_image");
+    assert_eq!(report.run.policy_calls, 2, "16 steps, 8 actions per chunk, both episodes in one call");
+    assert!(report.episodes.iter().all(|e| e.steps == 16 && (0.0..=1.0).contains(&e.max_reward)));
+    assert!(out.join("eval.json").exists() && out.join("episode_seed100000.gif").exists());
+
+    // Served: `obs` (agent position) and `image` windows; the same chunk as the policy itself.
+    let loaded = LoadedPolicy::load(&full.checkpoint, Device::Cpu, Some(4)).unwrap();
+    let keys: Vec<(&str, FeatureDtype)> = loaded.spec().features.iter().map(|f| (f.key.as_str(), f.dtype)).collect();
+    assert_eq!(keys, vec![("obs", FeatureDtype::Float32), ("image", FeatureDtype::Image)]);
+    let obs = Tensor::from_slice(&[200f32, 300., 210., 305.]).view([1, 2, 2]);
+    let image = Tensor::linspace(0.0, 1.0, 2 * 3 * 96 * 96, (Kind::Float, Device::Cpu)).view([1, 2, 3, 96, 96]);
+    // x_T and the 4 DDPM steps' noise, replayed on both sides.
+    let noise: Vec<Tensor> = (0..5).map(|_| Tensor::randn([1, 16, 2], (Kind::Float, Device::Cpu))).collect();
+    let inputs = BTreeMap::from([("obs".to_string(), obs.shallow_clone()), ("image".to_string(), image.shallow_clone())]);
+    let served = loaded.predict(&inputs, &mut ReplayNoise::new(noise.iter().map(Tensor::shallow_clone).collect())).unwrap();
+    let direct = policy.predict_action(&obs, Some(&image.unsqueeze(2)), 4, &mut ReplayNoise::new(noise)).unwrap();
+    assert!(served.action.equal(&direct.action));
+    // Without the camera the error says what is missing.
+    let e = loaded.predict(&BTreeMap::from([("obs".to_string(), obs)]), &mut diffpolicy::diffusion::TorchNoise).unwrap_err().to_string();
+    assert!(e.contains("image"), "{e}");
+}
