@@ -12,7 +12,8 @@
 //! (the trainer re-seeds it every step, so a resumed run jitters identically), and applies the
 //! four in one random order per call, as `ColorJitter.forward` draws `fn_idx = randperm(4)`.
 //! torchvision draws one set of factors per call; here each image of the batch gets its own, as
-//! LeRobot's per-item transforms do.
+//! LeRobot's per-item transforms do, or each group of frames ([`ColorJitter::apply_grouped`]:
+//! an item's T_o stacked frames share theirs, as in LeRobot).
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
@@ -66,14 +67,24 @@ impl ColorJitter {
     /// # Shapes
     /// (N, 3, H, W) in [0, 1] → (N, 3, H, W) in [0, 1].
     pub fn apply(&self, x: &Tensor) -> Result<Tensor, AugmentError> {
+        self.apply_grouped(x, 1)
+    }
+
+    /// [`Self::apply`] with one set of factors per run of `group` consecutive images (the T_o
+    /// frames of one camera in one sample, as LeRobot jitters an item's stacked frames alike).
+    ///
+    /// # Shapes
+    /// (N, 3, H, W) in [0, 1], N a multiple of `group` → (N, 3, H, W) in [0, 1].
+    pub fn apply_grouped(&self, x: &Tensor, group: i64) -> Result<Tensor, AugmentError> {
         let size = x.size();
-        if size.len() != 4 || size[1] != 3 {
+        if size.len() != 4 || size[1] != 3 || group < 1 || size[0] % group != 0 {
             return Err(AugmentError::Shape(size));
         }
-        let n = size[0];
+        let n = size[0] / group;
+        let spread = |f: Tensor| -> Result<Tensor, AugmentError> { Ok(if group == 1 { f } else { f.f_repeat_interleave_self_int(group, 0, None)? }) };
         let factor = |a: f64| -> Result<Tensor, AugmentError> {
             let lo = (1.0 - a).max(0.0);
-            Ok(Tensor::f_rand([n], (Kind::Float, x.device()))?.f_mul_scalar(1.0 + a - lo)?.f_add_scalar(lo)?)
+            spread(Tensor::f_rand([n], (Kind::Float, x.device()))?.f_mul_scalar(1.0 + a - lo)?.f_add_scalar(lo)?)
         };
         let order = Tensor::f_randperm(4, (Kind::Int64, Device::Cpu))?;
         let mut y = x.shallow_clone();
@@ -83,7 +94,7 @@ impl ColorJitter {
                 1 if self.contrast > 0.0 => adjust_contrast(&y, &factor(self.contrast)?)?,
                 2 if self.saturation > 0.0 => adjust_saturation(&y, &factor(self.saturation)?)?,
                 3 if self.hue > 0.0 => {
-                    let d = Tensor::f_rand([n], (Kind::Float, x.device()))?.f_mul_scalar(2.0 * self.hue)?.f_sub_scalar(self.hue)?;
+                    let d = spread(Tensor::f_rand([n], (Kind::Float, x.device()))?.f_mul_scalar(2.0 * self.hue)?.f_sub_scalar(self.hue)?)?;
                     adjust_hue(&y, &d)?
                 }
                 _ => y,
@@ -254,5 +265,11 @@ mod tests {
         assert!(ColorJitter { hue: 0.7, ..j }.validate().is_err());
         assert!(ColorJitter { brightness: -1.0, ..j }.validate().is_err());
         assert!(j.apply(&Tensor::zeros([2, 1, 4, 4], (Kind::Float, Device::Cpu))).is_err());
+        // Grouped: the two frames of a group get the same jitter, the next group another.
+        let four = Tensor::cat(&[x.narrow(0, 0, 1), x.narrow(0, 0, 1), x.narrow(0, 0, 1), x.narrow(0, 0, 1)], 0);
+        let g = j.apply_grouped(&four, 2).unwrap();
+        assert!(g.get(0).equal(&g.get(1)) && g.get(2).equal(&g.get(3)));
+        assert!(!g.get(0).allclose(&g.get(2), 1e-4, 1e-4, false));
+        assert!(j.apply_grouped(&four, 3).is_err());
     }
 }

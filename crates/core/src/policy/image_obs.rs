@@ -4,7 +4,8 @@
 //! step, and the features join the low-dimensional state in the U-Net's global condition.
 //!
 //! For images x ∈ [0, 1] of shape (B, T_o, N, C, H, W) (N cameras, in `cameras` order):
-//! - training only: colour jitter ([`ColorJitter`]) per image, when configured;
+//! - training only: colour jitter ([`ColorJitter`]) when configured, one draw per camera and
+//!   sample shared by its T_o frames (as LeRobot transforms an item's stacked frames);
 //! - x ← 2x − 1 (diffusion_policy's image range normalizer; LeRobot's MEAN_STD with mean 0.5,
 //!   std 0.5 is the same map);
 //! - all B·T_o·N images go through the shared encoder in one call (or, with
@@ -139,11 +140,8 @@ impl ImageObsEncoder {
             return Err(ImageObsError::Shape { n, c, h, w, got: size });
         }
         let (b, t) = (size[0], size[1]);
-        let mut x = images.f_reshape([b * t * n, c, h, w])?;
-        if let (true, Some(j)) = (train, &self.cfg.color_jitter) {
-            x = j.apply(&x)?;
-        }
-        let x = x.f_mul_scalar(2.0)?.f_sub_scalar(1.0)?;
+        let x = if train { self.jitter(images)? } else { images.shallow_clone() };
+        let x = x.f_reshape([b * t * n, c, h, w])?.f_mul_scalar(2.0)?.f_sub_scalar(1.0)?;
         let f = if self.encoders.len() == 1 {
             self.encoders[0].forward(&x, train)?
         } else {
@@ -155,6 +153,20 @@ impl ImageObsEncoder {
             Tensor::f_stack(&feats, 1)?
         };
         Ok(f.f_reshape([b, t, -1])?)
+    }
+
+    /// Training's colour jitter (the images unchanged without one): one draw per camera and
+    /// sample, shared by its T frames.
+    ///
+    /// # Shapes
+    /// (B, T, N, C, H, W) in [0, 1] → the same.
+    pub fn jitter(&self, images: &Tensor) -> Result<Tensor, ImageObsError> {
+        let Some(j) = &self.cfg.color_jitter else { return Ok(images.shallow_clone()) };
+        let s = images.size();
+        let (b, t, n) = (s[0], s[1], s[2]);
+        // (B, N, T) order puts a camera's frames of one sample next to each other; then back.
+        let grouped = images.f_permute([0, 2, 1, 3, 4, 5])?.f_reshape([b * n * t, s[3], s[4], s[5]])?;
+        Ok(j.apply_grouped(&grouped, t)?.f_reshape([b, n, t, s[3], s[4], s[5]])?.f_permute([0, 2, 1, 3, 4, 5])?)
     }
 
     /// The global condition of one call: per step `[state ‖ features]` (or features first),
@@ -205,6 +217,30 @@ mod tests {
         // Wrong camera count is named.
         let e = enc.forward(&images.narrow(2, 0, 1), false).unwrap_err().to_string();
         assert!(e.contains("(B, T_o, 2, 3, 32, 32)"), "{e}");
+    }
+
+    #[test]
+    fn jitter_is_shared_by_a_cameras_frames_within_a_sample() {
+        let _rng = crate::torch_rng_lock();
+        let mut cfg = small();
+        cfg.encoder.crop_is_random = false;
+        cfg.color_jitter = Some(ColorJitter::default());
+        let vs = VarStore::new(Device::Cpu);
+        let enc = ImageObsEncoder::new(&(vs.root() / "obs_encoder"), &cfg).unwrap();
+        // One frame everywhere: (B 2, T 2, N 2) copies of it.
+        let frame = Tensor::linspace(0.0, 1.0, 3 * 32 * 32, (Kind::Float, Device::Cpu)).view([1, 1, 1, 3, 32, 32]);
+        let images = frame.expand([2, 2, 2, 3, 32, 32], false).contiguous();
+        tch::manual_seed(1);
+        let j = enc.jitter(&images).unwrap();
+        assert_eq!(j.size(), images.size());
+        // Steps 0 and 1 of a (sample, camera) agree; the cameras and samples differ.
+        assert!(j.select(1, 0).equal(&j.select(1, 1)));
+        assert!(!j.get(0).get(0).get(0).allclose(&j.get(0).get(0).get(1), 1e-4, 1e-4, false));
+        assert!(!j.get(0).get(0).get(0).allclose(&j.get(1).get(0).get(0), 1e-4, 1e-4, false));
+        assert!(!j.allclose(&images, 1e-4, 1e-4, false));
+        // Without a jitter config the frames pass unchanged.
+        let plain = ImageObsEncoder::new(&(vs.root() / "plain"), &small()).unwrap();
+        assert!(plain.jitter(&images).unwrap().equal(&images));
     }
 
     #[test]
