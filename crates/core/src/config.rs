@@ -57,6 +57,9 @@ pub struct TaskConfig {
     /// `lerobot`: train on the low-dimensional features alone, leaving the cameras out.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub skip_video: bool,
+    /// `lerobot`: fit the normalizer to the frames instead of taking `meta/stats.json`'s min/max.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub recompute_stats: bool,
 }
 
 /// The kind of policy head trained on the windows.

@@ -15,22 +15,60 @@ fn root() -> std::path::PathBuf {
 
 #[test]
 fn lowdim_episodes_follow_the_dataset_and_its_stats() {
-    let e = episodes(&root(), false, None).unwrap_err();
+    let e = episodes(&root(), false, None, false).unwrap_err();
     assert!(format!("{e:#}").contains("observation.image") && format!("{e:#}").contains("task.skip_video"), "{e:#}");
 
-    let data = episodes(&root(), true, None).unwrap();
+    let data = episodes(&root(), true, None, false).unwrap();
     assert_eq!((data.obs_dim, data.action_dim, data.len()), (2, 2, 313));
     assert_eq!(data.episode_ends.len(), 3);
     assert_eq!(*data.episode_ends.last().unwrap(), 313);
 
     let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root().join("meta/stats.json")).unwrap()).unwrap();
-    for (key, values, dim) in [("observation.state", &data.obs, data.obs_dim), ("action", &data.action, data.action_dim)] {
+    let from_stats = data.stats.as_ref().expect("meta/stats.json's normalizer by default");
+    for (key, field, values, dim) in [("observation.state", "obs", &data.obs, data.obs_dim), ("action", "action", &data.action, data.action_dim)] {
         let fitted = FieldNormalizer::fit_limits(key, values, dim).unwrap();
         for (which, got) in [("min", &fitted.input_stats.min), ("max", &fitted.input_stats.max)] {
             let want: Vec<f32> = stats[key][which].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
             assert_eq!(got, &want, "{key} {which}: fitted vs meta/stats.json");
         }
+        // So the stats.json normalizer maps exactly as the fitted one.
+        let s = from_stats.field(field).unwrap();
+        assert_eq!((&s.scale, &s.offset), (&fitted.scale, &fitted.offset), "{key}");
     }
+    assert!(episodes(&root(), true, None, true).unwrap().stats.is_none(), "recompute_stats fits instead");
+}
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), &dst).unwrap();
+        }
+    }
+}
+
+#[test]
+fn the_normalizer_follows_stats_json_unless_recomputed() {
+    let tmp = tempfile::tempdir().unwrap();
+    copy_dir(&root(), tmp.path());
+    let path = tmp.path().join("meta/stats.json");
+    let mut stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    stats["action"]["max"] = serde_json::json!([600.0, 650.0]);
+    std::fs::write(&path, stats.to_string()).unwrap();
+    let data = episodes(tmp.path(), true, None, false).unwrap();
+    let a = data.stats.as_ref().unwrap().field("action").unwrap();
+    assert_eq!(a.input_stats.max, vec![600.0, 650.0]);
+    assert_eq!(a.scale[0], 2.0 / (600.0 - a.input_stats.min[0]));
+    // A key missing from stats.json is named, with the way out.
+    stats.as_object_mut().unwrap().remove("observation.state");
+    std::fs::write(&path, stats.to_string()).unwrap();
+    let e = format!("{:#}", episodes(tmp.path(), true, None, false).unwrap_err());
+    assert!(e.contains("observation.state.min") && e.contains("recompute_stats"), "{e}");
+    assert!(episodes(tmp.path(), true, None, true).is_ok());
 }
 
 #[test]
@@ -58,7 +96,7 @@ fn the_tiny_preset_trains_to_a_checkpoint_that_predicts() {
 fn cameras_become_image_observations() {
     let cfg = RunConfig::preset("lerobot-image-tiny").unwrap();
     let img = cfg.policy.image.as_ref().unwrap();
-    let data = episodes(&root(), false, Some(img)).unwrap();
+    let data = episodes(&root(), false, Some(img), false).unwrap();
     assert_eq!((data.obs_dim, data.len(), data.images.len()), (2, 313, 1));
     let cam = &data.images[0];
     assert_eq!((cam.name.as_str(), cam.shape, cam.data.len()), ("observation.image", [3, 96, 96], 313 * 96 * 96 * 3));
@@ -77,11 +115,11 @@ fn cameras_become_image_observations() {
     // A camera the dataset lacks, and a wrong image shape, are named.
     let mut bad = img.clone();
     bad.cameras = vec!["observation.images.wrist".into()];
-    let e = format!("{:#}", episodes(&root(), false, Some(&bad)).unwrap_err());
+    let e = format!("{:#}", episodes(&root(), false, Some(&bad), false).unwrap_err());
     assert!(e.contains("observation.images.wrist") && e.contains("observation.image"), "{e}");
     let mut bad = img.clone();
     bad.encoder.image_shape = [3, 84, 84];
-    let e = format!("{:#}", episodes(&root(), false, Some(&bad)).unwrap_err());
+    let e = format!("{:#}", episodes(&root(), false, Some(&bad), false).unwrap_err());
     assert!(e.contains("image_shape"), "{e}");
 }
 

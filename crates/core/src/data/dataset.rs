@@ -35,6 +35,9 @@ pub struct EpisodeData {
     pub episode_ends: Vec<usize>,
     /// Camera frames, one entry per camera (empty for a low-dimensional dataset).
     pub images: Vec<CameraFrames>,
+    /// Normalization statistics that come with the data (a LeRobot dataset's
+    /// `meta/stats.json`), used instead of fitting the normalizer to the frames; `None`: fit.
+    pub stats: Option<super::normalizer::LinearNormalizer>,
 }
 
 /// One camera's frames, uint8 (N, H, W, C).

@@ -3,8 +3,10 @@
 //! The observation is every non-video `observation.*` feature of `meta/info.json`, concatenated
 //! per frame in the file's order (LeRobot's `observation.state` before
 //! `observation.environment_state` when it lists them so); the action is `action`; episodes are
-//! `meta/episodes`' frame ranges. The min-max normalizer is fitted to the data, which for
-//! `min`/`max` gives exactly `meta/stats.json`'s global values (checked in the tests).
+//! `meta/episodes`' frame ranges. The min-max normalizer takes `meta/stats.json`'s min and max
+//! (each observation feature's, concatenated like the observation), or with `recompute_stats` is
+//! fitted to the frames, which for a dataset whose stats LeRobot computed gives the same values
+//! (checked in the tests).
 //!
 //! Cameras (video features) become the policy's image observations when it has
 //! `[policy.image]`: `policy.image.cameras` must name them (the order is the policy's choice,
@@ -16,12 +18,13 @@ use std::path::Path;
 use anyhow::Context;
 use diffpolicy_lerobot_dataset::{LeRobotDataset, Values};
 
+use crate::data::normalizer::{FieldNormalizer, LinearNormalizer};
 use crate::data::{CameraFrames, EpisodeData};
 use crate::policy::image_obs::ImageObsConfig;
 
 /// Reads the LeRobot dataset at `root` as episodes: low-dimensional, or with the cameras that
 /// `image` names.
-pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>) -> anyhow::Result<EpisodeData> {
+pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>, recompute_stats: bool) -> anyhow::Result<EpisodeData> {
     let ds = LeRobotDataset::open(root)?;
     let videos: Vec<&str> = ds.info.features.iter().filter(|(_, f)| f.is_video() || f.dtype == "image").map(|(k, _)| k).collect();
     anyhow::ensure!(
@@ -72,7 +75,47 @@ pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>) -
             images.push(CameraFrames { name: cam.clone(), shape, data: ds.camera_frames(cam)? });
         }
     }
-    let data = EpisodeData { origin: format!("{} ({})", root.display(), obs_keys.join(" + ")), obs, obs_dim, action, action_dim, episode_ends, images };
+    let stats = if recompute_stats { None } else { Some(stats_normalizer(&ds, root, &obs_keys)?) };
+    let data = EpisodeData { origin: format!("{} ({})", root.display(), obs_keys.join(" + ")), obs, obs_dim, action, action_dim, episode_ends, images, stats };
     data.validate().with_context(|| format!("LeRobot dataset {}", root.display()))?;
     Ok(data)
+}
+
+/// The min-max normalizer of `meta/stats.json`: field `obs` from the observation features'
+/// stats concatenated in `obs_keys` order, field `action` from `action`'s.
+fn stats_normalizer(ds: &LeRobotDataset, root: &Path, obs_keys: &[&str]) -> anyhow::Result<LinearNormalizer> {
+    let path = root.join("meta/stats.json");
+    let stat = |key: &str, which: &str| -> anyhow::Result<Vec<f32>> {
+        let v = ds.stats.get(key).and_then(|s| s.get(which)).and_then(|a| a.as_array()).with_context(|| {
+            format!("{}: no `{key}.{which}` (set task.recompute_stats = true to fit the normalizer to the frames)", path.display())
+        })?;
+        v.iter()
+            .flat_map(|x| x.as_array().cloned().unwrap_or_else(|| vec![x.clone()]))
+            .map(|x| x.as_f64().map(|f| f as f32).with_context(|| format!("{}: `{key}.{which}` holds {x}, not a number", path.display())))
+            .collect()
+    };
+    let field = |name: &str, keys: &[&str]| -> anyhow::Result<FieldNormalizer> {
+        let (mut min, mut max, mut mean, mut std) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for k in keys {
+            min.extend(stat(k, "min")?);
+            max.extend(stat(k, "max")?);
+            mean.extend(stat(k, "mean")?);
+            std.extend(stat(k, "std")?);
+        }
+        anyhow::ensure!(
+            [max.len(), mean.len(), std.len()].iter().all(|&l| l == min.len()),
+            "{}: the min/max/mean/std of {} have different lengths",
+            path.display(),
+            keys.join(" + ")
+        );
+        // The limits normalizer of a two-row table [min; max] has exactly these limits.
+        let rows: Vec<f32> = min.iter().chain(&max).copied().collect();
+        let mut f = FieldNormalizer::fit_limits(name, &rows, min.len())?;
+        (f.input_stats.mean, f.input_stats.std) = (mean, std);
+        Ok(f)
+    };
+    let mut n = LinearNormalizer::new();
+    n.insert("obs", field("obs", obs_keys)?);
+    n.insert("action", field("action", &["action"])?);
+    Ok(n)
 }

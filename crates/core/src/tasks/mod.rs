@@ -14,7 +14,7 @@ pub fn episodes_for(cfg: &RunConfig) -> anyhow::Result<EpisodeData> {
         "obstacle" => Ok(obstacle::demo_episodes(&t.obstacle, t.n_demos, t.demo_seed)),
         "pusht_lowdim" => pusht::keypoint_episodes(std::path::Path::new(&t.dataset)),
         "pusht_image" => pusht::image_episodes(std::path::Path::new(&t.dataset)),
-        "lerobot" => lerobot::episodes(std::path::Path::new(&t.dataset), t.skip_video, cfg.policy.image.as_ref()),
+        "lerobot" => lerobot::episodes(std::path::Path::new(&t.dataset), t.skip_video, cfg.policy.image.as_ref(), t.recompute_stats),
         other => anyhow::bail!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, lerobot)"),
     }
 }

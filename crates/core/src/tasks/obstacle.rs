@@ -13,6 +13,7 @@ pub fn demos_to_episodes(demos: &[Demo], origin: &str) -> EpisodeData {
         action_dim: ACTION_DIM,
         episode_ends: Vec::with_capacity(demos.len()),
         images: Vec::new(),
+        stats: None,
     };
     for d in demos {
         data.obs.extend(d.obs.iter().flatten());

@@ -44,6 +44,7 @@ pub fn keypoint_episodes(path: &Path) -> anyhow::Result<EpisodeData> {
         action_dim: 2,
         episode_ends: rb.episode_ends().iter().map(|&e| e as usize).collect(),
         images: Vec::new(),
+        stats: None,
     };
     data.validate().with_context(|| format!("replay buffer {}", path.display()))?;
     Ok(data)
@@ -75,6 +76,7 @@ pub fn image_episodes(path: &Path) -> anyhow::Result<EpisodeData> {
         action_dim: 2,
         episode_ends: rb.episode_ends().iter().map(|&e| e as usize).collect(),
         images: vec![CameraFrames { name: "image".into(), shape: [3, IMAGE_SIZE, IMAGE_SIZE], data: img }],
+        stats: None,
     };
     data.validate().with_context(|| format!("replay buffer {}", path.display()))?;
     Ok(data)

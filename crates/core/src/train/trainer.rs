@@ -68,9 +68,13 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
     let ckpt_path = saved::latest_path(run_dir);
 
-    // Data: normalizer over all episodes (as diffusion_policy), windows over the train split.
+    // Data: normalizer over all episodes (as diffusion_policy) or the dataset's own statistics,
+    // windows over the train split.
     data.validate()?;
-    let normalizer = LinearNormalizer::fit_fields(&[("obs", &data.obs, data.obs_dim), ("action", &data.action, data.action_dim)])?;
+    let normalizer = match &data.stats {
+        Some(stats) => stats.clone(),
+        None => LinearNormalizer::fit_fields(&[("obs", &data.obs, data.obs_dim), ("action", &data.action, data.action_dim)])?,
+    };
     let val_mask = sampler::get_val_mask(data.n_episodes(), tc.val_ratio, tc.seed);
     let mut train_mask: Vec<bool> = val_mask.iter().map(|v| !v).collect();
     if tc.max_train_episodes > 0 {
