@@ -13,16 +13,16 @@ use diffpolicy_pusht::render::{Renderer, OBS_BYTES};
 use diffpolicy_replay_buffer::ReplayBuffer;
 use safetensors::SafeTensors;
 
-const SHARED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared");
+mod common;
 /// The brief's target.
 const TARGET_MAD: f64 = 2.0;
 /// PUSHT.md §4's hope.
 const HOPED_MAD: f64 = 1.0;
 
 fn load_png(name: &str) -> Vec<u8> {
-    let p = format!("{SHARED}/data/{name}");
+    let p = common::shared_dir().join("data").join(name);
     image::open(&p)
-        .unwrap_or_else(|e| panic!("{p}: {e}"))
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
         .to_rgb8()
         .into_raw()
 }
@@ -54,7 +54,7 @@ fn f64s(t: &safetensors::tensor::TensorView<'_>) -> Vec<f64> {
 }
 
 fn fixture() -> Vec<u8> {
-    std::fs::read(format!("{SHARED}/fixtures/pusht_random_walks.safetensors")).expect("fixture")
+    std::fs::read(common::fixture_path()).expect("fixture")
 }
 
 fn seed3_state() -> [f64; 5] {
@@ -67,7 +67,7 @@ fn seed3_state() -> [f64; 5] {
 #[test]
 fn seed3_state_is_the_datasets_episode_3_start() {
     let s = seed3_state();
-    let rb = ReplayBuffer::open(format!("{SHARED}/data/pusht_expert_v0.zarr")).unwrap();
+    let rb = ReplayBuffer::open(common::dataset_path()).unwrap();
     let r = rb.episode_range(3).unwrap();
     let z: Vec<f32> = rb.read_rows("data/state", r.start..r.start + 1).unwrap();
     for k in 0..5 {
@@ -157,7 +157,7 @@ fn fixture_frames_match() {
 
 #[test]
 fn dataset_frames_match() {
-    let rb = ReplayBuffer::open(format!("{SHARED}/data/pusht_expert_v0.zarr")).unwrap();
+    let rb = ReplayBuffer::open(common::dataset_path()).unwrap();
     let states: Vec<f32> = rb.read("data/state").unwrap();
     let imgs: Vec<u8> = rb.read("data/img").unwrap();
     let n = rb.n_steps();

@@ -4,10 +4,14 @@ pub mod zarr;
 
 use std::path::PathBuf;
 
-/// `/work/shared` (or `$DIFFPOLICY_SHARED`).
+/// `../shared` beside the workspace (or `$DIFFPOLICY_SHARED`, or the parent of
+/// `$DIFFPOLICY_SHARED_DATA` as the core crate's tests read it).
 pub fn shared_dir() -> PathBuf {
     if let Ok(p) = std::env::var("DIFFPOLICY_SHARED") {
         return PathBuf::from(p);
+    }
+    if let Some(parent) = std::env::var_os("DIFFPOLICY_SHARED_DATA").map(PathBuf::from).and_then(|p| p.parent().map(PathBuf::from)) {
+        return parent;
     }
     // crates/pusht -> repo root -> ../shared, found by walking up from the manifest.
     let here = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
