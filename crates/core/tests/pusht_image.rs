@@ -110,3 +110,30 @@ fn visuomotor_policy_trains_resumes_exactly_evaluates_on_pixels_and_serves() {
     let e = loaded.predict(&BTreeMap::from([("obs".to_string(), obs)]), &mut diffpolicy::diffusion::TorchNoise).unwrap_err().to_string();
     assert!(e.contains("image"), "{e}");
 }
+
+/// `policy.image.pretrained_backbone`: a fresh run starts its encoder from the torchvision-layout
+/// file, and the checkpoint then loads (and serves) without that file.
+#[test]
+fn a_fresh_run_starts_from_the_pretrained_backbone_and_its_checkpoint_needs_no_file() {
+    use diffpolicy::nn::resnet::sequential_to_torchvision_key;
+    use diffpolicy::nn::{save_safetensors_atomic, ResNet18, ResNetNorm};
+    let dir = tempfile::tempdir().unwrap();
+    let backbone = dir.path().join("resnet18.safetensors");
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let r = ResNet18::new(&vs.root(), 3, ResNetNorm::GroupNorm).unwrap();
+    let tv: Vec<(String, Tensor)> = r.named_tensors().into_iter().map(|(k, t)| (sequential_to_torchvision_key(&k), t.copy())).collect();
+    save_safetensors_atomic(&backbone, &tv).unwrap();
+    // lr 0: the one step leaves the loaded weights as they are.
+    let cfg = tiny()
+        .with_overrides(&[format!("policy.image.pretrained_backbone=\"{}\"", backbone.display()), "train.steps=1".into(), "train.lr=0.0".into()])
+        .unwrap();
+    let data = image_episodes(&zarr()).unwrap();
+    let out = train(&cfg, &data, &dir.path().join("run"), &TrainOptions { quiet: true, ..Default::default() }).unwrap();
+    let ck = Checkpoint::load(&out.checkpoint).unwrap();
+    let conv1 = tv.iter().find(|(k, _)| k == "conv1.weight").map(|(_, t)| t).unwrap();
+    assert!(ck.tensors["obs_encoder.rgb_encoder.backbone.0.weight"].equal(conv1));
+    std::fs::remove_file(&backbone).unwrap();
+    let (policy, _, _) = saved::load_policy(&out.checkpoint, true).unwrap();
+    assert!(policy.is_visuomotor());
+    assert!(LoadedPolicy::load(&out.checkpoint, Device::Cpu, Some(2)).is_ok());
+}

@@ -23,27 +23,38 @@ pub fn chunk_latency_ms(policy: &Policy, num_inference_steps: usize, reps: usize
 
 /// The wall times (ms) of `reps` batch-1 calls after one warm-up call, in call order.
 fn chunk_times_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> anyhow::Result<Vec<f64>> {
-    let _rng = crate::torch_rng_lock();
-    tch::manual_seed(0);
-    let obs = tch::Tensor::f_zeros([1, policy.cfg.n_obs_steps as i64, policy.obs_dim as i64], (tch::Kind::Float, policy.device()))?;
-    let images = bench_images(policy)?;
-    let mut times = Vec::with_capacity(reps + 1);
-    for _ in 0..reps.max(1) + 1 {
+    let (obs, images) = bench_inputs(policy)?;
+    after_warm_up(reps, || {
         let t0 = Instant::now();
         let chunk = policy.predict_action(&obs, images.as_ref(), num_inference_steps, &mut TorchNoise)?;
         let _ = chunk.action.f_sum(tch::Kind::Float)?.double_value(&[]);
-        times.push(t0.elapsed().as_secs_f64() * 1e3);
-    }
-    times.remove(0); // warm-up
-    Ok(times)
+        Ok(t0.elapsed().as_secs_f64() * 1e3)
+    })
 }
 
-/// Gray frames (B = 1, T_o, N, C, H, W) for a visuomotor policy, `None` otherwise.
-pub fn bench_images(policy: &Policy) -> anyhow::Result<Option<tch::Tensor>> {
-    let Some(img) = policy.cfg.image.as_ref().filter(|_| policy.is_visuomotor()) else { return Ok(None) };
-    let [c, h, w] = img.encoder.image_shape;
-    let shape = [1, policy.cfg.n_obs_steps as i64, img.cameras.len() as i64, c, h, w];
-    Ok(Some(tch::Tensor::f_full(shape, 0.5, (tch::Kind::Float, policy.device()))?))
+/// A fixed batch-1 input: zero observations and, for a visuomotor policy, gray frames
+/// (1, T_o, N, C, H, W).
+fn bench_inputs(policy: &Policy) -> anyhow::Result<(tch::Tensor, Option<tch::Tensor>)> {
+    let opts = (tch::Kind::Float, policy.device());
+    let to = policy.cfg.n_obs_steps as i64;
+    let obs = tch::Tensor::f_zeros([1, to, policy.obs_dim as i64], opts)?;
+    let images = match policy.image_config() {
+        Some(img) => {
+            let [c, h, w] = img.encoder.image_shape;
+            Some(tch::Tensor::f_full([1, to, img.cameras.len() as i64, c, h, w], 0.5, opts)?)
+        }
+        None => None,
+    };
+    Ok((obs, images))
+}
+
+/// `reps` results of `f` after one warm-up call, with libtorch's generator seeded to 0 (and
+/// held) so every setting draws the same noise.
+fn after_warm_up<T>(reps: usize, mut f: impl FnMut() -> anyhow::Result<T>) -> anyhow::Result<Vec<T>> {
+    let _rng = crate::torch_rng_lock();
+    tch::manual_seed(0);
+    f()?;
+    (0..reps.max(1)).map(|_| f()).collect()
 }
 
 /// The median of a non-empty list (the upper one of an even count), NaN when empty.
@@ -80,19 +91,11 @@ pub struct LatencyRow {
 
 /// Median (encoder, denoising) milliseconds of a visuomotor policy's batch-1 call.
 fn split_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> anyhow::Result<Option<(f64, f64)>> {
-    let (Some(p), Some(images)) = (policy.unet(), bench_images(policy)?) else { return Ok(None) };
-    let _rng = crate::torch_rng_lock();
-    tch::manual_seed(0);
-    let obs = tch::Tensor::f_zeros([1, policy.cfg.n_obs_steps as i64, policy.obs_dim as i64], (tch::Kind::Float, policy.device()))?;
-    let (mut enc, mut den) = (Vec::new(), Vec::new());
-    for _ in 0..reps.max(1) + 1 {
-        let (e, d) = p.time_split(&obs, Some(&images), num_inference_steps, &mut TorchNoise)?;
-        enc.push(e * 1e3);
-        den.push(d * 1e3);
-    }
-    enc.remove(0);
-    den.remove(0); // warm-up
-    Ok(Some((median(&enc), median(&den))))
+    let (obs, images) = bench_inputs(policy)?;
+    let (Some(p), Some(images)) = (policy.unet(), images) else { return Ok(None) };
+    let splits = after_warm_up(reps, || p.time_split(&obs, Some(&images), num_inference_steps, &mut TorchNoise))?;
+    let ms = |part: fn(&(f64, f64)) -> f64| median(&splits.iter().map(|s| part(s) * 1e3).collect::<Vec<_>>());
+    Ok(Some((ms(|s| s.0), ms(|s| s.1))))
 }
 
 /// What to time.

@@ -56,6 +56,13 @@ impl CameraFrames {
     }
 }
 
+/// uint8 frames laid out (B, T, N, H, W, C), as the replay buffer, the renderer and the
+/// receding-horizon queues hold them, as float (B, T, N, C, H, W) in [0, 1].
+pub fn frames_to_tensor(bytes: &[u8], btn: [usize; 3], chw: [usize; 3]) -> Result<Tensor, tch::TchError> {
+    let ([b, t, n], [c, h, w]) = (btn.map(|v| v as i64), chw.map(|v| v as i64));
+    Tensor::f_from_slice(bytes)?.f_reshape([b, t, n, h, w, c])?.f_permute([0, 1, 2, 5, 3, 4])?.f_to_kind(tch::Kind::Float)?.f_div_scalar(255.0)
+}
+
 /// One training batch, raw.
 pub struct Batch {
     /// (B, T, Do)
@@ -195,7 +202,6 @@ impl<'a> WindowDataset<'a> {
     fn images(&self, indices: &[usize]) -> Option<Tensor> {
         let cams = &self.data.images;
         let first = cams.first()?;
-        let [c, h, w] = first.shape;
         let len = first.frame_len();
         let mut bytes = Vec::with_capacity(indices.len() * self.image_steps * cams.len() * len);
         for &i in indices {
@@ -206,8 +212,7 @@ impl<'a> WindowDataset<'a> {
                 }
             }
         }
-        let shape = [indices.len() as i64, self.image_steps as i64, cams.len() as i64, h as i64, w as i64, c as i64];
-        Some(Tensor::from_slice(&bytes).reshape(shape).permute([0, 1, 2, 5, 3, 4]).to_kind(tch::Kind::Float) / 255.0)
+        Some(frames_to_tensor(&bytes, [indices.len(), self.image_steps, cams.len()], first.shape).unwrap_or_else(|e| panic!("{e}")))
     }
 
     /// The window indices of optimizer step `step`: each epoch visits the windows in a fresh

@@ -159,7 +159,7 @@ impl LoadedPolicy {
                 }
                 let c = &policy.cfg;
                 let mut features = vec![FeatureSpec { key: OBS_KEY.into(), shape: vec![policy.obs_dim as i64], dtype: FeatureDtype::Float32 }];
-                if let Some(img) = c.image.as_ref().filter(|_| policy.is_visuomotor()) {
+                if let Some(img) = policy.image_config() {
                     let shape = img.encoder.image_shape.to_vec();
                     features.extend(img.cameras.iter().map(|k| FeatureSpec { key: k.clone(), shape: shape.clone(), dtype: FeatureDtype::Image }));
                 }

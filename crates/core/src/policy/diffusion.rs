@@ -154,6 +154,20 @@ impl DiffusionPolicy {
         self.obs_encoder.is_some()
     }
 
+    /// Starts a visuomotor policy's encoders from `policy.image.pretrained_backbone`, when set
+    /// (a fresh training run; a checkpoint holds the trained encoder).
+    pub fn load_pretrained_backbone(&self) -> anyhow::Result<()> {
+        if let Some(enc) = &self.obs_encoder {
+            enc.load_pretrained_backbone()?;
+        }
+        Ok(())
+    }
+
+    /// The cameras and encoder of a visuomotor policy.
+    pub fn image_config(&self) -> Option<&super::image_obs::ImageObsConfig> {
+        self.obs_encoder.as_ref().map(ImageObsEncoder::config)
+    }
+
     /// Seconds spent in the image encoder and in the denoising loop for one call, for the
     /// encoder/U-Net split of docs/PERFORMANCE.md.
     ///
@@ -270,7 +284,7 @@ impl DiffusionPolicy {
 pub fn unet_config_for(cfg: &PolicyConfig, obs_dim: usize, action_dim: usize) -> ConditionalUnet1DConfig {
     let mut unet = cfg.unet.clone();
     unet.input_dim = action_dim as i64;
-    let image_dim = cfg.image.as_ref().map_or(0, |i| i.cameras.len() as i64 * i.encoder.feature_dim());
+    let image_dim = cfg.image.as_ref().map_or(0, super::image_obs::ImageObsConfig::feature_dim);
     unet.global_cond_dim = Some((obs_dim as i64 + image_dim) * cfg.n_obs_steps as i64);
     unet
 }

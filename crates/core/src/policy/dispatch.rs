@@ -177,7 +177,24 @@ impl Policy {
 
     /// Whether the policy reads camera images (`policy.image`).
     pub fn is_visuomotor(&self) -> bool {
-        matches!(&self.model, PolicyModel::Unet(p) if p.is_visuomotor())
+        self.image_config().is_some()
+    }
+
+    /// Starts a fresh run's pretrained parts: a visuomotor policy's image backbone
+    /// (`policy.image.pretrained_backbone`); nothing for the other kinds.
+    pub fn load_pretrained(&self) -> anyhow::Result<()> {
+        match &self.model {
+            PolicyModel::Unet(p) => p.load_pretrained_backbone(),
+            _ => Ok(()),
+        }
+    }
+
+    /// The cameras and encoder of a visuomotor policy (`None` for one without images).
+    pub fn image_config(&self) -> Option<&super::image_obs::ImageObsConfig> {
+        match &self.model {
+            PolicyModel::Unet(p) => p.image_config(),
+            _ => None,
+        }
     }
 
     /// What the trainer does after every optimizer step: the consistency student refreshes its

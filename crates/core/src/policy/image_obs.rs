@@ -60,6 +60,13 @@ impl Default for ImageObsConfig {
     }
 }
 
+impl ImageObsConfig {
+    /// Features per observation step, N·2K.
+    pub fn feature_dim(&self) -> i64 {
+        self.cameras.len() as i64 * self.encoder.feature_dim()
+    }
+}
+
 /// Errors of the image observation encoder.
 #[derive(Debug, thiserror::Error)]
 pub enum ImageObsError {
@@ -89,8 +96,9 @@ pub struct ImageObsEncoder {
 }
 
 impl ImageObsEncoder {
-    /// Creates the encoders under `p` (the policy's `obs_encoder`), from the pretrained backbone
-    /// when one is configured.
+    /// Creates the encoders under `p` (the policy's `obs_encoder`) with fresh weights; a fresh
+    /// training run then starts them from the pretrained backbone
+    /// ([`Self::load_pretrained_backbone`]).
     pub fn new(p: &Path, cfg: &ImageObsConfig) -> Result<Self, ImageObsError> {
         if cfg.cameras.is_empty() {
             return Err(ImageObsError::Config("cameras must name at least one camera".into()));
@@ -104,14 +112,22 @@ impl ImageObsEncoder {
         } else {
             vec![RgbEncoder::new(&root, &cfg.encoder)?]
         };
-        if !cfg.pretrained_backbone.is_empty() {
-            let path = PathBuf::from(&cfg.pretrained_backbone);
-            let weights = read_safetensors(&path).map_err(|source| ImageObsError::Backbone { path: path.clone(), source })?;
-            for e in &encoders {
-                e.backbone.load_torchvision(&weights).map_err(|source| ImageObsError::Backbone { path: path.clone(), source })?;
-            }
-        }
         Ok(Self { cfg: cfg.clone(), encoders })
+    }
+
+    /// Copies `pretrained_backbone` (a torchvision-layout ResNet-18) into every encoder's
+    /// backbone; nothing when none is configured. Only a fresh run needs it: a checkpoint holds
+    /// the trained encoder.
+    pub fn load_pretrained_backbone(&self) -> Result<(), ImageObsError> {
+        if self.cfg.pretrained_backbone.is_empty() {
+            return Ok(());
+        }
+        let path = PathBuf::from(&self.cfg.pretrained_backbone);
+        let weights = read_safetensors(&path).map_err(|source| ImageObsError::Backbone { path: path.clone(), source })?;
+        for e in &self.encoders {
+            e.backbone.load_torchvision(&weights).map_err(|source| ImageObsError::Backbone { path: path.clone(), source })?;
+        }
+        Ok(())
     }
 
     pub fn config(&self) -> &ImageObsConfig {
@@ -125,7 +141,7 @@ impl ImageObsEncoder {
 
     /// Features per observation step, N·2K.
     pub fn feature_dim(&self) -> i64 {
-        self.n_cameras() as i64 * self.cfg.encoder.feature_dim()
+        self.cfg.feature_dim()
     }
 
     /// Encodes every camera frame of every step (jittered and randomly cropped when `train`).

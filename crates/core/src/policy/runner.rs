@@ -46,7 +46,7 @@ impl RecedingHorizon {
             obs_dim: policy.obs_dim,
             action_dim: policy.action_dim,
             obs: vec![VecDeque::new(); n_envs],
-            image_layout: policy.cfg.image.as_ref().filter(|_| policy.is_visuomotor()).map(|i| {
+            image_layout: policy.image_config().map(|i| {
                 let [c, h, w] = i.encoder.image_shape;
                 (i.cameras.len(), [c as usize, h as usize, w as usize])
             }),
@@ -102,8 +102,7 @@ impl RecedingHorizon {
                 bytes.extend_from_slice(f);
             }
         }
-        let shape = [envs.len() as i64, self.n_obs_steps as i64, n as i64, h as i64, w as i64, c as i64];
-        Ok(Some(Tensor::f_from_slice(&bytes)?.f_reshape(shape)?.f_permute([0, 1, 2, 5, 3, 4])?.f_to_kind(Kind::Float)?.f_div_scalar(255.0)?))
+        Ok(Some(crate::data::dataset::frames_to_tensor(&bytes, [envs.len(), self.n_obs_steps, n], [c, h, w])?))
     }
 
     /// The next action of every environment marked `active` (`None` for inactive ones),

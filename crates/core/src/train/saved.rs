@@ -124,12 +124,7 @@ pub fn load_policy_holding_rng_lock(path: &Path, prefer_ema: bool) -> anyhow::Re
     let (cfg, state) = read_header(&ck, path)?;
     let normalizer = LinearNormalizer::from_named_tensors(&ck.tensors)
         .map_err(|e| anyhow::anyhow!("checkpoint {}: normalizer: {e}", path.display()))?;
-    // The checkpoint holds the trained encoder: the backbone it started from is not needed.
-    let mut build = cfg.policy.clone();
-    if let Some(img) = build.image.as_mut() {
-        img.pretrained_backbone.clear();
-    }
-    let mut policy = Policy::new(&build, state.obs_dim, state.action_dim, normalizer, tch::Device::cuda_if_available())?;
+    let mut policy = Policy::new(&cfg.policy, state.obs_dim, state.action_dim, normalizer, tch::Device::cuda_if_available())?;
     policy.set_training(false);
     let model = model_weights(&ck, prefer_ema && cfg.train.use_ema);
     state_dict::load_into(policy.vs_mut(), &model, "").with_context(|| format!("checkpoint {}", path.display()))?;

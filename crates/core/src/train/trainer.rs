@@ -94,6 +94,9 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     let mut policy = Policy::new(p, data.obs_dim, data.action_dim, normalizer.clone(), device)?;
     policy.set_training(true);
     let resuming = opts.resume && ckpt_path.exists();
+    if !resuming {
+        policy.load_pretrained()?; // a pretrained image backbone, when configured
+    }
     policy.attach_teacher(!resuming)?; // consistency distillation only
     let adam = AdamWConfig { lr: tc.lr, betas: tc.betas, eps: tc.eps, weight_decay: tc.weight_decay };
     let mut opt = match policy.weight_decay_groups()? {
