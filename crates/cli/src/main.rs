@@ -558,38 +558,12 @@ fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
             let fps = ds.info.fps;
             let parse = |flag: &str, t: &str| lr::parse_offsets(t, fps, lr::DEFAULT_TOLERANCE_S).map_err(|e| anyhow::anyhow!("{flag}: {e}"));
             let (obs, act) = (lr::Window::frames(parse("--obs-offsets", &obs_offsets)?), lr::Window::frames(parse("--action-offsets", &action_offsets)?));
-            let windows: Vec<(String, lr::Window)> = ds
-                .info
-                .features
-                .iter()
-                .filter_map(|(k, _)| match k {
-                    "action" => Some((k.to_string(), act.clone())),
-                    k if k.starts_with("observation.") => Some((k.to_string(), obs.clone())),
-                    _ => None,
-                })
-                .collect();
-            let ds = std::sync::Arc::new(ds);
-            let cfg = lr::LoaderConfig { batch_size, workers, prefetch: 2 * workers.max(1), seed, windows };
-            let (mut done, mut samples, mut epoch) = (0usize, 0usize, 0u64);
-            let mut t0 = std::time::Instant::now();
             anyhow::ensure!(batch_size > 0 && batches > 0, "--batch-size and --batches must be at least 1");
             anyhow::ensure!(!ds.is_empty(), "{}: the dataset has no frames", root.display());
-            'outer: loop {
-                for b in lr::Loader::epoch(ds.clone(), &cfg, epoch) {
-                    let b = b?;
-                    if done == 0 {
-                        t0 = std::time::Instant::now(); // the first batch warms up
-                    } else {
-                        samples += b.indices.len();
-                    }
-                    done += 1;
-                    if done > batches {
-                        break 'outer;
-                    }
-                }
-                epoch += 1;
-            }
-            let secs = t0.elapsed().as_secs_f64();
+            let windows = ds.feature_windows(&obs, &act, false);
+            let ds = std::sync::Arc::new(ds);
+            let cfg = lr::LoaderConfig { batch_size, workers, prefetch: 2 * workers.max(1), seed, windows };
+            let (samples, secs) = lr::throughput(&ds, &cfg, batches)?;
             let rate = samples as f64 / secs;
             println!("{rate:.0} samples/s ({samples} samples in {secs:.2} s; batch {batch_size}, {workers} workers, frame cache {frame_cache})");
             if let Some(path) = json {

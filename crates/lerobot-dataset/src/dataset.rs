@@ -240,6 +240,21 @@ impl LeRobotDataset {
 }
 
 impl LeRobotDataset {
+    /// The window of every feature a policy reads, in info.json's order: `obs` for each
+    /// `observation.*` feature (video ones unless `skip_video`), `action` for `action`.
+    pub fn feature_windows(&self, obs: &Window, action: &Window, skip_video: bool) -> Vec<(String, Window)> {
+        self.info
+            .features
+            .iter()
+            .filter(|(_, f)| !(skip_video && f.is_video()))
+            .filter_map(|(k, _)| match k {
+                "action" => Some((k.to_string(), action.clone())),
+                k if k.starts_with("observation.") => Some((k.to_string(), obs.clone())),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// (C, H, W) of video feature `key`, from info.json's (H, W, C).
     pub fn video_shape(&self, key: &str) -> Result<[usize; 3]> {
         let bad = |msg: String| DatasetError::Field { path: self.root.join("meta/info.json"), field: format!("features.{key}.shape"), msg };

@@ -25,19 +25,10 @@ pub struct ItemsRequest {
 /// # Errors
 /// An index out of range, or a video that cannot be read.
 pub fn items(ds: &LeRobotDataset, req: &ItemsRequest) -> Result<Vec<(String, WindowValue)>> {
+    let windows = ds.feature_windows(&req.obs, &req.action, req.skip_video);
     let mut out = Vec::new();
     for &i in &req.indices {
-        for (key, f) in ds.info.features.iter() {
-            let window = if key == "action" {
-                &req.action
-            } else if key.starts_with("observation.") {
-                &req.obs
-            } else {
-                continue;
-            };
-            if f.is_video() && req.skip_video {
-                continue;
-            }
+        for (key, window) in &windows {
             out.push((format!("{i}.{key}"), ds.window(i, key, window)?));
         }
     }

@@ -28,6 +28,6 @@ pub use dataset::{Episode, LeRobotDataset, VideoSpan, WindowValue, DEFAULT_FRAME
 pub use error::{DatasetError, Result};
 pub use info::{FeatureInfo, Features, Info};
 pub use items::{items, write_items, ItemsRequest};
-pub use loader::{Batch, Loader, LoaderConfig};
+pub use loader::{throughput, Batch, Loader, LoaderConfig};
 pub use table::{Column, Values};
 pub use window::{parse_offsets, Window, DEFAULT_TOLERANCE_S};

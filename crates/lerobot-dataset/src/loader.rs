@@ -16,7 +16,6 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::dataset::LeRobotDataset;
 use crate::error::{DatasetError, Result};
-use crate::table::Values;
 use crate::window::Window;
 
 /// How to load.
@@ -111,6 +110,34 @@ impl Drop for Loader {
     }
 }
 
+/// Samples per second of the loader: `batches` batches timed after one warm-up batch, epoch
+/// after epoch as needed. Returns (samples timed, seconds).
+///
+/// # Errors
+/// A batch that cannot be built, or an empty dataset (which has no batch to time).
+pub fn throughput(ds: &Arc<LeRobotDataset>, cfg: &LoaderConfig, batches: usize) -> Result<(usize, f64)> {
+    if ds.is_empty() {
+        return Err(DatasetError::IndexOutOfRange { index: 0, len: 0 });
+    }
+    let (mut done, mut samples, mut epoch) = (0usize, 0usize, 0u64);
+    let mut t0 = std::time::Instant::now();
+    loop {
+        for b in Loader::epoch(ds.clone(), cfg, epoch) {
+            let b = b?;
+            if done == 0 {
+                t0 = std::time::Instant::now(); // the first batch warms up
+            } else {
+                samples += b.indices.len();
+            }
+            done += 1;
+            if done > batches {
+                return Ok((samples, t0.elapsed().as_secs_f64()));
+            }
+        }
+        epoch += 1;
+    }
+}
+
 /// One batch of windows around `indices`.
 fn build(ds: &LeRobotDataset, indices: &[i64], windows: &[(String, Window)]) -> Result<Batch> {
     let mut values = BTreeMap::new();
@@ -122,12 +149,7 @@ fn build(ds: &LeRobotDataset, indices: &[i64], windows: &[(String, Window)]) -> 
         for &i in indices {
             let v = ds.window(i, key, w)?;
             shape.clone_from(&v.shape);
-            match v.values {
-                Values::F32(x) => data.extend(x),
-                Values::F64(x) => data.extend(x.iter().map(|&a| a as f32)),
-                Values::I64(x) => data.extend(x.iter().map(|&a| a as f32)),
-                Values::Bool(x) => data.extend(x.iter().map(|&a| f32::from(u8::from(a)))),
-            }
+            data.extend(v.values.into_f32());
             pads.extend(v.is_pad);
         }
         shape.insert(0, indices.len());

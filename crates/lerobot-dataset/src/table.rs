@@ -31,6 +31,16 @@ impl Values {
         }
     }
 
+    /// The values as f32 (booleans as 0/1), as a training batch holds them.
+    pub fn into_f32(self) -> Vec<f32> {
+        match self {
+            Self::F32(v) => v,
+            Self::F64(v) => v.iter().map(|&x| x as f32).collect(),
+            Self::I64(v) => v.iter().map(|&x| x as f32).collect(),
+            Self::Bool(v) => v.iter().map(|&x| f32::from(u8::from(x))).collect(),
+        }
+    }
+
     /// Appends `other` when it holds the same type (else returns false and changes nothing).
     pub fn extend(&mut self, other: Values) -> bool {
         match (self, other) {

@@ -16,7 +16,7 @@
 use std::path::Path;
 
 use anyhow::Context;
-use diffpolicy_lerobot_dataset::{LeRobotDataset, Values};
+use diffpolicy_lerobot_dataset::LeRobotDataset;
 
 use crate::data::normalizer::{FieldNormalizer, LinearNormalizer};
 use crate::data::{CameraFrames, EpisodeData};
@@ -39,13 +39,7 @@ pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>, r
     anyhow::ensure!(!obs_keys.is_empty(), "{}: no low-dimensional observation.* feature in meta/info.json", root.display());
     let float = |key: &str| -> anyhow::Result<(Vec<f32>, usize)> {
         let col = ds.columns.get(key).with_context(|| format!("{}: feature `{key}` is not in the data", root.display()))?;
-        let v = match &col.values {
-            Values::F32(v) => v.clone(),
-            Values::F64(v) => v.iter().map(|&x| x as f32).collect(),
-            Values::I64(v) => v.iter().map(|&x| x as f32).collect(),
-            Values::Bool(v) => v.iter().map(|&x| f32::from(u8::from(x))).collect(),
-        };
-        Ok((v, col.width))
+        Ok((col.values.clone().into_f32(), col.width))
     };
     let n = ds.len();
     let cols = obs_keys.iter().map(|k| float(k)).collect::<anyhow::Result<Vec<_>>>()?;
