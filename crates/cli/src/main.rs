@@ -85,6 +85,10 @@ enum Command {
         /// Use the raw weights even if the run kept EMA weights.
         #[arg(long)]
         no_ema: bool,
+        /// Override evaluation settings of the checkpoint's config (`eval.*`), e.g. move the
+        /// point-cloud camera: --set eval.camera.yaw_deg=30
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
     },
     /// Print a checkpoint's config, step, parameter count and tensors.
     Inspect {
@@ -389,6 +393,23 @@ enum PushtCommand {
         #[arg(long)]
         overwrite: bool,
     },
+    /// Copy a replay buffer, adding `data/point_cloud` (N, points, 3 or 6) rendered from its
+    /// states by the virtual depth camera (DP3's dataset layout; `pusht_point_cloud` trains on it).
+    AttachPointClouds {
+        /// A zarr replay buffer with data/state, e.g. ../shared/data/pusht_expert_v0.zarr
+        #[arg(long)]
+        input: PathBuf,
+        /// The new replay buffer (it must not exist).
+        #[arg(long)]
+        output: PathBuf,
+        /// The point clouds as a run config's `task.point_cloud` (default: 512 xyz points, the
+        /// default camera); e.g. --set num_points=1024 --set camera.yaw_deg=30 --set color=true
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        /// FPS seed of frame 0 (frame i uses SEED + i).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 #[derive(Args)]
@@ -631,8 +652,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("\n{}", diffpolicy::jobs::comparison::table(&rows));
             println!("Wrote {0}/summary.md, {0}/summary.json and {0}/scores.png", out.display());
         }
-        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema } => {
+        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, overrides } => {
             let (policy, mut cfg) = load_for_eval(&checkpoint, !no_ema, sampler.as_deref())?;
+            if let Some(bad) = overrides.iter().find(|o| !o.starts_with("eval.")) {
+                anyhow::bail!("--set {bad}: eval only changes evaluation settings (eval.*)");
+            }
+            if overrides.iter().any(|o| o.starts_with("eval.camera.")) && cfg.eval.camera.is_none() {
+                // Start the evaluation camera from the training camera, then move it.
+                cfg.eval.camera = Some(cfg.task.point_cloud.clone().unwrap_or_default().camera);
+            }
+            cfg = cfg.with_overrides(&overrides)?;
             cfg.eval.episodes = episodes.unwrap_or(cfg.eval.episodes);
             cfg.eval.seed = seed.unwrap_or(cfg.eval.seed);
             cfg.eval.num_inference_steps = inference_steps.unwrap_or(cfg.eval.num_inference_steps);
@@ -758,6 +787,30 @@ fn pusht(command: PushtCommand) -> anyhow::Result<()> {
                 output.display()
             );
         }
+        PushtCommand::AttachPointClouds { input, output, overrides, seed } => {
+            let cfg = point_cloud_config(&overrides)?;
+            let pb = indicatif::ProgressBar::new(0);
+            pb.set_style(indicatif::ProgressStyle::with_template("attach point clouds [{elapsed_precise}] {wide_bar} {pos}/{len} frames").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+            let summary = pt::point_cloud::attach_point_clouds(&input, &output, &cfg, seed, |done, total| {
+                pb.set_length(total as u64);
+                pb.set_position(done as u64);
+            })?;
+            pb.finish_and_clear();
+            println!(
+                "{} episodes, {} frames: data/point_cloud ({}, {}, {}) beside {}; {}–{} points survived the crop per frame (mean {:.0}); {:.1} s; wrote {}",
+                summary.n_episodes,
+                summary.n_steps,
+                summary.n_steps,
+                summary.num_points,
+                summary.channels,
+                summary.copied_keys.join(", "),
+                summary.cropped_min,
+                summary.cropped_max,
+                summary.cropped_mean,
+                summary.wall_s,
+                output.display()
+            );
+        }
         PushtCommand::Video { input, episode, output, resimulate, size } => {
             let (mut states, actions) = pt::demos::read_episode(&input, episode)?;
             if resimulate {
@@ -815,6 +868,14 @@ fn pusht(command: PushtCommand) -> anyhow::Result<()> {
 fn default_eval_dir(checkpoint: &Path) -> PathBuf {
     // run/checkpoints/latest.safetensors -> run/eval
     checkpoint.parent().and_then(Path::parent).map(|p| p.join("eval")).unwrap_or_else(|| PathBuf::from("eval"))
+}
+
+/// A `task.point_cloud` table from `key=value` overrides of its defaults.
+fn point_cloud_config(overrides: &[String]) -> anyhow::Result<diffpolicy_pusht::point_cloud::PointCloudConfig> {
+    let mut cfg = RunConfig::preset("pusht-dp3-cpu")?;
+    cfg.task.point_cloud = Some(Default::default());
+    let prefixed: Vec<String> = overrides.iter().map(|o| format!("task.point_cloud.{o}")).collect();
+    Ok(cfg.with_overrides(&prefixed)?.task.point_cloud.unwrap_or_default())
 }
 
 fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow::Result<(diffpolicy::policy::Policy, RunConfig)> {

@@ -15,6 +15,7 @@ use crate::policy::consistency::ConsistencyConfig;
 use crate::policy::edm::{ChunkWindows, EdmConfig};
 use crate::policy::ibc::IbcConfig;
 use crate::policy::image_obs::ImageObsConfig;
+use crate::policy::point_cloud_obs::PointCloudObsConfig;
 use crate::policy::lstm_gmm::LstmGmmConfig;
 use crate::train::ema::EmaConfig;
 
@@ -40,7 +41,9 @@ pub enum ConfigError {
 #[serde(deny_unknown_fields)]
 pub struct TaskConfig {
     /// `obstacle` (the built-in multimodal 2-D task), `pusht_lowdim` (keypoint Push-T),
-    /// `pusht_image` (agent position + 96×96 camera; needs `[policy.image]`) or
+    /// `pusht_image` (agent position + 96×96 camera; needs `[policy.image]`),
+    /// `pusht_point_cloud` (agent position + a depth camera's point cloud, DP3; needs
+    /// `[policy.point_cloud]`) or
     /// `lerobot` (the low-dimensional features of a LeRobot v3.0 dataset; no evaluation).
     pub name: String,
     /// The dataset of tasks that train from a file: a zarr replay buffer (`pusht_lowdim`) or a
@@ -60,6 +63,11 @@ pub struct TaskConfig {
     /// `lerobot`: fit the normalizer to the frames instead of taking `meta/stats.json`'s min/max.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub recompute_stats: bool,
+    /// `pusht_point_cloud`: the virtual depth camera, point count and colour of the point
+    /// clouds, in training data and evaluation alike (absent: the defaults). Its FPS seeds are
+    /// `demo_seed + frame` for the data.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub point_cloud: Option<diffpolicy_pusht::point_cloud::PointCloudConfig>,
 }
 
 /// The kind of policy head trained on the windows.
@@ -149,6 +157,10 @@ pub struct PolicyConfig {
     /// (absent: low-dimensional observations only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image: Option<ImageObsConfig>,
+    /// DP3's point cloud and encoder, for point-cloud-conditioned `diffusion` and `bc_mse` on the
+    /// U-Net (the observation vector is then `[state ‖ N·C point values]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub point_cloud: Option<PointCloudObsConfig>,
 }
 
 fn is_default<T: Default + PartialEq>(v: &T) -> bool {
@@ -238,6 +250,19 @@ pub struct EvalConfig {
     /// Rollout videos (GIFs) of the first episodes, where the task renders them.
     #[serde(default)]
     pub videos: usize,
+    /// `pusht_point_cloud`: the depth camera at evaluation when it differs from training's
+    /// `task.point_cloud.camera` (the viewpoint-robustness check); absent: the same camera.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<diffpolicy_pusht::point_cloud::DepthCamera>,
+    /// `pusht_image`: turn the top-down camera by this many degrees about the vertical axis
+    /// through the workspace centre at evaluation (the frame rotated, corners filled with the
+    /// background), the image policy's side of the viewpoint-robustness check; 0: as trained.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub image_yaw_deg: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// A whole run.
@@ -269,6 +294,8 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("pusht-ibc", include_str!("../../../configs/pusht-ibc.toml")),
     ("pusht-image", include_str!("../../../configs/pusht-image.toml")),
     ("pusht-image-cpu", include_str!("../../../configs/pusht-image-cpu.toml")),
+    ("pusht-dp3", include_str!("../../../configs/pusht-dp3.toml")),
+    ("pusht-dp3-cpu", include_str!("../../../configs/pusht-dp3-cpu.toml")),
     ("lerobot-lowdim-tiny", include_str!("../../../configs/lerobot-lowdim-tiny.toml")),
     ("lerobot-image-tiny", include_str!("../../../configs/lerobot-image-tiny.toml")),
 ];
@@ -407,12 +434,26 @@ impl RunConfig {
                 return invalid("policy.image", "pusht_image needs [policy.image] with one camera (cameras = [\"image\"])".into())
             }
             "pusht_image" => {}
+            "pusht_point_cloud" if self.task.dataset.is_empty() => return invalid("task.dataset", "pusht_point_cloud needs a zarr replay buffer path".into()),
+            "pusht_point_cloud" => {
+                let pc = self.task.point_cloud.clone().unwrap_or_default();
+                match &self.policy.point_cloud {
+                    None => return invalid("policy.point_cloud", "pusht_point_cloud needs [policy.point_cloud] (DP3's encoder)".into()),
+                    Some(p) if p.num_points != pc.num_points || p.encoder.in_channels as usize != pc.channels() => {
+                        return invalid(
+                            "policy.point_cloud",
+                            format!("num_points {} / encoder.in_channels {} must equal the task's point clouds: task.point_cloud.num_points {} and {} channels (color = {})", p.num_points, p.encoder.in_channels, pc.num_points, pc.channels(), pc.color),
+                        )
+                    }
+                    Some(_) => {}
+                }
+            }
             "lerobot" if self.task.dataset.is_empty() => return invalid("task.dataset", "lerobot needs a LeRobot dataset root".into()),
             "lerobot" if self.train.eval_every > 0 => {
                 return invalid("train.eval_every", "a LeRobot dataset comes with no simulator to evaluate in: set it to 0 (serve the checkpoint to your robot or simulator)".into())
             }
             "lerobot" => {}
-            other => return invalid("task.name", format!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, lerobot)")),
+            other => return invalid("task.name", format!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, pusht_point_cloud, lerobot)")),
         }
         Ok(())
     }

@@ -13,6 +13,8 @@ use diffpolicy::tasks::pusht::image_episodes;
 use diffpolicy::train::checkpoint::Checkpoint;
 use diffpolicy::train::{saved, train, TrainOptions};
 use diffpolicy_replay_buffer::ReplayBuffer;
+
+mod common;
 use tch::{Device, Kind, Tensor};
 
 fn zarr() -> std::path::PathBuf {
@@ -65,18 +67,8 @@ fn visuomotor_policy_trains_resumes_exactly_evaluates_on_pixels_and_serves() {
     let cfg = tiny();
     let data = image_episodes(&zarr()).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let (a, b) = (dir.path().join("straight"), dir.path().join("resumed"));
-    let quiet = |resume, stop_after| TrainOptions { resume, quiet: true, stop_after };
-    let full = train(&cfg, &data, &a, &quiet(false, None)).unwrap();
-    assert_eq!(full.step, 6);
-    assert!(full.final_loss.is_finite());
-    train(&cfg, &data, &b, &quiet(false, Some(3))).unwrap();
-    let rest = train(&cfg, &data, &b, &quiet(true, None)).unwrap();
-    let (ca, cb) = (Checkpoint::load(&full.checkpoint).unwrap(), Checkpoint::load(&rest.checkpoint).unwrap());
-    assert_eq!(ca.tensors.keys().collect::<Vec<_>>(), cb.tensors.keys().collect::<Vec<_>>());
-    for (k, t) in &ca.tensors {
-        assert!(t.equal(&cb.tensors[k]), "{k} differs after resume (random crop and jitter must replay exactly)");
-    }
+    let full = common::train_and_check_exact_resume(&cfg, &data, dir.path(), 3);
+    let ca = Checkpoint::load(&full.checkpoint).unwrap();
     assert!(ca.tensors.contains_key("obs_encoder.rgb_encoder.backbone.4.0.conv1.weight"));
     assert!(ca.tensors.contains_key("ema.obs_encoder.rgb_encoder.out.weight"));
 

@@ -38,4 +38,26 @@ pub enum PushTError {
     /// A vectorized call got the wrong number of inputs.
     #[error("expected {expected} {what}, got {found}")]
     BatchSize { what: &'static str, expected: usize, found: usize },
+    /// A point-cloud configuration or depth camera that cannot be rendered.
+    #[error("invalid point-cloud configuration: {message}")]
+    InvalidPointCloudConfig { message: String },
+    /// A raw state with a NaN or infinite entry.
+    #[error("state {state:?} is not finite")]
+    NonFiniteState { state: [f64; 5] },
+    /// No depth pixel survived the workspace crop (nothing above the table inside the workspace
+    /// is in view), so there is nothing to sample.
+    #[error("empty point cloud: no point above the table inside the workspace is in view of the camera")]
+    EmptyPointCloud,
+    /// A replay-buffer row whose point cloud could not be made.
+    #[error("{path}: `{key}` row {row}: {message}")]
+    BadRow { path: PathBuf, key: String, row: usize, message: String },
+    /// The input replay buffer has no episode.
+    #[error("{path}: the replay buffer has no episodes")]
+    EmptyReplayBuffer { path: PathBuf },
+    /// The input already has the array that would be added.
+    #[error("{path}: already has `{key}`")]
+    KeyExists { path: PathBuf, key: String },
+    /// The output path exists; it is never overwritten.
+    #[error("{path}: already exists (refusing to overwrite it)")]
+    OutputExists { path: PathBuf },
 }

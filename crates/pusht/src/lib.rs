@@ -9,6 +9,8 @@
 //! * [`expert::PushTExpert`]: the scripted multimodal expert;
 //! * [`replay`]: replay recorded actions (`replay_actions`, `replay_safetensors`, `replay_zarr`);
 //! * [`demos`]: expert demonstrations into a zarr replay buffer;
+//! * [`point_cloud`]: DP3-style point-cloud observations (virtual depth camera, workspace crop,
+//!   farthest-point sampling) and `data/point_cloud` for replay buffers;
 //! * [`physics`]: the Chipmunk-faithful contact solver; [`coverage`], [`keypoints`], [`reset`],
 //!   [`numpy_rng`].
 pub mod coverage;
@@ -21,6 +23,7 @@ pub mod keypoints;
 /// numpy's random machinery (re-exported; it lives in `diffpolicy-numpy-rng`).
 pub use diffpolicy_numpy_rng as numpy_rng;
 pub mod physics;
+pub mod point_cloud;
 pub mod render;
 pub mod replay;
 pub mod reset;

@@ -81,19 +81,22 @@ pub struct LatencyRow {
     pub actions_per_call: usize,
     /// The first row's `ms` divided by this row's.
     pub speedup_vs_first: f64,
-    /// Visuomotor policies: median milliseconds of a call spent encoding the camera frames
-    /// (once per call) and in the denoising loop after it.
+    /// Image and point-cloud policies: median milliseconds of a call spent encoding the camera
+    /// frames or point clouds (once per call) and in the denoising loop after it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub encoder_ms: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub denoise_ms: Option<f64>,
 }
 
-/// Median (encoder, denoising) milliseconds of a visuomotor policy's batch-1 call.
+/// Median (encoder, denoising) milliseconds of an image or point-cloud policy's batch-1 call.
 fn split_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> anyhow::Result<Option<(f64, f64)>> {
     let (obs, images) = bench_inputs(policy)?;
-    let (Some(p), Some(images)) = (policy.unet(), images) else { return Ok(None) };
-    let splits = after_warm_up(reps, || p.time_split(&obs, Some(&images), num_inference_steps, &mut TorchNoise))?;
+    let Some(p) = policy.unet() else { return Ok(None) };
+    if images.is_none() && policy.cfg.point_cloud.is_none() {
+        return Ok(None);
+    }
+    let splits = after_warm_up(reps, || p.time_split(&obs, images.as_ref(), num_inference_steps, &mut TorchNoise))?;
     let ms = |part: fn(&(f64, f64)) -> f64| median(&splits.iter().map(|s| part(s) * 1e3).collect::<Vec<_>>());
     Ok(Some((ms(|s| s.0), ms(|s| s.1))))
 }
@@ -155,7 +158,7 @@ pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
 /// The rows as a Markdown table.
 pub fn table(rows: &[LatencyRow]) -> String {
     let mut s = String::from(
-        "| checkpoint | kind | sampler | params | ms per call (median) | min | actions per call | speed-up vs first row | image encoder / denoising ms |\n|---|---|---|---:|---:|---:|---:|---:|---:|\n",
+        "| checkpoint | kind | sampler | params | ms per call (median) | min | actions per call | speed-up vs first row | obs encoder / denoising ms |\n|---|---|---|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let split = match (r.encoder_ms, r.denoise_ms) {

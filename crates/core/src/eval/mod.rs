@@ -25,6 +25,11 @@ pub struct EvalOptions<'a> {
     pub title: String,
     /// The checkpoint and run config evaluated, recorded in `eval.json` (path and config hash).
     pub source: Option<(&'a Path, &'a RunConfig)>,
+    /// Point-cloud Push-T: how observations are rendered (the task's point clouds, with the
+    /// evaluation camera when `eval.camera` moves it).
+    pub point_cloud: Option<diffpolicy_pusht::point_cloud::PointCloudConfig>,
+    /// Image Push-T: the camera's yaw at evaluation, degrees (`eval.image_yaw_deg`).
+    pub image_yaw_deg: f64,
 }
 
 impl<'a> EvalOptions<'a> {
@@ -41,6 +46,14 @@ impl<'a> EvalOptions<'a> {
             quiet,
             title: cfg.policy.kind.name().to_string(),
             source: None,
+            point_cloud: (cfg.task.name == "pusht_point_cloud").then(|| {
+                let mut pc = cfg.task.point_cloud.clone().unwrap_or_default();
+                if let Some(cam) = &e.camera {
+                    pc.camera = cam.clone();
+                }
+                pc
+            }),
+            image_yaw_deg: e.image_yaw_deg,
         }
     }
 }
@@ -99,7 +112,7 @@ impl TaskReport {
 pub fn evaluate_task(policy: &Policy, cfg: &RunConfig, opts: &EvalOptions, noise: &mut dyn NoiseSource) -> anyhow::Result<TaskReport> {
     match cfg.task.name.as_str() {
         "obstacle" => Ok(TaskReport::Obstacle(obstacle::evaluate(policy, &cfg.task.obstacle, opts, noise)?)),
-        "pusht_lowdim" | "pusht_image" => Ok(TaskReport::PushT(pusht::evaluate(policy, opts, noise)?)),
+        "pusht_lowdim" | "pusht_image" | "pusht_point_cloud" => Ok(TaskReport::PushT(pusht::evaluate(policy, opts, noise)?)),
         other => anyhow::bail!("task `{other}` has no evaluation"),
     }
 }

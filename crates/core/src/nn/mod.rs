@@ -9,6 +9,7 @@
 //! - [`unet1d`]: the `ConditionalUnet1D` (a U-Net, Ronneberger et al. 2015, over time);
 //! - [`resnet`], [`spatial_softmax`], [`rgb_encoder`]: the image encoder (ResNet-18, keypoints, LeRobot's
 //!   `DiffusionRgbEncoder`);
+//! - [`pointnet`]: DP3's point-cloud encoder (a PointNet with a state MLP, `DP3Encoder`);
 //! - [`state_dict`]: safetensors reading/writing and name-checked loading into a `VarStore`.
 //!
 //! And those of its transformer variant:
@@ -22,6 +23,7 @@ pub mod attention;
 pub mod conv1d_block;
 pub mod layers;
 pub mod embedding;
+pub mod pointnet;
 pub mod residual_block;
 pub mod resnet;
 pub mod rgb_encoder;
@@ -35,6 +37,7 @@ pub use layers::{Conv1d, ConvTranspose1d, GroupNorm, Linear};
 pub use layers::LayerNorm;
 pub use layers::Conv2d;
 pub use embedding::SinusoidalPosEmb;
+pub use pointnet::{Dp3Encoder, FinalNorm, PointNetConfig, PointNetEncoder};
 pub use residual_block::ConditionalResidualBlock1D;
 pub use resnet::{ResNet18, ResNetNorm};
 pub use rgb_encoder::{RgbEncoder, RgbEncoderConfig};

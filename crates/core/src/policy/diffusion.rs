@@ -18,6 +18,10 @@
 //! T_o camera frames once, and the U-Net's global condition is the normalized state joined with
 //! the image features per step (U-Net only).
 //!
+//! With `policy.point_cloud` it is DP3 ([`super::point_cloud_obs`]): each call encodes the T_o
+//! point clouds and states with DP3's PointNet encoder, and those features alone are the U-Net's
+//! global condition (U-Net only).
+//!
 //! Parameter paths equal diffusion_policy's policy state_dict: `model.*` for the network and
 //! `normalizer.params_dict.{obs,action}.*` for the normalizer; the image encoders are under
 //! `obs_encoder.*`.
@@ -30,6 +34,7 @@ use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::{NoiseSource, Scheduler};
 use crate::nn::{ConditionalUnet1D, ConditionalUnet1DConfig, TransformerForDiffusion, TransformerForDiffusionConfig};
 use super::image_obs::ImageObsEncoder;
+use super::point_cloud_obs::PointCloudObsEncoder;
 
 /// The noise (or sample) prediction network.
 enum NoiseNet {
@@ -46,6 +51,8 @@ pub struct DiffusionPolicy {
     net: NoiseNet,
     /// The cameras' encoders of a visuomotor policy.
     obs_encoder: Option<ImageObsEncoder>,
+    /// DP3's point-cloud encoder of a point-cloud policy.
+    point_encoder: Option<PointCloudObsEncoder>,
     scheduler: Scheduler,
     pub normalizer: LinearNormalizer,
     /// Dropout on (the transformer's); off at inference.
@@ -81,6 +88,14 @@ impl DiffusionPolicy {
             }
             None => None,
         };
+        let point_encoder = match &cfg.point_cloud {
+            Some(pc) => {
+                anyhow::ensure!(cfg.network == NoiseNetKind::Unet, "policy.point_cloud: point clouds run on the U-Net only (policy.network = \"unet\")");
+                anyhow::ensure!(cfg.image.is_none(), "policy.point_cloud and policy.image cannot both be set");
+                Some(PointCloudObsEncoder::new(&(vs.root() / "obs_encoder"), pc, obs_dim)?)
+            }
+            None => None,
+        };
         let net = match cfg.network {
             NoiseNetKind::Unet => {
                 cfg.unet = unet_config_for(&cfg, obs_dim, action_dim);
@@ -94,7 +109,7 @@ impl DiffusionPolicy {
             }
         };
         let scheduler = Scheduler::new(&cfg.scheduler)?;
-        Ok(Self { cfg, obs_dim, action_dim, vs, net, obs_encoder, scheduler, normalizer, training: false })
+        Ok(Self { cfg, obs_dim, action_dim, vs, net, obs_encoder, point_encoder, scheduler, normalizer, training: false })
     }
 
     /// Training mode switches dropout on (the transformer's; the U-Net's where `unet.dropout` > 0).
@@ -121,11 +136,16 @@ impl DiffusionPolicy {
     /// # Shapes
     /// - `nobs`: (B, ≥T_o, Do) normalized; `images`: (B, ≥T_o, N, C, H, W) in [0, 1], for a
     ///   visuomotor policy only
-    /// - returns (B, T_o·(Do + N·2K)) for the U-Net, (B, T_o, Do) for the transformer
+    /// - returns (B, T_o·(Do + N·2K)) for the U-Net (B, T_o·F with DP3's point-cloud encoder),
+    ///   (B, T_o, Do) for the transformer
     fn condition(&self, nobs: &Tensor, images: Option<&Tensor>, train: bool) -> anyhow::Result<Tensor> {
         let b = nobs.size()[0];
         let to = self.cfg.n_obs_steps as i64;
         let window = nobs.f_narrow(1, 0, to)?;
+        if let Some(pc) = &self.point_encoder {
+            anyhow::ensure!(images.is_none(), "a point-cloud policy (policy.point_cloud) takes no camera images");
+            return Ok(pc.condition(&window)?);
+        }
         Ok(match (&self.net, &self.obs_encoder, images) {
             (NoiseNet::Unet(_), Some(enc), Some(img)) => {
                 anyhow::ensure!(img.dim() == 6 && img.size()[1] >= to, "images: expected (B, T_o = {to}, N, C, H, W), got {:?}", img.size());
@@ -285,7 +305,11 @@ pub fn unet_config_for(cfg: &PolicyConfig, obs_dim: usize, action_dim: usize) ->
     let mut unet = cfg.unet.clone();
     unet.input_dim = action_dim as i64;
     let image_dim = cfg.image.as_ref().map_or(0, super::image_obs::ImageObsConfig::feature_dim);
-    unet.global_cond_dim = Some((obs_dim as i64 + image_dim) * cfg.n_obs_steps as i64);
+    let step_dim = match &cfg.point_cloud {
+        Some(pc) => pc.encoder.feature_dim(),
+        None => obs_dim as i64 + image_dim,
+    };
+    unet.global_cond_dim = Some(step_dim * cfg.n_obs_steps as i64);
     unet
 }
 

@@ -1,5 +1,5 @@
 //! Policies and their execution: the U-Net diffusion policy (and BC-MSE on the same network),
-//! the LSTM-GMM and IBC baselines, [`Policy`] over all four, and the receding-horizon runner
+//! with camera (`image_obs`) or DP3 point-cloud (`point_cloud_obs`) observations, the LSTM-GMM and IBC baselines, [`Policy`] over all four, and the receding-horizon runner
 //! that turns predictions into a stream of actions.
 pub mod consistency;
 pub mod diffusion;
@@ -8,6 +8,7 @@ pub mod edm;
 pub mod ibc;
 pub mod image_obs;
 pub mod lstm_gmm;
+pub mod point_cloud_obs;
 pub mod runner;
 pub mod sampling;
 

@@ -7,14 +7,15 @@ use crate::config::RunConfig;
 use crate::data::EpisodeData;
 
 /// The training data of `cfg.task`: generated demonstrations (`obstacle`), a replay buffer on
-/// disk (`pusht_lowdim`, `pusht_image`, `task.dataset`) or a LeRobot dataset root (`lerobot`, `task.dataset`).
+/// disk (`pusht_lowdim`, `pusht_image`, `pusht_point_cloud`, `task.dataset`) or a LeRobot dataset root (`lerobot`, `task.dataset`).
 pub fn episodes_for(cfg: &RunConfig) -> anyhow::Result<EpisodeData> {
     let t = &cfg.task;
     match t.name.as_str() {
         "obstacle" => Ok(obstacle::demo_episodes(&t.obstacle, t.n_demos, t.demo_seed)),
         "pusht_lowdim" => pusht::keypoint_episodes(std::path::Path::new(&t.dataset)),
         "pusht_image" => pusht::image_episodes(std::path::Path::new(&t.dataset)),
+        "pusht_point_cloud" => pusht::point_cloud_episodes(std::path::Path::new(&t.dataset), &t.point_cloud.clone().unwrap_or_default(), t.demo_seed),
         "lerobot" => lerobot::episodes(std::path::Path::new(&t.dataset), t.skip_video, cfg.policy.image.as_ref(), t.recompute_stats),
-        other => anyhow::bail!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, lerobot)"),
+        other => anyhow::bail!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, pusht_point_cloud, lerobot)"),
     }
 }

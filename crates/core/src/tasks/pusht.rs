@@ -8,13 +8,19 @@
 //! diffusion_policy's `agent_pos`) and the 96×96 RGB camera frame (`data/img`, uint8 HWC), as
 //! `PushTImageDataset`.
 //!
+//! Point-cloud Push-T (`pusht_point_cloud`, DP3): the observation is the agent position and a
+//! point cloud of the scene seen by a virtual depth camera (`diffpolicy_pusht::point_cloud`),
+//! from the buffer's `data/point_cloud` or rendered from `data/state`.
+//!
 //! The action is `data/action` (absolute target positions) in both.
 use std::path::Path;
 
 use anyhow::Context;
+use diffpolicy_pusht::point_cloud::{point_cloud, PointCloudConfig};
 use diffpolicy_replay_buffer::ReplayBuffer;
 
 use crate::data::{CameraFrames, EpisodeData};
+use crate::policy::point_cloud_obs::point_cloud_dataset_normalizer;
 
 /// Observation width of the keypoint observation.
 pub const KEYPOINT_OBS_DIM: usize = 20;
@@ -77,6 +83,66 @@ pub fn image_episodes(path: &Path) -> anyhow::Result<EpisodeData> {
         episode_ends: rb.episode_ends().iter().map(|&e| e as usize).collect(),
         images: vec![CameraFrames { name: "image".into(), shape: [3, IMAGE_SIZE, IMAGE_SIZE], data: img }],
         stats: None,
+    };
+    data.validate().with_context(|| format!("replay buffer {}", path.display()))?;
+    Ok(data)
+}
+
+/// Reads `path` (a zarr replay buffer with `data/{state,action}`) as point-cloud episodes (DP3):
+/// per step `[agent position ‖ point cloud]`, the points (`num_points` × 3 or 6, point-major)
+/// taken from `data/point_cloud` when the buffer has one (DP3's layout, e.g. written by
+/// `diffpolicy pusht attach-point-clouds`), otherwise rendered from `data/state` by the virtual
+/// depth camera of `pc` (frame i with FPS seed `seed + i`, as attaching does). The normalizer is
+/// DP3's: per state dimension and per point channel.
+pub fn point_cloud_episodes(path: &Path, pc: &PointCloudConfig, seed: u64) -> anyhow::Result<EpisodeData> {
+    let rb = ReplayBuffer::open(path)?;
+    let state: Vec<f32> = rb.read("state")?;
+    let action: Vec<f32> = rb.read("action")?;
+    let n = rb.n_steps();
+    anyhow::ensure!(
+        state.len() == n * 5 && action.len() == n * 2,
+        "{}: expected data/state (N, 5) and data/action (N, 2) for N = {n}",
+        path.display()
+    );
+    let per_frame = pc.num_points * pc.channels();
+    let points: Vec<f32> = if rb.data_keys().contains(&"data/point_cloud") {
+        let p: Vec<f32> = rb.read("point_cloud")?;
+        anyhow::ensure!(
+            p.len() == n * per_frame,
+            "{}: data/point_cloud holds {} values, expected (N = {n}, {}, {}) as task.point_cloud says",
+            path.display(),
+            p.len(),
+            pc.num_points,
+            pc.channels()
+        );
+        p
+    } else {
+        let pb = indicatif::ProgressBar::new(n as u64);
+        pb.set_style(indicatif::ProgressStyle::with_template("render point clouds [{elapsed_precise}] {wide_bar} {pos}/{len} frames").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+        let mut out = Vec::with_capacity(n * per_frame);
+        for i in 0..n {
+            let s: [f64; 5] = std::array::from_fn(|k| state[i * 5 + k] as f64);
+            out.extend(point_cloud(&s, pc, seed + i as u64).with_context(|| format!("{}: rendering the point cloud of frame {i}", path.display()))?);
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+        out
+    };
+    let mut obs = Vec::with_capacity(n * (2 + per_frame));
+    for i in 0..n {
+        obs.extend_from_slice(&state[i * 5..i * 5 + 2]);
+        obs.extend_from_slice(&points[i * per_frame..(i + 1) * per_frame]);
+    }
+    let stats = point_cloud_dataset_normalizer(&obs, 2, pc.num_points, pc.channels(), &action, 2)?;
+    let data = EpisodeData {
+        origin: path.display().to_string(),
+        obs,
+        obs_dim: 2 + per_frame,
+        action,
+        action_dim: 2,
+        episode_ends: rb.episode_ends().iter().map(|&e| e as usize).collect(),
+        images: Vec::new(),
+        stats: Some(stats),
     };
     data.validate().with_context(|| format!("replay buffer {}", path.display()))?;
     Ok(data)
