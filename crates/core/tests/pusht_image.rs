@@ -24,26 +24,16 @@ fn zarr() -> std::path::PathBuf {
 }
 
 fn tiny() -> RunConfig {
-    RunConfig::preset("pusht-image-cpu")
-        .unwrap()
-        .with_overrides(&[
-            format!("task.dataset=\"{}\"", zarr().display()),
-            "train.steps=6".into(),
-            "train.batch_size=4".into(),
-            "train.max_train_episodes=3".into(),
-            "train.log_every=3".into(),
-            "train.checkpoint_every=3".into(),
-            "train.threads=1".into(),
-            "train.lr_warmup_steps=1".into(),
-            "policy.unet.down_dims=[16, 32]".into(),
-            "policy.unet.diffusion_step_embed_dim=16".into(),
-            "policy.image.color_jitter={brightness = 0.3, contrast = 0.3, saturation = 0.5, hue = 0.05}".into(),
-            "eval.episodes=2".into(),
-            "eval.max_steps=16".into(),
-            "eval.num_inference_steps=10".into(),
-            "eval.videos=1".into(),
-        ])
-        .unwrap()
+    common::tiny_pusht(
+        "pusht-image-cpu",
+        &zarr(),
+        &[
+            "train.max_train_episodes=3",
+            "policy.image.color_jitter={brightness = 0.3, contrast = 0.3, saturation = 0.5, hue = 0.05}",
+            "eval.num_inference_steps=10",
+            "eval.videos=1",
+        ],
+    )
 }
 
 #[test]

@@ -30,27 +30,8 @@ fn slice(dir: &std::path::Path, n: usize) -> std::path::PathBuf {
 }
 
 fn tiny(dataset: &std::path::Path) -> RunConfig {
-    RunConfig::preset("pusht-dp3-cpu")
-        .unwrap()
-        .with_overrides(&[
-            format!("task.dataset=\"{}\"", dataset.display()),
-            "task.point_cloud.num_points=64".into(),
-            "policy.point_cloud.num_points=64".into(),
-            "train.steps=6".into(),
-            "train.batch_size=4".into(),
-            "train.max_train_episodes=0".into(),
-            "train.val_ratio=0.0".into(),
-            "train.log_every=3".into(),
-            "train.checkpoint_every=3".into(),
-            "train.threads=1".into(),
-            "train.lr_warmup_steps=1".into(),
-            "policy.unet.down_dims=[16, 32]".into(),
-            "policy.unet.diffusion_step_embed_dim=16".into(),
-            "eval.episodes=2".into(),
-            "eval.max_steps=16".into(),
-            "eval.videos=0".into(),
-        ])
-        .unwrap()
+    let extra = ["task.point_cloud.num_points=64", "policy.point_cloud.num_points=64", "train.max_train_episodes=0", "train.val_ratio=0.0", "eval.videos=0"];
+    common::tiny_pusht("pusht-dp3-cpu", dataset, &extra)
 }
 
 #[test]

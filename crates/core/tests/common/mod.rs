@@ -21,3 +21,27 @@ pub fn train_and_check_exact_resume(cfg: &RunConfig, data: &EpisodeData, dir: &s
     }
     full
 }
+
+/// A Push-T preset shrunk for plumbing tests on `dataset`: 6 steps of batch 4 (checkpoint at 3),
+/// a 16/32 U-Net, 2 evaluation episodes of 16 steps; then `extra` overrides.
+pub fn tiny_pusht(preset: &str, dataset: &std::path::Path, extra: &[&str]) -> RunConfig {
+    let mut o: Vec<String> = vec![format!("task.dataset=\"{}\"", dataset.display())];
+    for s in [
+        "train.steps=6",
+        "train.batch_size=4",
+        "train.log_every=3",
+        "train.checkpoint_every=3",
+        "train.threads=1",
+        "train.lr_warmup_steps=1",
+        "policy.unet.down_dims=[16, 32]",
+        "policy.unet.diffusion_step_embed_dim=16",
+        "eval.episodes=2",
+        "eval.max_steps=16",
+    ]
+    .iter()
+    .chain(extra)
+    {
+        o.push(s.to_string());
+    }
+    RunConfig::preset(preset).unwrap().with_overrides(&o).unwrap()
+}
