@@ -89,6 +89,9 @@ enum Command {
         /// point-cloud camera: --set eval.camera.yaw_deg=30
         #[arg(long = "set", value_name = "KEY=VALUE")]
         overrides: Vec<String>,
+        /// CPU threads for the network (default: libtorch's, one per core).
+        #[arg(long)]
+        threads: Option<i32>,
     },
     /// Print a checkpoint's config, step, parameter count and tensors.
     Inspect {
@@ -410,6 +413,24 @@ enum PushtCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Draw one frame's point cloud (what DP3 sees) from the camera and from turned cameras,
+    /// seen from above and coloured by height, into a PNG.
+    PointCloud {
+        /// A zarr replay buffer with data/state.
+        #[arg(long)]
+        input: PathBuf,
+        /// The frame (a global step index).
+        #[arg(long, default_value_t = 0)]
+        frame: usize,
+        /// Camera yaws to draw, in degrees, one panel each.
+        #[arg(long, default_value = "0,30,90", value_delimiter = ',')]
+        yaws: Vec<f64>,
+        /// The point clouds as `task.point_cloud` (e.g. --set num_points=256)
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        #[arg(long)]
+        output: PathBuf,
+    },
 }
 
 #[derive(Args)]
@@ -652,7 +673,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("\n{}", diffpolicy::jobs::comparison::table(&rows));
             println!("Wrote {0}/summary.md, {0}/summary.json and {0}/scores.png", out.display());
         }
-        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, overrides } => {
+        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, overrides, threads } => {
+            if let Some(n) = threads {
+                anyhow::ensure!(n > 0, "--threads {n}: must be at least 1");
+                tch::set_num_threads(n);
+            }
             let (policy, mut cfg) = load_for_eval(&checkpoint, !no_ema, sampler.as_deref())?;
             if let Some(bad) = overrides.iter().find(|o| !o.starts_with("eval.")) {
                 anyhow::bail!("--set {bad}: eval only changes evaluation settings (eval.*)");
@@ -810,6 +835,24 @@ fn pusht(command: PushtCommand) -> anyhow::Result<()> {
                 summary.wall_s,
                 output.display()
             );
+        }
+        PushtCommand::PointCloud { input, frame, yaws, overrides, output } => {
+            let cfg = point_cloud_config(&overrides)?;
+            let rb = diffpolicy_replay_buffer::ReplayBuffer::open(&input)?;
+            anyhow::ensure!(frame < rb.n_steps(), "--frame {frame}: {} has {} frames", input.display(), rb.n_steps());
+            let s: Vec<f32> = rb.read_rows("state", frame..frame + 1)?;
+            anyhow::ensure!(s.len() == 5, "{}: data/state rows have {} values, expected 5", input.display(), s.len());
+            let state: [f64; 5] = std::array::from_fn(|k| s[k] as f64);
+            let views: Vec<(String, pt::point_cloud::PointCloudConfig)> = yaws
+                .iter()
+                .map(|&y| {
+                    let mut c = cfg.clone();
+                    c.camera.yaw_deg = y;
+                    (format!("{} points, camera yaw {y}°, elevation {}°", c.num_points, c.camera.elevation_deg), c)
+                })
+                .collect();
+            diffpolicy::eval::point_cloud_plot::point_cloud_views(&output, &state, &views, frame as u64)?;
+            println!("wrote {} ({} views of frame {frame})", output.display(), views.len());
         }
         PushtCommand::Video { input, episode, output, resimulate, size } => {
             let (mut states, actions) = pt::demos::read_episode(&input, episode)?;

@@ -1,5 +1,6 @@
 //! Closed-loop evaluation of policies in their environments.
 pub mod obstacle;
+pub mod point_cloud_plot;
 pub mod pusht;
 
 use std::path::Path;
