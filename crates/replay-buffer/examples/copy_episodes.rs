@@ -2,16 +2,7 @@
 //! incremental writer (all `data/*` arrays, whatever their dtype).
 //!
 //! `cargo run --release -p diffpolicy-replay-buffer --example copy_episodes SRC DST [N] [CHUNK_LEN_HINT]`
-use diffpolicy_replay_buffer::{
-    Column, Dtype, Field, ReplayBuffer, ReplayBufferWriter, WriterOptions,
-};
-
-enum Owned {
-    U8(Vec<u8>),
-    I64(Vec<i64>),
-    F32(Vec<f32>),
-    F64(Vec<f64>),
-}
+use diffpolicy_replay_buffer::{Field, ReplayBuffer, ReplayBufferWriter, WriterOptions};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
@@ -37,12 +28,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let mut cols = Vec::new();
         for k in &keys {
             let info = src.info(k)?;
-            let col = match info.dtype {
-                Dtype::U8 => Owned::U8(src.read_episode(k, ep)?),
-                Dtype::I64 => Owned::I64(src.read_episode(k, ep)?),
-                Dtype::F32 => Owned::F32(src.read_episode(k, ep)?),
-                Dtype::F64 => Owned::F64(src.read_episode(k, ep)?),
-            };
+            let col = src.read_rows_column(k, src.episode_range(ep)?)?;
             cols.push((
                 k.trim_start_matches("data/").to_string(),
                 info.shape[1..].to_vec(),
@@ -51,15 +37,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         let fields: Vec<Field<'_>> = cols
             .iter()
-            .map(|(k, rs, c)| {
-                let data = match c {
-                    Owned::U8(v) => Column::U8(v),
-                    Owned::I64(v) => Column::I64(v),
-                    Owned::F32(v) => Column::F32(v),
-                    Owned::F64(v) => Column::F64(v),
-                };
-                Field::new(k, rs, data)
-            })
+            .map(|(k, rs, c)| Field::new(k, rs, c.as_column()))
             .collect();
         w.append_episode(&fields)?;
     }

@@ -31,4 +31,4 @@ pub use dtype::{BufferElement, Dtype};
 pub use error::{ReplayBufferError, Result};
 pub use meta::{dp_blosc_compressor, ArrayInfo};
 pub use reader::{ReplayBuffer, EPISODE_ENDS};
-pub use writer::{write_replay_buffer, Column, Field, ReplayBufferWriter, WriterOptions};
+pub use writer::{write_replay_buffer, Column, ColumnData, Field, ReplayBufferWriter, WriterOptions};

@@ -270,6 +270,17 @@ impl ReplayBuffer {
         )
     }
 
+    /// Rows `rows` of an array in its own dtype (for copying arrays whatever they hold).
+    pub fn read_rows_column(&self, key: &str, rows: Range<usize>) -> Result<crate::ColumnData> {
+        use crate::{ColumnData, Dtype};
+        Ok(match self.info(key)?.dtype {
+            Dtype::U8 => ColumnData::U8(self.read_rows(key, rows)?),
+            Dtype::I64 => ColumnData::I64(self.read_rows(key, rows)?),
+            Dtype::F32 => ColumnData::F32(self.read_rows(key, rows)?),
+            Dtype::F64 => ColumnData::F64(self.read_rows(key, rows)?),
+        })
+    }
+
     /// Reads the rows of episode `i` of an array.
     pub fn read_episode<T: BufferElement>(&self, key: &str, i: usize) -> Result<Vec<T>> {
         let r = self.episode_range(i)?;

@@ -63,6 +63,30 @@ impl Column<'_> {
     }
 }
 
+/// Owned, typed, flat row-major column data (what [`ReplayBuffer::read_rows_column`] returns),
+/// borrowed as a [`Column`] for an append.
+///
+/// [`ReplayBuffer::read_rows_column`]: crate::ReplayBuffer::read_rows_column
+#[derive(Clone, Debug, PartialEq)]
+pub enum ColumnData {
+    U8(Vec<u8>),
+    I64(Vec<i64>),
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+}
+
+impl ColumnData {
+    /// The data as a borrowed column.
+    pub fn as_column(&self) -> Column<'_> {
+        match self {
+            ColumnData::U8(v) => Column::U8(v),
+            ColumnData::I64(v) => Column::I64(v),
+            ColumnData::F32(v) => Column::F32(v),
+            ColumnData::F64(v) => Column::F64(v),
+        }
+    }
+}
+
 /// One array's data for an append: `data/<key>` with per-row shape `row_shape`.
 #[derive(Clone, Copy, Debug)]
 pub struct Field<'a> {

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use diffpolicy_replay_buffer::{
-    ArrayInfo, Column, Dtype, Field, ReplayBuffer, ReplayBufferWriter, WriterOptions,
+    ArrayInfo, Column, ColumnData, Dtype, Field, ReplayBuffer, ReplayBufferWriter, WriterOptions,
 };
 use serde::Serialize;
 
@@ -39,40 +39,12 @@ pub struct AttachSummary {
     pub wall_s: f64,
 }
 
-/// One episode's rows of an array.
-enum Owned {
-    U8(Vec<u8>),
-    I64(Vec<i64>),
-    F32(Vec<f32>),
-    F64(Vec<f64>),
-}
-
-impl Owned {
-    fn read(rb: &ReplayBuffer, info: &ArrayInfo, rows: std::ops::Range<usize>) -> Result<Owned, PushTError> {
-        Ok(match info.dtype {
-            Dtype::U8 => Owned::U8(rb.read_rows(&info.key, rows)?),
-            Dtype::I64 => Owned::I64(rb.read_rows(&info.key, rows)?),
-            Dtype::F32 => Owned::F32(rb.read_rows(&info.key, rows)?),
-            Dtype::F64 => Owned::F64(rb.read_rows(&info.key, rows)?),
-        })
-    }
-
-    fn column(&self) -> Column<'_> {
-        match self {
-            Owned::U8(v) => Column::U8(v),
-            Owned::I64(v) => Column::I64(v),
-            Owned::F32(v) => Column::F32(v),
-            Owned::F64(v) => Column::F64(v),
-        }
-    }
-
-    /// Rows of `row_len` values, the first five widened to f64.
-    fn states(&self, row_len: usize) -> Vec<[f64; 5]> {
-        match self {
-            Owned::F32(v) => v.chunks_exact(row_len).map(|r| std::array::from_fn(|k| r[k] as f64)).collect(),
-            Owned::F64(v) => v.chunks_exact(row_len).map(|r| std::array::from_fn(|k| r[k])).collect(),
-            _ => Vec::new(),
-        }
+/// Rows of `row_len` values of a state column, the first five widened to f64.
+fn states(col: &ColumnData, row_len: usize) -> Vec<[f64; 5]> {
+    match col {
+        ColumnData::F32(v) => v.chunks_exact(row_len).map(|r| std::array::from_fn(|k| r[k] as f64)).collect(),
+        ColumnData::F64(v) => v.chunks_exact(row_len).map(|r| std::array::from_fn(|k| r[k])).collect(),
+        _ => Vec::new(),
     }
 }
 
@@ -171,12 +143,12 @@ fn write_all(
     let (mut cmin, mut csum, mut cmax) = (usize::MAX, 0usize, 0usize);
     let mut done = 0usize;
     for rows in rb.episode_ranges() {
-        let cols: Vec<Owned> =
-            infos.iter().map(|i| Owned::read(rb, i, rows.clone())).collect::<Result<_, _>>()?;
+        let cols: Vec<ColumnData> =
+            infos.iter().map(|i| rb.read_rows_column(&i.key, rows.clone())).collect::<Result<_, _>>()?;
         let Some(si) = infos.iter().position(|i| i.key == state.key) else {
             return Err(PushTError::MissingKey { path: rb.path().to_path_buf(), key: state.key.clone() });
         };
-        let states = cols[si].states(state.row_len());
+        let states = states(&cols[si], state.row_len());
         let mut pcs = Vec::with_capacity(states.len() * cfg.num_points * ch);
         for (r, s) in states.iter().enumerate() {
             let row = rows.start + r;
@@ -199,7 +171,7 @@ fn write_all(
             .iter()
             .zip(&cols)
             .zip(&row_shapes)
-            .map(|((i, c), shape)| Field::new(i.key.trim_start_matches("data/"), shape, c.column()))
+            .map(|((i, c), shape)| Field::new(i.key.trim_start_matches("data/"), shape, c.as_column()))
             .collect();
         fields.push(Field::new(POINT_CLOUD_KEY, &pc_shape, Column::F32(&pcs)));
         writer.append_episode(&fields)?;
