@@ -163,7 +163,7 @@ enum Command {
     /// Serve a policy over gRPC (proto/diffpolicy/v1/policy.proto): sessions with receding-horizon
     /// queues, batched network calls, optional temporal ensembling. Stops cleanly on SIGINT/SIGTERM.
     Serve(ServeArgs),
-    /// LeRobot datasets (v3.0): print what one holds, or write the windowed items LeRobotDataset returns.
+    /// LeRobot datasets (v3.0): print what one holds, write the windowed items LeRobotDataset returns, convert to and from zarr, time the loader.
     Dataset {
         #[command(subcommand)]
         command: DatasetCommand,
@@ -306,6 +306,34 @@ enum DatasetCommand {
         /// Leave out video features (faster when only state and action are wanted).
         #[arg(long)]
         skip_video: bool,
+    },
+    /// Converts a diffusion_policy zarr replay buffer to a LeRobot v3.0 dataset (AV1 video), or a
+    /// LeRobot dataset back to a replay buffer; the direction follows the input. Keys map by rule
+    /// (`img` ⇄ `observation.image`, `K` ⇄ `observation.K`, `action` ⇄ `action`).
+    Convert {
+        /// A replay buffer (`.zarr` folder) or a LeRobot dataset root.
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        /// Frames per second of the LeRobot dataset (a replay buffer records none).
+        #[arg(long, default_value_t = 10.0)]
+        fps: f64,
+        /// Task text of every episode.
+        #[arg(long, default_value = "Push the T-shaped block onto the target.")]
+        task: String,
+        /// AV1 base quantizer, 0 (best) to 255.
+        #[arg(long, default_value_t = 60)]
+        quantizer: usize,
+        /// rav1e speed preset, 0 (slowest) to 10.
+        #[arg(long, default_value_t = 10)]
+        speed: u8,
+        /// AV1 encoder threads.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Replace an existing output.
+        #[arg(long)]
+        overwrite: bool,
     },
     /// Loader throughput (samples/s): shuffled batches of windows (every observation feature
     /// and the action), built by worker threads with prefetch and a bounded frame cache.
@@ -593,6 +621,28 @@ fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
             let items = lr::items(&ds, &req)?;
             lr::write_items(&items, &output)?;
             println!("wrote {} windows of {} frames to {}", items.len(), req.indices.len(), output.display());
+        }
+        DatasetCommand::Convert { input, output, fps, task, quantizer, speed, threads, overwrite } => {
+            let t0 = std::time::Instant::now();
+            if input.join("meta").join("info.json").is_file() {
+                let out = lr::convert::lerobot_to_zarr(&input, &output, overwrite)?;
+                println!("wrote replay buffer {} in {:.1} s", out.display(), t0.elapsed().as_secs_f64());
+            } else if input.join(".zgroup").is_file() {
+                let video = lr::write::av1::Av1Options { quantizer, speed, threads, ..Default::default() };
+                let opts = lr::convert::ZarrToLeRobot { fps, task, write: lr::WriteOptions { overwrite, video } };
+                let pb = indicatif::ProgressBar::new(0);
+                pb.set_style(indicatif::ProgressStyle::with_template("convert [{elapsed_precise}] {wide_bar} {pos}/{len} episodes (eta {eta})").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+                let out = lr::convert::zarr_to_lerobot(&input, &output, &opts, &mut |done, total| {
+                    pb.set_length(total as u64);
+                    pb.set_position(done as u64);
+                });
+                pb.finish_and_clear();
+                let out = out?;
+                let ds = lr::LeRobotDataset::open(&out)?;
+                println!("wrote LeRobot v3.0 dataset {} ({} episodes, {} frames at {fps} fps) in {:.1} s", out.display(), ds.episodes.len(), ds.len(), t0.elapsed().as_secs_f64());
+            } else {
+                anyhow::bail!("{}: neither a LeRobot dataset (meta/info.json) nor a zarr replay buffer (.zgroup)", input.display());
+            }
         }
         DatasetCommand::Bench { root, obs_offsets, action_offsets, batch_size, workers, batches, frame_cache, seed, json } => {
             let mut ds = lr::LeRobotDataset::open(&root)?;

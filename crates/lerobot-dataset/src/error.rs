@@ -29,6 +29,9 @@ pub enum DatasetError {
     /// A layout or feature this reader does not handle yet.
     #[error("{path}: {what} is not supported yet")]
     Unsupported { path: PathBuf, what: String },
+    /// Reading or writing a zarr replay buffer (a conversion's other side).
+    #[error(transparent)]
+    ReplayBuffer(#[from] diffpolicy_replay_buffer::ReplayBufferError),
     /// A loader worker thread ended before its batches were done (it panicked).
     #[error("loader worker {worker} stopped before batch {batch}")]
     WorkerStopped { worker: usize, batch: usize },

@@ -23,6 +23,8 @@ pub mod loader;
 pub mod table;
 pub mod video;
 pub mod window;
+pub mod write;
+pub mod convert;
 
 pub use dataset::{Episode, LeRobotDataset, VideoSpan, WindowValue, DEFAULT_FRAME_CACHE};
 pub use error::{DatasetError, Result};
@@ -31,3 +33,4 @@ pub use items::{items, write_items, ItemsRequest};
 pub use loader::{throughput, Batch, Loader, LoaderConfig};
 pub use table::{Column, Values};
 pub use window::{parse_offsets, Window, DEFAULT_TOLERANCE_S};
+pub use write::{DatasetWriter, EpisodeData, FeatureSpec, WriteOptions};
