@@ -1,5 +1,11 @@
-//! [`LeRobotDataset`]: a v3.0 dataset's episodes and frames, and the windowed items
+//! [`LeRobotDataset`]: a v3.0 or v2.1 dataset's episodes and frames, and the windowed items
 //! `lerobot.datasets.lerobot_dataset.LeRobotDataset(root, delta_timestamps)[i]` returns.
+//!
+//! v2.1 (lerobot < 0.4) differs only in where things are: one data parquet and one video per
+//! episode (video time starting at 0), `meta/episodes.jsonl` with each episode's length (its
+//! frames are the next `length` global indices, episodes in index order, as LeRobot 2.1's
+//! `episode_data_index`), and no `meta/stats.json`: the global stats are aggregated from
+//! `meta/episodes_stats.jsonl` as LeRobot's `aggregate_stats` does.
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -71,17 +77,17 @@ impl LeRobotDataset {
     /// Opens the dataset at `root` (a folder with `meta/info.json`).
     ///
     /// # Errors
-    /// Not a v3.0 dataset; an unreadable or truncated metadata or data file; a feature of
+    /// Not a v3.0 or v2.x dataset; an unreadable or truncated metadata or data file; a feature of
     /// `info.json` missing from the data; frame counts or indices that disagree.
     pub fn open(root: &Path) -> Result<Self> {
         let info = Info::read(root)?;
-        if !info.codebase_version.starts_with("v3") {
+        if !info.codebase_version.starts_with("v3") && !info.is_v2() {
             return Err(DatasetError::Unsupported {
                 path: root.join("meta/info.json"),
-                what: format!("codebase_version {} (this reader reads v3.0 datasets)", info.codebase_version),
+                what: format!("codebase_version {} (this reader reads v3.0 and v2.x datasets)", info.codebase_version),
             });
         }
-        let episodes = read_episodes(root, &info)?;
+        let episodes = if info.is_v2() { read_episodes_v2(root, &info)? } else { read_episodes(root, &info)? };
         let mut files: Vec<(i64, i64)> = episodes.iter().map(|e| (e.data_chunk_index, e.data_file_index)).collect();
         files.sort_unstable();
         files.dedup();
@@ -111,9 +117,13 @@ impl LeRobotDataset {
                 }
             }
         }
+        let stats = match read_stats(root)? {
+            serde_json::Value::Null if info.is_v2() => aggregate_episode_stats(root)?,
+            s => s,
+        };
         let ds = Self {
             root: root.to_path_buf(),
-            stats: read_stats(root)?,
+            stats,
             info,
             episodes,
             columns,
@@ -325,6 +335,138 @@ fn read_stats(root: &Path) -> Result<serde_json::Value> {
     }
     let text = std::fs::read_to_string(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
     serde_json::from_str(&text).map_err(|e| DatasetError::Format { path, msg: format!("not valid JSON: {e}") })
+}
+
+/// The lines of a JSON-lines file, parsed, each error naming the file and line.
+fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(path).map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).map_err(|e| DatasetError::Format { path: path.to_path_buf(), msg: format!("line {}: not JSON: {e}", i + 1) }))
+        .collect()
+}
+
+/// v2.x: `meta/episodes.jsonl` (`episode_index`, `length`), the episodes laid back to back in
+/// index order; episode e's data and videos are file e of chunk e / `chunks_size`.
+fn read_episodes_v2(root: &Path, info: &Info) -> Result<Vec<Episode>> {
+    let path = root.join("meta").join("episodes.jsonl");
+    let chunks = info.chunks_size.unwrap_or(1000).max(1) as i64;
+    let videos: Vec<&str> = info.features.iter().filter(|(_, f)| f.is_video()).map(|(k, _)| k).collect();
+    let mut rows = Vec::new();
+    for (line, v) in read_jsonl(&path)?.into_iter().enumerate() {
+        let int = |name: &str| {
+            v[name].as_i64().filter(|&x| x >= 0).ok_or_else(|| DatasetError::Field { path: path.clone(), field: name.into(), msg: format!("line {}: missing, or not a non-negative integer", line + 1) })
+        };
+        rows.push((int("episode_index")?, int("length")?));
+    }
+    rows.sort_unstable();
+    if let Some(w) = rows.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(DatasetError::Field { path, field: "episode_index".into(), msg: format!("episode {} is listed twice", w[0].0) });
+    }
+    let mut from = 0;
+    let mut episodes = Vec::with_capacity(rows.len());
+    for (index, length) in rows {
+        let spans = videos
+            .iter()
+            .map(|k| (k.to_string(), VideoSpan { chunk_index: index / chunks, file_index: index, from_timestamp: 0.0, to_timestamp: length as f64 / info.fps }))
+            .collect();
+        episodes.push(Episode {
+            episode_index: index,
+            length,
+            dataset_from_index: from,
+            dataset_to_index: from + length,
+            data_chunk_index: index / chunks,
+            data_file_index: index,
+            videos: spans,
+        });
+        from += length;
+    }
+    if episodes.len() != info.total_episodes {
+        return Err(DatasetError::Format {
+            path: root.join("meta/info.json"),
+            msg: format!("total_episodes is {} but meta/episodes.jsonl lists {}", info.total_episodes, episodes.len()),
+        });
+    }
+    Ok(episodes)
+}
+
+/// v2.1's global stats: LeRobot's `aggregate_stats` over `meta/episodes_stats.jsonl` (min of
+/// mins, max of maxes, count-weighted mean, and the pooled std
+/// √(Σ nᵢ(σᵢ² + (μᵢ − μ)²) / Σ nᵢ)), element by element of nested arrays. `null` without the file.
+fn aggregate_episode_stats(root: &Path) -> Result<serde_json::Value> {
+    use serde_json::Value;
+    let path = root.join("meta").join("episodes_stats.jsonl");
+    if !path.is_file() {
+        return Ok(Value::Null);
+    }
+    let lines = read_jsonl(&path)?;
+    let mut features: Vec<String> = Vec::new();
+    for l in &lines {
+        for k in l["stats"].as_object().into_iter().flat_map(|m| m.keys()) {
+            if !features.contains(k) {
+                features.push(k.clone());
+            }
+        }
+    }
+    let mut out = serde_json::Map::new();
+    for key in features {
+        let eps: Vec<&Value> = lines.iter().map(|l| &l["stats"][&key]).filter(|v| v.is_object()).collect();
+        let bad = |stat: &str| DatasetError::Field { path: path.clone(), field: format!("stats.{key}.{stat}"), msg: "missing, not numeric, or of unequal shapes across episodes".into() };
+        let count: Vec<f64> = eps.iter().map(|e| e["count"][0].as_f64().unwrap_or(0.0)).collect();
+        let total: f64 = count.iter().sum();
+        if total <= 0.0 {
+            return Err(bad("count"));
+        }
+        // Each statistic as (episode, leaf) numbers, with the first episode's nesting as template.
+        let flat = |stat: &str| -> Result<(Vec<Vec<f64>>, &Value)> {
+            let rows: Vec<Vec<f64>> = eps.iter().map(|e| leaves(&e[stat])).collect::<Option<_>>().ok_or_else(|| bad(stat))?;
+            let width = rows.first().map_or(0, Vec::len);
+            if width == 0 || rows.iter().any(|r| r.len() != width) {
+                return Err(bad(stat));
+            }
+            Ok((rows, &eps[0][stat]))
+        };
+        let (mins, template) = flat("min")?;
+        let (maxs, _) = flat("max")?;
+        let (means, _) = flat("mean")?;
+        let (stds, _) = flat("std")?;
+        let width = mins[0].len();
+        if [&maxs, &means, &stds].iter().any(|r| r[0].len() != width) {
+            return Err(bad("mean"));
+        }
+        let per_leaf = |f: &dyn Fn(usize) -> f64| rebuild(template, &mut (0..width).map(f));
+        let mu = |j: usize| means.iter().zip(&count).map(|(m, n)| m[j] * n).sum::<f64>() / total;
+        let sd = |j: usize| {
+            let m = mu(j);
+            (means.iter().zip(&stds).zip(&count).map(|((a, s), n)| n * (s[j] * s[j] + (a[j] - m) * (a[j] - m))).sum::<f64>() / total).sqrt()
+        };
+        let stats = serde_json::json!({
+            "min": per_leaf(&|j| mins.iter().map(|r| r[j]).fold(f64::INFINITY, f64::min)),
+            "max": per_leaf(&|j| maxs.iter().map(|r| r[j]).fold(f64::NEG_INFINITY, f64::max)),
+            "mean": per_leaf(&mu),
+            "std": per_leaf(&sd),
+            "count": [total as i64],
+        });
+        out.insert(key.clone(), stats);
+    }
+    Ok(Value::Object(out))
+}
+
+/// The numbers of nested arrays, depth first (`None` if a leaf is not a number).
+fn leaves(v: &serde_json::Value) -> Option<Vec<f64>> {
+    match v {
+        serde_json::Value::Array(a) => a.iter().map(leaves).collect::<Option<Vec<_>>>().map(|v| v.concat()),
+        x => x.as_f64().map(|f| vec![f]),
+    }
+}
+
+/// `template`'s nesting with its numbers replaced, depth first, by `values`.
+fn rebuild(template: &serde_json::Value, values: &mut dyn Iterator<Item = f64>) -> serde_json::Value {
+    match template {
+        serde_json::Value::Array(a) => serde_json::Value::Array(a.iter().map(|t| rebuild(t, values)).collect()),
+        _ => values.next().and_then(serde_json::Number::from_f64).map_or(serde_json::Value::Null, serde_json::Value::Number),
+    }
 }
 
 /// Every row of `meta/episodes/chunk-*/file-*.parquet`, in episode order.

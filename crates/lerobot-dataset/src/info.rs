@@ -71,15 +71,27 @@ pub struct Info {
     pub total_frames: usize,
     #[serde(default)]
     pub total_tasks: usize,
-    /// `data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet` (v3.0).
+    /// Episodes per chunk folder (v2.1 places episode e in chunk e / chunks_size; default 1000).
+    #[serde(default)]
+    pub chunks_size: Option<usize>,
+    /// `data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet` (v3.0), or
+    /// `data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet` (v2.1).
     pub data_path: String,
-    /// `videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4`, when there are videos.
+    /// `videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4` (v3.0) or
+    /// `videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4` (v2.1), when
+    /// there are videos.
     #[serde(default)]
     pub video_path: Option<String>,
     pub features: Features,
 }
 
 impl Info {
+    /// Whether the layout is v2.x: one data file and one video per episode, episodes and stats
+    /// in JSON lines.
+    pub fn is_v2(&self) -> bool {
+        self.codebase_version.starts_with("v2")
+    }
+
     /// Reads and parses `root/meta/info.json`.
     pub fn read(root: &Path) -> Result<Self> {
         let path = root.join("meta").join("info.json");
