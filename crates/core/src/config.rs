@@ -63,11 +63,36 @@ pub struct TaskConfig {
     /// `lerobot`: fit the normalizer to the frames instead of taking `meta/stats.json`'s min/max.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub recompute_stats: bool,
+    /// `lerobot`: how camera frames are loaded (default `auto`; the batches are the same
+    /// either way).
+    #[serde(default, skip_serializing_if = "VideoLoading::is_auto")]
+    pub video_loading: VideoLoading,
     /// `pusht_point_cloud`: the virtual depth camera, point count and colour of the point
     /// clouds, in training data and evaluation alike (absent: the defaults). Its FPS seeds are
     /// `demo_seed + frame` for the data.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub point_cloud: Option<diffpolicy_pusht::point_cloud::PointCloudConfig>,
+}
+
+/// How a LeRobot dataset's camera frames reach the training batches.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum VideoLoading {
+    /// `memory` when every decoded frame fits in 4 GiB, else `stream`.
+    #[default]
+    Auto,
+    /// Decode every frame once, up front, into memory (fastest per step).
+    Memory,
+    /// Decode each batch's frames when it is built, through a bounded frame cache (512 MiB of
+    /// frames), with the next batch's frames decoded in the background during the current step.
+    Stream,
+}
+
+impl VideoLoading {
+    /// Whether this is the default (`auto`).
+    pub fn is_auto(&self) -> bool {
+        *self == Self::Auto
+    }
 }
 
 /// The kind of policy head trained on the windows.

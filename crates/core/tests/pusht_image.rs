@@ -49,7 +49,7 @@ fn image_episodes_are_the_camera_and_the_agent_position() {
     for i in [0, 1234, n - 1] {
         assert_eq!(&data.obs[2 * i..2 * i + 2], &state[5 * i..5 * i + 2]);
     }
-    assert_eq!(data.images[0].data, img);
+    assert!(matches!(&data.images[0].frames, diffpolicy::data::FrameStore::Memory(d) if *d == img));
 }
 
 #[test]

@@ -302,6 +302,46 @@ impl LeRobotDataset {
         Ok(frames)
     }
 
+    /// The frames of video feature `key` at global indices `rows` (any order, repeats allowed),
+    /// as uint8 (len, H, W, 3), decoded through the frame cache, split over `threads` threads.
+    ///
+    /// # Errors
+    /// An index out of range, or a missing or undecodable video.
+    pub fn frames_at(&self, key: &str, rows: &[i64], threads: usize) -> Result<Vec<u8>> {
+        let [c, h, w] = self.video_shape(key)?;
+        let frame = c * h * w;
+        let part = rows.len().div_ceil(threads.max(1)).max(1);
+        let decode = |rows: &[i64]| -> Result<Vec<u8>> {
+            let mut out = Vec::with_capacity(rows.len() * frame);
+            // Runs of rows from one episode are decoded together.
+            let mut i = 0;
+            while i < rows.len() {
+                let ep = self.episode_of(rows[i])?;
+                let mut j = i + 1;
+                while j < rows.len() && (ep.dataset_from_index..ep.dataset_to_index).contains(&rows[j]) {
+                    j += 1;
+                }
+                for fr in self.video_frames(ep, key, &rows[i..j])? {
+                    out.extend_from_slice(&fr.rgb);
+                }
+                i = j;
+            }
+            Ok(out)
+        };
+        if threads <= 1 || rows.len() <= part {
+            return decode(rows);
+        }
+        let parts: Vec<Result<Vec<u8>>> = std::thread::scope(|s| {
+            let handles: Vec<_> = rows.chunks(part).map(|r| s.spawn(move || decode(r))).collect();
+            handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(DatasetError::WorkerStopped { worker: 0, batch: 0 }))).collect()
+        });
+        let mut out = Vec::with_capacity(rows.len() * frame);
+        for p in parts {
+            out.extend(p?);
+        }
+        Ok(out)
+    }
+
     /// Every frame of video feature `key`, in dataset order, as uint8 (N, H, W, 3): what an
     /// image policy trains on when the dataset fits in memory (N·H·W·3 bytes).
     pub fn camera_frames(&self, key: &str) -> Result<Vec<u8>> {

@@ -7,7 +7,11 @@
 //!
 //! A visuomotor dataset also holds camera frames ([`CameraFrames`], uint8 HWC as the replay
 //! buffer and the renderer store them); a batch carries the first T_o frames of each window as
-//! float (B, T_o, N, C, H, W) in [0, 1].
+//! float (B, T_o, N, C, H, W) in [0, 1]. Frames are held decoded in memory, or, for videos too
+//! large for that, decoded on demand by a [`FrameSource`] with a bounded cache, the next batch's
+//! frames decoded in the background while the current step trains ([`WindowDataset::prefetch`]).
+use std::sync::Arc;
+
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use tch::Tensor;
@@ -46,13 +50,74 @@ pub struct CameraFrames {
     pub name: String,
     /// (C, H, W).
     pub shape: [usize; 3],
-    pub data: Vec<u8>,
+    pub frames: FrameStore,
 }
 
 impl CameraFrames {
     /// Values per frame, C·H·W.
     pub fn frame_len(&self) -> usize {
         self.shape.iter().product()
+    }
+
+    /// The frames at global rows `rows`, concatenated (len, H, W, C).
+    ///
+    /// # Errors
+    /// A row out of range, or a frame the source cannot decode.
+    pub fn rows(&self, rows: &[usize]) -> Result<Vec<u8>, String> {
+        let len = self.frame_len();
+        match &self.frames {
+            FrameStore::Memory(data) => {
+                let mut out = Vec::with_capacity(rows.len() * len);
+                for &r in rows {
+                    let f = data.get(r * len..(r + 1) * len).ok_or_else(|| format!("camera `{}`: frame {r} is out of range", self.name))?;
+                    out.extend_from_slice(f);
+                }
+                Ok(out)
+            }
+            FrameStore::Stream(src) => src.read(rows),
+        }
+    }
+}
+
+/// Decodes camera frames on demand (a video), with its own bounded cache.
+pub trait FrameSource: Send + Sync {
+    /// Number of frames.
+    fn len(&self) -> usize;
+    /// Whether there are no frames.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The frames at global rows `rows`, concatenated (len, H, W, C).
+    fn read(&self, rows: &[usize]) -> Result<Vec<u8>, String>;
+    /// Starts decoding `rows` into the cache in the background (values are unaffected).
+    fn prefetch(self: Arc<Self>, rows: Vec<usize>);
+}
+
+/// Where a camera's frames are.
+#[derive(Clone)]
+pub enum FrameStore {
+    /// Every frame decoded, uint8 (N, H, W, C).
+    Memory(Vec<u8>),
+    /// Decoded when a batch needs them.
+    Stream(Arc<dyn FrameSource>),
+}
+
+impl FrameStore {
+    /// Number of frames of `frame_len` bytes.
+    pub fn frames(&self, frame_len: usize) -> usize {
+        match self {
+            Self::Memory(d) => d.len().checked_div(frame_len).unwrap_or(0),
+            Self::Stream(s) => s.len(),
+        }
+    }
+}
+
+impl std::fmt::Debug for FrameStore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Memory(d) => write!(f, "Memory({} bytes)", d.len()),
+            Self::Stream(s) => write!(f, "Stream({} frames)", s.len()),
+        }
     }
 }
 
@@ -116,11 +181,16 @@ impl EpisodeData {
             if cam.shape != self.images[0].shape {
                 return Err(invalid(format!("camera `{}` is {:?} but `{}` is {:?}: all cameras need one (C, H, W)", cam.name, cam.shape, self.images[0].name, self.images[0].shape)));
             }
-            if cam.frame_len() == 0 || cam.data.len() != n * cam.frame_len() {
+            let bytes_ok = match &cam.frames {
+                FrameStore::Memory(d) => d.len() == n * cam.frame_len(),
+                FrameStore::Stream(s) => s.len() == n,
+            };
+            if cam.frame_len() == 0 || !bytes_ok {
                 return Err(invalid(format!(
-                    "camera `{}` has {} bytes, expected {n} frames of {:?} (C, H, W)",
+                    "camera `{}` has {} frames ({:?}), expected {n} frames of {:?} (C, H, W)",
                     cam.name,
-                    cam.data.len(),
+                    cam.frames.frames(cam.frame_len()),
+                    cam.frames,
                     cam.shape
                 )));
             }
@@ -182,7 +252,10 @@ impl<'a> WindowDataset<'a> {
     /// # Shapes
     /// returns obs (B, T, Do), action (B, T, Da), raw, and for a visuomotor dataset the images
     /// (B, T_o, N, C, H, W) in [0, 1].
-    pub fn batch(&self, indices: &[usize]) -> Batch {
+    ///
+    /// # Errors
+    /// A camera frame that cannot be read (a streamed video's decoding failure).
+    pub fn batch(&self, indices: &[usize]) -> Result<Batch, DatasetError> {
         let (t, dobs, dact) = (self.horizon, self.data.obs_dim, self.data.action_dim);
         let mut obs = Vec::with_capacity(indices.len() * t * dobs);
         let mut act = Vec::with_capacity(indices.len() * t * dact);
@@ -191,28 +264,52 @@ impl<'a> WindowDataset<'a> {
             act.extend(self.sampler.sample_window(i, &self.data.action, dact));
         }
         let b = indices.len() as i64;
-        Batch {
+        Ok(Batch {
             obs: Tensor::from_slice(&obs).reshape([b, t as i64, dobs as i64]),
-            images: self.images(indices),
+            images: self.images(indices)?,
             action: Tensor::from_slice(&act).reshape([b, t as i64, dact as i64]),
+        })
+    }
+
+    /// The dataset rows of the first T_o camera frames of each window, window by window.
+    fn image_rows(&self, indices: &[usize]) -> Result<Vec<usize>, DatasetError> {
+        let invalid = |message: String| DatasetError::Invalid { origin: self.data.origin.clone(), message };
+        let mut rows = Vec::with_capacity(indices.len() * self.image_steps);
+        for &i in indices {
+            for r in 0..self.image_steps {
+                rows.push(self.sampler.source_row(i, r).map_err(|e| invalid(e.to_string()))?);
+            }
         }
+        Ok(rows)
     }
 
     /// The first T_o camera frames of each window, HWC uint8 → CHW float in [0, 1].
-    fn images(&self, indices: &[usize]) -> Option<Tensor> {
+    fn images(&self, indices: &[usize]) -> Result<Option<Tensor>, DatasetError> {
         let cams = &self.data.images;
-        let first = cams.first()?;
+        let Some(first) = cams.first() else { return Ok(None) };
+        let invalid = |message: String| DatasetError::Invalid { origin: self.data.origin.clone(), message };
         let len = first.frame_len();
-        let mut bytes = Vec::with_capacity(indices.len() * self.image_steps * cams.len() * len);
-        for &i in indices {
-            for r in 0..self.image_steps {
-                let row = self.sampler.source_row(i, r).unwrap_or_else(|e| panic!("{e}"));
-                for cam in cams {
-                    bytes.extend_from_slice(&cam.data[row * len..(row + 1) * len]);
-                }
+        let rows = self.image_rows(indices)?;
+        let per_cam: Vec<Vec<u8>> = cams.iter().map(|c| c.rows(&rows)).collect::<Result<_, _>>().map_err(invalid)?;
+        // (B·T_o, N, H, W, C): the cameras of one frame side by side.
+        let mut bytes = Vec::with_capacity(rows.len() * cams.len() * len);
+        for k in 0..rows.len() {
+            for cam in &per_cam {
+                bytes.extend_from_slice(&cam[k * len..(k + 1) * len]);
             }
         }
-        Some(frames_to_tensor(&bytes, [indices.len(), self.image_steps, cams.len()], first.shape).unwrap_or_else(|e| panic!("{e}")))
+        frames_to_tensor(&bytes, [indices.len(), self.image_steps, cams.len()], first.shape).map(Some).map_err(|e| invalid(e.to_string()))
+    }
+
+    /// Starts decoding the camera frames of the windows at `indices` (the next batch) in the
+    /// background, for cameras that stream; a no-op for frames in memory.
+    pub fn prefetch(&self, indices: &[usize]) {
+        let Ok(rows) = self.image_rows(indices) else { return };
+        for cam in &self.data.images {
+            if let FrameStore::Stream(src) = &cam.frames {
+                src.clone().prefetch(rows.clone());
+            }
+        }
     }
 
     /// The window indices of optimizer step `step`: each epoch visits the windows in a fresh

@@ -4,4 +4,4 @@ pub mod dataset;
 pub mod normalizer;
 pub mod sampler;
 
-pub use dataset::{Batch, CameraFrames, DatasetError, EpisodeData, WindowDataset};
+pub use dataset::{Batch, CameraFrames, DatasetError, EpisodeData, FrameSource, FrameStore, WindowDataset};

@@ -10,23 +10,64 @@
 //!
 //! Cameras (video features) become the policy's image observations when it has
 //! `[policy.image]`: `policy.image.cameras` must name them (the order is the policy's choice,
-//! e.g. `["observation.image"]`), every frame is decoded once up front into memory (uint8, N·H·W·3
-//! bytes per camera), and `policy.image.encoder.image_shape` must equal their (3, H, W). A
-//! dataset with cameras and a low-dimensional policy is refused unless `task.skip_video`.
+//! e.g. `["observation.image"]`), and `policy.image.encoder.image_shape` must equal their
+//! (3, H, W). Frames are decoded once up front into memory (uint8, N·H·W·3 bytes per camera), or
+//! streamed: decoded per batch on all cores through a bounded cache, the next batch prefetched
+//! ([`VideoLoading`]; `auto` streams past 4 GiB of frames). A dataset with cameras and a
+//! low-dimensional policy is refused unless `task.skip_video`.
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use anyhow::Context;
 use diffpolicy_lerobot_dataset::LeRobotDataset;
 
+use crate::config::VideoLoading;
 use crate::data::normalizer::{FieldNormalizer, LinearNormalizer};
-use crate::data::{CameraFrames, EpisodeData};
+use crate::data::{CameraFrames, EpisodeData, FrameSource, FrameStore};
 use crate::policy::image_obs::ImageObsConfig;
 
+/// `auto` decodes into memory up to this many bytes of frames.
+const MEMORY_LIMIT_BYTES: usize = 4 << 30;
+/// The decoded-frame cache of a streamed dataset.
+const STREAM_CACHE_BYTES: usize = 512 << 20;
+
+/// One camera of a LeRobot dataset, decoded on demand.
+struct StreamedCamera {
+    ds: Arc<LeRobotDataset>,
+    key: String,
+    threads: usize,
+    /// A prefetch is running (at most one at a time, so a slow decoder never piles them up).
+    busy: Arc<AtomicBool>,
+}
+
+impl FrameSource for StreamedCamera {
+    fn len(&self) -> usize {
+        self.ds.len()
+    }
+
+    fn read(&self, rows: &[usize]) -> Result<Vec<u8>, String> {
+        let rows: Vec<i64> = rows.iter().map(|&r| r as i64).collect();
+        self.ds.frames_at(&self.key, &rows, self.threads).map_err(|e| e.to_string())
+    }
+
+    fn prefetch(self: Arc<Self>, rows: Vec<usize>) {
+        if self.busy.swap(true, Ordering::AcqRel) {
+            return;
+        }
+        std::thread::spawn(move || {
+            // Errors surface when the batch itself is read.
+            let _ = self.read(&rows);
+            self.busy.store(false, Ordering::Release);
+        });
+    }
+}
+
 /// Reads the LeRobot dataset at `root` as episodes: low-dimensional, or with the cameras that
-/// `image` names.
-pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>, recompute_stats: bool) -> anyhow::Result<EpisodeData> {
-    let ds = LeRobotDataset::open(root)?;
-    let videos: Vec<&str> = ds.info.features.iter().filter(|(_, f)| f.is_video() || f.dtype == "image").map(|(k, _)| k).collect();
+/// `image` names, loaded as `video` says.
+pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>, recompute_stats: bool, video: VideoLoading) -> anyhow::Result<EpisodeData> {
+    let mut ds = LeRobotDataset::open(root)?;
+    let videos: Vec<String> = ds.info.features.iter().filter(|(_, f)| f.is_video() || f.dtype == "image").map(|(k, _)| k.to_string()).collect();
     anyhow::ensure!(
         videos.is_empty() || skip_video || image.is_some(),
         "{}: the dataset has cameras ({}) but the policy has no [policy.image]: use an image preset (lerobot-image-tiny shows the layout), \
@@ -34,8 +75,13 @@ pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>, r
         root.display(),
         videos.join(", ")
     );
-    let obs_keys: Vec<&str> =
-        ds.info.features.iter().filter(|(k, f)| k.starts_with("observation.") && !f.is_video() && f.dtype != "image").map(|(k, _)| k).collect();
+    let obs_keys: Vec<String> = ds
+        .info
+        .features
+        .iter()
+        .filter(|(k, f)| k.starts_with("observation.") && !f.is_video() && f.dtype != "image")
+        .map(|(k, _)| k.to_string())
+        .collect();
     anyhow::ensure!(!obs_keys.is_empty(), "{}: no low-dimensional observation.* feature in meta/info.json", root.display());
     let float = |key: &str| -> anyhow::Result<(Vec<f32>, usize)> {
         let col = ds.columns.get(key).with_context(|| format!("{}: feature `{key}` is not in the data", root.display()))?;
@@ -54,10 +100,22 @@ pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>, r
     let mut episode_ends: Vec<usize> = ds.episodes.iter().map(|e| e.dataset_to_index as usize).collect();
     episode_ends.sort_unstable();
     let mut images = Vec::new();
+    let cameras: &[String] = image.filter(|_| !skip_video).map_or(&[], |i| &i.cameras);
+    let frame_bytes: usize = cameras.iter().map(|c| ds.video_shape(c).map_or(0, |s| s.iter().product::<usize>())).sum();
+    let stream = match video {
+        VideoLoading::Memory => false,
+        VideoLoading::Stream => true,
+        VideoLoading::Auto => frame_bytes * ds.len() > MEMORY_LIMIT_BYTES,
+    };
+    if stream && frame_bytes > 0 {
+        ds.set_frame_cache((STREAM_CACHE_BYTES / frame_bytes).max(256) * cameras.len());
+    }
+    let ds = Arc::new(ds);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     if let Some(img) = image.filter(|_| !skip_video) {
         for cam in &img.cameras {
             anyhow::ensure!(
-                videos.contains(&cam.as_str()),
+                videos.contains(cam),
                 "policy.image.cameras: `{cam}` is not a video feature of {} (it has {})",
                 root.display(),
                 if videos.is_empty() { "none".to_string() } else { videos.join(", ") }
@@ -65,11 +123,17 @@ pub fn episodes(root: &Path, skip_video: bool, image: Option<&ImageObsConfig>, r
             let shape = ds.video_shape(cam)?;
             let want = img.encoder.image_shape.map(|v| v as usize);
             anyhow::ensure!(shape == want, "policy.image.encoder.image_shape is {want:?} but {cam} is {shape:?} (C, H, W) in {}", root.display());
-            tracing::info!("decoding every frame of {cam} ({} frames)", ds.len());
-            images.push(CameraFrames { name: cam.clone(), shape, data: ds.camera_frames(cam)? });
+            let frames = if stream {
+                tracing::info!("streaming {cam} ({} frames, decoded per batch)", ds.len());
+                FrameStore::Stream(Arc::new(StreamedCamera { ds: ds.clone(), key: cam.clone(), threads, busy: Arc::default() }))
+            } else {
+                tracing::info!("decoding every frame of {cam} ({} frames)", ds.len());
+                FrameStore::Memory(ds.camera_frames(cam)?)
+            };
+            images.push(CameraFrames { name: cam.clone(), shape, frames });
         }
     }
-    let stats = if recompute_stats { None } else { Some(stats_normalizer(&ds, root, &obs_keys)?) };
+    let stats = if recompute_stats { None } else { Some(stats_normalizer(&ds, root, &obs_keys.iter().map(String::as_str).collect::<Vec<_>>())?) };
     let data = EpisodeData { origin: format!("{} ({})", root.display(), obs_keys.join(" + ")), obs, obs_dim, action, action_dim, episode_ends, images, stats };
     data.validate().with_context(|| format!("LeRobot dataset {}", root.display()))?;
     Ok(data)

@@ -15,7 +15,7 @@ pub fn episodes_for(cfg: &RunConfig) -> anyhow::Result<EpisodeData> {
         "pusht_lowdim" => pusht::keypoint_episodes(std::path::Path::new(&t.dataset)),
         "pusht_image" => pusht::image_episodes(std::path::Path::new(&t.dataset)),
         "pusht_point_cloud" => pusht::point_cloud_episodes(std::path::Path::new(&t.dataset), &t.point_cloud.clone().unwrap_or_default(), t.demo_seed),
-        "lerobot" => lerobot::episodes(std::path::Path::new(&t.dataset), t.skip_video, cfg.policy.image.as_ref(), t.recompute_stats),
+        "lerobot" => lerobot::episodes(std::path::Path::new(&t.dataset), t.skip_video, cfg.policy.image.as_ref(), t.recompute_stats, t.video_loading),
         other => anyhow::bail!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, pusht_point_cloud, lerobot)"),
     }
 }

@@ -19,7 +19,7 @@ use anyhow::Context;
 use diffpolicy_pusht::point_cloud::{point_cloud, PointCloudConfig};
 use diffpolicy_replay_buffer::ReplayBuffer;
 
-use crate::data::{CameraFrames, EpisodeData};
+use crate::data::{CameraFrames, EpisodeData, FrameStore};
 use crate::policy::point_cloud_obs::point_cloud_dataset_normalizer;
 
 /// Observation width of the keypoint observation.
@@ -81,7 +81,7 @@ pub fn image_episodes(path: &Path) -> anyhow::Result<EpisodeData> {
         action,
         action_dim: 2,
         episode_ends: rb.episode_ends().iter().map(|&e| e as usize).collect(),
-        images: vec![CameraFrames { name: "image".into(), shape: [3, IMAGE_SIZE, IMAGE_SIZE], data: img }],
+        images: vec![CameraFrames { name: "image".into(), shape: [3, IMAGE_SIZE, IMAGE_SIZE], frames: FrameStore::Memory(img) }],
         stats: None,
     };
     data.validate().with_context(|| format!("replay buffer {}", path.display()))?;

@@ -132,7 +132,10 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         let seed = step_seed(tc.seed, step);
         tch::manual_seed(seed as i64);
         let idx = windows.batch_indices(tc.seed, step, tc.batch_size);
-        let batch = windows.batch(&idx).to_device(device);
+        let batch = windows.batch(&idx)?.to_device(device);
+        if step + 1 < stop {
+            windows.prefetch(&windows.batch_indices(tc.seed, step + 1, tc.batch_size));
+        }
         let loss = policy.compute_loss(&batch.obs, batch.images.as_ref(), &batch.action)?;
         opt.zero_grad();
         loss.f_backward()?;
@@ -194,7 +197,7 @@ fn validation_loss(policy: &Policy, v: &WindowDataset, seed: u64, batch_size: us
     for k in 0..n_batches {
         tch::manual_seed(step_seed(seed ^ 0x7661_6c00, k) as i64);
         let idx = v.batch_indices(seed, k, batch_size.min(v.len()));
-        let batch = v.batch(&idx).to_device(device);
+        let batch = v.batch(&idx)?.to_device(device);
         total += policy.compute_loss(&batch.obs, batch.images.as_ref(), &batch.action)?.double_value(&[]);
     }
     // The training generator is re-seeded every step, so this draw does not disturb it.
