@@ -488,6 +488,44 @@ impl RunConfig {
         toml::to_string_pretty(self).unwrap_or_else(|e| format!("# config could not be serialized: {e}\n"))
     }
 
+    /// The config less the settings that cannot change a run's numbers (`train.threads`,
+    /// `task.video_loading`): what a resumed run must share with its checkpoint.
+    pub fn results_relevant(&self) -> RunConfig {
+        let mut c = self.clone();
+        c.train.threads = 0;
+        c.task.video_loading = VideoLoading::Auto;
+        c
+    }
+
+    /// The dotted keys (`train.lr`, `policy.unet.down_dims`, …) whose values differ between
+    /// `self` and `other`, sorted.
+    pub fn differing_keys(&self, other: &RunConfig) -> Vec<String> {
+        fn flatten(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, toml::Value>) {
+            match v {
+                toml::Value::Table(t) => {
+                    for (k, v) in t {
+                        flatten(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, v, out);
+                    }
+                }
+                v => {
+                    out.insert(prefix.to_string(), v.clone());
+                }
+            }
+        }
+        let table = |c: &RunConfig| {
+            let mut out = std::collections::BTreeMap::new();
+            if let Ok(v) = toml::Value::try_from(c) {
+                flatten("", &v, &mut out);
+            }
+            out
+        };
+        let (a, b) = (table(self), table(other));
+        let mut keys: Vec<String> = a.keys().chain(b.keys()).filter(|k| a.get(*k) != b.get(*k)).cloned().collect();
+        keys.sort();
+        keys.dedup();
+        keys
+    }
+
     /// A short hash of the resolved config (hex SHA-256 prefix), for reports.
     pub fn hash(&self) -> String {
         let digest = sha2::Sha256::digest(self.to_toml().as_bytes());

@@ -78,9 +78,13 @@ fn resume_with_a_different_config_is_refused() {
     let data = demo_episodes(&cfg.task.obstacle, cfg.task.n_demos, cfg.task.demo_seed);
     let dir = tempfile::tempdir().unwrap();
     train(&cfg, &data, dir.path(), &quiet(false, Some(10))).unwrap();
-    let other = cfg.with_overrides(&["train.lr=0.5".into()]).unwrap();
+    let other = cfg.clone().with_overrides(&["train.lr=0.5".into()]).unwrap();
     let msg = train(&other, &data, dir.path(), &quiet(true, None)).unwrap_err().to_string();
-    assert!(msg.contains("config differs"), "{msg}");
+    assert!(msg.contains("config differs") && msg.contains("train.lr"), "{msg}");
+    // The thread count cannot change the numbers: a resume may change it.
+    let threads = cfg.with_overrides(&["train.threads=1".into()]).unwrap();
+    let out = train(&threads, &data, dir.path(), &quiet(true, Some(2))).unwrap();
+    assert_eq!(out.step, 12);
 }
 
 #[test]

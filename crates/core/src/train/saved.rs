@@ -90,10 +90,12 @@ pub fn read_header(ck: &Checkpoint, path: &Path) -> anyhow::Result<(RunConfig, L
 pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut Policy, ema: &mut Ema, opt: &mut AdamW) -> anyhow::Result<LoopState> {
     let ck = Checkpoint::load(path)?;
     let (saved_cfg, state) = read_header(&ck, path)?;
-    if saved_cfg != *cfg {
+    // Threads and how video is loaded may change between sessions: they leave the numbers alone.
+    if saved_cfg.results_relevant() != cfg.results_relevant() {
         anyhow::bail!(
-            "cannot resume from {}: its config differs from this run's (hash {} vs {}); resume with the same config, or start a new run folder",
+            "cannot resume from {}: its config differs from this run's in {} (hash {} vs {}); resume with the same config, or start a new run folder",
             path.display(),
+            saved_cfg.differing_keys(cfg).join(", "),
             saved_cfg.hash(),
             cfg.hash()
         );
