@@ -3,7 +3,12 @@
 //! LeRobot stores each camera as AV1 in MP4 (libsvtav1, yuv420p) with episodes concatenated,
 //! and decodes the frames nearest to the query timestamps, failing when one is further than
 //! `tolerance_s`. Here the MP4 is demuxed with `re_mp4`, the AV1 samples are decoded with
-//! dav1d (Debian's libdav1d), starting at the last keyframe at or before each wanted frame, and
+//! dav1d (Debian's libdav1d), starting at the last keyframe at or before each wanted frame.
+//! H.264 (`avc1`, which older LeRobot datasets and many users' own recordings use) is decoded
+//! with OpenH264 (the `openh264` crate, built from its bundled source): a wanted frame's whole
+//! group of pictures, keyframe to keyframe, since B-frames put decode order and presentation
+//! order apart; the decoder returns pictures in presentation order, matched to the group's
+//! samples sorted by presentation time. Either way
 //! the pictures are converted to RGB as ffmpeg's `rgb24` (what PyAV's `to_ndarray` gives):
 //! BT.601 limited-range coefficients, each chroma sample used for its 2×2 luma block:
 //!
@@ -34,12 +39,21 @@ struct SampleInfo {
     range: std::ops::Range<usize>,
 }
 
+/// The video track's codec, with what its decoder needs from the sample entry.
+#[derive(Debug, Clone)]
+enum Codec {
+    Av1,
+    /// H.264: the sequence and picture parameter sets as Annex B, and the NAL length size.
+    H264 { parameter_sets: Vec<u8>, nal_length_size: usize },
+}
+
 /// An MP4 file, demuxed once: its bytes and the video track's sample table.
 #[derive(Debug)]
 pub struct VideoFile {
     pub path: std::path::PathBuf,
     bytes: Vec<u8>,
     samples: Vec<SampleInfo>,
+    codec: Codec,
 }
 
 impl VideoFile {
@@ -56,10 +70,20 @@ impl VideoFile {
             .values()
             .find(|t| t.kind == Some(re_mp4::TrackKind::Video))
             .ok_or_else(|| fmt("no video track".into()))?;
-        let codec = track.codec_string(&mp4).unwrap_or_default();
-        if !codec.starts_with("av01") {
-            return Err(DatasetError::Unsupported { path: path.to_path_buf(), what: format!("video codec `{codec}` (this reader decodes AV1)") });
-        }
+        let codec_name = track.codec_string(&mp4).unwrap_or_default();
+        let codec = match &track.trak(&mp4).mdia.minf.stbl.stsd.contents {
+            _ if codec_name.starts_with("av01") => Codec::Av1,
+            re_mp4::StsdBoxContent::Avc1(avc1) => {
+                let c = &avc1.avcc.contents;
+                let mut parameter_sets = Vec::new();
+                for nal in c.sequence_parameter_sets.iter().chain(&c.picture_parameter_sets) {
+                    parameter_sets.extend_from_slice(&[0, 0, 0, 1]);
+                    parameter_sets.extend_from_slice(&nal.bytes);
+                }
+                Codec::H264 { parameter_sets, nal_length_size: usize::from(c.length_size_minus_one & 3) + 1 }
+            }
+            _ => return Err(DatasetError::Unsupported { path: path.to_path_buf(), what: format!("video codec `{codec_name}` (this reader decodes AV1 and H.264)") }),
+        };
         let samples: Vec<SampleInfo> = track
             .samples
             .iter()
@@ -71,7 +95,7 @@ impl VideoFile {
         if samples.is_empty() {
             return Err(fmt("the video track has no frames".into()));
         }
-        Ok(Self { path: path.to_path_buf(), bytes, samples })
+        Ok(Self { path: path.to_path_buf(), bytes, samples, codec })
     }
 
     /// The sample nearest to `q` seconds, within `tolerance_s` (LeRobot's check).
@@ -101,6 +125,9 @@ impl VideoFile {
     /// # Errors
     /// A decoding failure.
     pub fn decode(&self, targets: &[usize]) -> Result<std::collections::BTreeMap<usize, RgbFrame>> {
+        if let Codec::H264 { parameter_sets, nal_length_size } = &self.codec {
+            return self.decode_h264(targets, parameter_sets, *nal_length_size);
+        }
         let fmt = |msg: String| DatasetError::Format { path: self.path.clone(), msg };
         let mut order: Vec<usize> = targets.to_vec();
         order.sort_unstable();
@@ -135,6 +162,76 @@ impl VideoFile {
         }
         Ok(decoded)
     }
+}
+
+impl VideoFile {
+    /// H.264: decodes the group of pictures (keyframe to the next keyframe) of each target and
+    /// keeps the targets' pictures.
+    fn decode_h264(&self, targets: &[usize], parameter_sets: &[u8], nal_length_size: usize) -> Result<std::collections::BTreeMap<usize, RgbFrame>> {
+        let fmt = |msg: String| DatasetError::Format { path: self.path.clone(), msg };
+        let mut groups: Vec<(usize, usize)> = Vec::new();
+        for &t in targets {
+            let start = (0..=t.min(self.samples.len() - 1)).rev().find(|&i| self.samples[i].is_sync).unwrap_or(0);
+            let end = (t + 1..self.samples.len()).find(|&i| self.samples[i].is_sync).unwrap_or(self.samples.len());
+            if !groups.contains(&(start, end)) {
+                groups.push((start, end));
+            }
+        }
+        let mut decoded = std::collections::BTreeMap::new();
+        for (start, end) in groups {
+            let mut dec = openh264::decoder::Decoder::new().map_err(|e| fmt(format!("openh264: {e}")))?;
+            let mut pictures: Vec<RgbFrame> = Vec::new();
+            let mut stream = parameter_sets.to_vec();
+            for i in start..end {
+                stream.extend(avcc_to_annex_b(&self.bytes[self.samples[i].range.clone()], nal_length_size).map_err(|m| fmt(format!("sample {i}: {m}")))?);
+                // No flush after each sample: that would hand out pictures before later B-frames are in.
+                let opts = openh264::decoder::DecodeOptions::new().flush_after_decode(openh264::decoder::Flush::NoFlush);
+                if let Some(yuv) = dec.decode_with_options(&stream, opts).map_err(|e| fmt(format!("openh264, sample {i}: {e}")))? {
+                    pictures.push(yuv_to_rgb(&yuv));
+                }
+                stream.clear();
+            }
+            for yuv in dec.flush_remaining().map_err(|e| fmt(format!("openh264, flushing: {e}")))? {
+                pictures.push(yuv_to_rgb(&yuv));
+            }
+            // Pictures come out in presentation order.
+            let mut by_pts: Vec<usize> = (start..end).collect();
+            by_pts.sort_by(|&a, &b| self.samples[a].pts_s.total_cmp(&self.samples[b].pts_s));
+            if pictures.len() != by_pts.len() {
+                return Err(fmt(format!("openh264 returned {} pictures for the {} samples {start}..{end}", pictures.len(), by_pts.len())));
+            }
+            for (sample, mut pic) in by_pts.into_iter().zip(pictures) {
+                if targets.contains(&sample) {
+                    pic.pts_s = self.samples[sample].pts_s;
+                    decoded.insert(sample, pic);
+                }
+            }
+        }
+        Ok(decoded)
+    }
+}
+
+/// An MP4 H.264 sample (NAL units each behind a big-endian length) as an Annex B stream.
+fn avcc_to_annex_b(data: &[u8], nal_length_size: usize) -> std::result::Result<Vec<u8>, String> {
+    let mut out = Vec::with_capacity(data.len() + 16);
+    let mut i = 0;
+    while i < data.len() {
+        let head = data.get(i..i + nal_length_size).ok_or("a NAL length runs past the sample")?;
+        let n = head.iter().fold(0usize, |a, &b| (a << 8) | usize::from(b));
+        let nal = data.get(i + nal_length_size..i + nal_length_size + n).ok_or("a NAL unit runs past the sample")?;
+        out.extend_from_slice(&[0, 0, 0, 1]);
+        out.extend_from_slice(nal);
+        i += nal_length_size + n;
+    }
+    Ok(out)
+}
+
+/// An OpenH264 picture (8-bit 4:2:0) as RGB, with the same conversion as AV1's.
+fn yuv_to_rgb(p: &openh264::decoder::DecodedYUV<'_>) -> RgbFrame {
+    use openh264::formats::YUVSource;
+    let (w, h) = p.dimensions();
+    let (ys, us, _) = p.strides();
+    RgbFrame { pts_s: 0.0, width: w, height: h, rgb: planes_to_rgb(p.y(), p.u(), p.v(), ys, us, w, h) }
 }
 
 /// The frames of the video at `path` nearest to each of `timestamps` (seconds in the file).
@@ -257,7 +354,12 @@ fn to_rgb(p: &dav1d::Picture, pts_s: f64) -> std::result::Result<RgbFrame, Strin
     }
     let (w, h) = (p.width() as usize, p.height() as usize);
     let (y, u, v) = (p.plane(C::Y), p.plane(C::U), p.plane(C::V));
-    let (ys, cs) = (p.stride(C::Y) as usize, p.stride(C::U) as usize);
+    let rgb = planes_to_rgb(&y, &u, &v, p.stride(C::Y) as usize, p.stride(C::U) as usize, w, h);
+    Ok(RgbFrame { pts_s, width: w, height: h, rgb })
+}
+
+/// yuv420p planes (strides `ys` for Y, `cs` for U and V) as RGB, ffmpeg's rgb24 (module docs).
+fn planes_to_rgb(y: &[u8], u: &[u8], v: &[u8], ys: usize, cs: usize, w: usize, h: usize) -> Vec<u8> {
     let mut rgb = vec![0u8; w * h * 3];
     for row in 0..h {
         for col in 0..w {
@@ -270,5 +372,5 @@ fn to_rgb(p: &dav1d::Picture, pts_s: f64) -> std::result::Result<RgbFrame, Strin
             px[2] = (yy + 2.017 * uu).round().clamp(0.0, 255.0) as u8;
         }
     }
-    Ok(RgbFrame { pts_s, width: w, height: h, rgb })
+    rgb
 }
