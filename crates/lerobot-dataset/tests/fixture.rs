@@ -177,11 +177,16 @@ fn bad_data_fails_naming_the_file_and_field() {
     let e = Window::seconds("action", &[0.0, 0.05], 10.0, DEFAULT_TOLERANCE_S).unwrap_err();
     assert!(e.to_string().contains("0.05") && e.to_string().contains("action"), "{e}");
 
-    // Not a v3.0 dataset.
+    // A version this reader does not know, and a v3.0 layout labelled v2.1 (whose v2.1 metadata
+    // is then missing, by name).
     let t = copy();
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(t.path().join("meta/info.json")).unwrap()).unwrap();
+    v["codebase_version"] = "v1.6".into();
+    std::fs::write(t.path().join("meta/info.json"), v.to_string()).unwrap();
+    let e = LeRobotDataset::open(t.path()).unwrap_err();
+    assert!(e.to_string().contains("v1.6") && e.to_string().contains("not supported"), "{e}");
     v["codebase_version"] = "v2.1".into();
     std::fs::write(t.path().join("meta/info.json"), v.to_string()).unwrap();
     let e = LeRobotDataset::open(t.path()).unwrap_err();
-    assert!(e.to_string().contains("v2.1"), "{e}");
+    assert!(e.to_string().contains("episodes.jsonl"), "{e}");
 }
