@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Bounds a cargo target dir that CI reuses across clones: deletes all but the newest build of
+# each test or binary executable in <target>/<profile>/deps (each links libtorch and weighs
+# ~0.5 GB in debug; older builds of the same test otherwise pile up), and the incremental caches.
+# Usage: scripts/prune-target.sh TARGET_DIR
+set -euo pipefail
+target="${1:?usage: prune-target.sh TARGET_DIR}"
+for deps in "$target"/*/deps; do
+  [ -d "$deps" ] || continue
+  # Executables named NAME-HASH (no extension), newest first; keep the first of each NAME.
+  find "$deps" -maxdepth 1 -type f -perm -u+x ! -name '*.*' -printf '%T@ %p\n' | sort -rn | awk '{print $2}' |
+    {
+      declare -A seen=()
+      while read -r f; do
+        name="$(basename "$f")"; name="${name%-*}"
+        if [ -n "${seen[$name]:-}" ]; then rm -f "$f"; else seen[$name]=1; fi
+      done
+    }
+done
+# Object files a failed link (a full disk, a kill) left behind, and the incremental caches.
+find "$target" -path '*/deps/*' -name '*.rcgu.o' -delete 2>/dev/null || true
+rm -rf "$target"/*/incremental
