@@ -79,7 +79,7 @@ enum Command {
         #[arg(long)]
         inference_steps: Option<usize>,
         /// Sampler: ddpm or ddim (with the checkpoint's or --inference-steps' step count), or a
-        /// named setting: ddpm-N, ddim-N, cm-1, cm-3, heun (default: the checkpoint's).
+        /// named setting: ddpm-N, ddim-N, cm-1, cm-3, cms-1, cms-3 (the initial sample scaled to σ_max), heun (default: the checkpoint's).
         #[arg(long)]
         sampler: Option<String>,
         /// Use the raw weights even if the run kept EMA weights.

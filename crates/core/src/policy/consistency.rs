@@ -212,6 +212,15 @@ impl ConsistencyPolicy {
         Ok(())
     }
 
+    /// Whether sampling starts from N(0, σ_max²·I) (`true`, as consistency models sample) or from
+    /// the reference's N(0, I) (`false`, the default; see [`KarrasConfig::scale_initial_noise`]).
+    /// Inference only: training never draws an initial sample.
+    pub fn set_initial_noise_scaling(&mut self, scaled: bool) -> anyhow::Result<()> {
+        self.cfg.karras.scale_initial_noise = scaled;
+        self.karras = Karras::new(&self.cfg.karras)?;
+        Ok(())
+    }
+
     /// Training mode switches the student's dropout on (where `unet.dropout` > 0); the target
     /// network and the teacher always run in evaluation mode, so the distillation targets are
     /// deterministic given the noise.

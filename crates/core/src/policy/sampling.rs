@@ -7,6 +7,7 @@
 //! | `ddim-N` | `diffusion` | N (DDIM, η = 0) |
 //! | `cm-1` | `consistency` | 1 (σ_max → σ_min) |
 //! | `cm-3` | `consistency` | 3 (the reference's chain, grid bins 27 and 54) |
+//! | `cms-1`, `cms-3` | `consistency` | 1, 3: the same, from N(0, σ_max²·I) instead of the reference's N(0, I) |
 //! | `heun` | `edm` | 2·bins − 2 (Heun over the whole σ grid) |
 //!
 //! Each policy kind takes the settings that apply to it; a kind with none of them listed runs
@@ -23,8 +24,9 @@ use crate::diffusion::SamplerKind;
 pub enum Sampling {
     /// DDPM or DDIM with this many steps (diffusion policies).
     Diffusion(SamplerKind, usize),
-    /// Consistency Policy with 1 or 3 student evaluations.
-    Consistency(usize),
+    /// Consistency Policy with 1 or 3 student evaluations; `true`: the initial sample scaled
+    /// to σ_max (N(0, σ_max²·I), as consistency models sample) instead of the reference's N(0, I).
+    Consistency(usize, bool),
     /// The EDM teacher's Heun sampler over its σ grid.
     Heun,
     /// Whatever the checkpoint's config says.
@@ -41,17 +43,17 @@ impl Sampling {
             _ => {}
         }
         let (kind, steps) =
-            item.split_once('-').with_context(|| format!("sampler `{item}`: expected ddpm-N, ddim-N, cm-1, cm-3, heun or default"))?;
+            item.split_once('-').with_context(|| format!("sampler `{item}`: expected ddpm-N, ddim-N, cm-1, cm-3, cms-1, cms-3, heun or default"))?;
         let steps: usize = steps.parse().with_context(|| format!("sampler `{item}`: `{steps}` is not a step count"))?;
         anyhow::ensure!(steps >= 1, "sampler `{item}`: needs at least one step");
         Ok(match kind {
             "ddpm" => Self::Diffusion(SamplerKind::Ddpm, steps),
             "ddim" => Self::Diffusion(SamplerKind::Ddim, steps),
-            "cm" => {
+            "cm" | "cms" => {
                 anyhow::ensure!(steps == 1 || steps == 3, "sampler `{item}`: the consistency policy samples in 1 or 3 steps");
-                Self::Consistency(steps)
+                Self::Consistency(steps, kind == "cms")
             }
-            other => anyhow::bail!("sampler `{item}`: `{other}` is not ddpm, ddim or cm"),
+            other => anyhow::bail!("sampler `{item}`: `{other}` is not ddpm, ddim, cm or cms"),
         })
     }
 
@@ -65,7 +67,8 @@ impl Sampling {
         match self {
             Self::Diffusion(SamplerKind::Ddpm, n) => format!("ddpm-{n}"),
             Self::Diffusion(SamplerKind::Ddim, n) => format!("ddim-{n}"),
-            Self::Consistency(n) => format!("cm-{n}"),
+            Self::Consistency(n, false) => format!("cm-{n}"),
+            Self::Consistency(n, true) => format!("cms-{n}"),
             Self::Heun => "heun".into(),
             Self::Default => "default".into(),
         }
@@ -75,7 +78,7 @@ impl Sampling {
     pub fn applies_to(&self, kind: PolicyKind) -> bool {
         match self {
             Self::Diffusion(..) => kind == PolicyKind::Diffusion,
-            Self::Consistency(_) => kind == PolicyKind::Consistency,
+            Self::Consistency(..) => kind == PolicyKind::Consistency,
             Self::Heun => kind == PolicyKind::Edm,
             Self::Default => true,
         }
@@ -108,17 +111,19 @@ impl Policy {
                 self.set_scheduler(&sc)?;
                 Ok(*steps)
             }
-            (Sampling::Consistency(steps), PolicyModel::Consistency(p)) => {
+            (Sampling::Consistency(steps, scaled), PolicyModel::Consistency(p)) => {
                 let sampling = if *steps == 1 { StudentSamplingConfig::default() } else { StudentSamplingConfig::three_step() };
                 p.set_sampling(&sampling)?;
+                p.set_initial_noise_scaling(*scaled)?;
                 let mut c = self.cfg.consistency.clone().unwrap_or_default();
                 c.sampling = sampling;
+                c.karras.scale_initial_noise = *scaled;
                 self.cfg.consistency = Some(c);
                 Ok(*steps)
             }
             (Sampling::Heun, _) => Ok(0),
             (Sampling::Default, _) => Ok(configured_steps),
-            (Sampling::Consistency(_), _) => anyhow::bail!("internal: a consistency setting on a {} policy", self.kind().name()),
+            (Sampling::Consistency(..), _) => anyhow::bail!("internal: a consistency setting on a {} policy", self.kind().name()),
         }
     }
 }
@@ -140,7 +145,7 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_bad_names_are_refused() {
-        for name in ["ddpm-100", "ddim-16", "cm-1", "cm-3", "heun", "default"] {
+        for name in ["ddpm-100", "ddim-16", "cm-1", "cm-3", "cms-1", "cms-3", "heun", "default"] {
             assert_eq!(Sampling::parse(name).unwrap().name(), name);
         }
         for bad in ["ddpm", "ddim-0", "ddim-x", "cm-2", "euler-5", ""] {
@@ -149,7 +154,7 @@ mod tests {
         let list = Sampling::parse_list("ddpm-100, ddim-8,cm-1,heun").unwrap();
         assert_eq!(list.len(), 4);
         assert_eq!(Sampling::for_kind(&list, PolicyKind::Diffusion).len(), 2);
-        assert_eq!(Sampling::for_kind(&list, PolicyKind::Consistency), vec![Sampling::Consistency(1)]);
+        assert_eq!(Sampling::for_kind(&list, PolicyKind::Consistency), vec![Sampling::Consistency(1, false)]);
         assert_eq!(Sampling::for_kind(&list, PolicyKind::Edm), vec![Sampling::Heun]);
         assert_eq!(Sampling::for_kind(&list, PolicyKind::BcMse), vec![Sampling::Default]);
     }
