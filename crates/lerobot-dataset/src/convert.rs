@@ -17,10 +17,10 @@ use std::path::{Path, PathBuf};
 
 use diffpolicy_replay_buffer::{write_replay_buffer, ColumnData, Dtype, Field, ReplayBuffer};
 
-use crate::dataset::LeRobotDataset;
+use crate::dataset::{LeRobotDataset, INDEX_COLUMNS};
 use crate::error::{DatasetError, Result};
 use crate::table::Values;
-use crate::write::{DatasetWriter, EpisodeData, FeatureSpec, WriteOptions, INDEX_FEATURES};
+use crate::write::{DatasetWriter, EpisodeData, FeatureSpec, WriteOptions};
 
 /// How to write a replay buffer as a LeRobot dataset.
 #[derive(Debug, Clone, PartialEq)]
@@ -87,7 +87,7 @@ pub fn zarr_to_lerobot(zarr: &Path, out: &Path, opts: &ZarrToLeRobot, progress: 
     // info.json lists, which is the order a LeRobot policy concatenates its condition in).
     arrays.sort_by_key(|(name, spec)| (spec.dtype != "video", spec.key == "action", name.clone()));
     let features: Vec<FeatureSpec> = arrays.iter().map(|(_, s)| s.clone()).collect();
-    if let Some((_, s)) = arrays.iter().find(|(_, s)| INDEX_FEATURES.contains(&s.key.as_str())) {
+    if let Some((_, s)) = arrays.iter().find(|(_, s)| INDEX_COLUMNS.contains(&s.key.as_str())) {
         return Err(DatasetError::Field { path: zarr.join("data"), field: s.key.clone(), msg: "collides with a LeRobot index column".into() });
     }
     let mut writer = DatasetWriter::create(out, opts.fps, features, &opts.write)?;
@@ -145,7 +145,7 @@ pub fn lerobot_to_zarr(root: &Path, out: &Path, overwrite: bool) -> Result<PathB
     }
     let mut owned: Vec<(String, Vec<u64>, ColumnData)> = Vec::new();
     for (key, f) in ds.info.features.iter() {
-        if INDEX_FEATURES.contains(&key) {
+        if INDEX_COLUMNS.contains(&key) {
             continue;
         }
         let name = zarr_key(key);

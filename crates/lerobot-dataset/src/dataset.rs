@@ -70,8 +70,8 @@ pub struct LeRobotDataset {
 /// Decoded frames kept by default (about 27 MiB of 96×96 RGB).
 pub const DEFAULT_FRAME_CACHE: usize = 1024;
 
-/// Columns every v3.0 data file has.
-const INDEX_COLUMNS: [&str; 5] = ["timestamp", "frame_index", "episode_index", "index", "task_index"];
+/// Columns every data file has (`timestamp` float32, the others int64), after the features.
+pub const INDEX_COLUMNS: [&str; 5] = ["timestamp", "frame_index", "episode_index", "index", "task_index"];
 
 impl LeRobotDataset {
     /// Opens the dataset at `root` (a folder with `meta/info.json`).

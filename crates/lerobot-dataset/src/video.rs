@@ -177,6 +177,8 @@ impl VideoFile {
                 groups.push((start, end));
             }
         }
+        // No flush after each sample: that would hand out pictures before later B-frames are in.
+        let opts = openh264::decoder::DecodeOptions::new().flush_after_decode(openh264::decoder::Flush::NoFlush);
         let mut decoded = std::collections::BTreeMap::new();
         for (start, end) in groups {
             let mut dec = openh264::decoder::Decoder::new().map_err(|e| fmt(format!("openh264: {e}")))?;
@@ -184,9 +186,7 @@ impl VideoFile {
             let mut stream = parameter_sets.to_vec();
             for i in start..end {
                 stream.extend(avcc_to_annex_b(&self.bytes[self.samples[i].range.clone()], nal_length_size).map_err(|m| fmt(format!("sample {i}: {m}")))?);
-                // No flush after each sample: that would hand out pictures before later B-frames are in.
-                let opts = openh264::decoder::DecodeOptions::new().flush_after_decode(openh264::decoder::Flush::NoFlush);
-                if let Some(yuv) = dec.decode_with_options(&stream, opts).map_err(|e| fmt(format!("openh264, sample {i}: {e}")))? {
+                if let Some(yuv) = dec.decode_with_options(&stream, opts.clone()).map_err(|e| fmt(format!("openh264, sample {i}: {e}")))? {
                     pictures.push(yuv_to_rgb(&yuv));
                 }
                 stream.clear();

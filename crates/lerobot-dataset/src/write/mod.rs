@@ -27,11 +27,9 @@ use serde_json::{json, Value};
 
 use self::av1::{Av1Options, Av1Writer};
 use self::stats::{FeatureStats, ImageHistogram, StatValue};
+use crate::dataset::INDEX_COLUMNS;
 use crate::error::{DatasetError, Result};
 use crate::table::Values;
-
-/// The columns every v3.0 data file ends with (written by the writer, not given by callers).
-pub const INDEX_FEATURES: [&str; 5] = ["timestamp", "frame_index", "episode_index", "index", "task_index"];
 
 /// A feature to write.
 #[derive(Debug, Clone, PartialEq)]
@@ -53,6 +51,15 @@ impl FeatureSpec {
     fn is_video(&self) -> bool {
         self.dtype == "video"
     }
+}
+
+/// The columns every data file ends with ([`INDEX_COLUMNS`]: written by the writer, not given by
+/// callers), as features: `timestamp` float32, the others int64, each of shape (1,).
+fn index_features() -> Vec<FeatureSpec> {
+    INDEX_COLUMNS
+        .iter()
+        .map(|&k| FeatureSpec { key: k.into(), dtype: if k == "timestamp" { "float32" } else { "int64" }.into(), shape: vec![1], names: Value::Null })
+        .collect()
 }
 
 /// One episode's frames: every non-video feature in `columns` (`length · width` values), every
@@ -119,7 +126,7 @@ impl DatasetWriter {
         let mut seen = std::collections::BTreeSet::new();
         for f in &features {
             let at = format!("features.{}", f.key);
-            if INDEX_FEATURES.contains(&f.key.as_str()) || !seen.insert(f.key.clone()) {
+            if INDEX_COLUMNS.contains(&f.key.as_str()) || !seen.insert(f.key.clone()) {
                 return Err(field(at, "is an index column or repeated".into()));
             }
             match (f.dtype.as_str(), f.shape.as_slice()) {
@@ -140,14 +147,8 @@ impl DatasetWriter {
             std::fs::create_dir_all(&dir).map_err(|source| DatasetError::Io { path: dir.clone(), source })?;
             videos.insert(f.key.clone(), Av1Writer::create(&dir.join("file-000.mp4"), f.shape[1], f.shape[0], fps, &opts.video)?);
         }
-        let mut columns = BTreeMap::new();
-        for f in features.iter().filter(|f| !f.is_video()) {
-            columns.insert(f.key.clone(), empty_like(&f.dtype));
-        }
-        columns.insert("timestamp".into(), Values::F32(vec![]));
-        for k in &INDEX_FEATURES[1..] {
-            columns.insert((*k).into(), Values::I64(vec![]));
-        }
+        let index = index_features();
+        let columns = features.iter().filter(|f| !f.is_video()).chain(&index).map(|f| (f.key.clone(), empty_like(&f.dtype))).collect();
         Ok(Self { root: root.to_path_buf(), partial, overwrite: opts.overwrite, fps, features, columns, videos, histograms: BTreeMap::new(), tasks: vec![], episodes: vec![] })
     }
 
@@ -166,17 +167,17 @@ impl DatasetWriter {
         let bad = |field: &str, msg: String| DatasetError::Field { path: self.partial.join("data"), field: field.to_string(), msg: format!("episode {index}: {msg}") };
         let mut length: Option<usize> = None;
         for f in &self.features {
-            let n = if f.is_video() {
-                let fr = ep.frames.get(&f.key).ok_or_else(|| bad(&f.key, "camera frames missing".into()))?;
-                fr.len() / (f.width()).max(1)
+            // Values given for the feature (bytes, for a camera).
+            let total = if f.is_video() {
+                ep.frames.get(&f.key).ok_or_else(|| bad(&f.key, "camera frames missing".into()))?.len()
             } else {
                 let v = ep.columns.get(&f.key).ok_or_else(|| bad(&f.key, "values missing".into()))?;
                 if v.dtype() != f.dtype {
                     return Err(bad(&f.key, format!("values are {}, the feature is {}", v.dtype(), f.dtype)));
                 }
-                v.len() / f.width()
+                v.len()
             };
-            let total = if f.is_video() { ep.frames[&f.key].len() } else { ep.columns[&f.key].len() };
+            let n = total / f.width();
             if total != n * f.width() || length.is_some_and(|l| l != n) {
                 return Err(bad(&f.key, format!("{total} values is not {} frames of {} (shape {:?})", length.unwrap_or(n), f.width(), f.shape)));
             }
@@ -260,20 +261,13 @@ impl DatasetWriter {
         // data/chunk-000/file-000.parquet
         let mut data_cols = Vec::new();
         let mut hf = serde_json::Map::new();
-        let non_video: Vec<(String, String, Vec<usize>)> = self
-            .features
-            .iter()
-            .filter(|f| !f.is_video())
-            .map(|f| (f.key.clone(), f.dtype.clone(), f.shape.clone()))
-            .chain([("timestamp".into(), "float32".into(), vec![1])])
-            .chain(INDEX_FEATURES[1..].iter().map(|k| ((*k).into(), "int64".into(), vec![1])))
-            .collect();
-        for (key, dtype, shape) in &non_video {
-            let scalar = shape.as_slice() == [1];
-            let width: usize = shape.iter().product();
-            data_cols.push((key.clone(), tables::values_array(&self.columns[key], width, scalar)));
-            let value = json!({"dtype": dtype, "_type": "Value"});
-            hf.insert(key.clone(), if scalar { value } else { json!({"feature": value, "length": width, "_type": "List"}) });
+        let index = index_features();
+        let non_video: Vec<&FeatureSpec> = self.features.iter().filter(|f| !f.is_video()).chain(&index).collect();
+        for f in &non_video {
+            let scalar = f.shape.as_slice() == [1];
+            data_cols.push((f.key.clone(), tables::values_array(&self.columns[&f.key], f.width(), scalar)));
+            let value = json!({"dtype": f.dtype, "_type": "Value"});
+            hf.insert(f.key.clone(), if scalar { value } else { json!({"feature": value, "length": f.width(), "_type": "List"}) });
         }
         let hf_meta = json!({"info": {"features": hf}}).to_string();
         tables::write_parquet(&data_dir.join("file-000.parquet"), data_cols, Some(("huggingface", hf_meta)))?;
@@ -328,9 +322,8 @@ impl DatasetWriter {
 
         // meta/stats.json: over all frames.
         let mut all_stats = serde_json::Map::new();
-        for (key, _, shape) in &non_video {
-            let width: usize = shape.iter().product();
-            all_stats.insert(key.clone(), FeatureStats::of_rows(&self.columns[key].clone().into_f64(), width).to_json());
+        for f in &non_video {
+            all_stats.insert(f.key.clone(), FeatureStats::of_rows(&self.columns[&f.key].clone().into_f64(), f.width()).to_json());
         }
         for (key, h) in &self.histograms {
             all_stats.insert(key.clone(), FeatureStats::of_image_histogram(h, total).to_json());
@@ -339,7 +332,7 @@ impl DatasetWriter {
 
         // meta/info.json
         let mut features = serde_json::Map::new();
-        for f in &self.features {
+        for f in self.features.iter().chain(&index) {
             let mut v = json!({"dtype": f.dtype, "shape": f.shape, "names": f.names});
             if f.is_video() {
                 v["info"] = json!({
@@ -348,10 +341,6 @@ impl DatasetWriter {
                 });
             }
             features.insert(f.key.clone(), v);
-        }
-        features.insert("timestamp".into(), json!({"dtype": "float32", "shape": [1], "names": null}));
-        for k in &INDEX_FEATURES[1..] {
-            features.insert((*k).into(), json!({"dtype": "int64", "shape": [1], "names": null}));
         }
         let has_video = self.features.iter().any(FeatureSpec::is_video);
         let info = json!({
