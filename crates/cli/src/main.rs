@@ -134,7 +134,8 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// How many trailing observation features are the robot state (observation.state); the
-        /// rest become observation.environment_state. Default: 2 for keypoint Push-T.
+        /// rest become observation.environment_state. Default: 2 for keypoint Push-T, all of them
+        /// for an image policy (whose cameras become observation.image / observation.images.NAME).
         #[arg(long)]
         state_dims: Option<usize>,
         /// Export the raw weights even if the run kept EMA weights.
@@ -763,13 +764,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let opts = diffpolicy::interop::ExportOptions { state_dims };
             let s = diffpolicy::interop::export_lerobot(&policy, &cfg, &out, &opts)
                 .with_context(|| format!("exporting {} as a LeRobot pretrained_model", checkpoint.display()))?;
-            println!(
-                "wrote {} ({} tensors; observation.state = the last {} observation features, observation.environment_state = the first {})",
-                s.dir.display(),
-                s.tensors,
-                s.state_dims,
-                s.env_dims
-            );
+            let env = if s.env_dims > 0 { format!(", observation.environment_state = the first {}", s.env_dims) } else { String::new() };
+            let cams = if s.cameras.is_empty() { String::new() } else { format!(", cameras {}", s.cameras.join(", ")) };
+            println!("wrote {} ({} tensors; observation.state = the last {} observation features{env}{cams})", s.dir.display(), s.tensors, s.state_dims);
         }
         Command::Serve(args) => serve(args)?,
         Command::Predict { checkpoint, input, output, seed, inference_steps } => {

@@ -103,3 +103,144 @@ fn export_reads_back_to_the_same_actions_with_the_fixtures_layout() {
     let err = export_lerobot(&policy, &cfg, &dir.path().join("bc-out"), &ExportOptions::default()).err().unwrap();
     assert!(format!("{err:#}").contains("bc_mse"), "{err:#}");
 }
+
+/// The actions of `policy` and of its LeRobot export from the same raw windows and replayed noise.
+fn both_ways(
+    policy: &diffpolicy::policy::Policy,
+    exported: &Path,
+    obs: &Tensor,
+    images: &Tensor,
+    lerobot_in: BTreeMap<String, Tensor>,
+    steps: usize,
+) -> (Tensor, Tensor) {
+    use diffpolicy::diffusion::ReplayNoise;
+    let b = obs.size()[0];
+    let noise: Vec<Tensor> = {
+        let _rng = diffpolicy::torch_rng_lock();
+        tch::manual_seed(21);
+        (0..=steps).map(|_| Tensor::randn([b, 16, 2], (Kind::Float, Device::Cpu))).collect()
+    };
+    let replay = |n: &[Tensor]| ReplayNoise::new(n.iter().map(Tensor::shallow_clone).collect());
+    let ours = tch::no_grad(|| policy.predict_action(obs, Some(images), steps, &mut replay(&noise))).unwrap().action;
+    let loaded = diffpolicy::interop::LoadedPolicy::load(exported, Device::Cpu, None).unwrap();
+    assert_eq!(loaded.spec().num_inference_steps, steps);
+    let theirs = loaded.predict(&lerobot_in, &mut replay(&noise)).unwrap().action;
+    (ours, theirs)
+}
+
+fn assert_close(a: &Tensor, b: &Tensor, what: &str) {
+    assert_eq!(a.size(), b.size(), "{what}");
+    let scale = a.abs().max().double_value(&[]);
+    let err = (a - b).abs().max().double_value(&[]);
+    assert!(err <= 1e-5 * scale, "{what}: exported policy differs by {err} (actions up to {scale})");
+}
+
+/// A trained image Push-T policy exports to exactly the fixture's files, weight keys, statistics
+/// keys and config fields (the fixture is a LeRobot image policy), and reads back to its actions.
+#[test]
+fn an_image_policy_exports_to_the_fixtures_layout_and_reads_back_to_the_same_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = train(
+        "pusht-image-cpu",
+        &["train.steps=3", "train.batch_size=4", "train.max_train_episodes=2", "policy.unet.down_dims=[8, 16, 32]", "eval.num_inference_steps=4"],
+        &dir.path().join("run"),
+    );
+    let (policy, cfg, _) = saved::load_policy(&ckpt, true).unwrap();
+    let out = dir.path().join("pretrained_model");
+    let summary = export_lerobot(&policy, &cfg, &out, &ExportOptions::default()).unwrap();
+    assert_eq!((summary.state_dims, summary.env_dims, summary.cameras.clone()), (2, 0, vec!["observation.image".to_string()]));
+
+    let fixture = diffpolicy::fixtures::fixture("lerobot_diffusion_small").unwrap().join("pretrained_model");
+    for file in ["model.safetensors", "policy_preprocessor_step_3_normalizer_processor.safetensors", "policy_postprocessor_step_0_unnormalizer_processor.safetensors"] {
+        assert_eq!(keys_of(&out.join(file)), keys_of(&fixture.join(file)), "{file}: the fixture's keys");
+    }
+    assert_eq!(json_keys(&out.join("config.json")), json_keys(&fixture.join("config.json")));
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    let want: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture.join("config.json")).unwrap()).unwrap();
+    for field in ["input_features", "output_features", "normalization_mapping", "crop_shape", "crop_is_random", "use_group_norm", "spatial_softmax_num_keypoints"] {
+        assert_eq!(config[field], want[field], "config.json `{field}`");
+    }
+    let stats = diffpolicy::nn::read_safetensors(&out.join("policy_preprocessor_step_3_normalizer_processor.safetensors")).unwrap();
+    assert!(stats["observation.image.mean"].equal(&Tensor::full([3, 1, 1], 0.5, (Kind::Float, Device::Cpu))));
+
+    let (obs, images) = {
+        let _rng = diffpolicy::torch_rng_lock();
+        tch::manual_seed(8);
+        (Tensor::rand([2, 2, 2], (Kind::Float, Device::Cpu)) * 400.0 + 50.0, Tensor::rand([2, 2, 1, 3, 96, 96], (Kind::Float, Device::Cpu)))
+    };
+    let lerobot_in = BTreeMap::from([("observation.state".to_string(), obs.shallow_clone()), ("observation.image".to_string(), images.squeeze_dim(2))]);
+    let (a, b) = both_ways(&policy, &out, &obs, &images, lerobot_in, 4);
+    assert_close(&a, &b, "image Push-T");
+}
+
+/// Two cameras with their own BatchNorm encoders, diffusion_policy's images-first condition and
+/// an observation split into environment state and state: the export reorders the condition to
+/// LeRobot's [state ‖ cameras ‖ env] and computes the same actions.
+#[test]
+fn a_two_camera_images_first_policy_exports_with_the_condition_reordered() {
+    use diffpolicy::data::normalizer::LinearNormalizer;
+    use diffpolicy::policy::Policy;
+    let cfg = RunConfig::preset("pusht-image-cpu")
+        .unwrap()
+        .with_overrides(&[
+            "task.name=\"lerobot\"",
+            "policy.image.cameras=[\"front\", \"wrist\"]",
+            "policy.image.separate_encoder_per_camera=true",
+            "policy.image.images_first=true",
+            "policy.image.encoder.norm=\"batch_norm\"",
+            "policy.image.encoder.crop_is_random=false",
+            "policy.unet.down_dims=[8, 16, 32]",
+            "policy.unet.diffusion_step_embed_dim=16",
+            "policy.scheduler.sampler=\"ddim\"",
+            "eval.num_inference_steps=3",
+        ].map(String::from))
+        .unwrap();
+    let (obs_data, act_data): (Vec<f32>, Vec<f32>) = ((0..400).map(|i| (i * 37 % 101) as f32).collect(), (0..200).map(|i| (i * 13 % 51) as f32 * 3.0).collect());
+    let normalizer = LinearNormalizer::fit_fields(&[("obs", &obs_data, 4), ("action", &act_data, 2)]).unwrap();
+    let mut policy = {
+        let _rng = diffpolicy::torch_rng_lock();
+        tch::manual_seed(4);
+        Policy::new(&cfg.policy, 4, 2, normalizer, Device::Cpu).unwrap()
+    };
+    // Non-trivial BatchNorm statistics, so that exporting them is checked too.
+    tch::no_grad(|| {
+        for (name, mut t) in policy.vs_mut().variables() {
+            if name.ends_with("running_var") {
+                let _ = t.copy_(&(t.rand_like() + 0.5));
+            } else if name.ends_with("running_mean") {
+                let _ = t.copy_(&(t.randn_like() * 0.1));
+            }
+        }
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("pretrained_model");
+    let summary = export_lerobot(&policy, &cfg, &out, &ExportOptions { state_dims: Some(2) }).unwrap();
+    assert_eq!(summary.cameras, vec!["observation.images.front".to_string(), "observation.images.wrist".to_string()]);
+    assert_eq!(summary.env_dims, 2);
+    let keys = keys_of(&out.join("model.safetensors"));
+    assert!(keys.contains("diffusion.rgb_encoder.1.backbone.1.running_var") && keys.contains("diffusion.rgb_encoder.0.backbone.1.num_batches_tracked"));
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    assert_eq!((config["use_group_norm"].clone(), config["use_separate_rgb_encoder_per_camera"].clone()), (false.into(), true.into()));
+
+    let (obs, images) = {
+        let _rng = diffpolicy::torch_rng_lock();
+        tch::manual_seed(9);
+        (Tensor::rand([3, 2, 4], (Kind::Float, Device::Cpu)) * 100.0, Tensor::rand([3, 2, 2, 3, 96, 96], (Kind::Float, Device::Cpu)))
+    };
+    let lerobot_in = BTreeMap::from([
+        ("observation.state".to_string(), obs.narrow(2, 2, 2).contiguous()),
+        ("observation.environment_state".to_string(), obs.narrow(2, 0, 2).contiguous()),
+        ("observation.images.front".to_string(), images.select(2, 0)),
+        ("observation.images.wrist".to_string(), images.select(2, 1)),
+    ]);
+    let copy = |m: &BTreeMap<String, Tensor>| m.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect::<BTreeMap<_, _>>();
+    let (a, b) = both_ways(&policy, &out, &obs, &images, copy(&lerobot_in), 3);
+    assert_close(&a, &b, "two cameras, images first");
+    // The cameras are not interchangeable: swapped inputs give other actions (the test can fail).
+    let mut swapped = lerobot_in;
+    let front = swapped.remove("observation.images.front").unwrap();
+    let wrist = swapped.insert("observation.images.wrist".to_string(), front).unwrap();
+    swapped.insert("observation.images.front".to_string(), wrist);
+    let (_, c) = both_ways(&policy, &out, &obs, &images, swapped, 3);
+    assert!((&a - &c).abs().max().double_value(&[]) > 1e-4, "swapping the cameras must change the actions");
+}

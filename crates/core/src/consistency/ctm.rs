@@ -103,15 +103,29 @@ impl StudentSamplingConfig {
 /// σ of the wrong size, the network failing or returning another shape, or a libtorch error.
 pub fn jump(k: &Karras, net: &mut StudentNetwork, x: &Tensor, t: &Tensor, s: &Tensor, clamp: bool) -> anyhow::Result<Tensor> {
     let (tb, sb) = (per_batch(t, x)?, per_batch(s, x)?);
+    let g = denoiser(k, net, x, &tb, &sb)?;
+    let ratio = per_sample(&sb.f_div(&tb)?, x)?;
+    let out = x.f_mul(&ratio)?.f_add(&g.f_mul(&ratio.f_neg()?.f_add_scalar(1.0)?)?)?;
+    Ok(if clamp { out.f_clamp(-1.0, 1.0)? } else { out })
+}
+
+/// The student's denoiser output g(x, t, s) = c_skip(t)·x + c_out(t)·F(c_in(t)·x, c_noise(t),
+/// c_noise(s)) (see the [module docs](self)); g(x, t, t) is CTM's denoiser D_θ(x, t), the
+/// student's estimate of E[x₀ | x_t], which CTM's own DSM loss trains.
+///
+/// # Shapes
+/// - `x`: (B, T, D); `t`, `s`: (B,), (1,) or 0-d; returns (B, T, D).
+///
+/// # Errors
+/// σ of the wrong size, the network failing or returning another shape, or a libtorch error.
+pub fn denoiser(k: &Karras, net: &mut StudentNetwork, x: &Tensor, t: &Tensor, s: &Tensor) -> anyhow::Result<Tensor> {
+    let (tb, sb) = (per_batch(t, x)?, per_batch(s, x)?);
     let c = k.scalings(&tb)?;
     let f = net(&x.f_mul(&per_sample(&c.c_in, x)?)?, &time_input(&tb)?, &time_input(&sb)?)?;
     if f.size() != x.size() {
         anyhow::bail!("the student network returned shape {:?} for an input of shape {:?}", f.size(), x.size());
     }
-    let g = f.f_mul(&per_sample(&c.c_out, x)?)?.f_add(&x.f_mul(&per_sample(&c.c_skip, x)?)?)?;
-    let ratio = per_sample(&sb.f_div(&tb)?, x)?;
-    let out = x.f_mul(&ratio)?.f_add(&g.f_mul(&ratio.f_neg()?.f_add_scalar(1.0)?)?)?;
-    Ok(if clamp { out.f_clamp(-1.0, 1.0)? } else { out })
+    Ok(f.f_mul(&per_sample(&c.c_out, x)?)?.f_add(&x.f_mul(&per_sample(&c.c_skip, x)?)?)?)
 }
 
 /// A (1,) tensor holding σ, for the given batch's device.

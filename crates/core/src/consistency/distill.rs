@@ -25,11 +25,15 @@
 //!   fractional grid position σ = (σ_max^{1/ρ} + ξ·(σ_min^{1/ρ} − σ_max^{1/ρ}))^ρ (σ ∈ [≈0.76, 80]),
 //!   and half (⌊B/2⌋) log-normal; L_dsm = mean λ(σ)·ℓ(G_θ(x₀ + σε, σ, σ_min), x₀) with Karras
 //!   weights λ.
+//!   **Option** (`dsm_target = "denoiser"`): CTM's own DSM (Kim et al. 2024, §4), which trains the
+//!   student's denoiser at s = t instead, L_dsm = mean λ(σ)·ℓ(g_θ(x₀ + σε, σ, σ), x₀), and leaves
+//!   the jumps to σ_min to L_ctm. The reference's DSM (`"jump"`, the default) pulls the one-step
+//!   jump G(x, σ_max, σ_min) towards E[x₀ | x], the mean of the action modes.
 //! - **Total**: L = α·L_ctm + β·L_dsm, α = β = 1.
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use super::ctm::{jump, sigma_min_like};
+use super::ctm::{denoiser, jump, sigma_min_like};
 use super::edm::{add_noise, heun_step, Karras};
 use super::loss::pseudo_huber;
 use super::{Network, StudentNetwork};
@@ -51,11 +55,25 @@ pub struct DistillConfig {
     /// (default true, as CTM). false reproduces the reference, whose `torch.no_grad()` around
     /// that mapping makes L_ctm a constant (see the [module docs](self)).
     pub ctm_gradient: bool,
+    /// What L_dsm trains: the jump to σ_min (`"jump"`, the reference's, default) or the denoiser
+    /// at s = t (`"denoiser"`, CTM's); see the [module docs](self).
+    pub dsm_target: DsmTarget,
+}
+
+/// The output the DSM loss compares with x₀ (see the [module docs](self)).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DsmTarget {
+    /// G_θ(x_σ, σ, σ_min), as the reference's `compute_loss`.
+    #[default]
+    Jump,
+    /// g_θ(x_σ, σ, σ), CTM's denoiser.
+    Denoiser,
 }
 
 impl Default for DistillConfig {
     fn default() -> Self {
-        Self { ode_steps_max: 1, ctm_weight: 1.0, dsm_weight: 1.0, dsm_xi_max: 0.7, ctm_gradient: true }
+        Self { ode_steps_max: 1, ctm_weight: 1.0, dsm_weight: 1.0, dsm_xi_max: 0.7, ctm_gradient: true, dsm_target: DsmTarget::Jump }
     }
 }
 
@@ -197,13 +215,24 @@ pub fn sample_dsm_sigmas(k: &Karras, xi_max: f64, batch: i64, device: Device) ->
     Ok(Tensor::f_cat(&[grid, log_normal], 0)?)
 }
 
-/// The DSM loss at given σ and ε: mean λ(σ)·ℓ(G(x₀ + σε, σ, σ_min), x₀).
+/// The DSM loss at given σ and ε: mean λ(σ)·ℓ(G(x₀ + σε, σ, σ_min), x₀), or with
+/// [`DsmTarget::Denoiser`] mean λ(σ)·ℓ(g(x₀ + σε, σ, σ), x₀).
 ///
 /// # Shapes
 /// - `x0`, `noise`: (B, T, D); `sigma`: (B,); returns a 0-d tensor.
-pub fn dsm_loss_at(k: &Karras, student: &mut StudentNetwork, x0: &Tensor, sigma: &Tensor, noise: &Tensor) -> anyhow::Result<Tensor> {
-    let s_min = sigma_min_like(k, sigma)?;
-    let pred = jump(k, student, &add_noise(x0, sigma, noise)?, sigma, &s_min, false)?;
+pub fn dsm_loss_at(
+    k: &Karras,
+    target: DsmTarget,
+    student: &mut StudentNetwork,
+    x0: &Tensor,
+    sigma: &Tensor,
+    noise: &Tensor,
+) -> anyhow::Result<Tensor> {
+    let x = add_noise(x0, sigma, noise)?;
+    let pred = match target {
+        DsmTarget::Jump => jump(k, student, &x, sigma, &sigma_min_like(k, sigma)?, false)?,
+        DsmTarget::Denoiser => denoiser(k, student, &x, sigma, sigma)?,
+    };
     let weights = k.karras_weights(&sigma.f_to_kind(Kind::Float)?)?;
     pseudo_huber(&pred, x0, k.huber_delta(x0), Some(&weights))
 }
@@ -238,7 +267,7 @@ pub fn distill_losses(k: &Karras, cfg: &DistillConfig, nets: &mut DistillNets, x
     let dsm = if cfg.dsm_weight > 0.0 {
         let sigma = sample_dsm_sigmas(k, cfg.dsm_xi_max, b, x0.device())?;
         let noise = x0.f_randn_like()?;
-        dsm_loss_at(k, &mut *nets.student, x0, &sigma, &noise)?
+        dsm_loss_at(k, cfg.dsm_target, &mut *nets.student, x0, &sigma, &noise)?
     } else {
         zero()?
     };
@@ -303,10 +332,13 @@ mod tests {
         // The exact jump to σ_min keeps σ_min·ε of the noise, which DSM's target x₀ does not:
         // pred − x₀ = σ_min·ε, so L_dsm = mean λ(σ)·(√((σ_min ε)⁴ + δ²) − δ).
         let sigma = Tensor::from_slice(&[0.05f32, 1.0, 60.0]);
-        let l = dsm_loss_at(&k, &mut student, &x0, &sigma, &noise).unwrap().double_value(&[]);
+        let l = dsm_loss_at(&k, DsmTarget::Jump, &mut student, &x0, &sigma, &noise).unwrap().double_value(&[]);
         let want = pseudo_huber(&(&noise * 0.02), &noise.zeros_like(), k.huber_delta(&x0), Some(&k.karras_weights(&sigma).unwrap()));
         let want = want.unwrap().double_value(&[]);
         assert!((l - want).abs() < 1e-4 * want, "{l} vs {want}");
+        // CTM's DSM compares the exact denoiser g = x₀ itself: no residual at all.
+        let l = dsm_loss_at(&k, DsmTarget::Denoiser, &mut student, &x0, &sigma, &noise).unwrap().double_value(&[]);
+        assert!(l < 1e-9, "{l}");
     }
 
     #[test]
@@ -368,7 +400,10 @@ mod tests {
         assert_eq!(l.ctm.double_value(&[]), 0.0);
         assert!(distill_losses(&k, &DistillConfig { ode_steps_max: 0, ..cfg }, &mut nets, &x0).is_err());
         let back: DistillConfig = toml::from_str("dsm_xi_max = 0.5").unwrap();
-        assert_eq!((back.ode_steps_max, back.dsm_xi_max), (1, 0.5));
+        assert_eq!((back.ode_steps_max, back.dsm_xi_max, back.dsm_target), (1, 0.5, DsmTarget::Jump));
+        let ctm: DistillConfig = toml::from_str("dsm_target = \"denoiser\"").unwrap();
+        assert_eq!(ctm.dsm_target, DsmTarget::Denoiser);
+        assert!(toml::from_str::<DistillConfig>("dsm_target = \"x0\"").is_err());
         assert!(toml::from_str::<DistillConfig>("ode_steps = 2").is_err());
     }
 }

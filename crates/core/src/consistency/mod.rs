@@ -32,7 +32,7 @@ pub(crate) mod testing;
 pub mod warm_start;
 
 pub use ctm::{ChainTimes, StudentSamplingConfig};
-pub use distill::{CtmBins, DistillConfig, DistillLosses, DistillNets};
+pub use distill::{CtmBins, DistillConfig, DistillLosses, DistillNets, DsmTarget};
 pub use edm::{Karras, KarrasConfig, Scaling, Scalings};
 pub use loss::{ict_delta, pseudo_huber};
 pub use warm_start::student_state_from_teacher;

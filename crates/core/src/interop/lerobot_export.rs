@@ -4,25 +4,36 @@
 //! [`LeRobotDiffusion`](super::LeRobotDiffusion) loader, runs it.
 //!
 //! Written files:
-//! - `config.json`: the windows, the U-Net, the scheduler and the optimizer of our config under
-//!   LeRobot's `DiffusionConfig` field names, in the fixture's field order;
+//! - `config.json`: the windows, the U-Net, the image encoder, the scheduler and the optimizer of
+//!   our config under LeRobot's `DiffusionConfig` field names, in the fixture's field order;
 //! - `model.safetensors`: the U-Net (EMA weights where the run kept them) under
-//!   `diffusion.unet.*`, renamed by [`unet_key_to_lerobot`];
+//!   `diffusion.unet.*`, renamed by [`unet_key_to_lerobot`], and a visuomotor policy's image
+//!   encoder(s) under `diffusion.rgb_encoder.*` (or `diffusion.rgb_encoder.{i}.*`, one per
+//!   camera), whose names below that are already LeRobot's;
 //! - `policy_preprocessor.json` + `policy_preprocessor_step_3_normalizer_processor.safetensors`
 //!   and `policy_postprocessor.json` + `policy_postprocessor_step_0_unnormalizer_processor.safetensors`:
-//!   MIN_MAX statistics (`<feature>.min`, `<feature>.max`) with eps 1e-8.
+//!   MIN_MAX statistics (`<feature>.min`, `<feature>.max`), and for each camera MEAN_STD
+//!   statistics mean = std = 0.5 per channel, with eps 1e-8.
 //!
 //! **Features.** LeRobot's diffusion policy needs an `observation.state` and at least one camera
-//! or an `observation.environment_state`. A low-dim observation vector of D features is split:
-//! its last S features become `observation.state` (S = 2 for keypoint Push-T: the agent
-//! position after the 18 keypoint coordinates) and the first D − S
-//! `observation.environment_state`, min-max normalized (`normalization_mapping.ENV`).
+//! or an `observation.environment_state`. Our observation vector of D features is split: its
+//! last S features become `observation.state` and the first D − S
+//! `observation.environment_state`, min-max normalized (`normalization_mapping.ENV`). For a
+//! low-dim policy S defaults to 2 on keypoint Push-T (the agent position after the 18 keypoint
+//! coordinates); for a visuomotor policy S defaults to D (the whole vector is the state). Camera
+//! `image` becomes `observation.image`, a camera already named `observation.*` keeps its name,
+//! and any other camera `NAME` becomes `observation.images.NAME`, in our camera order.
 //!
-//! **The condition.** LeRobot concatenates each step as [state ‖ env], where our vector is
-//! [env ‖ state]; the columns of every FiLM `cond_encoder.1.weight` that read the observation
-//! are permuted to match, so the exported network computes exactly the same function:
-//! cond = [emb(k) ‖ step₀ ‖ step₁ ‖ …], and within step j the columns j·D + (D − S .. D) move in
-//! front of j·D + (0 .. D − S).
+//! **The condition.** LeRobot concatenates each step as [state ‖ cameras ‖ env], where ours is
+//! [env ‖ state ‖ cameras] (or [cameras ‖ env ‖ state] with `policy.image.images_first`,
+//! diffusion_policy's order); the columns of every FiLM `cond_encoder.1.weight` that read the
+//! observation are permuted to match, so the exported network computes exactly the same
+//! function: cond = [emb(k) ‖ step₀ ‖ step₁ ‖ …], each step's columns reordered.
+//!
+//! **Images.** Ours maps a frame x ∈ [0, 1] to 2x − 1; LeRobot's MEAN_STD with mean = std = 0.5
+//! maps it to (x − 0.5)/(0.5 + 1e-8), the same up to a relative 2·10⁻⁸. The crop, GroupNorm or
+//! (frozen) BatchNorm and keypoint count are written as LeRobot's fields; colour jitter is a
+//! training-time augmentation and is not part of the policy.
 //!
 //! **Normalization.** Ours maps x to 2(x − min)/(max − min) − 1 as LeRobot's MIN_MAX; the two
 //! differ only for a feature whose range is below 1e-4 (diffusion_policy's range_eps sends it to
@@ -36,7 +47,7 @@ use tch::Tensor;
 use super::lerobot::{unet_key_to_lerobot, ACTION_KEY, CONFIG_FILE, ENV_STATE_KEY, MODEL_FILE, STATE_KEY};
 use crate::config::{NoiseNetKind, PolicyKind, RunConfig};
 use crate::diffusion::{BetaSchedule, PredictionType, SamplerKind};
-use crate::nn::save_safetensors_atomic;
+use crate::nn::{save_safetensors_atomic, ResNetNorm};
 use crate::policy::Policy;
 
 /// The preprocessor's normalizer statistics file (step 3, as LeRobot's pipeline numbers it).
@@ -60,7 +71,20 @@ pub struct ExportSummary {
     pub dir: PathBuf,
     pub state_dims: usize,
     pub env_dims: usize,
+    /// The LeRobot keys of the cameras, in condition order (empty for a low-dim policy).
+    pub cameras: Vec<String>,
     pub tensors: usize,
+}
+
+/// The LeRobot feature key of our camera `name` (see the [module docs](self)).
+pub fn lerobot_camera_key(name: &str) -> String {
+    if name.starts_with("observation.") {
+        name.to_string()
+    } else if name == "image" {
+        "observation.image".to_string()
+    } else {
+        format!("observation.images.{name}")
+    }
 }
 
 /// Writes `policy` (loaded from a checkpoint with config `cfg`) as a LeRobot `pretrained_model/`
@@ -68,9 +92,9 @@ pub struct ExportSummary {
 /// is renamed into place, so a failure leaves nothing half-written.
 ///
 /// # Errors
-/// A policy LeRobot's diffusion policy cannot express (not a U-Net diffusion policy, an image
-/// task, a sampler setting it lacks, degenerate normalizer ranges), bad `state_dims`, an
-/// existing `out`, or an I/O error.
+/// A policy LeRobot's diffusion policy cannot express (not a U-Net diffusion policy, a
+/// point-cloud policy, a sampler setting it lacks, degenerate normalizer ranges, cameras whose
+/// LeRobot keys collide), bad `state_dims`, an existing `out`, or an I/O error.
 pub fn export_lerobot(policy: &Policy, cfg: &RunConfig, out: &Path, opts: &ExportOptions) -> anyhow::Result<ExportSummary> {
     let p = &policy.cfg;
     anyhow::ensure!(
@@ -79,19 +103,33 @@ pub fn export_lerobot(policy: &Policy, cfg: &RunConfig, out: &Path, opts: &Expor
         p.kind.name(),
         if p.network == NoiseNetKind::Transformer { " on the transformer" } else { "" }
     );
+    anyhow::ensure!(p.point_cloud.is_none(), "policy.point_cloud: LeRobot's diffusion policy has no point-cloud encoder (DP3)");
+    let image = policy.image_config();
     let d = policy.obs_dim;
     let s = match opts.state_dims {
         Some(s) => s,
+        None if image.is_some() => d,
         None if cfg.task.name == "pusht_lowdim" => 2,
         None => anyhow::bail!(
             "task `{}`: say how many trailing observation features are the robot state (--state-dims); LeRobot needs them apart from the environment state",
             cfg.task.name
         ),
     };
-    anyhow::ensure!(
-        (1..d).contains(&s),
-        "--state-dims {s}: must leave at least one of the {d} observation features for observation.environment_state (LeRobot's diffusion policy needs a camera or the environment state)"
-    );
+    if image.is_some() {
+        anyhow::ensure!((1..=d).contains(&s), "--state-dims {s}: must be between 1 and the {d} observation features");
+    } else {
+        anyhow::ensure!(
+            (1..d).contains(&s),
+            "--state-dims {s}: must leave at least one of the {d} observation features for observation.environment_state (LeRobot's diffusion policy needs a camera or the environment state)"
+        );
+    }
+    let cameras: Vec<String> = image.map_or(Vec::new(), |i| i.cameras.iter().map(|c| lerobot_camera_key(c)).collect());
+    for (i, c) in cameras.iter().enumerate() {
+        anyhow::ensure!(
+            !cameras[..i].contains(c) && c != STATE_KEY && c != ENV_STATE_KEY && c != ACTION_KEY,
+            "policy.image.cameras: two cameras, or a camera and a state feature, become the same LeRobot key `{c}`"
+        );
+    }
     anyhow::ensure!(!out.exists(), "{} already exists; export writes a new folder", out.display());
     let sc = &p.scheduler;
     anyhow::ensure!(sc.eta == 0.0, "policy.scheduler.eta = {}: LeRobot's DDIM runs with eta 0", sc.eta);
@@ -107,46 +145,64 @@ pub fn export_lerobot(policy: &Policy, cfg: &RunConfig, out: &Path, opts: &Expor
 
     // The weights, renamed and with the observation columns of the FiLM weights permuted.
     let dsed = p.unet.diffusion_step_embed_dim;
-    let mut cols: Vec<i64> = (0..dsed).collect();
-    for j in 0..to {
-        let base = dsed + (j * d) as i64;
-        cols.extend((env..d).map(|c| base + c as i64));
-        cols.extend((0..env).map(|c| base + c as i64));
-    }
-    let cols = Tensor::from_slice(&cols);
+    let cols = Tensor::from_slice(&condition_columns(dsed, to, d, env, image.map_or(0, |i| i.feature_dim() as usize), image.is_some_and(|i| i.images_first)));
     let mut weights: Vec<(String, Tensor)> = Vec::new();
     let mut vars: Vec<(String, Tensor)> = policy.vs().variables().into_iter().collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     for (name, t) in vars {
-        let key = name.strip_prefix("model.").with_context(|| format!("unexpected parameter `{name}` outside the U-Net"))?;
         let t = t.f_detach()?.f_to_device(tch::Device::Cpu)?;
-        let t = if key.ends_with("cond_encoder.1.weight") { t.f_index_select(1, &cols)?.f_contiguous()? } else { t };
-        weights.push((format!("diffusion.unet.{}", unet_key_to_lerobot(key)), t));
+        if let Some(key) = name.strip_prefix("model.") {
+            let t = if key.ends_with("cond_encoder.1.weight") { t.f_index_select(1, &cols)?.f_contiguous()? } else { t };
+            weights.push((format!("diffusion.unet.{}", unet_key_to_lerobot(key)), t));
+        } else if let Some(key) = name.strip_prefix("obs_encoder.").filter(|k| k.starts_with("rgb_encoder.")) {
+            weights.push((format!("diffusion.{key}"), t));
+        } else {
+            anyhow::bail!("unexpected parameter `{name}` outside the U-Net and the image encoder");
+        }
     }
 
+    let shape = image.map(|i| i.encoder.image_shape.to_vec());
     let features = |withaction: bool| {
-        let mut f = vec![
-            (STATE_KEY, json!({"type": "STATE", "shape": [s]})),
-            (ENV_STATE_KEY, json!({"type": "ENV", "shape": [env]})),
-        ];
+        let mut f = vec![(STATE_KEY.to_string(), json!({"type": "STATE", "shape": [s]}))];
+        f.extend(cameras.iter().map(|c| (c.clone(), json!({"type": "VISUAL", "shape": shape}))));
+        if env > 0 {
+            f.push((ENV_STATE_KEY.to_string(), json!({"type": "ENV", "shape": [env]})));
+        }
         if withaction {
-            f.push((ACTION_KEY, json!({"type": "ACTION", "shape": [policy.action_dim]})));
+            f.push((ACTION_KEY.to_string(), json!({"type": "ACTION", "shape": [policy.action_dim]})));
         }
         f
     };
-    let norm_map = json!({"STATE": "MIN_MAX", "ENV": "MIN_MAX", "ACTION": "MIN_MAX", "VISUAL": "MEAN_STD"});
-    let stats: Vec<(String, Tensor)> = vec![
+    // In the fixture's order; ENV only where there is an environment state.
+    let mut modes = vec![("VISUAL", json!("MEAN_STD")), ("STATE", json!("MIN_MAX"))];
+    if env > 0 {
+        modes.push(("ENV", json!("MIN_MAX")));
+    }
+    modes.push(("ACTION", json!("MIN_MAX")));
+    let norm_map = ordered_value(&modes);
+    let mut stats: Vec<(String, Tensor)> = vec![
         (format!("{ACTION_KEY}.max"), Tensor::from_slice(&act_max)),
         (format!("{ACTION_KEY}.min"), Tensor::from_slice(&act_min)),
-        (format!("{ENV_STATE_KEY}.max"), Tensor::from_slice(&obs_max[..env])),
-        (format!("{ENV_STATE_KEY}.min"), Tensor::from_slice(&obs_min[..env])),
         (format!("{STATE_KEY}.max"), Tensor::from_slice(&obs_max[env..])),
         (format!("{STATE_KEY}.min"), Tensor::from_slice(&obs_min[env..])),
     ];
+    if env > 0 {
+        stats.push((format!("{ENV_STATE_KEY}.max"), Tensor::from_slice(&obs_max[..env])));
+        stats.push((format!("{ENV_STATE_KEY}.min"), Tensor::from_slice(&obs_min[..env])));
+    }
+    if let Some(img) = image {
+        let half = Tensor::f_full([img.encoder.image_shape[0], 1, 1], 0.5, (tch::Kind::Float, tch::Device::Cpu))?;
+        for c in &cameras {
+            stats.push((format!("{c}.mean"), half.shallow_clone()));
+            stats.push((format!("{c}.std"), half.shallow_clone()));
+        }
+    }
+    stats.sort_by(|a, b| a.0.cmp(&b.0));
+    let enc = image.map(|i| (&i.encoder, i.separate_encoder_per_camera));
 
     let config = ordered(&[
         ("n_obs_steps", json!(to)),
-        ("input_features", ordered_value(&features(false))),
+        ("input_features", ordered_value(&borrowed(&features(false)))),
         ("output_features", json!({ACTION_KEY: {"type": "ACTION", "shape": [policy.action_dim]}})),
         ("device", json!("cpu")),
         ("use_amp", json!(false)),
@@ -165,12 +221,13 @@ pub fn export_lerobot(policy: &Policy, cfg: &RunConfig, out: &Path, opts: &Expor
         ("vision_backbone", json!("resnet18")),
         ("resize_shape", Value::Null),
         ("crop_ratio", json!(1.0)),
-        ("crop_shape", json!([84, 84])),
-        ("crop_is_random", json!(true)),
+        // LeRobot's defaults where there is no camera (they are then unused).
+        ("crop_shape", enc.map_or(json!([84, 84]), |(e, _)| json!(e.crop_shape))),
+        ("crop_is_random", json!(enc.is_none_or(|(e, _)| e.crop_is_random))),
         ("pretrained_backbone_weights", Value::Null),
-        ("use_group_norm", json!(true)),
-        ("spatial_softmax_num_keypoints", json!(32)),
-        ("use_separate_rgb_encoder_per_camera", json!(false)),
+        ("use_group_norm", json!(enc.is_none_or(|(e, _)| e.norm == ResNetNorm::GroupNorm))),
+        ("spatial_softmax_num_keypoints", json!(enc.map_or(32, |(e, _)| e.spatial_softmax_num_keypoints))),
+        ("use_separate_rgb_encoder_per_camera", json!(enc.is_some_and(|(_, sep)| sep))),
         ("down_dims", json!(p.unet.down_dims)),
         ("kernel_size", json!(p.unet.kernel_size)),
         ("n_groups", json!(p.unet.n_groups)),
@@ -211,7 +268,7 @@ pub fn export_lerobot(policy: &Policy, cfg: &RunConfig, out: &Path, opts: &Expor
                 json!({"registry_name": "rename_observations_processor", "config": {"rename_map": {}}}),
                 json!({"registry_name": "to_batch_processor", "config": {}}),
                 device_step.clone(),
-                normalizer_step("normalizer_processor", ordered_value(&features(true)), PRE_STATS_FILE),
+                normalizer_step("normalizer_processor", ordered_value(&borrowed(&features(true))), PRE_STATS_FILE),
             ]),
         ),
     ]);
@@ -245,7 +302,27 @@ pub fn export_lerobot(policy: &Policy, cfg: &RunConfig, out: &Path, opts: &Expor
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);
     }
-    Ok(ExportSummary { dir: out.to_path_buf(), state_dims: s, env_dims: env, tensors: weights.len() })
+    Ok(ExportSummary { dir: out.to_path_buf(), state_dims: s, env_dims: env, cameras, tensors: weights.len() })
+}
+
+/// For each column of LeRobot's FiLM condition, the column of ours it reads (see the
+/// [module docs](self)): the dsed step-embedding columns unchanged, then per observation step
+/// our state features env..D, the F camera features, and our environment features 0..env.
+fn condition_columns(dsed: i64, steps: usize, d: usize, env: usize, f: usize, images_first: bool) -> Vec<i64> {
+    let mut cols: Vec<i64> = (0..dsed).collect();
+    for j in 0..steps {
+        let base = dsed as usize + j * (d + f);
+        let (obs_at, cam_at) = if images_first { (base + f, base) } else { (base, base + d) };
+        cols.extend((env..d).map(|c| (obs_at + c) as i64));
+        cols.extend((0..f).map(|c| (cam_at + c) as i64));
+        cols.extend((0..env).map(|c| (obs_at + c) as i64));
+    }
+    cols
+}
+
+/// `(String, Value)` pairs as the `(&str, Value)` pairs [`ordered_value`] takes.
+fn borrowed(pairs: &[(String, Value)]) -> Vec<(&str, Value)> {
+    pairs.iter().map(|(k, v)| (k.as_str(), v.clone())).collect()
 }
 
 /// A field's min and max, refusing ranges LeRobot would normalize differently.
