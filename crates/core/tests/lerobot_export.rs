@@ -32,6 +32,13 @@ fn keys_of(path: &Path) -> BTreeSet<String> {
     diffpolicy::nn::read_safetensors(path).unwrap().into_keys().collect()
 }
 
+/// The fixture's config fields and `type`, which lerobot's `from_pretrained` needs.
+fn fixture_config_keys(fixture: &Path) -> BTreeSet<String> {
+    let mut keys = json_keys(&fixture.join("config.json"));
+    keys.insert("type".into());
+    keys
+}
+
 fn json_keys(path: &Path) -> BTreeSet<String> {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     v.as_object().unwrap().keys().cloned().collect()
@@ -55,7 +62,7 @@ fn export_reads_back_to_the_same_actions_with_the_fixtures_layout() {
             std::fs::read_dir(d).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect()
         };
         assert_eq!(names(&out), names(&fixture));
-        assert_eq!(json_keys(&out.join("config.json")), json_keys(&fixture.join("config.json")));
+        assert_eq!(json_keys(&out.join("config.json")), fixture_config_keys(&fixture));
         let ours = keys_of(&out.join("model.safetensors"));
         let theirs: BTreeSet<String> = keys_of(&fixture.join("model.safetensors")).into_iter().filter(|k| k.starts_with("diffusion.unet.")).collect();
         assert_eq!(ours, theirs, "the U-Net keys of a LeRobot checkpoint with the same down_dims count");
@@ -88,6 +95,10 @@ fn export_reads_back_to_the_same_actions_with_the_fixtures_layout() {
         let scale = a.abs().max().double_value(&[]);
         let err = (&a - &b).abs().max().double_value(&[]);
         assert!(err <= 1e-5 * scale, "{sampler}: exported policy differs by {err} (actions up to {scale})");
+        if sampler == "ddim" {
+            let windows: BTreeMap<String, Tensor> = lerobot_in.iter().filter(|(k, _)| *k != "noise").map(|(k, v)| (k.clone(), v.shallow_clone())).collect();
+            dump_for_lerobot("lowdim-ddim", &out, &windows, &noise, &a);
+        }
 
         // An existing folder is never overwritten.
         let again = export_lerobot(&policy, &cfg, &out, &ExportOptions::default()).err().unwrap();
@@ -106,6 +117,7 @@ fn export_reads_back_to_the_same_actions_with_the_fixtures_layout() {
 
 /// The actions of `policy` and of its LeRobot export from the same raw windows and replayed noise.
 fn both_ways(
+    name: &str,
     policy: &diffpolicy::policy::Policy,
     exported: &Path,
     obs: &Tensor,
@@ -120,12 +132,38 @@ fn both_ways(
         tch::manual_seed(21);
         (0..=steps).map(|_| Tensor::randn([b, 16, 2], (Kind::Float, Device::Cpu))).collect()
     };
-    let replay = |n: &[Tensor]| ReplayNoise::new(n.iter().map(Tensor::shallow_clone).collect());
-    let ours = tch::no_grad(|| policy.predict_action(obs, Some(images), steps, &mut replay(&noise))).unwrap().action;
+    let ours = tch::no_grad(|| policy.predict_action(obs, Some(images), steps, &mut ReplayNoise::new(copies(&noise)))).unwrap().action;
+    let theirs = exported_actions(exported, &lerobot_in, &noise, steps);
+    dump_for_lerobot(name, exported, &lerobot_in, &noise[0], &ours);
+    (ours, theirs)
+}
+
+fn copies(noise: &[Tensor]) -> Vec<Tensor> {
+    noise.iter().map(Tensor::shallow_clone).collect()
+}
+
+/// The actions of the exported folder, through our LeRobot loader.
+fn exported_actions(exported: &Path, lerobot_in: &BTreeMap<String, Tensor>, noise: &[Tensor], steps: usize) -> Tensor {
     let loaded = diffpolicy::interop::LoadedPolicy::load(exported, Device::Cpu, None).unwrap();
     assert_eq!(loaded.spec().num_inference_steps, steps);
-    let theirs = loaded.predict(&lerobot_in, &mut replay(&noise)).unwrap().action;
-    (ours, theirs)
+    loaded.predict(lerobot_in, &mut diffpolicy::diffusion::ReplayNoise::new(copies(noise))).unwrap().action
+}
+
+/// With `DIFFPOLICY_EXPORT_DUMP=DIR`, keeps the export and its inputs for lerobot itself:
+/// DIR/`name`/pretrained_model and DIR/`name`/io.safetensors (`raw.<feature>` windows, `noise`
+/// x_T, `expected.actions` ours), which `python/check_lerobot_export.py` runs through lerobot.
+fn dump_for_lerobot(name: &str, exported: &Path, inputs: &BTreeMap<String, Tensor>, x_t: &Tensor, actions: &Tensor) {
+    let Some(root) = std::env::var_os("DIFFPOLICY_EXPORT_DUMP") else { return };
+    let dir = Path::new(&root).join(name);
+    std::fs::create_dir_all(dir.join("pretrained_model")).unwrap();
+    for e in std::fs::read_dir(exported).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), dir.join("pretrained_model").join(e.file_name())).unwrap();
+    }
+    let mut io: Vec<(String, Tensor)> = inputs.iter().map(|(k, v)| (format!("raw.{k}"), v.contiguous())).collect();
+    io.push(("noise".into(), x_t.contiguous()));
+    io.push(("expected.actions".into(), actions.contiguous()));
+    diffpolicy::nn::save_safetensors_atomic(dir.join("io.safetensors"), &io).unwrap();
 }
 
 fn assert_close(a: &Tensor, b: &Tensor, what: &str) {
@@ -142,7 +180,14 @@ fn an_image_policy_exports_to_the_fixtures_layout_and_reads_back_to_the_same_act
     let dir = tempfile::tempdir().unwrap();
     let ckpt = train(
         "pusht-image-cpu",
-        &["train.steps=3", "train.batch_size=4", "train.max_train_episodes=2", "policy.unet.down_dims=[8, 16, 32]", "eval.num_inference_steps=4"],
+        &[
+            "train.steps=3",
+            "train.batch_size=4",
+            "train.max_train_episodes=2",
+            "policy.unet.down_dims=[8, 16, 32]",
+            "policy.scheduler.sampler=\"ddim\"",
+            "eval.num_inference_steps=4",
+        ],
         &dir.path().join("run"),
     );
     let (policy, cfg, _) = saved::load_policy(&ckpt, true).unwrap();
@@ -154,7 +199,7 @@ fn an_image_policy_exports_to_the_fixtures_layout_and_reads_back_to_the_same_act
     for file in ["model.safetensors", "policy_preprocessor_step_3_normalizer_processor.safetensors", "policy_postprocessor_step_0_unnormalizer_processor.safetensors"] {
         assert_eq!(keys_of(&out.join(file)), keys_of(&fixture.join(file)), "{file}: the fixture's keys");
     }
-    assert_eq!(json_keys(&out.join("config.json")), json_keys(&fixture.join("config.json")));
+    assert_eq!(json_keys(&out.join("config.json")), fixture_config_keys(&fixture));
     let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
     let want: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture.join("config.json")).unwrap()).unwrap();
     for field in ["input_features", "output_features", "normalization_mapping", "crop_shape", "crop_is_random", "use_group_norm", "spatial_softmax_num_keypoints"] {
@@ -169,7 +214,7 @@ fn an_image_policy_exports_to_the_fixtures_layout_and_reads_back_to_the_same_act
         (Tensor::rand([2, 2, 2], (Kind::Float, Device::Cpu)) * 400.0 + 50.0, Tensor::rand([2, 2, 1, 3, 96, 96], (Kind::Float, Device::Cpu)))
     };
     let lerobot_in = BTreeMap::from([("observation.state".to_string(), obs.shallow_clone()), ("observation.image".to_string(), images.squeeze_dim(2))]);
-    let (a, b) = both_ways(&policy, &out, &obs, &images, lerobot_in, 4);
+    let (a, b) = both_ways("image", &policy, &out, &obs, &images, lerobot_in, 4);
     assert_close(&a, &b, "image Push-T");
 }
 
@@ -234,13 +279,15 @@ fn a_two_camera_images_first_policy_exports_with_the_condition_reordered() {
         ("observation.images.wrist".to_string(), images.select(2, 1)),
     ]);
     let copy = |m: &BTreeMap<String, Tensor>| m.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect::<BTreeMap<_, _>>();
-    let (a, b) = both_ways(&policy, &out, &obs, &images, copy(&lerobot_in), 3);
+    let (a, b) = both_ways("two-cameras", &policy, &out, &obs, &images, copy(&lerobot_in), 3);
     assert_close(&a, &b, "two cameras, images first");
     // The cameras are not interchangeable: swapped inputs give other actions (the test can fail).
+    let lerobot_in_copy = copy(&lerobot_in);
     let mut swapped = lerobot_in;
     let front = swapped.remove("observation.images.front").unwrap();
     let wrist = swapped.insert("observation.images.wrist".to_string(), front).unwrap();
     swapped.insert("observation.images.front".to_string(), wrist);
-    let (_, c) = both_ways(&policy, &out, &obs, &images, swapped, 3);
-    assert!((&a - &c).abs().max().double_value(&[]) > 1e-4, "swapping the cameras must change the actions");
+    let noise: Vec<Tensor> = (0..=3).map(|_| Tensor::zeros([3, 16, 2], (Kind::Float, Device::Cpu))).collect();
+    let (same, c) = (exported_actions(&out, &lerobot_in_copy, &noise, 3), exported_actions(&out, &swapped, &noise, 3));
+    assert!((&same - &c).abs().max().double_value(&[]) > 1e-4, "swapping the cameras must change the actions");
 }

@@ -4,8 +4,9 @@
 //! [`LeRobotDiffusion`](super::LeRobotDiffusion) loader, runs it.
 //!
 //! Written files:
-//! - `config.json`: the windows, the U-Net, the image encoder, the scheduler and the optimizer of
-//!   our config under LeRobot's `DiffusionConfig` field names, in the fixture's field order;
+//! - `config.json`: `"type": "diffusion"`, then the windows, the U-Net, the image encoder, the
+//!   scheduler and the optimizer of our config under LeRobot's `DiffusionConfig` field names, in
+//!   the fixture's field order;
 //! - `model.safetensors`: the U-Net (EMA weights where the run kept them) under
 //!   `diffusion.unet.*`, renamed by [`unet_key_to_lerobot`], and a visuomotor policy's image
 //!   encoder(s) under `diffusion.rgb_encoder.*` (or `diffusion.rgb_encoder.{i}.*`, one per
@@ -201,6 +202,9 @@ pub fn export_lerobot(policy: &Policy, cfg: &RunConfig, out: &Path, opts: &Expor
     let enc = image.map(|i| (&i.encoder, i.separate_encoder_per_camera));
 
     let config = ordered(&[
+        // The policy type, which lerobot's `PreTrainedConfig.from_pretrained` needs (its
+        // `save_pretrained` writes it first; the fixture's config.json lacks it).
+        ("type", json!("diffusion")),
         ("n_obs_steps", json!(to)),
         ("input_features", ordered_value(&borrowed(&features(false)))),
         ("output_features", json!({ACTION_KEY: {"type": "ACTION", "shape": [policy.action_dim]}})),
