@@ -194,3 +194,69 @@ fn unsupported_processor_setting_names_the_field() {
     let msg = LeRobotDiffusion::load(tmp.path(), Device::Cpu).unwrap_err().to_string();
     assert!(msg.contains("`steps[3].config.normalize_observation_keys`"), "{msg}");
 }
+
+/// The two-camera reference checkpoints of `tests/data/lerobot_two_cameras/{shared,separate}`
+/// (written by lerobot 0.4.4 through `python/make_two_camera_fixture.py`): the weights not
+/// stored there come from the one-camera fixture, as `sources.json` names them.
+fn two_camera_dir(variant: &str) -> (tempfile::TempDir, PathBuf) {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/lerobot_two_cameras").join(variant);
+    let tmp = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(&data).unwrap_or_else(|e| panic!("{}: {e}", data.display())) {
+        let e = e.unwrap();
+        let name = e.file_name().to_string_lossy().into_owned();
+        if !["delta.safetensors", "sources.json", "io.safetensors"].contains(&name.as_str()) {
+            std::fs::copy(e.path(), tmp.path().join(&name)).unwrap();
+        }
+    }
+    let one = read_safetensors(model_dir().join("model.safetensors")).unwrap();
+    let delta = read_safetensors(data.join("delta.safetensors")).unwrap();
+    let sources: BTreeMap<String, String> = serde_json::from_str(&std::fs::read_to_string(data.join("sources.json")).unwrap()).unwrap();
+    let weights: BTreeMap<String, Tensor> = sources
+        .iter()
+        .map(|(k, src)| {
+            let t = if src == "delta" { &delta[k] } else { &one[src] };
+            (k.clone(), t.shallow_clone())
+        })
+        .collect();
+    assert_eq!(weights.len(), sources.len());
+    write_weights(tmp.path(), &weights);
+    (tmp, data)
+}
+
+/// Two cameras, one shared encoder and one encoder each: lerobot's own actions to 1e-4, and the
+/// cameras in lerobot's order (swapping their images changes the actions).
+#[test]
+fn two_camera_checkpoints_reproduce_lerobot() {
+    use diffpolicy::interop::LoadedPolicy;
+    for variant in ["shared", "separate"] {
+        let (dir, data) = two_camera_dir(variant);
+        let io = read_safetensors(data.join("io.safetensors")).unwrap();
+        let mut inputs: BTreeMap<String, Tensor> = BTreeMap::new();
+        for (k, t) in &io {
+            if let Some(key) = k.strip_prefix("raw_u8.") {
+                inputs.insert(key.to_string(), t.to_kind(tch::Kind::Float) / 255.0);
+            } else if let Some(key) = k.strip_prefix("raw.") {
+                inputs.insert(key.to_string(), t.shallow_clone());
+            }
+        }
+        assert_eq!(inputs.len(), 3, "{variant}: state and two cameras");
+        let policy = LeRobotDiffusion::load(dir.path(), Device::Cpu).unwrap();
+        assert_eq!(policy.config.cameras().count(), 2);
+        assert_eq!(policy.config.separate_rgb_encoder_per_camera, variant == "separate");
+        let got = policy.predict(&inputs, Some(&io["noise"]), None, &mut TorchNoise).unwrap();
+        let err = max_abs(&got, &io["expected.actions"]);
+        println!("two cameras ({variant}): max |actions - lerobot| = {err:.3e} over {:?}", got.size());
+        assert!(err < TOL, "{variant}: max abs error {err:e} >= {TOL:e}");
+
+        // Through `predict`'s loader too, and with the cameras swapped the actions move.
+        let loaded = LoadedPolicy::load(dir.path(), Device::Cpu, None).unwrap();
+        let keys: Vec<&str> = loaded.spec().features.iter().map(|f| f.key.as_str()).collect();
+        assert_eq!(keys, ["observation.state", "observation.images.left", "observation.images.right"]);
+        let mut swapped: BTreeMap<String, Tensor> = inputs.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect();
+        let left = swapped.remove("observation.images.left").unwrap();
+        let right = swapped.insert("observation.images.right".into(), left).unwrap();
+        swapped.insert("observation.images.left".into(), right);
+        let other = policy.predict(&swapped, Some(&io["noise"]), None, &mut TorchNoise).unwrap();
+        assert!(max_abs(&other, &io["expected.actions"]) > 1e-2, "{variant}: the cameras must not be interchangeable");
+    }
+}
