@@ -107,7 +107,9 @@ def main(argv):
     state = payload["state_dicts"].get(which)
     if state is None:
         raise SystemExit(f"{ckpt}: cfg.training.use_ema is {use_ema} but state_dicts has no `{which}`")
-    tensors = {k: v.detach().contiguous() for k, v in state.items() if isinstance(v, torch.Tensor)}
+    # Each tensor gets its own storage: robomimic's VisualCore (the hybrid image policies) registers
+    # its backbone and pool twice, so their state-dict entries share memory, which safetensors refuses.
+    tensors = {k: v.detach().clone().contiguous() for k, v in state.items() if isinstance(v, torch.Tensor)}
     pickles = payload.get("pickles", {}) or {}
     cfg["_converted"] = {
         "source": str(ckpt),

@@ -72,3 +72,118 @@ fn dp_hybrid_encoder_keys_map_onto_rgb_encoder() {
     let e = rgb_encoder_from_dp_hybrid(&dp, "image").unwrap_err().to_string();
     assert!(e.contains("backbone.0.weight"), "{e}");
 }
+
+/// The hybrid-image reference of `tests/data/dp_hybrid` (robomimic 0.2.0's own encoder, built as
+/// diffusion_policy builds it; `python/make_dp_hybrid_fixture.py`) rebuilt as a converted
+/// checkpoint folder: `model.safetensors` from the stored tensors and the one-camera LeRobot
+/// fixture, as `sources.json` names each key.
+fn dp_hybrid_dir(variant: &str) -> (tempfile::TempDir, std::collections::BTreeMap<String, tch::Tensor>) {
+    use std::collections::BTreeMap;
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dp_hybrid").join(variant);
+    let one = read_safetensors(fixture("lerobot_diffusion_small/pretrained_model/model.safetensors").expect("the LeRobot fixture is required")).unwrap();
+    let delta = read_safetensors(data.join("delta.safetensors")).unwrap();
+    let sources: BTreeMap<String, String> = serde_json::from_str(&std::fs::read_to_string(data.join("sources.json")).unwrap()).unwrap();
+    let weights: Vec<(String, tch::Tensor)> = sources
+        .iter()
+        .map(|(k, src)| {
+            let t = match src.strip_prefix("delta") {
+                Some("") => &delta[k],
+                Some(dup) => &delta[dup.trim_start_matches(':')],
+                None => &one[src],
+            };
+            (k.clone(), t.shallow_clone())
+        })
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    diffpolicy::nn::save_safetensors_atomic(dir.path().join("model.safetensors"), &weights).unwrap();
+    std::fs::copy(data.join("config.json"), dir.path().join("config.json")).unwrap();
+    let io = read_safetensors(data.join("io.safetensors")).unwrap();
+    (dir, io)
+}
+
+#[test]
+fn reproduces_the_hybrid_image_reference() {
+    for variant in ["group_norm", "batch_norm"] {
+        reproduces_hybrid(variant);
+    }
+}
+
+fn reproduces_hybrid(variant: &str) {
+    use diffpolicy::diffusion::ReplayNoise;
+    use diffpolicy::interop::{FeatureDtype, LoadedPolicy};
+    use std::collections::BTreeMap;
+    let (dir, io) = dp_hybrid_dir(variant);
+    assert_eq!(CheckpointFormat::detect(dir.path()).unwrap(), CheckpointFormat::DiffusionPolicyConverted);
+    let policy = LoadedPolicy::load(dir.path(), Device::Cpu, None).unwrap();
+    let spec = policy.spec();
+    let keys: Vec<(&str, FeatureDtype)> = spec.features.iter().map(|f| (f.key.as_str(), f.dtype)).collect();
+    assert_eq!(keys, [("image", FeatureDtype::Image), ("agent_pos", FeatureDtype::Float32)], "shape_meta order");
+    assert_eq!((spec.num_inference_steps, spec.first_action_step), (8, 1));
+    let inputs = BTreeMap::from([
+        ("image".to_string(), io["raw_u8.image"].to_kind(tch::Kind::Float) / 255.0),
+        ("agent_pos".to_string(), io["raw.agent_pos"].shallow_clone()),
+    ]);
+    // robomimic's features of every (step, sample) image: the mapped encoder gives them too.
+    {
+        use diffpolicy::interop::diffusion_policy::rgb_encoder_from_dp_hybrid;
+        use diffpolicy::nn::{load_into, RgbEncoder, RgbEncoderConfig};
+        let weights = read_safetensors(dir.path().join("model.safetensors")).unwrap();
+        let mut vs = tch::nn::VarStore::new(Device::Cpu);
+        let norm = if variant == "batch_norm" { diffpolicy::nn::ResNetNorm::BatchNorm } else { diffpolicy::nn::ResNetNorm::GroupNorm };
+        let enc = RgbEncoder::new(&vs.root(), &RgbEncoderConfig { norm, ..RgbEncoderConfig::default() }).unwrap();
+        load_into(&mut vs, &rgb_encoder_from_dp_hybrid(&weights, "image").unwrap(), "").unwrap();
+        let x = inputs["image"].reshape([-1, 3, 96, 96]) * 2.0 - 1.0;
+        let ours = tch::no_grad(|| enc.forward(&x, false)).unwrap();
+        let want = io["expected.encoder_features"].narrow(1, 0, 64);
+        let err = (&ours - &want).abs().max().double_value(&[]);
+        println!("dp_hybrid ({variant}): max |features - robomimic's| = {err:.3e} (features up to {:.3})", want.abs().max().double_value(&[]));
+        assert!(err < 1e-5, "{variant}: encoder features differ by {err:e}");
+    }
+    let got = policy.predict(&inputs, &mut ReplayNoise::new(vec![io["noise"].shallow_clone()])).unwrap().action;
+    let expected = &io["expected.action"];
+    assert_eq!(got.size(), expected.size());
+    let err = (&got - expected).abs().max().double_value(&[]);
+    let scale = expected.abs().max().double_value(&[]);
+    println!("dp_hybrid ({variant}): max |action - expected.action| = {err:.3e} over {:?} (actions up to {scale:.1})", got.size());
+    // float32 differences in the encoder's reductions, through 8 DDIM steps: a few 1e-7 of the
+    // action scale.
+    assert!(err < 2e-6 * scale, "{variant}: max abs error {err:e}");
+    // Not vacuous: another agent position moves the actions.
+    let moved = BTreeMap::from([
+        ("image".to_string(), inputs["image"].shallow_clone()),
+        ("agent_pos".to_string(), &inputs["agent_pos"] + 40.0),
+    ]);
+    let other = policy.predict(&moved, &mut ReplayNoise::new(vec![io["noise"].shallow_clone()])).unwrap().action;
+    assert!((&other - expected).abs().max().double_value(&[]) > 1e-2);
+}
+
+/// What the hybrid loader cannot reproduce is refused, naming the cfg field or weight.
+#[test]
+fn hybrid_cfg_values_it_cannot_reproduce_are_named() {
+    use diffpolicy::interop::LoadedPolicy;
+    let (dir, _) = dp_hybrid_dir("group_norm");
+    let cfg_path = dir.path().join("config.json");
+    let original = std::fs::read_to_string(&cfg_path).unwrap();
+    let edit = |pointer: &str, value: serde_json::Value| {
+        let mut v: serde_json::Value = serde_json::from_str(&original).unwrap();
+        *v.pointer_mut(pointer).unwrap() = value;
+        std::fs::write(&cfg_path, serde_json::to_string(&v).unwrap()).unwrap();
+        LoadedPolicy::load(dir.path(), Device::Cpu, None).err().map(|e| format!("{e:#}")).unwrap_or_default()
+    };
+    let e = edit("/policy/eval_fixed_crop", false.into());
+    assert!(e.contains("policy.eval_fixed_crop"), "{e}");
+    let e = edit("/policy/obs_as_global_cond", false.into());
+    assert!(e.contains("policy.obs_as_global_cond"), "{e}");
+    let e = edit("/policy/shape_meta/obs/image/type", "depth".into());
+    assert!(e.contains("policy.shape_meta.obs.image.type"), "{e}");
+    let e = edit("/policy/down_dims", serde_json::json!([32, 64]));
+    assert!(e.contains("model."), "a U-Net of other widths names the weights: {e}");
+    std::fs::write(&cfg_path, &original).unwrap();
+    // A normalizer other than the image range one.
+    let mut w = read_safetensors(dir.path().join("model.safetensors")).unwrap();
+    w.insert("normalizer.params_dict.image.scale".into(), tch::Tensor::from_slice(&[1.0f32]));
+    let w: Vec<(String, tch::Tensor)> = w.into_iter().collect();
+    diffpolicy::nn::save_safetensors_atomic(dir.path().join("model.safetensors"), &w).unwrap();
+    let e = LoadedPolicy::load(dir.path(), Device::Cpu, None).err().map(|e| format!("{e:#}")).unwrap_or_default();
+    assert!(e.contains("normalizer.params_dict.image"), "{e}");
+}

@@ -70,6 +70,15 @@ pub fn convert_ckpt(ckpt: &Path, out_dir: &Path) -> Result<(), InteropError> {
     Ok(())
 }
 
+/// Converts `ckpt` into a fresh temporary folder, runs `load` on it, and removes the folder.
+pub fn with_converted<T>(ckpt: &Path, load: impl FnOnce(&Path) -> Result<T, InteropError>) -> Result<T, InteropError> {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    let dir = std::env::temp_dir().join(format!("diffpolicy-dp-ckpt-{}-{nanos}", std::process::id()));
+    let result = convert_ckpt(ckpt, &dir).and_then(|()| load(&dir));
+    let _ = std::fs::remove_dir_all(&dir);
+    result
+}
+
 /// What the low-dim policy's cfg fixes.
 #[derive(Debug, Clone)]
 pub struct DpLowdimConfig {
@@ -110,6 +119,39 @@ const POLICY_KEYS: &[&str] = &[
     "oa_step_convention",
 ];
 
+/// `policy.noise_scheduler` (a diffusers DDPM or DDIM scheduler) with `policy.num_inference_steps`,
+/// as the reverse loop of both diffusion_policy U-Net policies runs it; `path` names the cfg in
+/// errors.
+pub(crate) fn scheduler_from_cfg(policy: &serde_json::Map<String, Value>, path: &Path) -> Result<SchedulerConfig, InteropError> {
+    let unsupported = |field: &str, reason: String| InteropError::Unsupported { path: path.to_path_buf(), field: field.to_string(), reason };
+    let mut sched = policy.get("noise_scheduler").cloned().unwrap_or(Value::Null);
+    let sched_target = sched.get("_target_").and_then(Value::as_str).unwrap_or("").to_string();
+    let sampler = match sched_target.rsplit('.').next() {
+        Some("DDPMScheduler") => SamplerKind::Ddpm,
+        Some("DDIMScheduler") => SamplerKind::Ddim,
+        _ => {
+            return Err(unsupported(
+                "policy.noise_scheduler._target_",
+                format!("{sched_target:?} is not supported (supported: DDPMScheduler, DDIMScheduler)"),
+            ))
+        }
+    };
+    if let Some(m) = sched.as_object_mut() {
+        m.remove("_target_");
+    }
+    let steps = match policy.get("num_inference_steps") {
+        None | Some(Value::Null) => None,
+        Some(v) => match v.as_i64().filter(|n| *n > 0) {
+            Some(n) => Some(n as usize),
+            None => return Err(unsupported("policy.num_inference_steps", "must be a positive integer".into())),
+        },
+    };
+    let mut scheduler =
+        SchedulerConfig::from_diffusers(&sched, sampler, steps).map_err(|e| unsupported("policy.noise_scheduler", e.to_string()))?;
+    scheduler.num_inference_steps = Some(scheduler.default_inference_steps());
+    Ok(scheduler)
+}
+
 impl DpLowdimConfig {
     /// Maps a converted cfg (`config.json`); `path` names it in errors.
     pub fn from_json(cfg: &Value, path: &Path) -> Result<Self, InteropError> {
@@ -148,28 +190,7 @@ impl DpLowdimConfig {
             m.remove("_target_");
         }
         let unet: ConditionalUnet1DConfig = serde_json::from_value(model).map_err(|e| unsupported("policy.model", e.to_string()))?;
-        let mut sched = policy.get("noise_scheduler").cloned().unwrap_or(Value::Null);
-        let sched_target = sched.get("_target_").and_then(Value::as_str).unwrap_or("").to_string();
-        let sampler = match sched_target.rsplit('.').next() {
-            Some("DDPMScheduler") => SamplerKind::Ddpm,
-            Some("DDIMScheduler") => SamplerKind::Ddim,
-            _ => {
-                return Err(unsupported(
-                    "policy.noise_scheduler._target_",
-                    format!("{sched_target:?} is not supported (supported: DDPMScheduler, DDIMScheduler)"),
-                ))
-            }
-        };
-        if let Some(m) = sched.as_object_mut() {
-            m.remove("_target_");
-        }
-        let steps = match policy.get("num_inference_steps") {
-            None | Some(Value::Null) => None,
-            Some(_) => Some(int("num_inference_steps")? as usize),
-        };
-        let mut scheduler =
-            SchedulerConfig::from_diffusers(&sched, sampler, steps).map_err(|e| unsupported("policy.noise_scheduler", e.to_string()))?;
-        scheduler.num_inference_steps = Some(scheduler.default_inference_steps());
+        let scheduler = scheduler_from_cfg(policy, path)?;
         let c = Self {
             n_obs_steps: int("n_obs_steps")?,
             horizon: int("horizon")?,
@@ -226,11 +247,7 @@ pub struct DpLowdimPolicy {
 impl DpLowdimPolicy {
     /// Converts a `.ckpt` into a fresh temporary folder and loads it.
     pub fn load_ckpt(ckpt: &Path, device: Device) -> Result<Self, InteropError> {
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
-        let dir = std::env::temp_dir().join(format!("diffpolicy-dp-ckpt-{}-{nanos}", std::process::id()));
-        let result = convert_ckpt(ckpt, &dir).and_then(|()| Self::load_converted(&dir, device));
-        let _ = std::fs::remove_dir_all(&dir);
-        result
+        with_converted(ckpt, |dir| Self::load_converted(dir, device))
     }
 
     /// Loads `dir/{config.json, model.safetensors}` as written by the converter.

@@ -200,7 +200,7 @@ const MAPPED_FIELDS: &[&str] = &[
 
 /// A JSON object's entries in document order (serde_json's `Map` sorts them, and the order of
 /// `input_features` is the order of the cameras in the condition).
-struct Ordered(Vec<(String, Value)>);
+pub(crate) struct Ordered(pub(crate) Vec<(String, Value)>);
 
 impl<'de> Deserialize<'de> for Ordered {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {

@@ -16,7 +16,8 @@ use std::path::Path;
 
 use tch::{Device, Kind, Tensor};
 
-use super::diffusion_policy::{DpLowdimPolicy, OBS_KEY};
+use super::diffusion_policy::{with_converted, DpLowdimPolicy, OBS_KEY};
+use super::dp_hybrid::{is_hybrid_cfg, join_low_dim, DpHybridPolicy};
 use super::lerobot::{FeatureType, LeRobotDiffusion};
 use super::predict::CheckpointFormat;
 use super::InteropError;
@@ -83,6 +84,7 @@ pub struct Prediction {
 enum Inner {
     LeRobot(LeRobotDiffusion),
     DpLowdim(DpLowdimPolicy),
+    DpHybrid(Box<DpHybridPolicy>),
     Diffpolicy(Box<Policy>),
 }
 
@@ -129,24 +131,8 @@ impl LoadedPolicy {
                 (Inner::LeRobot(p), spec)
             }
             CheckpointFormat::DiffusionPolicyCkpt | CheckpointFormat::DiffusionPolicyConverted => {
-                let p = if format == CheckpointFormat::DiffusionPolicyCkpt {
-                    DpLowdimPolicy::load_ckpt(path, device)?
-                } else {
-                    DpLowdimPolicy::load_converted(path, device)?
-                };
-                let c = &p.config;
-                let spec = PolicySpec {
-                    features: vec![FeatureSpec { key: OBS_KEY.into(), shape: vec![c.obs_dim], dtype: FeatureDtype::Float32 }],
-                    action_dim: c.action_dim,
-                    n_obs_steps: c.n_obs_steps as usize,
-                    horizon: c.horizon as usize,
-                    n_action_steps: c.n_action_steps as usize,
-                    first_action_step: c.first_action_step() as usize,
-                    num_inference_steps: num_inference_steps.unwrap_or(c.scheduler.default_inference_steps()),
-                    format,
-                    policy: "diffusion_policy low-dim diffusion (U-Net)".into(),
-                };
-                (Inner::DpLowdim(p), spec)
+                let load = |dir: &Path| dp_converted(dir, format, device, num_inference_steps);
+                return if format == CheckpointFormat::DiffusionPolicyCkpt { with_converted(path, load) } else { load(path) };
             }
             CheckpointFormat::Diffpolicy => {
                 let bad = |e: anyhow::Error| InteropError::Format { path: path.to_path_buf(), msg: format!("{e:#}") };
@@ -225,26 +211,82 @@ impl LoadedPolicy {
         let seq = match &self.inner {
             Inner::LeRobot(p) => p.predict_sequence(inputs, None, steps, noise)?,
             Inner::DpLowdim(p) => p.predict_sequence(obs()?, None, steps, noise)?,
-            Inner::Diffpolicy(p) => {
-                let o = obs()?.f_to_kind(Kind::Float)?.f_to_device(p.device())?;
-                // A visuomotor policy's cameras, each (B, T_o, C, H, W), stacked at dim 2.
-                let cams: Vec<Tensor> = self
-                    .spec
-                    .features
-                    .iter()
-                    .filter(|f| f.dtype == FeatureDtype::Image)
-                    .filter_map(|f| inputs.get(&f.key))
-                    .map(|t| t.f_to_kind(Kind::Float).and_then(|t| t.f_to_device(p.device())))
-                    .collect::<Result<_, _>>()?;
-                let images = if cams.is_empty() { None } else { Some(Tensor::f_stack(&cams, 2)?) };
-                let chunk = tch::no_grad(|| p.predict_action(&o, images.as_ref(), self.spec.num_inference_steps, noise))
-                    .map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
-                return Ok(Prediction { action: chunk.action, action_pred: chunk.action_pred });
+            Inner::Diffpolicy(p) => return self.predict_ours(p, obs()?, inputs, noise),
+            Inner::DpHybrid(p) => {
+                let low: Vec<(String, i64)> = p.config.low_dim.clone();
+                return self.predict_ours(&p.policy, &join_low_dim(inputs, &low)?, inputs, noise);
             }
         };
         let action = seq.f_narrow(1, self.spec.first_action_step as i64, self.spec.n_action_steps as i64)?;
         Ok(Prediction { action, action_pred: seq })
     }
+}
+
+impl LoadedPolicy {
+    /// One of our policies (or one mapped onto ours) on `obs` and the spec's cameras.
+    fn predict_ours(&self, p: &Policy, obs: &Tensor, inputs: &BTreeMap<String, Tensor>, noise: &mut dyn NoiseSource) -> Result<Prediction, InteropError> {
+        let o = obs.f_to_kind(Kind::Float)?.f_to_device(p.device())?;
+        // A visuomotor policy's cameras, each (B, T_o, C, H, W), stacked at dim 2.
+        let cams: Vec<Tensor> = self
+            .spec
+            .features
+            .iter()
+            .filter(|f| f.dtype == FeatureDtype::Image)
+            .filter_map(|f| inputs.get(&f.key))
+            .map(|t| t.f_to_kind(Kind::Float).and_then(|t| t.f_to_device(p.device())))
+            .collect::<Result<_, _>>()?;
+        let images = if cams.is_empty() { None } else { Some(Tensor::f_stack(&cams, 2)?) };
+        let chunk = tch::no_grad(|| p.predict_action(&o, images.as_ref(), self.spec.num_inference_steps, noise))
+            .map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
+        Ok(Prediction { action: chunk.action, action_pred: chunk.action_pred })
+    }
+}
+
+/// A converted diffusion_policy checkpoint, low-dim or hybrid image (by its cfg's `_target_`).
+fn dp_converted(dir: &Path, format: CheckpointFormat, device: Device, num_inference_steps: Option<usize>) -> Result<LoadedPolicy, InteropError> {
+    let cfg_path = dir.join("config.json");
+    let text = std::fs::read_to_string(&cfg_path).map_err(|source| InteropError::Io { op: "reading", path: cfg_path.clone(), source })?;
+    let cfg: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| InteropError::Format { path: cfg_path.clone(), msg: format!("not valid JSON: {e}") })?;
+    if is_hybrid_cfg(&cfg) {
+        let p = DpHybridPolicy::load_converted(dir, device)?;
+        let c = &p.config.policy;
+        let img = c.image.as_ref().ok_or_else(|| InteropError::Format { path: cfg_path.clone(), msg: "no cameras".into() })?;
+        let low: Vec<FeatureSpec> =
+            p.config.low_dim.iter().map(|(k, d)| FeatureSpec { key: k.clone(), shape: vec![*d], dtype: FeatureDtype::Float32 }).collect();
+        let cams: Vec<FeatureSpec> = img
+            .cameras
+            .iter()
+            .map(|k| FeatureSpec { key: k.clone(), shape: img.encoder.image_shape.to_vec(), dtype: FeatureDtype::Image })
+            .collect();
+        let features = if img.images_first { cams.into_iter().chain(low).collect() } else { low.into_iter().chain(cams).collect() };
+        let spec = PolicySpec {
+            features,
+            action_dim: c.unet.input_dim,
+            n_obs_steps: c.n_obs_steps,
+            horizon: c.horizon,
+            n_action_steps: c.n_action_steps,
+            first_action_step: c.n_obs_steps - 1,
+            num_inference_steps: num_inference_steps.unwrap_or(c.scheduler.default_inference_steps()),
+            format,
+            policy: "diffusion_policy hybrid image diffusion (U-Net)".into(),
+        };
+        return Ok(LoadedPolicy { inner: Inner::DpHybrid(Box::new(p)), spec });
+    }
+    let p = DpLowdimPolicy::load_converted(dir, device)?;
+    let c = &p.config;
+    let spec = PolicySpec {
+        features: vec![FeatureSpec { key: OBS_KEY.into(), shape: vec![c.obs_dim], dtype: FeatureDtype::Float32 }],
+        action_dim: c.action_dim,
+        n_obs_steps: c.n_obs_steps as usize,
+        horizon: c.horizon as usize,
+        n_action_steps: c.n_action_steps as usize,
+        first_action_step: c.first_action_step() as usize,
+        num_inference_steps: num_inference_steps.unwrap_or(c.scheduler.default_inference_steps()),
+        format,
+        policy: "diffusion_policy low-dim diffusion (U-Net)".into(),
+    };
+    Ok(LoadedPolicy { inner: Inner::DpLowdim(p), spec })
 }
 
 /// A diffusion policy's step count, with 0 (its scheduler's own setting) made explicit.

@@ -6,17 +6,21 @@
 //!   [`RgbEncoder`](crate::nn::RgbEncoder);
 //! - [`diffusion_policy`]: diffusion_policy's workspace `.ckpt` (low-dim U-Net policy), read
 //!   through a small converter that uses the venv's torch;
+//! - [`dp_hybrid`]: its hybrid image policy (robomimic's image encoder), on our visuomotor
+//!   policy;
 //! - [`predict`]: `diffpolicy predict`, one offline action chunk per recorded observation window,
 //!   from safetensors in to safetensors out.
 use std::path::PathBuf;
 
 pub mod diffusion_policy;
+pub mod dp_hybrid;
 pub mod lerobot;
 pub mod lerobot_export;
 pub mod loaded;
 pub mod predict;
 
 pub use diffusion_policy::{DpLowdimConfig, DpLowdimPolicy};
+pub use dp_hybrid::{DpHybridConfig, DpHybridPolicy};
 pub use lerobot::{LeRobotConfig, LeRobotDiffusion, LeRobotNormalizer};
 pub use lerobot_export::{export_lerobot, ExportOptions, ExportSummary};
 pub use loaded::{FeatureDtype, FeatureSpec, LoadedPolicy, PolicySpec, Prediction};
