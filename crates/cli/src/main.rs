@@ -142,8 +142,9 @@ enum Command {
         #[arg(long)]
         no_ema: bool,
     },
-    /// Run a policy offline on recorded observation windows: a LeRobot pretrained_model/ folder or a
-    /// diffusion_policy .ckpt; IN holds `observation.*` (or `obs`) windows and optional `noise`, OUT gets `actions`.
+    /// Run a policy offline on recorded observation windows: a LeRobot pretrained_model/ folder, a
+    /// diffusion_policy .ckpt (low-dim or hybrid image) or one of ours; IN holds `observation.*` (LeRobot), `obs` (low-dim)
+    /// or diffusion_policy's `shape_meta` keys (e.g. `image`, `agent_pos`) as windows, and an optional `noise`; OUT gets `actions`.
     Predict {
         /// A LeRobot `pretrained_model/` directory or a diffusion_policy `.ckpt`.
         #[arg(long)]

@@ -4,8 +4,10 @@
 //! diffpolicy predict --checkpoint DIR --input IN.safetensors --output OUT.safetensors
 //! ```
 //! - `--checkpoint`: a LeRobot diffusion `pretrained_model/` directory (see [`super::lerobot`]),
-//!   or a diffusion_policy workspace `.ckpt` of a low-dim U-Net policy (see
-//!   [`super::diffusion_policy`]; its input key is `obs`, (B, To, Do));
+//!   a diffusion_policy workspace `.ckpt` of a low-dim U-Net policy (see
+//!   [`super::diffusion_policy`]; its input key is `obs`, (B, To, Do)) or of a hybrid image policy
+//!   (see [`super::dp_hybrid`]; its input keys are its `shape_meta` ones, e.g. `image` and
+//!   `agent_pos`), or one of our own training checkpoints;
 //! - IN: tensors named like the policy's input features (`observation.state`,
 //!   `observation.image` or `observation.images.NAME`, `observation.environment_state`), each a
 //!   (B, n_obs_steps, …) window of raw (unnormalized) values, images float in [0, 1] (or uint8),
