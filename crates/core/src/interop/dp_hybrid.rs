@@ -160,8 +160,11 @@ impl DpHybridConfig {
         }
         let images_first = kinds.first().copied().unwrap_or(true);
 
+        // The constructor's defaults where the cfg leaves an argument out (crop_shape (76, 76),
+        // dsed 256, down_dims (256, 512, 1024), kernel 5, 8 groups, FiLM scale on).
         let crop_shape = match policy.get("crop_shape") {
-            None | Some(Value::Null) => None,
+            None => Some([76, 76]),
+            Some(Value::Null) => None,
             Some(v) => match v.as_array().and_then(|a| a.iter().map(Value::as_i64).collect::<Option<Vec<i64>>>()).as_deref() {
                 Some([h, w]) => Some([*h, *w]),
                 _ => return Err(unsupported("policy.crop_shape", format!("must be null or [height, width], got {v}"))),
