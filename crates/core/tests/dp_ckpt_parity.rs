@@ -7,6 +7,8 @@ use diffpolicy::interop::{predict_tensors, CheckpointFormat, DpLowdimPolicy, Pre
 use diffpolicy::nn::read_safetensors;
 use tch::Device;
 
+mod common;
+
 #[test]
 fn reproduces_diffusion_policy_actions() {
     let ckpt = fixture("dp_lowdim_ckpt/checkpoints/latest.ckpt").expect("the diffusion_policy fixture is required");
@@ -78,22 +80,9 @@ fn dp_hybrid_encoder_keys_map_onto_rgb_encoder() {
 /// checkpoint folder: `model.safetensors` from the stored tensors and the one-camera LeRobot
 /// fixture, as `sources.json` names each key.
 fn dp_hybrid_dir(variant: &str) -> (tempfile::TempDir, std::collections::BTreeMap<String, tch::Tensor>) {
-    use std::collections::BTreeMap;
     let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dp_hybrid").join(variant);
     let one = read_safetensors(fixture("lerobot_diffusion_small/pretrained_model/model.safetensors").expect("the LeRobot fixture is required")).unwrap();
-    let delta = read_safetensors(data.join("delta.safetensors")).unwrap();
-    let sources: BTreeMap<String, String> = serde_json::from_str(&std::fs::read_to_string(data.join("sources.json")).unwrap()).unwrap();
-    let weights: Vec<(String, tch::Tensor)> = sources
-        .iter()
-        .map(|(k, src)| {
-            let t = match src.strip_prefix("delta") {
-                Some("") => &delta[k],
-                Some(dup) => &delta[dup.trim_start_matches(':')],
-                None => &one[src],
-            };
-            (k.clone(), t.shallow_clone())
-        })
-        .collect();
+    let weights: Vec<(String, tch::Tensor)> = common::weights_from_sources(&data, &one).into_iter().collect();
     let dir = tempfile::tempdir().unwrap();
     diffpolicy::nn::save_safetensors_atomic(dir.path().join("model.safetensors"), &weights).unwrap();
     std::fs::copy(data.join("config.json"), dir.path().join("config.json")).unwrap();

@@ -11,6 +11,8 @@ use diffpolicy::interop::{InteropError, LeRobotDiffusion};
 use diffpolicy::nn::{read_safetensors, save_safetensors_atomic};
 use tch::{Device, Tensor};
 
+mod common;
+
 const TOL: f64 = 1e-4;
 
 fn model_dir() -> PathBuf {
@@ -209,17 +211,7 @@ fn two_camera_dir(variant: &str) -> (tempfile::TempDir, PathBuf) {
         }
     }
     let one = read_safetensors(model_dir().join("model.safetensors")).unwrap();
-    let delta = read_safetensors(data.join("delta.safetensors")).unwrap();
-    let sources: BTreeMap<String, String> = serde_json::from_str(&std::fs::read_to_string(data.join("sources.json")).unwrap()).unwrap();
-    let weights: BTreeMap<String, Tensor> = sources
-        .iter()
-        .map(|(k, src)| {
-            let t = if src == "delta" { &delta[k] } else { &one[src] };
-            (k.clone(), t.shallow_clone())
-        })
-        .collect();
-    assert_eq!(weights.len(), sources.len());
-    write_weights(tmp.path(), &weights);
+    write_weights(tmp.path(), &common::weights_from_sources(&data, &one));
     (tmp, data)
 }
 

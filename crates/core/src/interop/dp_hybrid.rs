@@ -29,6 +29,7 @@ use super::InteropError;
 use crate::config::{NoiseNetKind, PolicyConfig, PolicyKind};
 use crate::data::normalizer::{FieldNormalizer, InputStats, LinearNormalizer};
 use crate::nn::{load_into, read_safetensors, ConditionalUnet1DConfig, ResNetNorm, RgbEncoderConfig};
+use crate::policy::diffusion::unet_config_for;
 use crate::policy::image_obs::ImageObsConfig;
 use crate::policy::Policy;
 
@@ -188,7 +189,6 @@ impl DpHybridConfig {
             pretrained_backbone: String::new(),
         };
         let n_obs_steps = int("n_obs_steps")?;
-        let obs_dim: i64 = low_dim.iter().map(|(_, d)| d).sum();
         let down_dims: Vec<i64> = match policy.get("down_dims") {
             None => vec![256, 512, 1024],
             Some(v) => v
@@ -199,7 +199,7 @@ impl DpHybridConfig {
         let unet = ConditionalUnet1DConfig {
             input_dim: action_dim,
             local_cond_dim: None,
-            global_cond_dim: Some((obs_dim + image.feature_dim()) * n_obs_steps),
+            global_cond_dim: None, // filled in below, from the windows and the encoder
             diffusion_step_embed_dim: policy.get("diffusion_step_embed_dim").map_or(Ok(256), |_| int("diffusion_step_embed_dim"))?,
             down_dims,
             kernel_size: policy.get("kernel_size").map_or(Ok(5), |_| int("kernel_size"))?,
@@ -217,7 +217,7 @@ impl DpHybridConfig {
         if horizon % unet.horizon_factor() != 0 {
             return Err(unsupported("policy.horizon", format!("{horizon} is not divisible by the U-Net's downsampling factor {}", unet.horizon_factor())));
         }
-        let policy = PolicyConfig {
+        let mut policy = PolicyConfig {
             kind: PolicyKind::Diffusion,
             horizon: horizon as usize,
             n_obs_steps: n_obs_steps as usize,
@@ -233,6 +233,8 @@ impl DpHybridConfig {
             image: Some(image),
             point_cloud: None,
         };
+        let obs_dim = low_dim.iter().map(|(_, d)| *d as usize).sum();
+        policy.unet = unet_config_for(&policy, obs_dim, action_dim as usize);
         let state_dict = cfg.pointer("/_converted/state_dict").and_then(Value::as_str).unwrap_or("unknown").to_string();
         Ok(Self { policy, low_dim, state_dict })
     }
@@ -280,11 +282,10 @@ impl DpHybridPolicy {
         }) {
             return Err(format(format!("unexpected weight `{k}` (not the U-Net, a camera's encoder or the normalizer)")));
         }
-        // The keypoint count is the SpatialSoftmax conv's width.
+        // The keypoint count is the SpatialSoftmax conv's width (Policy::new sizes the condition).
         let mut policy_cfg = config.policy.clone();
         if let (Some(img), Some(w)) = (policy_cfg.image.as_mut(), mapped.iter().find(|(k, _)| k.ends_with("pool.nets.weight")).map(|(_, t)| t)) {
             img.encoder.spatial_softmax_num_keypoints = w.size()[0];
-            policy_cfg.unet.global_cond_dim = Some((config.low_dim.iter().map(|(_, d)| d).sum::<i64>() + img.feature_dim()) * policy_cfg.n_obs_steps as i64);
         }
 
         let normalizer = joined_normalizer(&weights, &config, &image.cameras).map_err(format)?;
@@ -294,7 +295,7 @@ impl DpHybridPolicy {
             .map_err(|e| InteropError::Unsupported { path: dir.join("config.json"), field: "policy".into(), reason: format!("{e:#}") })?;
         load_into(policy.vs_mut(), &mapped, "").map_err(|source| InteropError::Weights { path: model_path.clone(), source })?;
         policy.vs_mut().freeze();
-        Ok(Self { config: DpHybridConfig { policy: policy_cfg, ..config }, policy })
+        Ok(Self { config: DpHybridConfig { policy: policy.cfg.clone(), ..config }, policy })
     }
 }
 

@@ -212,17 +212,12 @@ impl LoadedPolicy {
             Inner::LeRobot(p) => p.predict_sequence(inputs, None, steps, noise)?,
             Inner::DpLowdim(p) => p.predict_sequence(obs()?, None, steps, noise)?,
             Inner::Diffpolicy(p) => return self.predict_ours(p, obs()?, inputs, noise),
-            Inner::DpHybrid(p) => {
-                let low: Vec<(String, i64)> = p.config.low_dim.clone();
-                return self.predict_ours(&p.policy, &join_low_dim(inputs, &low)?, inputs, noise);
-            }
+            Inner::DpHybrid(p) => return self.predict_ours(&p.policy, &join_low_dim(inputs, &p.config.low_dim)?, inputs, noise),
         };
         let action = seq.f_narrow(1, self.spec.first_action_step as i64, self.spec.n_action_steps as i64)?;
         Ok(Prediction { action, action_pred: seq })
     }
-}
 
-impl LoadedPolicy {
     /// One of our policies (or one mapped onto ours) on `obs` and the spec's cameras.
     fn predict_ours(&self, p: &Policy, obs: &Tensor, inputs: &BTreeMap<String, Tensor>, noise: &mut dyn NoiseSource) -> Result<Prediction, InteropError> {
         let o = obs.f_to_kind(Kind::Float)?.f_to_device(p.device())?;

@@ -1,4 +1,5 @@
-//! Helpers shared by the integration tests.
+//! Helpers shared by the integration tests (each test binary uses some of them).
+#![allow(dead_code)]
 use diffpolicy::config::RunConfig;
 use diffpolicy::data::EpisodeData;
 use diffpolicy::train::checkpoint::Checkpoint;
@@ -44,4 +45,26 @@ pub fn tiny_pusht(preset: &str, dataset: &std::path::Path, extra: &[&str]) -> Ru
         o.push(s.to_string());
     }
     RunConfig::preset(preset).unwrap().with_overrides(&o).unwrap()
+}
+
+/// The weights of a reference checkpoint stored as a delta (`tests/data/*/{sources.json,
+/// delta.safetensors}`, written by `python/make_two_camera_fixture.py` and
+/// `python/make_dp_hybrid_fixture.py`): each key of `sources.json` names where its tensor is:
+/// `"delta"` (stored under its own key), `"delta:KEY"` (a duplicate of the stored KEY), or a key of
+/// `base`, the one-camera LeRobot fixture's weights.
+pub fn weights_from_sources(data: &std::path::Path, base: &std::collections::BTreeMap<String, tch::Tensor>) -> std::collections::BTreeMap<String, tch::Tensor> {
+    let delta = diffpolicy::nn::read_safetensors(data.join("delta.safetensors")).unwrap();
+    let text = std::fs::read_to_string(data.join("sources.json")).unwrap_or_else(|e| panic!("{}: {e}", data.display()));
+    let sources: std::collections::BTreeMap<String, String> = serde_json::from_str(&text).unwrap();
+    sources
+        .iter()
+        .map(|(k, src)| {
+            let t = match src.strip_prefix("delta") {
+                Some("") => &delta[k],
+                Some(dup) => &delta[dup.trim_start_matches(':')],
+                None => &base[src],
+            };
+            (k.clone(), t.shallow_clone())
+        })
+        .collect()
 }
