@@ -50,6 +50,8 @@ fn resume_continues_exactly() {
     // Interrupted after 10 steps (the checkpoint), then resumed twice to the end.
     let part = train(&cfg, &data, &b, &quiet(false, Some(10))).unwrap();
     assert_eq!(part.step, 10);
+    let (_, state) = saved::read_header(&Checkpoint::load(&part.checkpoint).unwrap(), &part.checkpoint).unwrap();
+    assert!(state.elapsed_s > 0.0, "the checkpoint keeps the training time so far");
     let part = train(&cfg, &data, &b, &quiet(true, Some(7))).unwrap();
     assert_eq!(part.step, 17);
     let rest = train(&cfg, &data, &b, &quiet(true, None)).unwrap();
@@ -69,6 +71,12 @@ fn resume_continues_exactly() {
         diffpolicy::train::metrics::read::<diffpolicy::train::metrics::Record>(&p.join("metrics.jsonl")).unwrap().into_iter().map(|r| (r.step, r.train_loss)).collect::<Vec<_>>()
     };
     assert_eq!(steps(&a), steps(&b));
+    // Wall time goes on across both resumes: never below the first checkpoint's.
+    let records = diffpolicy::train::metrics::read::<diffpolicy::train::metrics::Record>(&b.join("metrics.jsonl")).unwrap();
+    for r in records.iter().filter(|r| r.step > 10) {
+        assert!(r.elapsed_s >= state.elapsed_s, "step {}: elapsed_s {} restarted below the checkpoint's {}", r.step, r.elapsed_s, state.elapsed_s);
+    }
+    assert!(records.windows(2).all(|w| w[0].elapsed_s <= w[1].elapsed_s), "elapsed_s is not monotone across resumes");
     assert!(a.join("loss.png").exists());
 }
 

@@ -29,6 +29,20 @@ pub struct LoopState {
     /// Losses of the steps since the last metrics record (so a resumed run logs the same means).
     #[serde(default)]
     pub pending_losses: Vec<f64>,
+    /// Seconds of training (this run and every run it resumed) up to this checkpoint, so that a
+    /// resumed run's `elapsed_s` goes on from where it stopped. Older checkpoints: 0.
+    #[serde(default)]
+    pub elapsed_s: f64,
+}
+
+/// Where the loop is: written into each checkpoint beside the tensors.
+#[derive(Clone, Debug, Default)]
+pub struct Progress {
+    pub step: usize,
+    /// Losses of the steps since the last metrics record.
+    pub pending_losses: Vec<f64>,
+    /// Seconds of training so far, across resumes.
+    pub elapsed_s: f64,
 }
 
 /// `run_dir/checkpoints/latest.safetensors`.
@@ -43,8 +57,7 @@ pub fn save(
     policy: &Policy,
     ema: &Ema,
     opt: &AdamW,
-    step: usize,
-    pending_losses: &[f64],
+    progress: &Progress,
     data: &EpisodeData,
 ) -> anyhow::Result<()> {
     let mut ck = Checkpoint::default();
@@ -53,14 +66,15 @@ pub fn save(
     ck.insert_group("ema", ema.named_tensors());
     ck.insert_group("optim", opt.state_tensors());
     let state = LoopState {
-        step,
+        step: progress.step,
         seed: cfg.train.seed,
         obs_dim: policy.obs_dim,
         action_dim: policy.action_dim,
         data_origin: data.origin.clone(),
         n_episodes: data.n_episodes(),
         rng: "torch and batch generators re-seeded from step_seed(seed, step) every step".into(),
-        pending_losses: pending_losses.to_vec(),
+        pending_losses: progress.pending_losses.clone(),
+        elapsed_s: progress.elapsed_s,
     };
     ck.metadata.insert("format".into(), FORMAT.into());
     ck.metadata.insert("config".into(), cfg.to_toml());

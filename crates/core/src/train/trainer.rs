@@ -105,11 +105,12 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     };
     let mut ema = Ema::new(policy.vs(), tc.ema.clone())?;
     let lr_schedule = LrSchedule::from_name(&tc.lr_scheduler, tc.lr_warmup_steps, tc.steps)?;
-    let (mut step, mut pending) = (0usize, Vec::new());
+    // Wall time goes on from the checkpoint's, so a resumed run's curves share one time axis.
+    let (mut step, mut pending, mut elapsed0) = (0usize, Vec::new(), 0.0);
     if resuming {
         let state = saved::restore(&ckpt_path, cfg, &mut policy, &mut ema, &mut opt)?;
         policy.after_step()?;
-        (step, pending) = (state.step, state.pending_losses);
+        (step, pending, elapsed0) = (state.step, state.pending_losses, state.elapsed_s);
         tracing::info!("resumed from {} at step {step}", ckpt_path.display());
     }
     let mut log = metrics::MetricsLog::open::<metrics::Record>(&run_dir.join("metrics.jsonl"), step)?;
@@ -125,6 +126,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     pb.set_prefix(format!("train {:?}", p.kind));
     pb.set_position(step as u64);
 
+    let elapsed = || elapsed0 + t0.elapsed().as_secs_f64();
     let stop = opts.stop_after.map(|n| (step + n).min(tc.steps)).unwrap_or(tc.steps);
     let mut last_loss = f64::NAN;
     while step < stop {
@@ -159,22 +161,22 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
                 None => None,
             };
             policy.set_training(true);
-            log.write(&metrics::Record { step, train_loss, val_loss, lr, grad_norm, elapsed_s: t0.elapsed().as_secs_f64() })?;
+            log.write(&metrics::Record { step, train_loss, val_loss, lr, grad_norm, elapsed_s: elapsed() })?;
             pb.set_message(format!("loss {train_loss:.4}"));
             pending.clear();
         }
         if step % tc.checkpoint_every.max(1) == 0 || step == tc.steps {
-            saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, &pending, data)?;
+            saved::save(&ckpt_path, cfg, &policy, &ema, &opt, &saved::Progress { step, pending_losses: pending.clone(), elapsed_s: elapsed() }, data)?;
         }
         if let Some(ep) = eval_policy.as_mut().filter(|_| step % tc.eval_every.max(1) == 0 || step == tc.steps) {
-            let r = evaluate_in_loop(cfg, &policy, &ema, ep, step, t0.elapsed().as_secs_f64(), opts.quiet)?;
+            let r = evaluate_in_loop(cfg, &policy, &ema, ep, step, elapsed(), opts.quiet)?;
             eval_log.write(&r)?;
             pb.println(format!("step {step}: closed-loop mean score {:.3}, success {:.0}% ({} episodes)", r.mean_score, 100.0 * r.success_rate, r.episodes));
         }
     }
     pb.finish_and_clear();
     if step < tc.steps {
-        saved::save(&ckpt_path, cfg, &policy, &ema, &opt, step, &pending, data)?;
+        saved::save(&ckpt_path, cfg, &policy, &ema, &opt, &saved::Progress { step, pending_losses: pending.clone(), elapsed_s: elapsed() }, data)?;
     }
     let records = metrics::read(&run_dir.join("metrics.jsonl"))?;
     plot::loss_curve(&run_dir.join("loss.png"), &records, &format!("{} policy on {}", p.kind.name(), cfg.task.name))?;
