@@ -63,6 +63,7 @@ mod tests {
 
     #[test]
     fn widened_weight_ignores_the_stop_time_and_keeps_the_rest() {
+        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         let w = Tensor::arange(2 * 5, (Kind::Float, Device::Cpu)).reshape([2, 5]); // dsed 3, G 2
         let ww = widen_cond_weight(&w, 3).unwrap();
         assert_eq!(ww.size(), vec![2, 8]);

@@ -231,6 +231,7 @@ mod tests {
 
     #[test]
     fn names_are_dp3s() {
+        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         let vs = VarStore::new(Device::Cpu);
         let _e = Dp3Encoder::new(&(vs.root() / "obs_encoder"), &PointNetConfig::default(), 2).unwrap();
         let n = names(&vs);
@@ -247,6 +248,7 @@ mod tests {
 
     #[test]
     fn pooling_is_permutation_invariant_and_max() {
+        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         let vs = VarStore::new(Device::Cpu);
         let e = PointNetEncoder::new(&vs.root(), &PointNetConfig::default()).unwrap();
         let p = Tensor::randn([3, 50, 3], (Kind::Float, Device::Cpu));

@@ -324,6 +324,7 @@ mod tests {
 
     #[test]
     fn config_parses_with_defaults_and_checks_its_ranges() {
+        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         let text = "teacher_checkpoint = \"runs/edm/checkpoints/latest.safetensors\"\n[distill]\nctm_weight = 0.5\n[sampling]\nchain = { bins = [27, 54] }";
         let c: ConsistencyConfig = toml::from_str(text).unwrap();
         assert_eq!((c.distill.ctm_weight, c.distill.dsm_weight, c.teacher_ema), (0.5, 1.0, true));

@@ -295,6 +295,7 @@ pub(crate) mod tests {
 
     #[test]
     fn config_parses_with_defaults_and_checks_its_ranges() {
+        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         let c: EdmConfig = toml::from_str("[karras]\nbins = 40").unwrap();
         assert_eq!((c.karras.bins, c.karras.sigma_max, c.windows.horizon), (40, 80.0, 16));
         assert!(toml::from_str::<EdmConfig>("horizon = 8").is_err(), "windows come from [policy]");

@@ -212,6 +212,7 @@ mod tests {
 
     #[test]
     fn condition_orders_state_and_cameras_per_step() {
+        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         let cfg = small();
         let vs = VarStore::new(Device::Cpu);
         let enc = ImageObsEncoder::new(&(vs.root() / "obs_encoder"), &cfg).unwrap();
@@ -261,6 +262,7 @@ mod tests {
 
     #[test]
     fn shared_and_separate_encoders_have_the_reference_names() {
+        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         let vs = VarStore::new(Device::Cpu);
         let _shared = ImageObsEncoder::new(&(vs.root() / "obs_encoder"), &small()).unwrap();
         let vs2 = VarStore::new(Device::Cpu);

@@ -154,6 +154,7 @@ mod tests {
 
     #[test]
     fn condition_encodes_each_step_from_its_state_and_points() {
+        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         let cfg = PointCloudObsConfig { num_points: 8, ..Default::default() };
         let vs = VarStore::new(Device::Cpu);
         let enc = PointCloudObsEncoder::new(&(vs.root() / "obs_encoder"), &cfg, 2 + 24).unwrap();
@@ -170,6 +171,7 @@ mod tests {
 
     #[test]
     fn normalizer_shares_scales_across_points() {
+        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         // 2 frames, state 1-d, 2 points of 3 channels.
         let obs = [0.0f32, 1., 2., 3., 4., 5., 6., 10.0, 7., 8., 9., 10., 11., 12.];
         let f = point_cloud_normalizer(&obs, 1, 2, 3).unwrap();
