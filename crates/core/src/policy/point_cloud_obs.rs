@@ -171,7 +171,6 @@ mod tests {
 
     #[test]
     fn normalizer_shares_scales_across_points() {
-        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         // 2 frames, state 1-d, 2 points of 3 channels.
         let obs = [0.0f32, 1., 2., 3., 4., 5., 6., 10.0, 7., 8., 9., 10., 11., 12.];
         let f = point_cloud_normalizer(&obs, 1, 2, 3).unwrap();

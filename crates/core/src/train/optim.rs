@@ -251,7 +251,6 @@ mod tests {
     /// zero, so a decayed parameter shrinks by exactly (1 − lr·λ) and the other stays put.
     #[test]
     fn per_parameter_weight_decay() {
-        let _rng = crate::torch_rng_lock(); // draws initial weights or noise from the global generator
         let vs = tch::nn::VarStore::new(tch::Device::Cpu);
         let w = vs.root().ones("w", &[3]);
         let b = vs.root().ones("b", &[3]);

@@ -36,11 +36,11 @@ pub struct LoopState {
 }
 
 /// Where the loop is: written into each checkpoint beside the tensors.
-#[derive(Clone, Debug, Default)]
-pub struct Progress {
+#[derive(Clone, Copy, Debug)]
+pub struct Progress<'a> {
     pub step: usize,
     /// Losses of the steps since the last metrics record.
-    pub pending_losses: Vec<f64>,
+    pub pending_losses: &'a [f64],
     /// Seconds of training so far, across resumes.
     pub elapsed_s: f64,
 }
@@ -57,7 +57,7 @@ pub fn save(
     policy: &Policy,
     ema: &Ema,
     opt: &AdamW,
-    progress: &Progress,
+    progress: Progress,
     data: &EpisodeData,
 ) -> anyhow::Result<()> {
     let mut ck = Checkpoint::default();
@@ -73,7 +73,7 @@ pub fn save(
         data_origin: data.origin.clone(),
         n_episodes: data.n_episodes(),
         rng: "torch and batch generators re-seeded from step_seed(seed, step) every step".into(),
-        pending_losses: progress.pending_losses.clone(),
+        pending_losses: progress.pending_losses.to_vec(),
         elapsed_s: progress.elapsed_s,
     };
     ck.metadata.insert("format".into(), FORMAT.into());

@@ -166,7 +166,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
             pending.clear();
         }
         if step % tc.checkpoint_every.max(1) == 0 || step == tc.steps {
-            saved::save(&ckpt_path, cfg, &policy, &ema, &opt, &saved::Progress { step, pending_losses: pending.clone(), elapsed_s: elapsed() }, data)?;
+            saved::save(&ckpt_path, cfg, &policy, &ema, &opt, saved::Progress { step, pending_losses: &pending, elapsed_s: elapsed() }, data)?;
         }
         if let Some(ep) = eval_policy.as_mut().filter(|_| step % tc.eval_every.max(1) == 0 || step == tc.steps) {
             let r = evaluate_in_loop(cfg, &policy, &ema, ep, step, elapsed(), opts.quiet)?;
@@ -176,7 +176,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     }
     pb.finish_and_clear();
     if step < tc.steps {
-        saved::save(&ckpt_path, cfg, &policy, &ema, &opt, &saved::Progress { step, pending_losses: pending.clone(), elapsed_s: elapsed() }, data)?;
+        saved::save(&ckpt_path, cfg, &policy, &ema, &opt, saved::Progress { step, pending_losses: &pending, elapsed_s: elapsed() }, data)?;
     }
     let records = metrics::read(&run_dir.join("metrics.jsonl"))?;
     plot::loss_curve(&run_dir.join("loss.png"), &records, &format!("{} policy on {}", p.kind.name(), cfg.task.name))?;
