@@ -1,9 +1,10 @@
 //! `diffpolicy predict` end to end on the LeRobot fixture: the raw windows and noise of
-//! `io.safetensors` in, `actions` out, equal to lerobot's `expected.actions` to 1e-4.
+//! `io.safetensors` in, `actions` out, equal to lerobot's `expected.actions` to 1e-5 of their scale
+//! (`fixtures::tol`).
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use diffpolicy::fixtures::fixture;
+use diffpolicy::fixtures::{check_close, fixture, tol};
 use diffpolicy::nn::{read_safetensors, save_safetensors_atomic};
 
 /// A fresh scratch folder for this test process.
@@ -44,12 +45,8 @@ fn predict_reproduces_lerobot_fixture() {
     let run = predict(&model, &inp, &out);
     assert!(run.status.success(), "predict failed: {}", String::from_utf8_lossy(&run.stderr));
     let got = read_safetensors(&out).unwrap();
-    let actions = &got["actions"];
-    let expected = &io["expected.actions"];
-    assert_eq!(actions.size(), expected.size());
-    let err = (actions - expected).abs().max().double_value(&[]);
-    println!("diffpolicy predict: max abs error {err:.3e}; stdout: {}", String::from_utf8_lossy(&run.stdout).trim());
-    assert!(err < 1e-4, "max abs error {err:e}");
+    println!("diffpolicy predict: stdout: {}", String::from_utf8_lossy(&run.stdout).trim());
+    check_close("diffpolicy predict: actions vs expected.actions", &got["actions"], &io["expected.actions"], tol::SAMPLER).unwrap();
 
     // A missing input feature is a clear error, not a crash.
     let only_state: Vec<(String, &tch::Tensor)> = input.iter().filter(|(k, _)| k == "observation.state").map(|(k, t)| (k.clone(), *t)).collect();

@@ -3,6 +3,7 @@
 //! `adjust_contrast`, `adjust_saturation` and `adjust_hue`, one factor per image (including the
 //! edge factors 0 and ±0.5 and pure red, green, blue and gray pixels).
 use diffpolicy::data::augment::{adjust_brightness, adjust_contrast, adjust_hue, adjust_saturation};
+use diffpolicy::fixtures::{check_close, tol};
 use diffpolicy::nn::read_safetensors;
 
 #[test]
@@ -16,7 +17,6 @@ fn adjustments_match_torchvision() {
         ("saturation", adjust_saturation(x, f).unwrap()),
         ("hue", adjust_hue(x, h).unwrap()),
     ] {
-        let err = f64::try_from((got - &t[name]).abs().max()).unwrap();
-        assert!(err < 1e-5, "{name}: max abs error {err}");
+        check_close(&format!("colour jitter {name} vs torchvision"), &got, &t[name], tol::FORWARD).unwrap();
     }
 }

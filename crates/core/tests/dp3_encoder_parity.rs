@@ -4,6 +4,7 @@
 //! with nothing missing or left over, and the outputs match.
 use std::collections::BTreeMap;
 
+use diffpolicy::fixtures::{check_close, tol};
 use diffpolicy::nn::{load_into, read_safetensors, Dp3Encoder, PointNetConfig};
 use tch::{nn::VarStore, Device};
 
@@ -27,9 +28,6 @@ fn dp3_encoder_matches_pytorch() {
         assert_eq!(report.loaded, params.len(), "{name}");
         let y = enc.forward(&t[&format!("{name}.io.points")], &t[&format!("{name}.io.state")]).unwrap();
         let want = &t[&format!("{name}.io.output")];
-        assert_eq!(y.size(), want.size(), "{name}");
-        let err = f64::try_from((&y - want).abs().max()).unwrap();
-        let scale = f64::try_from(want.abs().max()).unwrap();
-        assert!(err <= 1e-5 * scale.max(1.0), "{name}: max abs error {err} (output scale {scale})");
+        check_close(&format!("dp3 encoder {name}"), &y, want, tol::FORWARD).unwrap();
     }
 }

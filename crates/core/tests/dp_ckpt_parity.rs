@@ -1,8 +1,9 @@
 //! diffusion_policy checkpoint parity: `dp_lowdim_ckpt/checkpoints/latest.ckpt` (converted by
 //! `python/convert_dp_ckpt.py` with the venv's torch) with the raw `obs` and `noise` of
-//! `io.safetensors` reproduces the EMA policy's `expected.action` to 1e-4.
+//! `io.safetensors` reproduces the EMA policy's `expected.action` to 1e-5 of the actions' scale
+//! (`fixtures::tol`: relative, so that it holds on every CPU kind).
 use diffpolicy::diffusion::TorchNoise;
-use diffpolicy::fixtures::fixture;
+use diffpolicy::fixtures::{check_close, fixture, tol};
 use diffpolicy::interop::{predict_tensors, CheckpointFormat, DpLowdimPolicy, PredictOptions};
 use diffpolicy::nn::read_safetensors;
 use tch::Device;
@@ -16,13 +17,10 @@ fn reproduces_diffusion_policy_actions() {
     let policy = DpLowdimPolicy::load_ckpt(&ckpt, Device::Cpu).unwrap();
     assert_eq!(policy.config.state_dict, "ema_model", "cfg.training.use_ema is true in the fixture");
     let got = policy.predict(&io["obs"], Some(&io["noise"]), None, &mut TorchNoise).unwrap();
-    let expected = &io["expected.action"];
-    assert_eq!(got.size(), expected.size());
-    let err = (&got - expected).abs().max().double_value(&[]);
-    println!("dp_lowdim_ckpt: max |action - expected.action| = {err:.3e} over {:?}", got.size());
-    assert!(err < 1e-4, "max abs error {err:e}");
+    check_close("dp_lowdim_ckpt: action vs expected.action", &got, &io["expected.action"], tol::SAMPLER).unwrap();
 
-    // The same through `predict`'s dispatch on the .ckpt path.
+    // The same through `predict`'s dispatch on the .ckpt path: the same computation in the same
+    // process, so bit-identical.
     assert_eq!(CheckpointFormat::detect(&ckpt).unwrap(), CheckpointFormat::DiffusionPolicyCkpt);
     let (again, _) = predict_tensors(&ckpt, &io, &PredictOptions::default()).unwrap();
     assert_eq!((&again - &got).abs().max().double_value(&[]), 0.0);
@@ -124,19 +122,13 @@ fn reproduces_hybrid(variant: &str) {
         let x = inputs["image"].reshape([-1, 3, 96, 96]) * 2.0 - 1.0;
         let ours = tch::no_grad(|| enc.forward(&x, false)).unwrap();
         let want = io["expected.encoder_features"].narrow(1, 0, 64);
-        let err = (&ours - &want).abs().max().double_value(&[]);
-        println!("dp_hybrid ({variant}): max |features - robomimic's| = {err:.3e} (features up to {:.3})", want.abs().max().double_value(&[]));
-        assert!(err < 1e-5, "{variant}: encoder features differ by {err:e}");
+        check_close(&format!("dp_hybrid ({variant}): features vs robomimic's"), &ours, &want, tol::FORWARD).unwrap();
     }
     let got = policy.predict(&inputs, &mut ReplayNoise::new(vec![io["noise"].shallow_clone()])).unwrap().action;
     let expected = &io["expected.action"];
-    assert_eq!(got.size(), expected.size());
-    let err = (&got - expected).abs().max().double_value(&[]);
-    let scale = expected.abs().max().double_value(&[]);
-    println!("dp_hybrid ({variant}): max |action - expected.action| = {err:.3e} over {:?} (actions up to {scale:.1})", got.size());
-    // float32 differences in the encoder's reductions, through 8 DDIM steps: a few 1e-7 of the
-    // action scale.
-    assert!(err < 2e-6 * scale, "{variant}: max abs error {err:e}");
+    // float32 differences in the encoder's reductions, through 8 DDIM steps: measured 5e-7 to
+    // 3.6e-6 of the action scale, depending on the CPU.
+    check_close(&format!("dp_hybrid ({variant}): action vs expected.action"), &got, expected, tol::SAMPLER).unwrap();
     // Not vacuous: another agent position moves the actions.
     let moved = BTreeMap::from([
         ("image".to_string(), inputs["image"].shallow_clone()),

@@ -2,7 +2,7 @@
 //! update rule on a real `VarStore`.
 use std::collections::BTreeMap;
 
-use diffpolicy::fixtures::fixture;
+use diffpolicy::fixtures::{check_close, fixture, tol};
 use diffpolicy::train::ema::{Ema, EmaConfig};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
@@ -110,9 +110,9 @@ fn update_averages_trainable_and_copies_buffers() {
         ref_w = &ref_w * d + w.to_kind(Kind::Double) * (1.0 - d);
         ref_b = &ref_b * d + b.to_kind(Kind::Double) * (1.0 - d);
         let named: BTreeMap<String, Tensor> = ema.named_tensors().into_iter().collect();
-        let dw = (named["model.weight"].to_kind(Kind::Double) - &ref_w).abs().max().double_value(&[]);
-        let db = (named["model.bias"].to_kind(Kind::Double) - &ref_b).abs().max().double_value(&[]);
-        assert!(dw <= 1e-6 && db <= 1e-6, "step {k}: weight diff {dw}, bias diff {db}");
+        for (name, want) in [("model.weight", &ref_w), ("model.bias", &ref_b)] {
+            check_close(&format!("step {k}: EMA {name} vs f64"), &named[name].to_kind(Kind::Double), want, tol::ELEMENTWISE).unwrap();
+        }
         assert_eq!(named["model.running_mean"].double_value(&[0]), k as f64, "buffers are copied");
         if k < 2 {
             // decay 0: the EMA equals the parameters.

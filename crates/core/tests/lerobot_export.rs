@@ -92,9 +92,7 @@ fn export_reads_back_to_the_same_actions_with_the_fixtures_layout() {
         let (b, fmt) = predict_tensors(&out, &lerobot_in, &opts).unwrap();
         assert_eq!(fmt, CheckpointFormat::LeRobot);
         assert_eq!(a.size(), vec![3, 8, 2]);
-        let scale = a.abs().max().double_value(&[]);
-        let err = (&a - &b).abs().max().double_value(&[]);
-        assert!(err <= 1e-5 * scale, "{sampler}: exported policy differs by {err} (actions up to {scale})");
+        assert_close(&b, &a, &format!("{sampler}: exported policy vs ours"));
         if sampler == "ddim" {
             let windows: BTreeMap<String, Tensor> = lerobot_in.iter().filter(|(k, _)| *k != "noise").map(|(k, v)| (k.clone(), v.shallow_clone())).collect();
             dump_for_lerobot("lowdim-ddim", &out, &windows, &noise, &a);
@@ -166,11 +164,10 @@ fn dump_for_lerobot(name: &str, exported: &Path, inputs: &BTreeMap<String, Tenso
     diffpolicy::nn::save_safetensors_atomic(dir.join("io.safetensors"), &io).unwrap();
 }
 
-fn assert_close(a: &Tensor, b: &Tensor, what: &str) {
-    assert_eq!(a.size(), b.size(), "{what}");
-    let scale = a.abs().max().double_value(&[]);
-    let err = (a - b).abs().max().double_value(&[]);
-    assert!(err <= 1e-5 * scale, "{what}: exported policy differs by {err} (actions up to {scale})");
+/// The exported policy's actions `got` against ours, `want`: the same maths through another
+/// loader, relative to the actions' scale.
+fn assert_close(got: &Tensor, want: &Tensor, what: &str) {
+    diffpolicy::fixtures::check_close(what, got, want, diffpolicy::fixtures::tol::SAME_MATH).unwrap();
 }
 
 /// A trained image Push-T policy exports to exactly the fixture's files, weight keys, statistics
@@ -215,7 +212,7 @@ fn an_image_policy_exports_to_the_fixtures_layout_and_reads_back_to_the_same_act
     };
     let lerobot_in = BTreeMap::from([("observation.state".to_string(), obs.shallow_clone()), ("observation.image".to_string(), images.squeeze_dim(2))]);
     let (a, b) = both_ways("image", &policy, &out, &obs, &images, lerobot_in, 4);
-    assert_close(&a, &b, "image Push-T");
+    assert_close(&b, &a, "image Push-T: exported policy vs ours");
 }
 
 /// Two cameras with their own BatchNorm encoders, diffusion_policy's images-first condition and
@@ -280,7 +277,7 @@ fn a_two_camera_images_first_policy_exports_with_the_condition_reordered() {
     ]);
     let copy = |m: &BTreeMap<String, Tensor>| m.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect::<BTreeMap<_, _>>();
     let (a, b) = both_ways("two-cameras", &policy, &out, &obs, &images, copy(&lerobot_in), 3);
-    assert_close(&a, &b, "two cameras, images first");
+    assert_close(&b, &a, "two cameras, images first: exported policy vs ours");
     // The cameras are not interchangeable: swapped inputs give other actions (the test can fail).
     let lerobot_in_copy = copy(&lerobot_in);
     let mut swapped = lerobot_in;

@@ -1,19 +1,18 @@
 //! LeRobot checkpoint parity: from `lerobot_diffusion_small/pretrained_model` and the raw windows
-//! and initial noise in `io.safetensors`, reproduce lerobot 0.4.4's `expected.actions` to 1e-4.
+//! and initial noise in `io.safetensors`, reproduce lerobot 0.4.4's `expected.actions` to 1e-5 of
+//! their scale (`fixtures::tol`: relative, so that it holds on every CPU kind).
 //! Also: the older layout (statistics inside model.safetensors) and clear errors for an
 //! unsupported config value and a missing weight.
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use diffpolicy::diffusion::TorchNoise;
-use diffpolicy::fixtures::fixture;
+use diffpolicy::fixtures::{check_close, fixture, tol};
 use diffpolicy::interop::{InteropError, LeRobotDiffusion};
 use diffpolicy::nn::{read_safetensors, save_safetensors_atomic};
 use tch::{Device, Tensor};
 
 mod common;
-
-const TOL: f64 = 1e-4;
 
 fn model_dir() -> PathBuf {
     fixture("lerobot_diffusion_small/pretrained_model").expect("the LeRobot fixture is required")
@@ -43,9 +42,7 @@ fn reproduces_lerobot_actions() {
     let (_, _, io) = io();
     let got = predict(&model_dir()).unwrap();
     let expected = &io["expected.actions"];
-    let err = max_abs(&got, expected);
-    println!("lerobot_diffusion_small: max |actions - expected.actions| = {err:.3e} over {:?}", got.size());
-    assert!(err < TOL, "max abs error {err:e} >= {TOL:e}");
+    check_close("lerobot_diffusion_small: actions vs expected.actions", &got, expected, tol::SAMPLER).unwrap();
 
     // Not vacuous: other initial noise gives other actions.
     let (obs, noise, _) = self::io();
@@ -63,9 +60,7 @@ fn normalized_chunk_matches_too() {
     assert_eq!(cond.size()[1], policy.config.unet.global_cond_dim.unwrap());
     let x0 = policy.sample_normalized(&cond, Some(&noise), policy.config.num_inference_steps(), &mut TorchNoise).unwrap();
     let chunk = x0.narrow(1, policy.config.n_obs_steps - 1, policy.config.n_action_steps);
-    let err = max_abs(&chunk, &io["expected.actions_normalized"]);
-    println!("normalized chunk: max abs error {err:.3e}");
-    assert!(err < TOL, "max abs error {err:e}");
+    check_close("normalized chunk vs expected.actions_normalized", &chunk, &io["expected.actions_normalized"], tol::SAMPLER).unwrap();
 }
 
 /// A writable copy of the checkpoint directory.
@@ -115,9 +110,7 @@ fn older_layout_with_buffers_in_model_file() {
     }
     write_weights(tmp.path(), &weights);
     let (_, _, io) = io();
-    let err = max_abs(&predict(tmp.path()).unwrap(), &io["expected.actions"]);
-    println!("older layout: max abs error {err:.3e}");
-    assert!(err < TOL, "max abs error {err:e}");
+    check_close("older layout: actions vs expected.actions", &predict(tmp.path()).unwrap(), &io["expected.actions"], tol::SAMPLER).unwrap();
 }
 
 #[test]
@@ -181,8 +174,7 @@ fn separate_encoder_per_camera_layout() {
         .collect();
     write_weights(tmp.path(), &moved);
     let (_, _, io) = io();
-    let err = max_abs(&predict(tmp.path()).unwrap(), &io["expected.actions"]);
-    assert!(err < TOL, "max abs error {err:e}");
+    check_close("one encoder per camera layout: actions vs expected.actions", &predict(tmp.path()).unwrap(), &io["expected.actions"], tol::SAMPLER).unwrap();
 }
 
 /// A normalizer setting this port does not implement is refused, naming the step's field.
@@ -215,7 +207,8 @@ fn two_camera_dir(variant: &str) -> (tempfile::TempDir, PathBuf) {
     (tmp, data)
 }
 
-/// Two cameras, one shared encoder and one encoder each: lerobot's own actions to 1e-4, and the
+/// Two cameras, one shared encoder and one encoder each: lerobot's own actions (to
+/// `tol::SAMPLER`), and the
 /// cameras in lerobot's order (swapping their images changes the actions).
 #[test]
 fn two_camera_checkpoints_reproduce_lerobot() {
@@ -236,9 +229,7 @@ fn two_camera_checkpoints_reproduce_lerobot() {
         assert_eq!(policy.config.cameras().count(), 2);
         assert_eq!(policy.config.separate_rgb_encoder_per_camera, variant == "separate");
         let got = policy.predict(&inputs, Some(&io["noise"]), None, &mut TorchNoise).unwrap();
-        let err = max_abs(&got, &io["expected.actions"]);
-        println!("two cameras ({variant}): max |actions - lerobot| = {err:.3e} over {:?}", got.size());
-        assert!(err < TOL, "{variant}: max abs error {err:e} >= {TOL:e}");
+        check_close(&format!("two cameras ({variant}): actions vs lerobot's"), &got, &io["expected.actions"], tol::SAMPLER).unwrap();
 
         // Through `predict`'s loader too, and with the cameras swapped the actions move.
         let loaded = LoadedPolicy::load(dir.path(), Device::Cpu, None).unwrap();

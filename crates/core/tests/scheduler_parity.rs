@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use diffpolicy::diffusion::{
     NoiseSource, PredictionType, ReplayNoise, SamplerKind, Scheduler, SchedulerConfig, TorchNoise,
 };
-use diffpolicy::fixtures::fixture;
+use diffpolicy::fixtures::{check_close, fixture, tol};
 use tch::{Device, Kind, Tensor};
 
 type Fixture = HashMap<String, Tensor>;
@@ -84,9 +84,7 @@ fn add_noise_matches() {
     let xt = s
         .f_add_noise(get(&f, "add_noise.x0"), get(&f, "add_noise.eps"), get(&f, "add_noise.t"))
         .expect("add_noise");
-    let d = max_abs_diff(&xt, get(&f, "add_noise.xt"));
-    println!("add_noise max abs diff {d:e}");
-    assert!(d <= 1e-5, "add_noise differs by {d}");
+    check_close("add_noise vs diffusers", &xt, get(&f, "add_noise.xt"), tol::FORWARD).unwrap();
 }
 
 #[test]
@@ -109,14 +107,13 @@ fn every_case_replays() {
         let x0 = s
             .sample(get(&f, &format!("{name}.init")).detach_copy(), n, &mut model, &mut noise)
             .unwrap_or_else(|e| panic!("{name}: {e}"));
-        let d = max_abs_diff(&x0, get(&f, &format!("{name}.final")));
         // DDPM draws once per step with t > 0; DDIM with eta = 0 never draws.
         let expected_draws = match cfg.sampler {
             SamplerKind::Ddpm => ts.iter().filter(|&&t| t > 0).count(),
             SamplerKind::Ddim => 0,
         };
-        println!("{name}: {} steps, max abs diff {d:e}, noise used {}/{recorded}", ts.len(), noise.consumed());
-        assert!(d <= 1e-4, "{name}: final differs by {d}");
+        println!("{name}: {} steps, noise used {}/{recorded}", ts.len(), noise.consumed());
+        check_close(&format!("{name}: final vs diffusers"), &x0, get(&f, &format!("{name}.final")), tol::SAMPLER).unwrap();
         assert_eq!(noise.consumed(), expected_draws, "{name}: noise draws");
     }
 }
@@ -137,7 +134,7 @@ fn step_by_step_equals_sample() {
         let out = model(&x, t).expect("model");
         x = s.step(&out, t, &x, n, &mut noise);
     }
-    assert!(max_abs_diff(&x, get(&f, &format!("{name}.final"))) <= 1e-4);
+    check_close(&format!("{name}: step by step vs diffusers"), &x, get(&f, &format!("{name}.final")), tol::SAMPLER).unwrap();
 
     let a = Tensor::ones([2], (Kind::Float, Device::Cpu));
     let b = Tensor::zeros([2], (Kind::Float, Device::Cpu));

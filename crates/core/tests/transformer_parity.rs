@@ -4,7 +4,7 @@
 //! count, dropout modes, variants and input-validation errors. Every fixture-driven test follows
 //! the variant the fixture's JSON describes (encoder-only, with or without observations, causal
 //! or not, MLP or Transformer condition encoder), so the suite runs on other fixtures of the form.
-use diffpolicy::fixtures::{check_parity, fixture};
+use diffpolicy::fixtures::{check_close, check_parity, fixture, tol};
 use diffpolicy::nn::{
     causal_mask, load_into, memory_mask, read_safetensors, save_safetensors_atomic, NnError, StateDictError, TransformerForDiffusion,
     TransformerForDiffusionConfig,
@@ -211,7 +211,7 @@ fn dropout_only_in_train_mode() -> R<()> {
         assert_eq!(e1, e2);
         // With the fixture's weights, eval mode still matches the reference: dropout rates do not
         // change the eval-mode function.
-        assert!(max_diff(&e1, get(&f, "io.output")?) < 1e-4);
+        check_close("transformer_small, dropout rates set, eval mode", &e1, get(&f, "io.output")?, tol::FORWARD)?;
         let t1 = net.forward_t(sample, ts, cond, true)?;
         let t2 = net.forward_t(sample, ts, cond, true)?;
         assert!(max_diff(&t1, &t2) > 1e-4, "train-mode dropout must make two calls differ");
@@ -251,7 +251,9 @@ fn bad_inputs_are_clear_errors() -> R<()> {
         let short = net.forward(&short_sample, ts, cond)?;
         assert_eq!(short.size(), vec![b, h - 2, f.cfg.output_dim]);
         if f.cfg.causal_attn {
-            assert!(max_diff(&short, &full.narrow(1, 0, h - 2)) < 1e-5, "causal: later actions do not affect earlier outputs");
+            // Causal: later actions do not affect earlier outputs (other sequence lengths, other
+            // kernels: equal to float32 rounding).
+            check_close("causal prefix", &short, &full.narrow(1, 0, h - 2), tol::SAME_MATH)?;
         }
         if let Some(c) = cond {
             assert_eq!(net.forward(&short_sample, ts, Some(&c.narrow(1, 0, 1)))?.size(), short.size());

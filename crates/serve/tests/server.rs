@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::time::Duration;
 
+use diffpolicy::fixtures::{check_close_f32, tol};
 use diffpolicy::nn::read_safetensors;
 use diffpolicy_serve::proto::policy_service_client::PolicyServiceClient;
 use diffpolicy_serve::proto::{
@@ -116,8 +117,7 @@ async fn serves_the_reference_actions_and_the_receding_horizon() {
         let r = c.predict_chunk(req).await.unwrap().into_inner();
         let got = from_wire(r.actions.as_ref().unwrap());
         let want = values(&expected.get(b));
-        let rel = max_abs_diff(&got, &want) / want.iter().map(|x| x.abs()).fold(0.0, f32::max);
-        assert!(rel < 1e-5, "item {b}: relative error {rel:e}");
+        check_close_f32(&format!("item {b} over the wire vs expected.actions"), &got, &want, tol::SAMPLER).unwrap();
         assert_eq!(r.actions.unwrap().shape, [8, 2]);
         assert_eq!(r.action_pred.unwrap().shape, [16, 2]);
     }
@@ -136,7 +136,7 @@ async fn serves_the_reference_actions_and_the_receding_horizon() {
     assert_eq!(predicted, [true, false, false, false, false, false, false, false, true]);
     let req = PredictChunkRequest { window: vec![observation(&io, 0, 1), observation(&io, 0, 1)], seed: Some(5), noise: None };
     let chunk = from_wire(&c.predict_chunk(req).await.unwrap().into_inner().actions.unwrap());
-    assert!(max_abs_diff(&acted[..16], &chunk) < 1e-5, "the session's first chunk is the window's chunk");
+    check_close_f32("the session's first chunk vs the window's chunk", &acted[..16], &chunk, tol::SAME_MATH).unwrap();
     server.stop().await;
 }
 
@@ -164,7 +164,8 @@ async fn seeded_samples_do_not_depend_on_the_batch() {
         let r = t.await.unwrap();
         max_batch = max_batch.max(r.batch_size);
         let got = from_wire(r.actions.as_ref().unwrap());
-        assert!(max_abs_diff(&got, &alone[seed]) < 1e-3, "seed {seed} changed with its batch of {}", r.batch_size);
+        // Another batch size runs other kernels: equal to float32 rounding, not bit for bit.
+        check_close_f32(&format!("seed {seed} in a batch of {} vs alone", r.batch_size), &got, &alone[seed], tol::SAME_MATH).unwrap();
     }
     assert!(max_batch > 1, "concurrent requests were batched");
     assert!(max_abs_diff(&alone[0], &alone[1]) > 1e-2, "different seeds, different samples");
@@ -192,10 +193,10 @@ async fn temporal_ensembling_predicts_every_step_and_averages() {
     let p2 = from_wire(&c.predict_chunk(pred(2)).await.unwrap().into_inner().action_pred.unwrap());
     // first_action_step = 1: chunk 1's step-1 prediction is p1[2..4], chunk 2's is p2[2..4]
     // (its window is two copies of the same observation, as chunk 1's).
-    assert!(max_abs_diff(&first.action, &p1[2..4]) < 1e-4);
+    check_close_f32("first ensembled action vs chunk 1's", &first.action, &p1[2..4], tol::SAME_MATH).unwrap();
     let w = (-0.01f32).exp();
     let want: Vec<f32> = (0..2).map(|d| (p1[4 + d] + w * p2[2 + d]) / (1.0 + w)).collect();
-    assert!(max_abs_diff(&second.action, &want) < 1e-3, "{:?} vs {want:?}", second.action);
+    check_close_f32("second ensembled action vs the weighted mean", &second.action, &want, tol::SAME_MATH).unwrap();
     server.stop().await;
 }
 
@@ -346,6 +347,7 @@ async fn jpeg_and_raw_images_are_the_same_input() {
     let chunk = |img: Image| PredictChunkRequest { window: vec![with_image(img.clone()), with_image(img)], seed: None, noise: noise.clone() };
     let a = from_wire(&c.predict_chunk(chunk(raw)).await.unwrap().into_inner().actions.unwrap());
     let b = from_wire(&c.predict_chunk(chunk(jpg)).await.unwrap().into_inner().actions.unwrap());
-    assert!(max_abs_diff(&a, &b) < 1e-6, "JPEG and its decoded pixels give the same chunk");
+    // The same pixels through the same computation in one process: the same bits on any CPU.
+    assert_eq!(a, b, "JPEG and its decoded pixels give the same chunk");
     server.stop().await;
 }
