@@ -5,9 +5,15 @@
 //! - [`nn`]: the noise-prediction networks and state-dict loading by reference key names;
 //! - [`data`]: normalization and the sequence sampler that cuts demonstrations into windows;
 //! - [`train`]: optimizer, LR schedule, EMA, checkpoints and the training loop;
-//! - [`policy`]: policies (diffusion, BC-MSE) and receding-horizon inference;
+//! - [`consistency`]: the Consistency Policy's maths (EDM schedule and scalings, CTM student,
+//!   distillation losses);
+//! - [`policy`]: the six policy kinds (diffusion, BC-MSE, LSTM-GMM, IBC, EDM, consistency) behind
+//!   one [`policy::Policy`], named inference settings and receding-horizon inference;
 //! - [`tasks`] and [`eval`]: where demonstrations come from, and closed-loop evaluation;
-//! - [`interop`]: LeRobot checkpoints and `diffpolicy predict`;
+//! - [`interop`]: LeRobot and diffusion_policy checkpoints, `diffpolicy predict`, LeRobot export;
+//! - [`jobs`] and [`bench`]: whole jobs the CLI runs, and the benchmarks;
+//! - [`progress`]: progress bars on a terminal, plain progress lines in logs;
+//! - [`fixtures`]: where the golden fixtures are, and the parity checks' tolerances;
 //! - [`config`]: TOML run configs with presets and `key=value` overrides.
 pub mod config;
 pub mod bench;
@@ -20,6 +26,7 @@ pub mod interop;
 pub mod jobs;
 pub mod nn;
 pub mod policy;
+pub mod progress;
 pub mod tasks;
 pub mod train;
 

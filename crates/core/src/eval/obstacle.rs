@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::progress::Progress;
 use serde::{Deserialize, Serialize};
 
 use diffpolicy_obstacle::{plot_rollouts, ObstacleConfig, Side, VecObstacleEnv};
@@ -54,12 +54,7 @@ pub fn evaluate(
     for (i, o) in first.iter().enumerate() {
         runner.reset(i, o);
     }
-    let pb = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(opts.max_steps as u64) };
-    pb.set_style(
-        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} env steps  {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    pb.set_prefix(format!("eval {}", opts.title));
+    let pb = Progress::new(opts.max_steps as u64, format!("eval {}", opts.title), "env steps", opts.quiet);
     for _ in 0..opts.max_steps {
         let active = env.active();
         if !active.iter().any(|&a| a) {
@@ -76,7 +71,7 @@ pub fn evaluate(
         pb.inc(1);
         pb.set_message(format!("{} running", env.active().iter().filter(|&&a| a).count()));
     }
-    pb.finish_and_clear();
+    pb.finish();
 
     let outcomes = env.outcomes();
     let episodes: Vec<EpisodeResult> = outcomes

@@ -10,7 +10,7 @@
 //! `1000·s + k`.
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::progress::Progress;
 use serde::{Deserialize, Serialize};
 
 use diffpolicy_pusht::{EnvConfig, VecPushT};
@@ -89,12 +89,7 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions, noise: &mut dyn NoiseSource
     let mut tracks: Vec<(Vec<[f64; 5]>, Vec<[f64; 2]>)> = (0..videos.min(n))
         .map(|i| (vec![env.raw_states()[i]], Vec::new()))
         .collect();
-    let pb = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(max_steps as u64) };
-    pb.set_style(
-        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} env steps  {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    pb.set_prefix(format!("eval pusht {}", opts.title));
+    let pb = Progress::new(max_steps as u64, format!("eval pusht {}", opts.title), "env steps", opts.quiet);
     for _ in 0..max_steps {
         let active: Vec<bool> = env.done().iter().map(|d| !d).collect();
         if !active.iter().any(|&a| a) {
@@ -120,7 +115,7 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions, noise: &mut dyn NoiseSource
         pb.inc(1);
         pb.set_message(format!("mean max reward {:.3}", env.max_reward().iter().sum::<f64>() / n as f64));
     }
-    pb.finish_and_clear();
+    pb.finish();
     let episodes: Vec<PushTEpisode> = (0..n)
         .map(|i| PushTEpisode { seed: seeds[i], max_reward: env.max_reward()[i], success: env.success()[i], steps: steps[i] })
         .collect();

@@ -117,15 +117,14 @@ pub fn point_cloud_episodes(path: &Path, pc: &PointCloudConfig, seed: u64) -> an
         );
         p
     } else {
-        let pb = indicatif::ProgressBar::new(n as u64);
-        pb.set_style(indicatif::ProgressStyle::with_template("render point clouds [{elapsed_precise}] {wide_bar} {pos}/{len} frames").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+        let pb = crate::progress::Progress::new(n as u64, "render point clouds", "frames", false);
         let mut out = Vec::with_capacity(n * per_frame);
         for i in 0..n {
             let s: [f64; 5] = std::array::from_fn(|k| state[i * 5 + k] as f64);
             out.extend(point_cloud(&s, pc, seed + i as u64).with_context(|| format!("{}: rendering the point cloud of frame {i}", path.display()))?);
             pb.inc(1);
         }
-        pb.finish_and_clear();
+        pb.finish();
         out
     };
     let mut obs = Vec::with_capacity(n * (2 + per_frame));

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::progress::Progress;
 use tch::Device;
 
 use crate::config::RunConfig;
@@ -118,12 +118,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     // In-loop evaluations run on a second copy of the network holding the EMA (or live) weights.
     let mut eval_policy = if tc.eval_every > 0 { Some(Policy::new(p, data.obs_dim, data.action_dim, normalizer, device)?) } else { None };
 
-    let pb = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(tc.steps as u64) };
-    pb.set_style(
-        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} steps  {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    pb.set_prefix(format!("train {:?}", p.kind));
+    let pb = Progress::new(tc.steps as u64, format!("train {:?}", p.kind), "steps", opts.quiet);
     pb.set_position(step as u64);
 
     let elapsed = || elapsed0 + t0.elapsed().as_secs_f64();
@@ -174,7 +169,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
             pb.println(format!("step {step}: closed-loop mean score {:.3}, success {:.0}% ({} episodes)", r.mean_score, 100.0 * r.success_rate, r.episodes));
         }
     }
-    pb.finish_and_clear();
+    pb.finish();
     if step < tc.steps {
         saved::save(&ckpt_path, cfg, &policy, &ema, &opt, saved::Progress { step, pending_losses: &pending, elapsed_s: elapsed() }, data)?;
     }
