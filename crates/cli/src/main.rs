@@ -1,5 +1,6 @@
 //! `diffpolicy`: the command line. Thin: every command parses its arguments and calls the
 //! library; errors are reported once, here.
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -9,6 +10,7 @@ use diffpolicy::config::RunConfig;
 use diffpolicy::eval::obstacle::write_json;
 use diffpolicy::jobs::quickstart;
 use diffpolicy::policy::Sampling;
+use diffpolicy::progress::Progress;
 use diffpolicy::train::{checkpoint::Checkpoint, saved, TrainOptions};
 
 #[derive(Parser)]
@@ -76,8 +78,8 @@ enum Command {
         #[arg(long)]
         seed: Option<u64>,
         /// Denoising steps (default: the scheduler's).
-        #[arg(long)]
-        inference_steps: Option<usize>,
+        #[arg(long, visible_alias = "steps")]
+        inference_steps: Option<NonZeroUsize>,
         /// Sampler: ddpm or ddim (with the checkpoint's or --inference-steps' step count), or a
         /// named setting: ddpm-N, ddim-N, cm-1, cm-3, cms-1, cms-3 (the initial sample scaled to σ_max), heun (default: the checkpoint's).
         #[arg(long)]
@@ -91,7 +93,7 @@ enum Command {
         overrides: Vec<String>,
         /// CPU threads for the network (default: libtorch's, one per core).
         #[arg(long)]
-        threads: Option<i32>,
+        threads: Option<Threads>,
     },
     /// Print a checkpoint's config, step, parameter count and tensors.
     Inspect {
@@ -108,13 +110,16 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Output folder (demos.png, demos.json).
-        #[arg(long, default_value = "runs/demos")]
+        #[arg(long, visible_alias = "output", default_value = "runs/demos")]
         out: PathBuf,
     },
-    /// Print a resolved config (a preset, a file, and overrides) as TOML.
+    /// Print a resolved config (a preset, a file, and overrides) as TOML, or list the presets.
     Config {
         #[command(flatten)]
         config: ConfigArgs,
+        /// List the built-in presets, one line each, instead.
+        #[arg(long)]
+        list: bool,
     },
     /// Benchmarks, side by side with PyTorch in the project's venv.
     Bench {
@@ -159,8 +164,8 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Denoising steps (default: the checkpoint's).
-        #[arg(long)]
-        inference_steps: Option<usize>,
+        #[arg(long, visible_alias = "steps")]
+        inference_steps: Option<NonZeroUsize>,
     },
     /// Serve a policy over gRPC (proto/diffpolicy/v1/policy.proto): sessions with receding-horizon
     /// queues, batched network calls, optional temporal ensembling. Stops cleanly on SIGINT/SIGTERM.
@@ -189,8 +194,9 @@ enum BenchCommand {
         /// (diffusion), cm-1, cm-3 (consistency), heun (edm); other kinds run their own.
         #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3")]
         samplers: String,
-        #[arg(long, default_value_t = 2)]
-        threads: i32,
+        /// libtorch threads.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
         /// Timed calls per setting and round (each round's median is kept).
         #[arg(long, default_value_t = 21)]
         reps: usize,
@@ -210,8 +216,9 @@ enum BenchCommand {
         /// Inference settings that apply to the checkpoint's kind (as for `bench policy`).
         #[arg(long, default_value = "ddpm-100,ddim-10,cm-1,cm-3")]
         samplers: String,
-        #[arg(long, default_value_t = 2)]
-        threads: i32,
+        /// libtorch threads.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
         /// Episodes per setting (reset seeds from --seed).
         #[arg(long, default_value_t = 2)]
         episodes: usize,
@@ -233,11 +240,11 @@ enum BenchCommand {
         #[arg(long)]
         sampler: Option<String>,
         /// Denoising steps per chunk (default: the checkpoint's).
-        #[arg(long)]
-        steps: Option<usize>,
+        #[arg(long = "inference-steps", visible_alias = "steps")]
+        steps: Option<NonZeroUsize>,
         /// libtorch threads of the server's model thread.
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
+        #[arg(long, default_value = "2")]
+        threads: Threads,
         /// Sequential requests timed for the overhead (after 20 warm-up requests).
         #[arg(long, default_value_t = 300)]
         requests: usize,
@@ -256,8 +263,9 @@ enum BenchCommand {
     },
     /// The Push-T lowdim ConditionalUnet1D (dims 256/512/1024): batch-1 forward, DDIM-10 chunk, b64 training step.
     Unet {
-        #[arg(long, default_value_t = 2)]
-        threads: i32,
+        /// libtorch threads.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
         /// Alternating Rust / PyTorch rounds (the report takes medians).
         #[arg(long, default_value_t = 3)]
         rounds: usize,
@@ -286,8 +294,11 @@ enum BenchCommand {
 enum DatasetCommand {
     /// Episodes, frames, fps, features and stats of a LeRobot dataset.
     Info {
-        /// The dataset root (the folder with meta/info.json).
-        path: PathBuf,
+        /// The dataset root (the folder with meta/info.json), as --root or positionally.
+        #[arg(value_name = "ROOT", required_unless_present = "root", conflicts_with = "root")]
+        path: Option<PathBuf>,
+        #[arg(long, hide = true)]
+        root: Option<PathBuf>,
     },
     /// The items `LeRobotDataset(root, delta_timestamps)[i]` returns for the given frames, as
     /// safetensors: `{i}.{feature}` and `{i}.{feature}_is_pad` for every observation feature and the action.
@@ -331,8 +342,8 @@ enum DatasetCommand {
         #[arg(long, default_value_t = 10)]
         speed: u8,
         /// AV1 encoder threads.
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
+        #[arg(long, default_value = "2")]
+        threads: Threads,
         /// Replace an existing output.
         #[arg(long)]
         overwrite: bool,
@@ -413,7 +424,8 @@ enum PushtCommand {
     Demos {
         #[arg(long, default_value_t = 200)]
         n: usize,
-        #[arg(long)]
+        /// The zarr replay buffer to write.
+        #[arg(long, visible_alias = "out")]
         output: PathBuf,
         #[arg(long, default_value_t = 0)]
         start_seed: u64,
@@ -463,9 +475,22 @@ enum PushtCommand {
     },
 }
 
+/// A `--threads` count: at least 1 (clap refuses 0 and negative numbers, naming the flag).
+type Threads = NonZeroUsize;
+
+/// libtorch's thread count for `n`.
+fn torch_threads(n: Threads) -> i32 {
+    i32::try_from(n.get()).unwrap_or(i32::MAX)
+}
+
+/// Sets libtorch's intra-op threads.
+fn set_threads(n: Threads) {
+    tch::set_num_threads(torch_threads(n));
+}
+
 #[derive(Args)]
 struct ConfigArgs {
-    /// Built-in preset (obstacle, obstacle-tiny, pusht-dp-cpu, pusht-dp, pusht-{bc,lstm-gmm,ibc}[-cpu]; `diffpolicy config --list`).
+    /// Built-in preset (`diffpolicy config --list` lists them).
     #[arg(long, default_value = "obstacle")]
     preset: String,
     /// A TOML config file (replaces the preset).
@@ -496,8 +521,8 @@ struct ServeArgs {
     #[arg(long, default_value = "127.0.0.1:50051")]
     listen: std::net::SocketAddr,
     /// Denoising steps per chunk (default: the checkpoint's).
-    #[arg(long)]
-    steps: Option<usize>,
+    #[arg(long = "inference-steps", visible_alias = "steps")]
+    steps: Option<NonZeroUsize>,
     /// Named inference setting for diffpolicy checkpoints: ddpm-N, ddim-N, cm-1, cm-3, heun.
     #[arg(long)]
     sampler: Option<String>,
@@ -523,18 +548,19 @@ struct ServeArgs {
     /// Seed of the noise for requests that bring none.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// libtorch threads for the network.
+    /// libtorch threads for the network (default: libtorch's, one per core).
     #[arg(long)]
-    threads: Option<usize>,
+    threads: Option<Threads>,
 }
 
 fn serve(a: ServeArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(a.batch_wait_ms >= 0.0 && a.batch_wait_ms.is_finite(), "--batch-wait-ms must be a non-negative number");
-    anyhow::ensure!(a.max_batch >= 1 && a.max_queue >= 1 && a.max_sessions >= 1, "--max-batch, --max-queue and --max-sessions must be at least 1");
+    // Checked before Duration::from_secs_f64, which panics on a negative or NaN value; the rest
+    // is checked by ServeConfig::validate.
+    anyhow::ensure!(a.batch_wait_ms >= 0.0 && a.batch_wait_ms.is_finite(), "--batch-wait-ms {}: must be a non-negative number", a.batch_wait_ms);
     let cfg = diffpolicy_serve::ServeConfig {
         checkpoint: a.checkpoint,
         listen: a.listen,
-        num_inference_steps: a.steps,
+        num_inference_steps: a.steps.map(NonZeroUsize::get),
         sampler: a.sampler,
         max_batch: a.max_batch,
         batch_wait: std::time::Duration::from_secs_f64(a.batch_wait_ms / 1000.0),
@@ -543,7 +569,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
         max_message_bytes: a.max_message_bytes,
         temporal_ensemble: a.temporal_ensemble,
         seed: a.seed,
-        threads: a.threads,
+        threads: a.threads.map(|n| n.get()),
         ..Default::default()
     };
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
@@ -585,7 +611,8 @@ fn use_dataset(cfg: &mut diffpolicy::config::RunConfig, path: &std::path::Path, 
 fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
     use diffpolicy_lerobot_dataset as lr;
     match command {
-        DatasetCommand::Info { path } => {
+        DatasetCommand::Info { path, root } => {
+            let path = path.or(root).context("dataset info: give the dataset root")?;
             let ds = lr::LeRobotDataset::open(&path)?;
             let i = &ds.info;
             println!("{}: LeRobot {} dataset, {} episodes, {} frames at {} fps", path.display(), i.codebase_version, ds.episodes.len(), ds.len(), i.fps);
@@ -630,15 +657,14 @@ fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
                 let out = lr::convert::lerobot_to_zarr(&input, &output, overwrite)?;
                 println!("wrote replay buffer {} in {:.1} s", out.display(), t0.elapsed().as_secs_f64());
             } else if input.join(".zgroup").is_file() {
-                let video = lr::write::av1::Av1Options { quantizer, speed, threads, ..Default::default() };
+                let video = lr::write::av1::Av1Options { quantizer, speed, threads: threads.get(), ..Default::default() };
                 let opts = lr::convert::ZarrToLeRobot { fps, task, write: lr::WriteOptions { overwrite, video } };
-                let pb = indicatif::ProgressBar::new(0);
-                pb.set_style(indicatif::ProgressStyle::with_template("convert [{elapsed_precise}] {wide_bar} {pos}/{len} episodes (eta {eta})").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+                let pb = Progress::new(0, "convert", "episodes", false);
                 let out = lr::convert::zarr_to_lerobot(&input, &output, &opts, &mut |done, total| {
                     pb.set_length(total as u64);
                     pb.set_position(done as u64);
                 });
-                pb.finish_and_clear();
+                pb.finish();
                 let out = out?;
                 let ds = lr::LeRobotDataset::open(&out)?;
                 println!("wrote LeRobot v3.0 dataset {} ({} episodes, {} frames at {fps} fps) in {:.1} s", out.display(), ds.episodes.len(), ds.len(), t0.elapsed().as_secs_f64());
@@ -727,8 +753,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, overrides, threads } => {
             if let Some(n) = threads {
-                anyhow::ensure!(n > 0, "--threads {n}: must be at least 1");
-                tch::set_num_threads(n);
+                set_threads(n);
             }
             let (policy, mut cfg) = load_for_eval(&checkpoint, !no_ema, sampler.as_deref())?;
             if let Some(bad) = overrides.iter().find(|o| !o.starts_with("eval.")) {
@@ -741,7 +766,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cfg = cfg.with_overrides(&overrides)?;
             cfg.eval.episodes = episodes.unwrap_or(cfg.eval.episodes);
             cfg.eval.seed = seed.unwrap_or(cfg.eval.seed);
-            cfg.eval.num_inference_steps = inference_steps.unwrap_or(cfg.eval.num_inference_steps);
+            cfg.eval.num_inference_steps = inference_steps.map_or(cfg.eval.num_inference_steps, NonZeroUsize::get);
             let out = out.unwrap_or_else(|| default_eval_dir(&checkpoint));
             let report = diffpolicy::jobs::evaluate_checkpoint(&policy, &checkpoint, &out, &cfg, false)?;
             println!("{}; wrote {}", report.summary(), out.join("eval.json").display());
@@ -756,7 +781,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let left = demos.iter().filter(|d| d.side == diffpolicy_obstacle::Side::Left).count();
             println!("{n} demos ({left} left, {} right); wrote {}/demos.{{png,json}}", n - left, out.display());
         }
-        Command::Config { config } => print!("{}", config.resolve()?.to_toml()),
+        Command::Config { list: true, .. } => {
+            for (name, summary) in diffpolicy::config::preset_summaries() {
+                println!("{name:22} {summary}");
+            }
+        }
+        Command::Config { config, list: false } => print!("{}", config.resolve()?.to_toml()?),
         Command::Pusht { command } => pusht(command)?,
         Command::Dataset { command } => dataset(command)?,
         Command::Export { checkpoint, format, out, state_dims, no_ema } => {
@@ -771,12 +801,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Serve(args) => serve(args)?,
         Command::Predict { checkpoint, input, output, seed, inference_steps } => {
-            let opts = diffpolicy::interop::PredictOptions { seed, num_inference_steps: inference_steps, ..Default::default() };
+            let opts = diffpolicy::interop::PredictOptions { seed, num_inference_steps: inference_steps.map(NonZeroUsize::get), ..Default::default() };
             let s = diffpolicy::interop::predict_file(&checkpoint, &input, &output, &opts)?;
             println!("{}: wrote actions {:?} to {}{}", s.format, s.actions_shape, output.display(), if s.noise_from_input { "" } else { " (noise drawn from the seed)" });
         }
         Command::Bench { command: BenchCommand::Policy { checkpoint, samplers, threads, reps, rounds, json } } => {
-            tch::set_num_threads(threads);
+            set_threads(threads);
             let opts = diffpolicy::bench::policy::LatencyOptions { checkpoints: checkpoint, samplers: Sampling::parse_list(&samplers)?, rounds, reps };
             let rows = diffpolicy::bench::policy::run(&opts)?;
             println!("batch 1, {threads} threads, median over {rounds} rounds of the median of {reps} calls\n");
@@ -786,13 +816,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::Bench { command: BenchCommand::Serve { checkpoint, sampler, steps, threads, requests, clients, duration, batch_wait_ms, json } } => {
-            anyhow::ensure!(duration > 0.0 && batch_wait_ms >= 0.0, "--duration must be positive and --batch-wait-ms non-negative");
+            anyhow::ensure!(duration.is_finite() && duration > 0.0 && batch_wait_ms.is_finite() && batch_wait_ms >= 0.0, "--duration must be a positive number and --batch-wait-ms a non-negative one");
             let opts = diffpolicy_serve::bench::BenchOptions {
                 server: diffpolicy_serve::ServeConfig {
                     checkpoint,
                     sampler,
-                    num_inference_steps: steps,
-                    threads: Some(threads),
+                    num_inference_steps: steps.map(NonZeroUsize::get),
+                    threads: Some(threads.get()),
                     batch_wait: std::time::Duration::from_secs_f64(batch_wait_ms / 1000.0),
                     ..Default::default()
                 },
@@ -810,7 +840,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::Bench { command: BenchCommand::Control { checkpoint, samplers, threads, episodes, max_steps, seed, json } } => {
-            tch::set_num_threads(threads);
+            set_threads(threads);
             let (mut policy, cfg, _) = saved::load_policy(&checkpoint, true)?;
             anyhow::ensure!(cfg.task.name == "pusht_lowdim", "bench control runs keypoint Push-T; {} is a {} policy", checkpoint.display(), cfg.task.name);
             let mut rows = Vec::new();
@@ -826,7 +856,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::Bench { command: BenchCommand::Unet { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, no_python, json } } => {
-            let mut o = diffpolicy::bench::BenchOptions { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, ..Default::default() };
+            let mut o = diffpolicy::bench::BenchOptions { threads: torch_threads(threads), rounds, reps, train_reps, dsed, skip_train, cpu_time, ..Default::default() };
             if no_python {
                 o.python = None;
             }
@@ -862,13 +892,12 @@ fn pusht(command: PushtCommand) -> anyhow::Result<()> {
         }
         PushtCommand::AttachPointClouds { input, output, overrides, seed } => {
             let cfg = point_cloud_config(&overrides)?;
-            let pb = indicatif::ProgressBar::new(0);
-            pb.set_style(indicatif::ProgressStyle::with_template("attach point clouds [{elapsed_precise}] {wide_bar} {pos}/{len} frames").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+            let pb = Progress::new(0, "attach point clouds", "frames", false);
             let summary = pt::point_cloud::attach_point_clouds(&input, &output, &cfg, seed, |done, total| {
                 pb.set_length(total as u64);
                 pb.set_position(done as u64);
             })?;
-            pb.finish_and_clear();
+            pb.finish();
             println!(
                 "{} episodes, {} frames: data/point_cloud ({}, {}, {}) beside {}; {}–{} points survived the crop per frame (mean {:.0}); {:.1} s; wrote {}",
                 summary.n_episodes,
@@ -915,7 +944,7 @@ fn pusht(command: PushtCommand) -> anyhow::Result<()> {
             std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
             let mut env = pt::PushTEnv::new(pt::EnvConfig { max_episode_steps: max_steps, ..Default::default() });
             let mut expert = pt::PushTExpert::new(expert_seed);
-            let pb = indicatif::ProgressBar::new(episodes as u64);
+            let pb = Progress::new(episodes as u64, "expert", "episodes", false);
             let mut rows = Vec::with_capacity(episodes);
             for (k, seed) in (start_seed..start_seed + episodes as u64).enumerate() {
                 let ep = pt::expert::record_episode(&mut env, &mut expert, seed, max_steps);
@@ -925,7 +954,7 @@ fn pusht(command: PushtCommand) -> anyhow::Result<()> {
                 rows.push(serde_json::json!({"seed": seed, "success": ep.success, "steps": ep.actions.len(), "max_reward": ep.max_reward()}));
                 pb.inc(1);
             }
-            pb.finish_and_clear();
+            pb.finish();
             let n_ok = rows.iter().filter(|r| r["success"] == true).count();
             let mean: f64 = rows.iter().filter_map(|r| r["max_reward"].as_f64()).sum::<f64>() / episodes.max(1) as f64;
             let report = serde_json::json!({"policy": "scripted expert", "expert_seed": expert_seed, "episodes": episodes,
@@ -935,13 +964,9 @@ fn pusht(command: PushtCommand) -> anyhow::Result<()> {
         }
         PushtCommand::Demos { n, output, start_seed, expert_seed, no_images, overwrite } => {
             let opts = pt::DemoOptions { n_episodes: n, start_seed, expert_seed, with_images: !no_images, overwrite, ..Default::default() };
-            let pb = indicatif::ProgressBar::new(n as u64);
-            pb.set_style(
-                indicatif::ProgressStyle::with_template("demos [{elapsed_precise}] {wide_bar} {pos}/{len} episodes")
-                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-            );
+            let pb = Progress::new(n as u64, "demos", "episodes", false);
             let summary = pt::generate_demos(&output, &opts, |k| pb.set_position(k as u64))?;
-            pb.finish_and_clear();
+            pb.finish();
             write_json(&output.join("generation.json"), &summary)?;
             println!(
                 "{} episodes, {} steps ({} failed seeds skipped) in {:.1} s; wrote {}",
@@ -971,15 +996,8 @@ fn point_cloud_config(overrides: &[String]) -> anyhow::Result<diffpolicy_pusht::
 
 fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow::Result<(diffpolicy::policy::Policy, RunConfig)> {
     let (mut policy, mut cfg, _) = saved::load_policy(checkpoint, ema)?;
-    match sampler {
-        Some(s @ ("ddpm" | "ddim")) => {
-            cfg = cfg.with_overrides(&[format!("policy.scheduler.sampler=\"{s}\"")])?;
-            policy.set_scheduler(&cfg.policy.scheduler)?;
-        }
-        Some(s) => {
-            policy.apply_sampling_to(&Sampling::parse(s)?, &mut cfg)?;
-        }
-        None => {}
+    if let Some(s) = sampler {
+        policy.apply_sampling_to(&Sampling::parse(s)?, &mut cfg)?;
     }
     Ok((policy, cfg))
 }
@@ -993,12 +1011,41 @@ fn inspect(path: &Path, list: bool) -> anyhow::Result<()> {
     println!("step        {} of {}", state.step, cfg.train.steps);
     println!("parameters  {model}");
     println!("data        {} ({} episodes; obs {} / action {})", state.data_origin, state.n_episodes, state.obs_dim, state.action_dim);
-    println!("config hash {}", cfg.hash());
+    println!("config hash {}", cfg.hash()?);
     if list {
         for (k, t) in &ck.tensors {
             println!("  {k:70} {:?} {:?}", t.size(), t.kind());
         }
     }
-    println!("\n# resolved config\n{}", cfg.to_toml());
+    println!("\n# resolved config\n{}", cfg.to_toml()?);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn the_command_line_is_well_formed() {
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn counts_are_validated_when_parsed() {
+        let parse = |args: &[&str]| Cli::try_parse_from(std::iter::once("diffpolicy").chain(args.iter().copied())).map(|_| ()).map_err(|e| e.to_string());
+        let e = parse(&["bench", "policy", "--checkpoint", "x", "--threads", "0"]).unwrap_err();
+        assert!(e.contains("--threads"), "{e}");
+        assert!(parse(&["eval", "--checkpoint", "x", "--threads", "-2"]).is_err());
+        assert!(parse(&["eval", "--checkpoint", "x", "--inference-steps", "0"]).is_err());
+        // The old spellings still parse.
+        parse(&["serve", "--checkpoint", "x", "--steps", "10"]).unwrap();
+        parse(&["eval", "--checkpoint", "x", "--steps", "10", "--threads", "1"]).unwrap();
+        parse(&["demos", "--output", "d"]).unwrap();
+        parse(&["pusht", "demos", "--out", "d.zarr"]).unwrap();
+        parse(&["dataset", "info", "root"]).unwrap();
+        parse(&["dataset", "info", "--root", "root"]).unwrap();
+        assert!(parse(&["dataset", "info"]).is_err());
+        parse(&["config", "--list"]).unwrap();
+    }
 }

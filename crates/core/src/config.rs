@@ -34,6 +34,8 @@ pub enum ConfigError {
     UnknownPreset { name: String, available: String },
     #[error("invalid config value for `{key}`: {message}")]
     Invalid { key: String, message: String },
+    #[error("the config cannot be written as TOML: {0}")]
+    Serialize(String),
 }
 
 /// Which data a run trains on and which environment evaluates it.
@@ -484,8 +486,8 @@ impl RunConfig {
     }
 
     /// The config as TOML text.
-    pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# config could not be serialized: {e}\n"))
+    pub fn to_toml(&self) -> Result<String, ConfigError> {
+        toml::to_string_pretty(self).map_err(|e| ConfigError::Serialize(e.to_string()))
     }
 
     /// The config less the settings that cannot change a run's numbers (`train.threads`,
@@ -499,7 +501,7 @@ impl RunConfig {
 
     /// The dotted keys (`train.lr`, `policy.unet.down_dims`, …) whose values differ between
     /// `self` and `other`, sorted.
-    pub fn differing_keys(&self, other: &RunConfig) -> Vec<String> {
+    pub fn differing_keys(&self, other: &RunConfig) -> Result<Vec<String>, ConfigError> {
         fn flatten(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, toml::Value>) {
             match v {
                 toml::Value::Table(t) => {
@@ -512,25 +514,46 @@ impl RunConfig {
                 }
             }
         }
-        let table = |c: &RunConfig| {
+        let table = |c: &RunConfig| -> Result<_, ConfigError> {
             let mut out = std::collections::BTreeMap::new();
-            if let Ok(v) = toml::Value::try_from(c) {
-                flatten("", &v, &mut out);
-            }
-            out
+            flatten("", &toml::Value::try_from(c).map_err(|e| ConfigError::Serialize(e.to_string()))?, &mut out);
+            Ok(out)
         };
-        let (a, b) = (table(self), table(other));
+        let (a, b) = (table(self)?, table(other)?);
         let mut keys: Vec<String> = a.keys().chain(b.keys()).filter(|k| a.get(*k) != b.get(*k)).cloned().collect();
         keys.sort();
         keys.dedup();
-        keys
+        Ok(keys)
     }
 
     /// A short hash of the resolved config (hex SHA-256 prefix), for reports.
-    pub fn hash(&self) -> String {
-        let digest = sha2::Sha256::digest(self.to_toml().as_bytes());
-        digest.iter().take(8).map(|b| format!("{b:02x}")).collect()
+    pub fn hash(&self) -> Result<String, ConfigError> {
+        let digest = sha2::Sha256::digest(self.to_toml()?.as_bytes());
+        Ok(digest.iter().take(8).map(|b| format!("{b:02x}")).collect())
     }
+}
+
+/// The built-in presets with the first sentence of each one's header comment, for
+/// `diffpolicy config --list`.
+pub fn preset_summaries() -> Vec<(&'static str, String)> {
+    PRESETS
+        .iter()
+        .map(|(name, text)| {
+            let header: Vec<&str> = text.lines().map_while(|l| l.strip_prefix('#')).map(str::trim).collect();
+            (*name, first_sentence(&header.join(" ")).to_string())
+        })
+        .collect()
+}
+
+/// The text up to the first full stop that ends a sentence (not "et al." or "e.g.").
+fn first_sentence(text: &str) -> &str {
+    for (i, _) in text.match_indices(". ") {
+        let word = text[..i].rsplit(' ').next().unwrap_or("");
+        if !["al", "e.g", "i.e", "vs", "cf"].contains(&word) {
+            return &text[..=i];
+        }
+    }
+    text.trim()
 }
 
 /// The TOML text of a built-in preset.

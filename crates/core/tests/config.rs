@@ -7,7 +7,7 @@ fn every_preset_parses_and_validates() {
         let cfg = RunConfig::preset(name).unwrap_or_else(|e| panic!("preset {name}: {e}"));
         cfg.validate().unwrap();
         // Round trip through TOML is lossless.
-        let again = RunConfig::from_toml_str(&cfg.to_toml(), "round trip").unwrap();
+        let again = RunConfig::from_toml_str(&cfg.to_toml().unwrap(), "round trip").unwrap();
         assert_eq!(cfg, again, "preset {name} does not round-trip");
     }
 }
@@ -63,4 +63,15 @@ fn invalid_values_are_rejected_with_their_key() {
 fn unknown_preset_lists_the_available_ones() {
     let msg = RunConfig::preset("nope").unwrap_err().to_string();
     assert!(msg.contains("nope") && msg.contains("obstacle"), "{msg}");
+}
+
+#[test]
+fn every_preset_has_a_one_sentence_summary() {
+    let list = diffpolicy::config::preset_summaries();
+    assert_eq!(list.len(), diffpolicy::config::PRESETS.len());
+    for (name, summary) in &list {
+        assert!(summary.len() > 20 && summary.ends_with('.'), "{name}: `{summary}`");
+    }
+    let dp3 = &list.iter().find(|(n, _)| *n == "pusht-dp3").unwrap().1;
+    assert!(dp3.contains("Ze et al."), "an abbreviation does not end the sentence: {dp3}");
 }

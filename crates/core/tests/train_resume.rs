@@ -117,7 +117,7 @@ fn checkpoint_config_shape_mismatch_is_reported() {
     // Rewrite the stored config with other U-Net widths: the weights no longer fit.
     let mut ck = Checkpoint::load(&out.checkpoint).unwrap();
     let other = cfg.with_overrides(&["policy.unet.down_dims=[16, 48]".into()]).unwrap();
-    ck.metadata.insert("config".into(), other.to_toml());
+    ck.metadata.insert("config".into(), other.to_toml().unwrap());
     let bad = dir.path().join("mismatch.safetensors");
     ck.save(&bad).unwrap();
     let msg = format!("{:#}", saved::load_policy(&bad, true).err().unwrap());

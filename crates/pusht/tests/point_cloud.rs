@@ -151,7 +151,7 @@ fn every_point_lies_on_a_true_surface_and_sees_the_camera() {
                 let pc = point_cloud(s, &cfg, k as u64).unwrap_or_else(|e| panic!("{s:?} {c:?}: {e}"));
                 assert_eq!(pc.len(), 512 * cfg.channels());
                 // Every sampled point and also every cropped point (the full cloud).
-                let full = cropped_points(s, &c, false).unwrap_or_default();
+                let full = cropped_points(s, &c, false).unwrap_or_else(|e| panic!("{e}"));
                 for p in rows(&pc, cfg.channels()).into_iter().chain(rows(&full, 3)) {
                     assert!(p[2] > CROP_MIN_Z && (0.0..=512.0).contains(&p[0]) && (0.0..=512.0).contains(&p[1]));
                     let surf = classify(s, p);
@@ -175,7 +175,7 @@ fn every_point_lies_on_a_true_surface_and_sees_the_camera() {
 fn colours_are_the_reference_colours_shaded() {
     let cfg = PointCloudConfig { color: true, ..PointCloudConfig::default() };
     let s = [120.0, 380.0, 256.0, 256.0, 0.5];
-    let pc = point_cloud(&s, &cfg, 3).unwrap_or_default();
+    let pc = point_cloud(&s, &cfg, 3).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(pc.len(), 512 * 6);
     for p in pc.chunks_exact(6) {
         let surf = classify(&s, [p[0] as f64, p[1] as f64, p[2] as f64]);
@@ -208,7 +208,7 @@ fn block_and_agent_are_both_represented() {
             if s == [30.0, 480.0, 480.0, 40.0, 5.5] {
                 continue; // the block is mostly outside the workspace there
             }
-            let pc = point_cloud(&s, &cfg, 0).unwrap_or_default();
+            let pc = point_cloud(&s, &cfg, 0).unwrap_or_else(|e| panic!("{e}"));
             let (block, agent) = count(&s, &pc, 3);
             assert_eq!(block + agent, 512);
             assert!(block >= 100 && agent >= 20, "block {block}, agent {agent}, state {s:?}, camera {c:?}");
@@ -216,18 +216,15 @@ fn block_and_agent_are_both_represented() {
     }
     // Typical states: frames of the shared dataset, when it is there.
     let root = common::dataset_path();
-    let Ok(rb) = ReplayBuffer::open(&root) else {
-        eprintln!("skipping the dataset part: {} not found", root.display());
-        return;
-    };
-    let state: Vec<f32> = rb.read("state").unwrap_or_default();
+    let rb = ReplayBuffer::open(&root).unwrap_or_else(|e| panic!("the shared Push-T dataset is required: {}: {e}", root.display()));
+    let state: Vec<f32> = rb.read("state").unwrap_or_else(|e| panic!("{e}"));
     let cfg = PointCloudConfig::default();
     let (mut lo, mut hi, mut sum, mut n) = (usize::MAX, 0, 0, 0);
     for row in state.chunks_exact(5).step_by(97) {
         let s: [f64; 5] = std::array::from_fn(|k| row[k] as f64);
-        let full = cropped_points(&s, &cfg.camera, false).unwrap_or_default().len() / 3;
+        let full = cropped_points(&s, &cfg.camera, false).unwrap_or_else(|e| panic!("{e}")).len() / 3;
         (lo, hi, sum, n) = (lo.min(full), hi.max(full), sum + full, n + 1);
-        let pc = point_cloud(&s, &cfg, 11).unwrap_or_default();
+        let pc = point_cloud(&s, &cfg, 11).unwrap_or_else(|e| panic!("{e}"));
         let (block, agent) = count(&s, &pc, 3);
         assert_eq!(block + agent, 512, "{s:?}");
         assert!(block >= 100 && agent >= 20, "block {block}, agent {agent}, state {s:?}");
@@ -240,16 +237,16 @@ fn deterministic_under_a_seed() {
     for color in [false, true] {
         let cfg = PointCloudConfig { color, ..PointCloudConfig::default() };
         let s = [100.0, 400.0, 256.0, 256.0, 0.3];
-        let a = point_cloud(&s, &cfg, 42).unwrap_or_default();
-        let b = point_cloud(&s, &cfg, 42).unwrap_or_default();
+        let a = point_cloud(&s, &cfg, 42).unwrap_or_else(|e| panic!("{e}"));
+        let b = point_cloud(&s, &cfg, 42).unwrap_or_else(|e| panic!("{e}"));
         let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
         assert_eq!(bytes(&a), bytes(&b));
-        let c = point_cloud(&s, &cfg, 43).unwrap_or_default();
+        let c = point_cloud(&s, &cfg, 43).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(a.len(), c.len());
         assert_ne!(a[..6], c[..6], "different seeds should start FPS elsewhere");
         assert_ne!(bytes(&a), bytes(&c));
         // Both are 512 distinct points of the same cropped cloud.
-        let full = cropped_points(&s, &cfg.camera, color).unwrap_or_default();
+        let full = cropped_points(&s, &cfg.camera, color).unwrap_or_else(|e| panic!("{e}"));
         let ch = cfg.channels();
         let set: std::collections::HashSet<Vec<u32>> =
             full.chunks_exact(ch).map(|p| p.iter().map(|x| x.to_bits()).collect()).collect();
@@ -268,9 +265,9 @@ fn fewer_points_than_requested_repeat_cyclically() {
     let camera = DepthCamera { width: 32, height: 24, ..DepthCamera::default() };
     let cfg = PointCloudConfig { num_points: 512, color: false, camera: camera.clone() };
     let s = [100.0, 400.0, 256.0, 256.0, 0.0];
-    let n = cropped_points(&s, &camera, false).unwrap_or_default().len() / 3;
+    let n = cropped_points(&s, &camera, false).unwrap_or_else(|e| panic!("{e}")).len() / 3;
     assert!(n > 0 && n < 512, "{n}");
-    let pc = point_cloud(&s, &cfg, 5).unwrap_or_default();
+    let pc = point_cloud(&s, &cfg, 5).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(pc.len(), 512 * 3);
     for k in n..512 {
         assert_eq!(pc[3 * k..3 * k + 3], pc[3 * (k - n)..3 * (k - n) + 3]);
@@ -317,7 +314,7 @@ fn centre_ray_hits_the_target_on_an_empty_table() {
                 assert!(p[2].abs() < 1e-3 && (-1e-3..=512.001).contains(&p[0]) && (-1e-3..=512.001).contains(&p[1]), "{p:?}");
             }
         }
-        assert!(cropped_points(&away, &camera, false).unwrap_or_default().is_empty());
+        assert!(cropped_points(&away, &camera, false).unwrap_or_else(|e| panic!("{e}")).is_empty());
     }
     // Beyond the workspace there is nothing: a low, wide view sees past the table.
     let wide = DepthCamera { elevation_deg: 15.0, fov_deg: 90.0, ..DepthCamera::default() };
@@ -349,13 +346,13 @@ fn low_camera_sees_no_far_side_faces() {
     };
     for elevation in [10.0, 20.0, 35.0] {
         let front = PointCloudConfig { camera: cam(0.0, elevation, 700.0), ..PointCloudConfig::default() };
-        let full = cropped_points(&s, &front.camera, false).unwrap_or_default();
+        let full = cropped_points(&s, &front.camera, false).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(on_face(&full, 200.0), 0, "elevation {elevation}: far face visible");
         assert!(on_face(&full, 320.0) > 20, "elevation {elevation}: near face missing");
         assert!(on_face(&full, 230.0) > 10, "elevation {elevation}: bar underside missing");
         // Seen from the other side, the same face is there.
         let back = DepthCamera { yaw_deg: 180.0, ..front.camera.clone() };
-        let full = cropped_points(&s, &back, false).unwrap_or_default();
+        let full = cropped_points(&s, &back, false).unwrap_or_else(|e| panic!("{e}"));
         assert!(on_face(&full, 200.0) > 20, "elevation {elevation}: yaw 180 misses the face");
         assert_eq!(on_face(&full, 320.0), 0);
     }
@@ -369,7 +366,7 @@ fn objects_occlude_each_other() {
     let eye = camera_position(&camera);
     let s_hidden = [256.0, 390.0, 256.0, 240.0, 0.0];
     let s_alone = [30.0, 480.0, 256.0, 240.0, 0.0];
-    let full = cropped_points(&s_hidden, &camera, false).unwrap_or_default();
+    let full = cropped_points(&s_hidden, &camera, false).unwrap_or_else(|e| panic!("{e}"));
     for p in rows(&full, 3) {
         for k in 1..400 {
             let t = k as f64 / 400.0;
@@ -380,7 +377,7 @@ fn objects_occlude_each_other() {
         }
     }
     let block_pixels = |s: &[f64; 5]| {
-        rows(&cropped_points(s, &camera, false).unwrap_or_default(), 3)
+        rows(&cropped_points(s, &camera, false).unwrap_or_else(|e| panic!("{e}")), 3)
             .into_iter()
             .filter(|p| matches!(classify(s, *p), Some(Surf::BlockTop | Surf::BlockSide)))
             .count()
@@ -492,27 +489,27 @@ fn attach_point_clouds_to_a_small_buffer() {
             let (ia, ib) = (a.info(key).unwrap_or_else(|e| panic!("{e}")), b.info(key).unwrap_or_else(|e| panic!("{e}")));
             assert_eq!((&ia.shape, &ia.chunks, ia.dtype), (&ib.shape, &ib.chunks, ib.dtype), "{key}");
             match ia.dtype {
-                Dtype::U8 => assert_eq!(a.read::<u8>(key).ok(), b.read::<u8>(key).ok()),
-                Dtype::I64 => assert_eq!(a.read::<i64>(key).ok(), b.read::<i64>(key).ok()),
-                Dtype::F32 => assert_eq!(a.read::<f32>(key).ok(), b.read::<f32>(key).ok()),
-                Dtype::F64 => assert_eq!(a.read::<f64>(key).ok(), b.read::<f64>(key).ok()),
+                Dtype::U8 => assert_eq!(a.read::<u8>(key).unwrap_or_else(|e| panic!("{key}: {e}")), b.read::<u8>(key).unwrap_or_else(|e| panic!("{key}: {e}"))),
+                Dtype::I64 => assert_eq!(a.read::<i64>(key).unwrap_or_else(|e| panic!("{key}: {e}")), b.read::<i64>(key).unwrap_or_else(|e| panic!("{key}: {e}"))),
+                Dtype::F32 => assert_eq!(a.read::<f32>(key).unwrap_or_else(|e| panic!("{key}: {e}")), b.read::<f32>(key).unwrap_or_else(|e| panic!("{key}: {e}"))),
+                Dtype::F64 => assert_eq!(a.read::<f64>(key).unwrap_or_else(|e| panic!("{key}: {e}")), b.read::<f64>(key).unwrap_or_else(|e| panic!("{key}: {e}"))),
             }
         }
         let info = b.info("point_cloud").unwrap_or_else(|e| panic!("{e}"));
         assert_eq!((info.shape.clone(), info.dtype), (vec![7, 64, cfg.channels() as u64], Dtype::F32));
-        let pcs: Vec<f32> = b.read("point_cloud").unwrap_or_default();
+        let pcs: Vec<f32> = b.read("point_cloud").unwrap_or_else(|e| panic!("{e}"));
         let row = 64 * cfg.channels();
         for (i, s) in states.iter().enumerate() {
             let s64: [f64; 5] = std::array::from_fn(|k| s[k] as f64);
-            let want = point_cloud(&s64, &cfg, 1000 + i as u64).unwrap_or_default();
+            let want = point_cloud(&s64, &cfg, 1000 + i as u64).unwrap_or_else(|e| panic!("{e}"));
             assert_eq!(pcs[i * row..(i + 1) * row], want[..], "row {i}");
         }
     }
     // An existing output is refused and left as it is.
-    let before = std::fs::read(output.join("meta/episode_ends/.zarray")).ok();
+    let before = std::fs::read(output.join("meta/episode_ends/.zarray")).unwrap_or_else(|e| panic!("{e}"));
     let err = attach_point_clouds(&input, &output, &PointCloudConfig::default(), 0, |_, _| {});
     assert!(matches!(err, Err(PushTError::OutputExists { .. })), "{err:?}");
-    assert_eq!(std::fs::read(output.join("meta/episode_ends/.zarray")).ok(), before);
+    assert_eq!(std::fs::read(output.join("meta/episode_ends/.zarray")).unwrap_or_else(|e| panic!("{e}")), before);
     // Attaching twice: the output already has data/point_cloud.
     let again = dir.path().join("again.zarr");
     let err = attach_point_clouds(&output, &again, &PointCloudConfig::default(), 0, |_, _| {});
@@ -551,7 +548,7 @@ fn bench_point_cloud() {
             total += cropped_points(s, &cfg.camera, color).map(|v| v.len()).unwrap_or(0);
         }
         let ms_crop = t0.elapsed().as_secs_f64() * 1e3 / states.len() as f64;
-        let counts: Vec<usize> = states.iter().map(|s| cropped_points(s, &cfg.camera, false).unwrap_or_default().len() / 3).collect();
+        let counts: Vec<usize> = states.iter().map(|s| cropped_points(s, &cfg.camera, false).unwrap_or_else(|e| panic!("{e}")).len() / 3).collect();
         let mean = counts.iter().sum::<usize>() / counts.len();
         println!(
             "POINT_CLOUD color={color}: {ms:.3} ms per point_cloud, {ms_depth:.3} ms per depth_image, {ms_crop:.3} ms per cropped_points, cropped min {} mean {mean} max {} ({total})",
@@ -561,7 +558,7 @@ fn bench_point_cloud() {
     }
     let (mut nb, mut na) = (Vec::new(), Vec::new());
     for s in &states {
-        let full = cropped_points(s, &cfg.camera, false).unwrap_or_default();
+        let full = cropped_points(s, &cfg.camera, false).unwrap_or_else(|e| panic!("{e}"));
         let (block, agent) = count(s, &full, 3);
         nb.push(block);
         na.push(agent);
@@ -570,7 +567,7 @@ fn bench_point_cloud() {
     println!("POINT_CLOUD cropped block pixels (min, mean, max) {:?}, agent pixels {:?}", stats(&nb), stats(&na));
     // The T top face alone, for the module docs.
     let s = [60.0, 450.0, 256.0, 256.0, 0.0];
-    let top = rows(&cropped_points(&s, &cfg.camera, false).unwrap_or_default(), 3)
+    let top = rows(&cropped_points(&s, &cfg.camera, false).unwrap_or_else(|e| panic!("{e}")), 3)
         .into_iter()
         .filter(|p| classify(&s, *p) == Some(Surf::BlockTop))
         .count();
@@ -580,10 +577,7 @@ fn bench_point_cloud() {
 #[test]
 fn attach_to_a_slice_of_the_shared_dataset() {
     let root = common::dataset_path();
-    let Ok(src) = ReplayBuffer::open(&root) else {
-        eprintln!("skipping: {} not found", root.display());
-        return;
-    };
+    let src = ReplayBuffer::open(&root).unwrap_or_else(|e| panic!("the shared Push-T dataset is required: {}: {e}", root.display()));
     // The first two episodes, every array, into a small buffer.
     let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
     let input = dir.path().join("slice.zarr");
@@ -622,17 +616,19 @@ fn attach_to_a_slice_of_the_shared_dataset() {
     println!("POINT_CLOUD attach slice: {summary:?}");
     let (a, b) = (ReplayBuffer::open(&input).unwrap_or_else(|e| panic!("{e}")), ReplayBuffer::open(&output).unwrap_or_else(|e| panic!("{e}")));
     assert_eq!(summary.n_steps, a.n_steps());
-    assert_eq!(a.read::<u8>("img").ok(), b.read::<u8>("img").ok());
+    let read_u8 = |rb: &ReplayBuffer, k: &str| rb.read::<u8>(k).unwrap_or_else(|e| panic!("{k}: {e}"));
+    assert_eq!(read_u8(&a, "img"), read_u8(&b, "img"));
     for k in ["state", "action", "keypoint", "n_contacts"] {
-        assert_eq!(a.read::<f32>(k).ok(), b.read::<f32>(k).ok(), "{k}");
+        let read = |rb: &ReplayBuffer| rb.read::<f32>(k).unwrap_or_else(|e| panic!("{k}: {e}"));
+        assert_eq!(read(&a), read(&b), "{k}");
     }
     let info = b.info("point_cloud").unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(info.shape, vec![a.n_steps() as u64, 512, 3]);
-    let state: Vec<f32> = a.read("state").unwrap_or_default();
-    let pcs: Vec<f32> = b.read("point_cloud").unwrap_or_default();
+    let state: Vec<f32> = a.read("state").unwrap_or_else(|e| panic!("{e}"));
+    let pcs: Vec<f32> = b.read("point_cloud").unwrap_or_else(|e| panic!("{e}"));
     for i in [0, a.n_steps() / 2, a.n_steps() - 1] {
         let s: [f64; 5] = std::array::from_fn(|k| state[5 * i + k] as f64);
-        let want = point_cloud(&s, &cfg, 7 + i as u64).unwrap_or_default();
+        let want = point_cloud(&s, &cfg, 7 + i as u64).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(pcs[i * 1536..(i + 1) * 1536], want[..], "row {i}");
         let (block, agent) = count(&s, &want, 3);
         assert!(block >= 100 && agent >= 20 && block + agent == 512, "row {i}: {block} {agent}");

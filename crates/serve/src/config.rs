@@ -38,6 +38,25 @@ pub struct ServeConfig {
     pub threads: Option<usize>,
 }
 
+impl ServeConfig {
+    /// Checks the settings that have a valid range, naming the flag of the one that is out of it.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        for (flag, v) in [("--max-batch", self.max_batch), ("--max-queue", self.max_queue), ("--max-sessions", self.max_sessions), ("--max-message-bytes", self.max_message_bytes)] {
+            anyhow::ensure!(v >= 1, "{flag} {v}: must be at least 1");
+        }
+        if let Some(c) = self.temporal_ensemble {
+            anyhow::ensure!(c.is_finite() && c >= 0.0, "--temporal-ensemble {c}: must be a finite coefficient >= 0 (ACT uses 0.01)");
+        }
+        if let Some(n) = self.num_inference_steps {
+            anyhow::ensure!(n >= 1, "--steps {n}: must be at least 1");
+        }
+        if let Some(n) = self.threads {
+            anyhow::ensure!(n >= 1, "--threads {n}: must be at least 1");
+        }
+        Ok(())
+    }
+}
+
 impl Default for ServeConfig {
     fn default() -> Self {
         Self {

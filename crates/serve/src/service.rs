@@ -196,6 +196,7 @@ pub async fn serve<F>(cfg: ServeConfig, on_bound: impl FnOnce(SocketAddr, &InfoR
 where
     F: Future<Output = ()> + Send,
 {
+    cfg.validate()?;
     let max_message_bytes = cfg.max_message_bytes;
     let listen = cfg.listen;
     let t0 = Instant::now();

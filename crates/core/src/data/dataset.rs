@@ -254,14 +254,16 @@ impl<'a> WindowDataset<'a> {
     /// (B, T_o, N, C, H, W) in [0, 1].
     ///
     /// # Errors
-    /// A camera frame that cannot be read (a streamed video's decoding failure).
+    /// An index past the windows, data shorter than the sampler's episodes, or a camera frame that
+    /// cannot be read (a streamed video's decoding failure).
     pub fn batch(&self, indices: &[usize]) -> Result<Batch, DatasetError> {
         let (t, dobs, dact) = (self.horizon, self.data.obs_dim, self.data.action_dim);
         let mut obs = Vec::with_capacity(indices.len() * t * dobs);
         let mut act = Vec::with_capacity(indices.len() * t * dact);
+        let invalid = |message: String| DatasetError::Invalid { origin: self.data.origin.clone(), message };
         for &i in indices {
-            obs.extend(self.sampler.sample_window(i, &self.data.obs, dobs));
-            act.extend(self.sampler.sample_window(i, &self.data.action, dact));
+            obs.extend(self.sampler.f_sample_window(i, &self.data.obs, dobs).map_err(|e| invalid(format!("obs: {e}")))?);
+            act.extend(self.sampler.f_sample_window(i, &self.data.action, dact).map_err(|e| invalid(format!("action: {e}")))?);
         }
         let b = indices.len() as i64;
         Ok(Batch {

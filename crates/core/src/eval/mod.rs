@@ -137,18 +137,18 @@ pub struct RunInfo {
 
 impl RunInfo {
     /// The header of an evaluation of `policy` on `task` that used `runner`.
-    pub fn new(task: &str, policy: &Policy, opts: &EvalOptions, runner: &RecedingHorizon, wall_s: f64) -> Self {
-        Self {
+    pub fn new(task: &str, policy: &Policy, opts: &EvalOptions, runner: &RecedingHorizon, wall_s: f64) -> Result<Self, crate::config::ConfigError> {
+        Ok(Self {
             task: task.into(),
             checkpoint: opts.source.map(|(checkpoint, _)| checkpoint.display().to_string()),
-            config_hash: opts.source.map(|(_, cfg)| cfg.hash()),
+            config_hash: opts.source.map(|(_, cfg)| cfg.hash()).transpose()?,
             policy_kind: policy.kind().name().into(),
             num_inference_steps: opts.num_inference_steps,
             n_episodes: opts.episodes,
             wall_s,
             policy_calls: runner.plans,
             policy_s: runner.policy_s,
-        }
+        })
     }
 
 }

@@ -81,7 +81,7 @@ pub fn evaluate(
         .collect();
     let share = |f: &dyn Fn(&EpisodeResult) -> bool| episodes.iter().filter(|e| f(e)).count() as f64 / n.max(1) as f64;
     let report = EvalReport {
-        run: RunInfo::new("obstacle", policy, opts, &runner, t0.elapsed().as_secs_f64()),
+        run: RunInfo::new("obstacle", policy, opts, &runner, t0.elapsed().as_secs_f64())?,
         success_rate: share(&|e| e.success),
         collision_rate: share(&|e| e.collided),
         left_share: share(&|e| e.side == Side::Left),

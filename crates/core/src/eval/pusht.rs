@@ -120,7 +120,7 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions, noise: &mut dyn NoiseSource
         .map(|i| PushTEpisode { seed: seeds[i], max_reward: env.max_reward()[i], success: env.success()[i], steps: steps[i] })
         .collect();
     let mut report = PushTReport {
-        run: RunInfo::new(if pixels { "pusht_image" } else if point_cloud.is_some() { "pusht_point_cloud" } else { "pusht_lowdim" }, policy, opts, &runner, t0.elapsed().as_secs_f64()),
+        run: RunInfo::new(if pixels { "pusht_image" } else if point_cloud.is_some() { "pusht_point_cloud" } else { "pusht_lowdim" }, policy, opts, &runner, t0.elapsed().as_secs_f64())?,
         mean_score: episodes.iter().map(|e| e.max_reward).sum::<f64>() / n.max(1) as f64,
         success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n.max(1) as f64,
         videos: Vec::new(),

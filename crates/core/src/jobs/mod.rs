@@ -18,7 +18,7 @@ use crate::train::{saved, train, TrainOptions, TrainOutcome};
 pub fn prepare_and_train(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
     let data = crate::tasks::episodes_for(cfg)?;
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    std::fs::write(run_dir.join("config.toml"), cfg.to_toml()).with_context(|| format!("cannot write {}", run_dir.display()))?;
+    std::fs::write(run_dir.join("config.toml"), cfg.to_toml()?).with_context(|| format!("cannot write {}", run_dir.display()))?;
     train(cfg, &data, run_dir, opts)
 }
 

@@ -238,10 +238,10 @@ impl DiffusionPolicy {
         let cond = self.condition(&nobs, images, self.training)?;
         match self.cfg.kind {
             PolicyKind::Diffusion => {
-                let noise = nact.randn_like();
+                let noise = nact.f_randn_like()?;
                 let n = self.scheduler.config().num_train_timesteps as i64;
-                let t = Tensor::randint(n, [b], (Kind::Int64, nact.device()));
-                let noisy = self.scheduler.add_noise(&nact, &noise, &t);
+                let t = Tensor::f_randint(n, [b], (Kind::Int64, nact.device()))?;
+                let noisy = self.scheduler.f_add_noise(&nact, &noise, &t)?;
                 let pred = self.predict(&noisy, &t, &cond, self.training)?;
                 let target = self.scheduler.training_target(&nact, &noise);
                 Ok(pred.f_mse_loss(target, tch::Reduction::Mean)?)

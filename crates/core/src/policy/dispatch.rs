@@ -1,5 +1,6 @@
-//! [`Policy`]: one type over the four policy kinds of the Push-T comparison (Chi et al., RSS
-//! 2023, Table 1), so that training, checkpoints and evaluation are written once.
+//! [`Policy`]: one type over the six policy kinds (the four of the Push-T comparison, Chi et al.,
+//! RSS 2023, Table 1, and the Consistency Policy's teacher and student), so that training,
+//! checkpoints and evaluation are written once.
 //!
 //! | kind | network | action per call |
 //! |---|---|---|

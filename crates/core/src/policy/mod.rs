@@ -1,6 +1,8 @@
-//! Policies and their execution: the U-Net diffusion policy (and BC-MSE on the same network),
-//! with camera (`image_obs`) or DP3 point-cloud (`point_cloud_obs`) observations, the LSTM-GMM and IBC baselines, [`Policy`] over all four, and the receding-horizon runner
-//! that turns predictions into a stream of actions.
+//! Policies and their execution: the diffusion policy on the U-Net or the transformer (and
+//! BC-MSE on the same networks), with camera (`image_obs`) or DP3 point-cloud (`point_cloud_obs`)
+//! observations; the LSTM-GMM and IBC baselines; the EDM teacher and the Consistency Policy
+//! student; [`Policy`] over all six kinds; named inference settings (`sampling`); and the
+//! receding-horizon runner that turns predictions into a stream of actions.
 pub mod consistency;
 pub mod diffusion;
 pub mod dispatch;

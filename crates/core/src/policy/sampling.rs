@@ -5,6 +5,7 @@
 //! |---|---|---|
 //! | `ddpm-N` | `diffusion` | N (DDPM over N of the training steps) |
 //! | `ddim-N` | `diffusion` | N (DDIM, η = 0) |
+//! | `ddpm`, `ddim` | `diffusion` | the checkpoint's step count, with this sampler |
 //! | `cm-1` | `consistency` | 1 (σ_max → σ_min) |
 //! | `cm-3` | `consistency` | 3 (the reference's chain, grid bins 27 and 54) |
 //! | `cms-1`, `cms-3` | `consistency` | 1, 3: the same, from N(0, σ_max²·I) instead of the reference's N(0, I) |
@@ -22,8 +23,9 @@ use crate::diffusion::SamplerKind;
 /// One named inference setting.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Sampling {
-    /// DDPM or DDIM with this many steps (diffusion policies).
-    Diffusion(SamplerKind, usize),
+    /// DDPM or DDIM with this many steps, or the configured count where `None` (diffusion
+    /// policies).
+    Diffusion(SamplerKind, Option<usize>),
     /// Consistency Policy with 1 or 3 student evaluations; `true`: the initial sample scaled
     /// to σ_max (N(0, σ_max²·I), as consistency models sample) instead of the reference's N(0, I).
     Consistency(usize, bool),
@@ -40,15 +42,18 @@ impl Sampling {
         match item {
             "heun" => return Ok(Self::Heun),
             "default" | "-" => return Ok(Self::Default),
+            "ddpm" => return Ok(Self::Diffusion(SamplerKind::Ddpm, None)),
+            "ddim" => return Ok(Self::Diffusion(SamplerKind::Ddim, None)),
             _ => {}
         }
-        let (kind, steps) =
-            item.split_once('-').with_context(|| format!("sampler `{item}`: expected ddpm-N, ddim-N, cm-1, cm-3, cms-1, cms-3, heun or default"))?;
+        let (kind, steps) = item
+            .split_once('-')
+            .with_context(|| format!("sampler `{item}`: expected ddpm[-N], ddim[-N], cm-1, cm-3, cms-1, cms-3, heun or default"))?;
         let steps: usize = steps.parse().with_context(|| format!("sampler `{item}`: `{steps}` is not a step count"))?;
         anyhow::ensure!(steps >= 1, "sampler `{item}`: needs at least one step");
         Ok(match kind {
-            "ddpm" => Self::Diffusion(SamplerKind::Ddpm, steps),
-            "ddim" => Self::Diffusion(SamplerKind::Ddim, steps),
+            "ddpm" => Self::Diffusion(SamplerKind::Ddpm, Some(steps)),
+            "ddim" => Self::Diffusion(SamplerKind::Ddim, Some(steps)),
             "cm" | "cms" => {
                 anyhow::ensure!(steps == 1 || steps == 3, "sampler `{item}`: the consistency policy samples in 1 or 3 steps");
                 Self::Consistency(steps, kind == "cms")
@@ -65,8 +70,10 @@ impl Sampling {
     /// The name [`parse`](Self::parse) reads back.
     pub fn name(&self) -> String {
         match self {
-            Self::Diffusion(SamplerKind::Ddpm, n) => format!("ddpm-{n}"),
-            Self::Diffusion(SamplerKind::Ddim, n) => format!("ddim-{n}"),
+            Self::Diffusion(SamplerKind::Ddpm, Some(n)) => format!("ddpm-{n}"),
+            Self::Diffusion(SamplerKind::Ddim, Some(n)) => format!("ddim-{n}"),
+            Self::Diffusion(SamplerKind::Ddpm, None) => "ddpm".into(),
+            Self::Diffusion(SamplerKind::Ddim, None) => "ddim".into(),
             Self::Consistency(n, false) => format!("cm-{n}"),
             Self::Consistency(n, true) => format!("cms-{n}"),
             Self::Heun => "heun".into(),
@@ -109,7 +116,7 @@ impl Policy {
                 let mut sc = self.cfg.scheduler.clone();
                 sc.sampler = *kind;
                 self.set_scheduler(&sc)?;
-                Ok(*steps)
+                Ok(steps.unwrap_or(configured_steps))
             }
             (Sampling::Consistency(steps, scaled), PolicyModel::Consistency(p)) => {
                 let sampling = if *steps == 1 { StudentSamplingConfig::default() } else { StudentSamplingConfig::three_step() };
@@ -145,10 +152,10 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_bad_names_are_refused() {
-        for name in ["ddpm-100", "ddim-16", "cm-1", "cm-3", "cms-1", "cms-3", "heun", "default"] {
+        for name in ["ddpm-100", "ddim-16", "ddpm", "ddim", "cm-1", "cm-3", "cms-1", "cms-3", "heun", "default"] {
             assert_eq!(Sampling::parse(name).unwrap().name(), name);
         }
-        for bad in ["ddpm", "ddim-0", "ddim-x", "cm-2", "euler-5", ""] {
+        for bad in ["ddpm-", "ddim-0", "ddim-x", "cm-2", "euler-5", ""] {
             assert!(Sampling::parse(bad).is_err(), "{bad}");
         }
         let list = Sampling::parse_list("ddpm-100, ddim-8,cm-1,heun").unwrap();

@@ -77,7 +77,7 @@ pub fn save(
         elapsed_s: progress.elapsed_s,
     };
     ck.metadata.insert("format".into(), FORMAT.into());
-    ck.metadata.insert("config".into(), cfg.to_toml());
+    ck.metadata.insert("config".into(), cfg.to_toml()?);
     ck.metadata.insert("state".into(), serde_json::to_string(&state)?);
     ck.metadata.insert("ema_step".into(), ema.num_updates().to_string());
     ck.save(path)?;
@@ -109,9 +109,9 @@ pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut Policy, ema: &mut Ema,
         anyhow::bail!(
             "cannot resume from {}: its config differs from this run's in {} (hash {} vs {}); resume with the same config, or start a new run folder",
             path.display(),
-            saved_cfg.differing_keys(cfg).join(", "),
-            saved_cfg.hash(),
-            cfg.hash()
+            saved_cfg.differing_keys(cfg)?.join(", "),
+            saved_cfg.hash()?,
+            cfg.hash()?
         );
     }
     let model = model_weights(&ck, false);
