@@ -17,9 +17,9 @@ can be installed here (diffusion_policy itself is not on PyPI):
   by GroupNorm(C // 16, C) as `obs_encoder_group_norm` does, and the crop randomizer's
   evaluation replaced by a centre crop as `eval_fixed_crop` does;
 - the noise network is diffusion_policy's ConditionalUnet1D, run as lerobot's
-  `DiffusionConditionalUnet1d` (the same network under other key names, SPEC.md §1.4);
+  `DiffusionConditionalUnet1d` (the same network under other key names: docs/INTEROP.md);
 - the sampler is diffusers' `DDIMScheduler`;
-- the glue follows `DiffusionUnetHybridImagePolicy.predict_action` (SPEC.md §1.3, §2.1): each
+- the glue follows `DiffusionUnetHybridImagePolicy.predict_action` (docs/INTEROP.md): each
   key normalized by its LinearNormalizer field (the image by the range normalizer 2x − 1),
   the first To steps of every key through the encoder as (B·To, …), features (B, To·66)
   flattened in `shape_meta` order, the chunk's steps [To − 1, To − 1 + n_action_steps)
@@ -100,7 +100,7 @@ def robomimic_obs_encoder(group_norm: bool):
 
 
 def lerobot_to_dp_unet(key: str) -> str:
-    """diffusion_policy's name of a lerobot U-Net key (SPEC.md §1.4)."""
+    """diffusion_policy's name of a lerobot U-Net key."""
     parts = key.split(".")
     out = []
     i = 0

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 
-use diffpolicy::config::RunConfig;
+use diffpolicy::config::{RunConfig, TaskName};
 use diffpolicy::eval::obstacle::write_json;
 use diffpolicy::jobs::quickstart;
 use diffpolicy::policy::Sampling;
@@ -132,9 +132,9 @@ enum Command {
         /// A diffpolicy checkpoint (.safetensors) of a U-Net diffusion policy.
         #[arg(long)]
         checkpoint: PathBuf,
-        /// Output format (only `lerobot` for now).
-        #[arg(long, default_value = "lerobot")]
-        format: String,
+        /// Output format.
+        #[arg(long, value_enum, default_value_t = ExportFormat::Lerobot)]
+        format: ExportFormat,
         /// The new folder to write (it must not exist).
         #[arg(long)]
         out: PathBuf,
@@ -475,6 +475,13 @@ enum PushtCommand {
     },
 }
 
+/// What `export --format` writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum ExportFormat {
+    /// A LeRobot diffusion `pretrained_model/` folder.
+    Lerobot,
+}
+
 /// A `--threads` count: at least 1 (clap refuses 0 and negative numbers, naming the flag).
 type Threads = NonZeroUsize;
 
@@ -592,14 +599,14 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
 fn use_dataset(cfg: &mut diffpolicy::config::RunConfig, path: &std::path::Path, eval: bool) -> anyhow::Result<()> {
     if path.join("meta").join("info.json").is_file() {
         anyhow::ensure!(!eval, "--eval: a LeRobot dataset comes with no simulator to evaluate in");
-        cfg.task.name = "lerobot".into();
+        cfg.task.name = TaskName::Lerobot;
         if cfg.train.eval_every > 0 {
             eprintln!("note: {} is a LeRobot dataset, which has no simulator: in-loop evaluation is off", path.display());
             cfg.train.eval_every = 0;
         }
     } else if path.join(".zgroup").is_file() {
         // Push-T from a replay buffer: keypoints, or the camera for a visuomotor preset.
-        cfg.task.name = if cfg.policy.image.is_some() { "pusht_image" } else { "pusht_lowdim" }.into();
+        cfg.task.name = if cfg.policy.image.is_some() { TaskName::PushtImage } else { TaskName::PushtLowdim };
     } else {
         anyhow::bail!("--dataset {}: neither a LeRobot dataset (no meta/info.json) nor a zarr replay buffer (no .zgroup)", path.display());
     }
@@ -789,8 +796,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Config { config, list: false } => print!("{}", config.resolve()?.to_toml()?),
         Command::Pusht { command } => pusht(command)?,
         Command::Dataset { command } => dataset(command)?,
-        Command::Export { checkpoint, format, out, state_dims, no_ema } => {
-            anyhow::ensure!(format == "lerobot", "--format {format}: only `lerobot` is supported");
+        Command::Export { checkpoint, format: ExportFormat::Lerobot, out, state_dims, no_ema } => {
             let (policy, cfg, _) = saved::load_policy(&checkpoint, !no_ema)?;
             let opts = diffpolicy::interop::ExportOptions { state_dims };
             let s = diffpolicy::interop::export_lerobot(&policy, &cfg, &out, &opts)
@@ -842,7 +848,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench { command: BenchCommand::Control { checkpoint, samplers, threads, episodes, max_steps, seed, json } } => {
             set_threads(threads);
             let (mut policy, cfg, _) = saved::load_policy(&checkpoint, true)?;
-            anyhow::ensure!(cfg.task.name == "pusht_lowdim", "bench control runs keypoint Push-T; {} is a {} policy", checkpoint.display(), cfg.task.name);
+            anyhow::ensure!(cfg.task.name == TaskName::PushtLowdim, "bench control runs keypoint Push-T; {} is a {} policy", checkpoint.display(), cfg.task.name);
             let mut rows = Vec::new();
             for s in Sampling::for_kind(&Sampling::parse_list(&samplers)?, cfg.policy.kind) {
                 let r = diffpolicy::bench::control::run(&mut policy, &s, episodes, max_steps, seed)?;
@@ -1047,5 +1053,7 @@ mod tests {
         parse(&["dataset", "info", "--root", "root"]).unwrap();
         assert!(parse(&["dataset", "info"]).is_err());
         parse(&["config", "--list"]).unwrap();
+        let e = parse(&["export", "--checkpoint", "x", "--out", "o", "--format", "onnx"]).unwrap_err();
+        assert!(e.contains("onnx") && e.contains("lerobot"), "an unknown format lists the known ones: {e}");
     }
 }

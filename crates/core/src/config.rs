@@ -18,6 +18,7 @@ use crate::policy::image_obs::ImageObsConfig;
 use crate::policy::point_cloud_obs::PointCloudObsConfig;
 use crate::policy::lstm_gmm::LstmGmmConfig;
 use crate::train::ema::EmaConfig;
+pub use crate::train::lr_schedule::LrScheduleKind;
 
 /// Errors from reading, patching or validating a configuration.
 #[derive(Debug, thiserror::Error)]
@@ -47,7 +48,7 @@ pub struct TaskConfig {
     /// `pusht_point_cloud` (agent position + a depth camera's point cloud, DP3; needs
     /// `[policy.point_cloud]`) or
     /// `lerobot` (the low-dimensional features of a LeRobot v3.0 dataset; no evaluation).
-    pub name: String,
+    pub name: TaskName,
     /// The dataset of tasks that train from a file: a zarr replay buffer (`pusht_lowdim`) or a
     /// LeRobot dataset root (`lerobot`).
     #[serde(default)]
@@ -74,6 +75,46 @@ pub struct TaskConfig {
     /// `demo_seed + frame` for the data.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub point_cloud: Option<diffpolicy_pusht::point_cloud::PointCloudConfig>,
+}
+
+/// Which task a run trains on (`task.name`), as TOML spells it.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum TaskName {
+    /// The built-in multimodal 2-D task (its demonstrations are generated).
+    Obstacle,
+    /// Keypoint Push-T from a zarr replay buffer.
+    PushtLowdim,
+    /// Image Push-T (agent position + one 96×96 camera) from a zarr replay buffer.
+    PushtImage,
+    /// Point-cloud Push-T (agent position + a depth camera's points, DP3).
+    PushtPointCloud,
+    /// A LeRobot v3.0 (or v2.1) dataset; no simulator to evaluate in.
+    Lerobot,
+}
+
+impl TaskName {
+    /// The name as TOML spells it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Obstacle => "obstacle",
+            Self::PushtLowdim => "pusht_lowdim",
+            Self::PushtImage => "pusht_image",
+            Self::PushtPointCloud => "pusht_point_cloud",
+            Self::Lerobot => "lerobot",
+        }
+    }
+
+    /// Whether the task evaluates in the Push-T environment.
+    pub fn is_pusht(&self) -> bool {
+        matches!(self, Self::PushtLowdim | Self::PushtImage | Self::PushtPointCloud)
+    }
+}
+
+impl std::fmt::Display for TaskName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 /// How a LeRobot dataset's camera frames reach the training batches.
@@ -116,6 +157,18 @@ pub enum PolicyKind {
 }
 
 impl PolicyKind {
+    /// The method's name, for tables, reports and progress bars.
+    pub fn method_name(self) -> &'static str {
+        match self {
+            PolicyKind::Diffusion => "diffusion (DDPM, U-Net)",
+            PolicyKind::BcMse => "BC-MSE (same U-Net)",
+            PolicyKind::LstmGmm => "LSTM-GMM (BC-RNN)",
+            PolicyKind::Ibc => "IBC (energy MLP, DFO)",
+            PolicyKind::Edm => "EDM teacher (Heun, U-Net)",
+            PolicyKind::Consistency => "Consistency Policy (U-Net)",
+        }
+    }
+
     /// Whether the policy runs on the ConditionalUnet1D (`[policy.unet]`, `[policy.scheduler]`).
     pub fn uses_unet(self) -> bool {
         matches!(self, PolicyKind::Diffusion | PolicyKind::BcMse)
@@ -195,6 +248,16 @@ fn is_default<T: Default + PartialEq>(v: &T) -> bool {
 }
 
 impl PolicyConfig {
+    /// The method's name: [`PolicyKind::method_name`], with the transformer noise network named
+    /// (DP-T) where `policy.network` selects it.
+    pub fn method_name(&self) -> &'static str {
+        match (self.kind, self.network) {
+            (PolicyKind::Diffusion, NoiseNetKind::Transformer) => "DP-T (DDPM, transformer)",
+            (PolicyKind::BcMse, NoiseNetKind::Transformer) => "BC-MSE (transformer)",
+            (kind, _) => kind.method_name(),
+        }
+    }
+
     /// The `lstm_gmm` network config, with this table's windows.
     pub fn lstm_gmm_config(&self) -> LstmGmmConfig {
         let mut c = self.lstm_gmm.clone().unwrap_or_default();
@@ -240,8 +303,8 @@ pub struct TrainingConfig {
     pub betas: [f64; 2],
     pub eps: f64,
     pub weight_decay: f64,
-    /// `cosine`, `constant` or `constant_with_warmup`.
-    pub lr_scheduler: String,
+    /// diffusers' schedule: `cosine`, `constant`, `constant_with_warmup` or `linear`.
+    pub lr_scheduler: LrScheduleKind,
     pub lr_warmup_steps: usize,
     /// Clip the global gradient norm to this value; 0 disables clipping.
     pub grad_clip_norm: f64,
@@ -446,23 +509,23 @@ impl RunConfig {
         if t.batch_size == 0 {
             return invalid("train.batch_size", "must be at least 1".into());
         }
-        if !["cosine", "constant", "constant_with_warmup"].contains(&t.lr_scheduler.as_str()) {
-            return invalid("train.lr_scheduler", format!("`{}` is not one of cosine, constant, constant_with_warmup", t.lr_scheduler));
+        if t.lr_scheduler == LrScheduleKind::Constant && t.lr_warmup_steps > 0 {
+            return invalid("train.lr_warmup_steps", format!("`constant` has no warm-up (got {}); use `constant_with_warmup`", t.lr_warmup_steps));
         }
         if !(0.0..1.0).contains(&t.val_ratio) {
             return invalid("train.val_ratio", "must be in [0, 1)".into());
         }
-        match self.task.name.as_str() {
-            "obstacle" => {}
-            "pusht_lowdim" if !self.task.dataset.is_empty() => {}
-            "pusht_lowdim" => return invalid("task.dataset", "pusht_lowdim needs a zarr replay buffer path".into()),
-            "pusht_image" if self.task.dataset.is_empty() => return invalid("task.dataset", "pusht_image needs a zarr replay buffer path".into()),
-            "pusht_image" if self.policy.image.as_ref().is_none_or(|i| i.cameras.len() != 1) => {
+        if self.task.dataset.is_empty() && self.task.name != TaskName::Obstacle {
+            let what = if self.task.name == TaskName::Lerobot { "a LeRobot dataset root" } else { "a zarr replay buffer path" };
+            return invalid("task.dataset", format!("{} needs {what}", self.task.name));
+        }
+        match self.task.name {
+            TaskName::Obstacle | TaskName::PushtLowdim => {}
+            TaskName::PushtImage if self.policy.image.as_ref().is_none_or(|i| i.cameras.len() != 1) => {
                 return invalid("policy.image", "pusht_image needs [policy.image] with one camera (cameras = [\"image\"])".into())
             }
-            "pusht_image" => {}
-            "pusht_point_cloud" if self.task.dataset.is_empty() => return invalid("task.dataset", "pusht_point_cloud needs a zarr replay buffer path".into()),
-            "pusht_point_cloud" => {
+            TaskName::PushtImage => {}
+            TaskName::PushtPointCloud => {
                 let pc = self.task.point_cloud.clone().unwrap_or_default();
                 match &self.policy.point_cloud {
                     None => return invalid("policy.point_cloud", "pusht_point_cloud needs [policy.point_cloud] (DP3's encoder)".into()),
@@ -475,12 +538,10 @@ impl RunConfig {
                     Some(_) => {}
                 }
             }
-            "lerobot" if self.task.dataset.is_empty() => return invalid("task.dataset", "lerobot needs a LeRobot dataset root".into()),
-            "lerobot" if self.train.eval_every > 0 => {
+            TaskName::Lerobot if self.train.eval_every > 0 => {
                 return invalid("train.eval_every", "a LeRobot dataset comes with no simulator to evaluate in: set it to 0 (serve the checkpoint to your robot or simulator)".into())
             }
-            "lerobot" => {}
-            other => return invalid("task.name", format!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, pusht_point_cloud, lerobot)")),
+            TaskName::Lerobot => {}
         }
         Ok(())
     }

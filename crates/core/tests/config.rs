@@ -75,3 +75,21 @@ fn every_preset_has_a_one_sentence_summary() {
     let dp3 = &list.iter().find(|(n, _)| *n == "pusht-dp3").unwrap().1;
     assert!(dp3.contains("Ze et al."), "an abbreviation does not end the sentence: {dp3}");
 }
+
+#[test]
+fn task_and_lr_schedule_names_are_checked_when_parsed() {
+    use diffpolicy::config::{LrScheduleKind, TaskName};
+    let base = RunConfig::preset("obstacle").unwrap();
+    assert_eq!(base.task.name, TaskName::Obstacle);
+    let msg = base.clone().with_overrides(&["task.name=\"pushy\"".into()]).unwrap_err().to_string();
+    assert!(msg.contains("pushy") && msg.contains("pusht_lowdim"), "an unknown task names itself and the known ones: {msg}");
+    let msg = base.clone().with_overrides(&["train.lr_scheduler=\"cosin\"".into()]).unwrap_err().to_string();
+    assert!(msg.contains("cosin") && msg.contains("constant_with_warmup"), "{msg}");
+    let c = base.clone().with_overrides(&["train.lr_scheduler=\"linear\"".into()]).unwrap();
+    assert_eq!(c.train.lr_scheduler, LrScheduleKind::Linear);
+    let msg = base.clone().with_overrides(&["train.lr_scheduler=\"constant\"".into(), "train.lr_warmup_steps=10".into()]).unwrap_err().to_string();
+    assert!(msg.contains("train.lr_warmup_steps"), "{msg}");
+    // A Push-T task without its dataset names the key.
+    let msg = base.with_overrides(&["task.name=\"pusht_lowdim\"".into(), "task.dataset=\"\"".into()]).unwrap_err().to_string();
+    assert!(msg.contains("task.dataset"), "{msg}");
+}

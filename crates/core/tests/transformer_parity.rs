@@ -184,7 +184,7 @@ fn optim_groups_match_the_reference() -> R<()> {
     Ok(())
 }
 
-/// SPEC §1.2: the Push-T low-dim transformer has 8,965,122 parameters (buffers excluded).
+/// diffusion_policy's Push-T low-dim transformer has 8,965,122 parameters (buffers excluded).
 #[test]
 fn pusht_lowdim_param_count() -> R<()> {
     let vs = VarStore::new(Device::Cpu);

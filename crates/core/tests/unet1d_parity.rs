@@ -126,7 +126,7 @@ fn config_json_defaults_and_unknown_fields() -> R<()> {
 
 /// The Push-T low-dim network (input 2, global cond 40, dims 256/512/1024, kernel 5, FiLM scale):
 /// 63,554,434 parameters with a 128-wide step embedding (the yaml's) and 65,783,298 with 256
-/// (SPEC §1.1, verified by running the reference).
+/// (verified by running the reference).
 #[test]
 fn pusht_lowdim_param_counts() -> R<()> {
     for (dsed, want) in [(128, 63_554_434i64), (256, 65_783_298)] {

@@ -1,6 +1,6 @@
 //! LeRobot datasets, read as `lerobot.datasets.lerobot_dataset.LeRobotDataset` reads them.
 //!
-//! v3.0 layout (SPEC.md §5):
+//! v3.0 layout, as lerobot 0.4.4 writes it (docs/INTEROP.md, "LeRobot datasets"):
 //! ```text
 //! meta/info.json                         version, fps, features (dtype, shape, names), path templates
 //! meta/stats.json                        global stats

@@ -1,6 +1,6 @@
 //! Throughput of `VecPushT` on one core with `state` or `pixels` observations.
 //!
-//! Mirrors the reference measurement of PUSHT.md §5 (random target actions, reset on success or
+//! Mirrors the reference measurement of docs/PUSHT.md §5 (random target actions, reset on success or
 //! after 300 steps):
 //! `cargo run --release -p diffpolicy-pusht --example bench_vec_env [n_envs] [steps] [state|pixels]`.
 use diffpolicy_pusht::{EnvConfig, ObsType, VecPushT};

@@ -1,4 +1,4 @@
-//! Renders/s of the Push-T pixel observation on one core (PUSHT.md §5: the Python reference does
+//! Renders/s of the Push-T pixel observation on one core (docs/PUSHT.md §5: the Python reference does
 //! 246 env steps/s with pixels, of which the 512-px render + resize is 2.9 ms).
 //!
 //! `cargo run --release -p diffpolicy-pusht --example render_bench [seconds]`

@@ -1,5 +1,5 @@
 //! Demonstrations from the scripted expert, recorded into diffusion_policy's zarr replay-buffer
-//! layout (the same keys, dtypes and chunking as `pusht_expert_v0.zarr`, PUSHT.md §3).
+//! layout (the same keys, dtypes and chunking as `pusht_expert_v0.zarr`, docs/PUSHT.md §3).
 //!
 //! Recording follows diffusion_policy's `demo_pusht.py`: at each step the frame, state and
 //! keypoints are those *before* the action, `n_contacts` is `ceil(contacts of the previous

@@ -1,4 +1,4 @@
-//! The Push-T environment (gym-pusht 0.1.8 `PushTEnv` semantics, PUSHT.md §1).
+//! The Push-T environment (gym-pusht 0.1.8 `PushTEnv` semantics, docs/PUSHT.md §1).
 //!
 //! * `step(action)`: 10 substeps at 100 Hz; on each, the PD rule
 //!   `v += (k_p·(a − p) + k_v·(0 − v))·dt` (k_p = 100, k_v = 20) sets the kinematic agent's

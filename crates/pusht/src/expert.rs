@@ -1,4 +1,4 @@
-//! The scripted multimodal Push-T expert, ported from `reference/pusht_expert.py` (PUSHT.md §2).
+//! The scripted multimodal Push-T expert, a port of the reference expert script (docs/PUSHT.md §2).
 //!
 //! Model: with frictionless contacts and the block's velocity wiped every substep, pushing at a
 //! boundary point `p` with outward normal `n` moves the block along a fixed twist

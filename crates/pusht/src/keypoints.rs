@@ -1,9 +1,9 @@
 //! diffusion_policy's 9-keypoint low-dimensional observation (`PushTKeypointsEnv`).
 //!
 //! DP samples 9 block keypoints once (farthest-point sampling over the rendered T with
-//! `default_rng(0)`, plus U(0,1) jitter; re-implemented in `reference/pusht_gen_dataset.py`).
+//! `default_rng(0)`, plus U(0,1) jitter; docs/PUSHT.md §1).
 //! The block-local keypoints below are copied at full precision from
-//! `data/dataset_info.json::local_keypoint_map_block`. A world keypoint is
+//! the shared data's `dataset_info.json::local_keypoint_map_block`. A world keypoint is
 //! `R(angle)·kp + block_position` (skimage `AffineTransform(rotation, translation)`), and the
 //! observation is `[x0, y0, …, x8, y8, agent_x, agent_y]` (20 values).
 use crate::geometry::to_world;

@@ -1,6 +1,6 @@
 //! Push-T, faithful to the reference environment (gym-pusht 0.1.8 / diffusion_policy's `PushTEnv`).
 //!
-//! See `../shared/reference/PUSHT.md` for the facts this crate reproduces and `docs/PUSHT.md` for
+//! See `docs/PUSHT.md` ("Reference facts") for the facts this crate reproduces, and the rest of it for
 //! the measured fidelity. No dependency on tch: the environment, its expert and its renderer are
 //! plain Rust.
 //!

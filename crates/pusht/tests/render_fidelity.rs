@@ -1,4 +1,4 @@
-//! Fidelity of the Push-T renderer against reference frames (PUSHT.md §4 "Rendering" targets):
+//! Fidelity of the Push-T renderer against reference frames (docs/PUSHT.md §4 "Rendering" targets):
 //! mean absolute difference (MAD, over all 96·96·3 values) under 2 intensity levels, with the
 //! hope of under 1.
 //!
@@ -16,7 +16,7 @@ use safetensors::SafeTensors;
 mod common;
 /// The brief's target.
 const TARGET_MAD: f64 = 2.0;
-/// PUSHT.md §4's hope.
+/// docs/PUSHT.md §4's hope.
 const HOPED_MAD: f64 = 1.0;
 
 fn load_png(name: &str) -> Vec<u8> {

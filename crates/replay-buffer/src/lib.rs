@@ -1,7 +1,7 @@
 //! diffusion_policy's zarr v2 `ReplayBuffer` layout: reading and writing.
 //!
 //! Reference: `diffusion_policy/common/replay_buffer.py` (Chi et al., RSS 2023) and the shared
-//! `pusht_expert_v0.zarr` (PUSHT.md §3). A buffer is a zarr v2 directory store:
+//! `pusht_expert_v0.zarr` (docs/PUSHT.md §3). A buffer is a zarr v2 directory store:
 //!
 //! ```text
 //! .zgroup

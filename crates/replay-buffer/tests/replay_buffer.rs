@@ -42,7 +42,7 @@ fn reads_the_shared_dataset() {
         (20, 160)
     );
 
-    // Episode 3 starts at the seed-3 reset state (PUSHT.md §3: the first stored state is the reset).
+    // Episode 3 starts at the seed-3 reset state (docs/PUSHT.md §3: the first stored state is the reset).
     let s: Vec<f32> = rb.read_episode("state", 3).unwrap();
     assert_eq!(s.len(), (398 - 313) * 5);
     assert_eq!(&s[..5], &[374.0, 84.0, 195.68481, 230.24803, 1.8929633]);

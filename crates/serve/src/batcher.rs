@@ -133,7 +133,7 @@ fn load(cfg: &ServeConfig) -> anyhow::Result<LoadedPolicy> {
             .diffpolicy_mut()
             .ok_or_else(|| anyhow::anyhow!("--sampler applies to diffpolicy checkpoints; use --steps for {}", cfg.checkpoint.display()))?;
         let steps = p.apply_sampling(&s, configured)?;
-        let description = format!("{} with {}", diffpolicy::jobs::quickstart::method_name(&p.cfg), s.name());
+        let description = format!("{} with {}", p.cfg.method_name(), s.name());
         policy.set_sampling(cfg.num_inference_steps.unwrap_or(steps), description);
     }
     Ok(policy)

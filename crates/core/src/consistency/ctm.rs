@@ -1,7 +1,7 @@
 //! The Consistency Policy student (Prasad et al., RSS 2024): a Consistency Trajectory Model
 //! (Kim et al., "Consistency Trajectory Models", ICLR 2024) that jumps along the teacher's
 //! probability-flow ODE from any time t to any earlier time s ≤ t (the reference's
-//! `CTM_Scheduler.CTM_calc_out`; SPEC.md §6).
+//! `CTM_Scheduler.CTM_calc_out`; docs/CONSISTENCY.md).
 //!
 //! - **Output**: with the configured (by default `boundary`) scalings at t (see [`super::edm`]),
 //!   g(x, t, s) = c_skip(t)·x + c_out(t)·F(c_in(t)·x, c_noise(t), c_noise(s)),
@@ -18,7 +18,7 @@
 //!   σₖ in the chain: x ← a + σₖ·ε, a ← G(x, σₖ, σ_min), clamped. `chain = { bins = [27, 54] }` is
 //!   the reference's 3-step schedule read as grid indices (σ ≈ 12.0 and 0.89); the reference's
 //!   own default `['D', 27, 54]` would use σ = 27 then 54 *directly* (re-noising upwards, which
-//!   the SPEC calls unclear), which `chain = { sigmas = [27.0, 54.0] }` reproduces.
+//!   the reference leaves unclear), which `chain = { sigmas = [27.0, 54.0] }` reproduces.
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 

@@ -1,6 +1,6 @@
 //! Consistency distillation of the EDM teacher into the CTM student, as Consistency Policy does it
-//! (Prasad et al., RSS 2024, `ctm_policy.py::compute_loss`; Kim et al., ICLR 2024, CTM; SPEC.md
-//! §6). With x₀ a normalized action chunk, σ(i) the grid of [`super::edm`] and G the student's
+//! (Prasad et al., RSS 2024, `ctm_policy.py::compute_loss`; Kim et al., ICLR 2024, CTM;
+//! docs/CONSISTENCY.md). With x₀ a normalized action chunk, σ(i) the grid of [`super::edm`] and G the student's
 //! jump of [`super::ctm`]:
 //!
 //! - **Time draw** (`ctm` sampler), per sample, as grid indices: t ~ U{0, …, N−1},

@@ -1,6 +1,6 @@
 //! EDM (Karras et al., "Elucidating the Design Space of Diffusion-Based Generative Models",
 //! NeurIPS 2022) as the Consistency Policy teacher uses it (Prasad et al., RSS 2024,
-//! `diffusion.py::Karras_Scheduler`; SPEC.md §6).
+//! `diffusion.py::Karras_Scheduler`; docs/CONSISTENCY.md).
 //!
 //! - **Noising** (variance exploding): x_σ = x₀ + σ·ε, ε ~ N(0, I).
 //! - **σ grid** (EDM eq. 5), bins N = 80, ρ = 7, σ_min = 0.02, σ_max = 80: for a bin index i,
@@ -21,7 +21,7 @@
 //! - **Sampling**: the probability-flow ODE dx/dσ = (x − D(x, σ))/σ, solved with Heun's second
 //!   order method (EDM Alg. 1, without stochastic churn) over the N − 1 intervals of the grid,
 //!   from σ_max to σ_min. As the reference, every D is clamped to [−1, 1] at inference, and the
-//!   final sample is clamped too. Also as the reference (a quirk, SPEC.md §6), the initial
+//!   final sample is clamped too. Also as the reference (a quirk, docs/CONSISTENCY.md), the initial
 //!   sample is N(0, I), **not** N(0, σ_max²·I), unless `scale_initial_noise` is set.
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};

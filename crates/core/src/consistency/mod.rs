@@ -19,7 +19,7 @@
 //! with per-sample time inputs of shape (B,), already in the network's scale (250·ln σ, see
 //! [`edm::time_input`]).
 //!
-//! SPEC.md §6 records the reference's parameterization; where this port departs from the
+//! docs/CONSISTENCY.md records the reference's parameterization; where this port departs from the
 //! reference (the consistency loss's gradient, the chaining times), the item's docs say so.
 use tch::Tensor;
 

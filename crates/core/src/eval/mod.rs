@@ -7,7 +7,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::RunConfig;
+use crate::config::{RunConfig, TaskName};
 use crate::diffusion::NoiseSource;
 use crate::policy::{Policy, RecedingHorizon};
 
@@ -47,7 +47,7 @@ impl<'a> EvalOptions<'a> {
             quiet,
             title: cfg.policy.kind.name().to_string(),
             source: None,
-            point_cloud: (cfg.task.name == "pusht_point_cloud").then(|| {
+            point_cloud: (cfg.task.name == TaskName::PushtPointCloud).then(|| {
                 let mut pc = cfg.task.point_cloud.clone().unwrap_or_default();
                 if let Some(cam) = &e.camera {
                     pc.camera = cam.clone();
@@ -111,10 +111,10 @@ impl TaskReport {
 /// videos into `opts.out_dir` when given). The caller seeds libtorch's generator (and holds
 /// [`crate::torch_rng_lock`]).
 pub fn evaluate_task(policy: &Policy, cfg: &RunConfig, opts: &EvalOptions, noise: &mut dyn NoiseSource) -> anyhow::Result<TaskReport> {
-    match cfg.task.name.as_str() {
-        "obstacle" => Ok(TaskReport::Obstacle(obstacle::evaluate(policy, &cfg.task.obstacle, opts, noise)?)),
-        "pusht_lowdim" | "pusht_image" | "pusht_point_cloud" => Ok(TaskReport::PushT(pusht::evaluate(policy, opts, noise)?)),
-        other => anyhow::bail!("task `{other}` has no evaluation"),
+    match cfg.task.name {
+        TaskName::Obstacle => Ok(TaskReport::Obstacle(obstacle::evaluate(policy, &cfg.task.obstacle, opts, noise)?)),
+        TaskName::PushtLowdim | TaskName::PushtImage | TaskName::PushtPointCloud => Ok(TaskReport::PushT(pusht::evaluate(policy, opts, noise)?)),
+        TaskName::Lerobot => anyhow::bail!("task `lerobot` has no evaluation: a LeRobot dataset comes with no simulator"),
     }
 }
 

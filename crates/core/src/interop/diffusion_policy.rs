@@ -21,6 +21,7 @@ use serde_json::Value;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use super::json_fields::Fields;
 use super::{sample_chunk, InteropError};
 use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::{NoiseSource, SamplerKind, Scheduler, SchedulerConfig};
@@ -139,12 +140,11 @@ pub(crate) fn scheduler_from_cfg(policy: &serde_json::Map<String, Value>, path: 
     if let Some(m) = sched.as_object_mut() {
         m.remove("_target_");
     }
-    let steps = match policy.get("num_inference_steps") {
-        None | Some(Value::Null) => None,
-        Some(v) => match v.as_i64().filter(|n| *n > 0) {
-            Some(n) => Some(n as usize),
-            None => return Err(unsupported("policy.num_inference_steps", "must be a positive integer".into())),
-        },
+    let f = Fields::new(path, policy, "policy.");
+    let steps = match f.get::<Option<i64>>("num_inference_steps", None, "a positive integer or null")? {
+        None => None,
+        Some(n) if n > 0 => Some(n as usize),
+        Some(n) => return Err(f.unsupported("num_inference_steps", format!("must be positive, got {n}"))),
     };
     let mut scheduler =
         SchedulerConfig::from_diffusers(&sched, sampler, steps).map_err(|e| unsupported("policy.noise_scheduler", e.to_string()))?;
@@ -161,24 +161,19 @@ impl DpLowdimConfig {
         if !target.ends_with("DiffusionUnetLowdimPolicy") {
             return Err(unsupported("policy._target_", format!("{target:?} is not supported (supported: DiffusionUnetLowdimPolicy)")));
         }
-        if let Some(k) = policy.keys().find(|k| !POLICY_KEYS.contains(&k.as_str())) {
-            return Err(unsupported(&format!("policy.{k}"), "unknown policy argument (it would reach the scheduler's step)".into()));
+        let f = Fields::new(path, policy, "policy.");
+        if let Some(k) = f.keys().find(|k| !POLICY_KEYS.contains(&k.as_str())) {
+            return Err(f.unsupported(k, "unknown policy argument (it would reach the scheduler's step)"));
         }
-        let int = |k: &str| -> Result<i64, InteropError> {
-            policy
-                .get(k)
-                .and_then(Value::as_i64)
-                .filter(|v| *v > 0)
-                .ok_or_else(|| unsupported(&format!("policy.{k}"), "must be a positive integer".into()))
-        };
-        let flag = |k: &str, default: bool| policy.get(k).and_then(Value::as_bool).unwrap_or(default);
-        if flag("obs_as_local_cond", false) || !flag("obs_as_global_cond", false) {
+        let int = |k: &str| f.required_positive(k);
+        let flag = |k: &str, default: bool| f.get(k, default, "a boolean");
+        if flag("obs_as_local_cond", false)? || !flag("obs_as_global_cond", false)? {
             return Err(unsupported(
                 "policy.obs_as_global_cond",
                 "only global conditioning is supported (obs_as_global_cond true, obs_as_local_cond false)".into(),
             ));
         }
-        if flag("pred_action_steps_only", false) {
+        if flag("pred_action_steps_only", false)? {
             return Err(unsupported("policy.pred_action_steps_only", "true is not supported".into()));
         }
         let mut model = policy.get("model").cloned().unwrap_or(Value::Null);
@@ -197,7 +192,7 @@ impl DpLowdimConfig {
             n_action_steps: int("n_action_steps")?,
             obs_dim: int("obs_dim")?,
             action_dim: int("action_dim")?,
-            oa_step_convention: flag("oa_step_convention", false),
+            oa_step_convention: flag("oa_step_convention", false)?,
             unet,
             scheduler,
             state_dict: cfg.pointer("/_converted/state_dict").and_then(Value::as_str).unwrap_or("unknown").to_string(),
@@ -328,7 +323,7 @@ impl DpLowdimPolicy {
 }
 
 /// Maps one camera's image encoder of a diffusion_policy hybrid-image policy (robomimic's
-/// VisualCore, SPEC §2.1 and §2.3) onto [`RgbEncoder`](crate::nn::RgbEncoder) key names, for
+/// VisualCore) onto [`RgbEncoder`](crate::nn::RgbEncoder) key names, for
 /// the state dict of a policy (keys `obs_encoder.obs_nets.<camera>.*`):
 /// - `backbone.nets.N.*` → `backbone.N.*`, and its duplicate `nets.0.nets.N.*` must be equal;
 /// - `pool.nets.*` → `pool.nets.*` (duplicate `nets.1.nets.*`);

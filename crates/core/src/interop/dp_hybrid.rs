@@ -1,5 +1,5 @@
 //! diffusion_policy's hybrid image policy (`DiffusionUnetHybridImagePolicy`, Chi et al.,
-//! RSS 2023; SPEC §1.3, §2.1), the policy of the published image Push-T runs, mapped onto our
+//! RSS 2023; docs/INTEROP.md), the policy of the published image Push-T runs, mapped onto our
 //! own visuomotor [`Policy`] so that it runs with exactly the reference's numerics.
 //!
 //! Per call, with observation keys in `shape_meta.obs` order:
@@ -25,6 +25,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::diffusion_policy::{rgb_encoder_from_dp_hybrid, scheduler_from_cfg};
 use super::lerobot::Ordered;
+use super::json_fields::Fields;
 use super::InteropError;
 use crate::config::{NoiseNetKind, PolicyConfig, PolicyKind};
 use crate::data::normalizer::{FieldNormalizer, InputStats, LinearNormalizer};
@@ -79,18 +80,11 @@ impl DpHybridConfig {
         if !target.ends_with(HYBRID_TARGET) {
             return Err(unsupported("policy._target_", format!("{target:?} is not supported here (supported: {HYBRID_TARGET})")));
         }
-        if let Some(k) = policy.keys().find(|k| !POLICY_KEYS.contains(&k.as_str())) {
-            return Err(unsupported(&format!("policy.{k}"), "unknown policy argument (it would reach the scheduler's step)".into()));
+        let f = Fields::new(path, policy, "policy.");
+        if let Some(k) = f.keys().find(|k| !POLICY_KEYS.contains(&k.as_str())) {
+            return Err(f.unsupported(k, "unknown policy argument (it would reach the scheduler's step)"));
         }
-        let int = |k: &str| -> Result<i64, InteropError> {
-            policy.get(k).and_then(Value::as_i64).filter(|v| *v > 0).ok_or_else(|| unsupported(&format!("policy.{k}"), "must be a positive integer".into()))
-        };
-        let flag = |k: &str, default: bool| -> Result<bool, InteropError> {
-            match policy.get(k) {
-                None | Some(Value::Null) => Ok(default),
-                Some(v) => v.as_bool().ok_or_else(|| unsupported(&format!("policy.{k}"), "must be a boolean".into())),
-            }
-        };
+        let flag = |k: &str, default: bool| f.get(k, default, "a boolean");
         if !flag("obs_as_global_cond", true)? {
             return Err(unsupported("policy.obs_as_global_cond", "only global conditioning is supported (inpainting is not)".into()));
         }
@@ -163,20 +157,14 @@ impl DpHybridConfig {
 
         // The constructor's defaults where the cfg leaves an argument out (crop_shape (76, 76),
         // dsed 256, down_dims (256, 512, 1024), kernel 5, 8 groups, FiLM scale on).
-        let crop_shape = match policy.get("crop_shape") {
-            None => Some([76, 76]),
-            Some(Value::Null) => None,
-            Some(v) => match v.as_array().and_then(|a| a.iter().map(Value::as_i64).collect::<Option<Vec<i64>>>()).as_deref() {
-                Some([h, w]) => Some([*h, *w]),
-                _ => return Err(unsupported("policy.crop_shape", format!("must be null or [height, width], got {v}"))),
-            },
-        };
+        let crop_shape: Option<[i64; 2]> = f.get("crop_shape", Some([76, 76]), "null or [height, width]")?;
         let encoder = RgbEncoderConfig {
             image_shape,
             crop_shape,
             crop_is_random: true,
             norm: if flag("obs_encoder_group_norm", false)? { ResNetNorm::GroupNorm } else { ResNetNorm::BatchNorm },
-            // robomimic's default image config (SPEC §2.1); checked against the weights' shapes on load.
+            // robomimic's default image config (32 spatial-softmax keypoints); checked against the
+            // weights' shapes on load.
             spatial_softmax_num_keypoints: 32,
         };
         encoder.validate().map_err(|e| unsupported("policy.crop_shape", e.to_string()))?;
@@ -188,29 +176,23 @@ impl DpHybridConfig {
             color_jitter: None,
             pretrained_backbone: String::new(),
         };
-        let n_obs_steps = int("n_obs_steps")?;
-        let down_dims: Vec<i64> = match policy.get("down_dims") {
-            None => vec![256, 512, 1024],
-            Some(v) => v
-                .as_array()
-                .and_then(|a| a.iter().map(Value::as_i64).collect::<Option<Vec<i64>>>())
-                .ok_or_else(|| unsupported("policy.down_dims", "must be a list of integers".into()))?,
-        };
+        let n_obs_steps = f.required_positive("n_obs_steps")?;
+        let down_dims: Vec<i64> = f.get("down_dims", vec![256, 512, 1024], "a list of integers")?;
         let unet = ConditionalUnet1DConfig {
             input_dim: action_dim,
             local_cond_dim: None,
             global_cond_dim: None, // filled in below, from the windows and the encoder
-            diffusion_step_embed_dim: policy.get("diffusion_step_embed_dim").map_or(Ok(256), |_| int("diffusion_step_embed_dim"))?,
+            diffusion_step_embed_dim: f.positive("diffusion_step_embed_dim", 256)?,
             down_dims,
-            kernel_size: policy.get("kernel_size").map_or(Ok(5), |_| int("kernel_size"))?,
-            n_groups: policy.get("n_groups").map_or(Ok(8), |_| int("n_groups"))?,
+            kernel_size: f.positive("kernel_size", 5)?,
+            n_groups: f.positive("n_groups", 8)?,
             cond_predict_scale: flag("cond_predict_scale", true)?,
             stop_time_cond: false,
             dropout: 0.0,
         };
         unet.validate().map_err(|e| unsupported("policy.down_dims", e.to_string()))?;
-        let horizon = int("horizon")?;
-        let n_action_steps = int("n_action_steps")?;
+        let horizon = f.required_positive("horizon")?;
+        let n_action_steps = f.required_positive("n_action_steps")?;
         if n_obs_steps - 1 + n_action_steps > horizon {
             return Err(unsupported("policy.n_action_steps", format!("the chunk [{}, {}) exceeds the horizon {horizon}", n_obs_steps - 1, n_obs_steps - 1 + n_action_steps)));
         }

@@ -1,4 +1,4 @@
-//! LeRobot diffusion-policy checkpoints (`pretrained_model/`, lerobot 0.4.x; SPEC §2.3, §3.5),
+//! LeRobot diffusion-policy checkpoints (`pretrained_model/`, lerobot 0.4.x; docs/INTEROP.md),
 //! run with exactly LeRobot's numerics on our networks.
 //!
 //! A LeRobot `DiffusionPolicy` (Chi et al., RSS 2023, as ported by LeRobot) computes one action
@@ -38,10 +38,11 @@ use std::path::{Path, PathBuf};
 
 use serde::de::{MapAccess, Visitor};
 use serde::{Deserialize, Deserializer};
-use serde_json::{Map, Value};
+use serde_json::Value;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use super::json_fields::Fields;
 use super::{sample_chunk, InteropError};
 use crate::diffusion::{BetaSchedule, NoiseSource, PredictionType, SamplerKind, Scheduler, SchedulerConfig};
 use crate::nn::{load_into, read_safetensors, ConditionalUnet1D, ConditionalUnet1DConfig, ResNetNorm, RgbEncoder, RgbEncoderConfig, StateDictError};
@@ -230,45 +231,6 @@ struct FeatureOrder {
     output_features: Option<Ordered>,
 }
 
-/// Reads typed fields of a config object, each error naming its field.
-struct Fields<'a> {
-    path: &'a Path,
-    obj: &'a Map<String, Value>,
-}
-
-impl Fields<'_> {
-    fn unsupported(&self, field: &str, reason: impl Into<String>) -> InteropError {
-        InteropError::Unsupported { path: self.path.to_path_buf(), field: field.to_string(), reason: reason.into() }
-    }
-
-    /// The field's value, or `default` when absent; `want` describes the expected type.
-    fn get<T: serde::de::DeserializeOwned>(&self, field: &str, default: T, want: &str) -> Result<T, InteropError> {
-        match self.obj.get(field) {
-            None => Ok(default),
-            Some(v) => serde_json::from_value(v.clone()).map_err(|_| self.unsupported(field, format!("{v} is not {want}"))),
-        }
-    }
-
-    /// The field must hold one of `allowed` (or be absent, meaning the first).
-    fn only(&self, field: &str, allowed: &[Value]) -> Result<(), InteropError> {
-        match self.obj.get(field) {
-            Some(v) if !allowed.contains(v) => {
-                let list: Vec<String> = allowed.iter().map(|a| a.to_string()).collect();
-                Err(self.unsupported(field, format!("{v} is not supported (supported: {})", list.join(", "))))
-            }
-            _ => Ok(()),
-        }
-    }
-
-    fn positive(&self, field: &str, default: i64) -> Result<i64, InteropError> {
-        let v: i64 = self.get(field, default, "an integer")?;
-        if v <= 0 {
-            return Err(self.unsupported(field, format!("must be positive, got {v}")));
-        }
-        Ok(v)
-    }
-}
-
 fn parse_features(f: &Fields, field: &str, entries: Option<Ordered>) -> Result<Vec<Feature>, InteropError> {
     let Some(Ordered(entries)) = entries else { return Err(f.unsupported(field, "is missing")) };
     entries
@@ -311,7 +273,7 @@ impl LeRobotConfig {
         let format = |msg: String| InteropError::Format { path: path.to_path_buf(), msg };
         let value: Value = serde_json::from_str(text).map_err(|e| format(format!("not valid JSON: {e}")))?;
         let obj = value.as_object().ok_or_else(|| format("expected a JSON object".into()))?;
-        let f = Fields { path, obj };
+        let f = Fields::new(path, obj, "");
         if let Some(k) = obj.keys().find(|k| !MAPPED_FIELDS.contains(&k.as_str()) && !IGNORED_FIELDS.contains(&k.as_str())) {
             return Err(f.unsupported(k, "unknown field (not in lerobot 0.4's DiffusionConfig); it may change the computation"));
         }

@@ -110,7 +110,7 @@ pub fn export_lerobot(policy: &Policy, cfg: &RunConfig, out: &Path, opts: &Expor
     let s = match opts.state_dims {
         Some(s) => s,
         None if image.is_some() => d,
-        None if cfg.task.name == "pusht_lowdim" => 2,
+        None if cfg.task.name == crate::config::TaskName::PushtLowdim => 2,
         None => anyhow::bail!(
             "task `{}`: say how many trailing observation features are the robot state (--state-dims); LeRobot needs them apart from the environment state",
             cfg.task.name

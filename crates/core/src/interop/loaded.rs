@@ -158,7 +158,7 @@ impl LoadedPolicy {
                     first_action_step: c.n_obs_steps.saturating_sub(1),
                     num_inference_steps: resolve_steps(&policy, num_inference_steps.unwrap_or(cfg.eval.num_inference_steps)),
                     format,
-                    policy: crate::jobs::quickstart::method_name(c).to_string(),
+                    policy: c.method_name().to_string(),
                 };
                 (Inner::Diffpolicy(Box::new(policy)), spec)
             }

@@ -14,6 +14,7 @@ use std::path::PathBuf;
 
 pub mod diffusion_policy;
 pub mod dp_hybrid;
+pub mod json_fields;
 pub mod lerobot;
 pub mod lerobot_export;
 pub mod loaded;

@@ -56,7 +56,7 @@ pub fn run(opts: &ComparisonOptions, out_dir: &Path) -> anyhow::Result<Vec<Row>>
     for (preset, cfg) in &opts.runs {
         let run_dir = out_dir.join(preset);
         if !opts.quiet {
-            eprintln!("== {preset}: {} ==", super::quickstart::method_name(&cfg.policy));
+            eprintln!("== {preset}: {} ==", cfg.policy.method_name());
         }
         let train_opts = TrainOptions { resume: true, quiet: opts.quiet, ..Default::default() };
         let outcome = super::prepare_and_train(cfg, &run_dir, &train_opts)?;
@@ -75,7 +75,7 @@ pub fn run(opts: &ComparisonOptions, out_dir: &Path) -> anyhow::Result<Vec<Row>>
                 eprintln!("{preset} {inference}: {}; batch-1 chunk {latency_ms:.1} ms", report.summary());
             }
             rows.push(Row {
-                method: super::quickstart::method_name(&cfg.policy).into(),
+                method: cfg.policy.method_name().into(),
                 preset: preset.clone(),
                 params: outcome.num_params,
                 train_steps: outcome.step,

@@ -28,7 +28,7 @@ pub fn evaluate_checkpoint(policy: &Policy, checkpoint: &Path, out_dir: &Path, c
     let _rng = crate::torch_rng_lock();
     tch::manual_seed(cfg.eval.seed as i64);
     let mut opts = EvalOptions::from_config(cfg, cfg.eval.episodes, Some(out_dir), quiet);
-    opts.title = quickstart::method_name(&cfg.policy).into();
+    opts.title = cfg.policy.method_name().into();
     opts.source = Some((checkpoint, cfg));
     evaluate_task(policy, cfg, &opts, &mut TorchNoise)
 }

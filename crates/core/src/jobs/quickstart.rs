@@ -33,7 +33,7 @@ pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) 
         anyhow::bail!("the quickstart comparison runs on the obstacle task, not `{}`", cfg.task.name);
     };
     Ok(Row {
-        policy: policy_name(cfg.policy.kind).into(),
+        policy: cfg.policy.kind.method_name().into(),
         params: outcome.num_params,
         train_steps: outcome.step,
         train_wall_s: outcome.wall_s,
@@ -41,28 +41,6 @@ pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) 
         checkpoint: outcome.checkpoint,
         eval,
     })
-}
-
-/// The method name of a policy config: as [`policy_name`], with the transformer noise network
-/// named (DP-T) where `policy.network` selects it.
-pub fn method_name(p: &crate::config::PolicyConfig) -> &'static str {
-    match (p.kind, p.network) {
-        (PolicyKind::Diffusion, crate::config::NoiseNetKind::Transformer) => "DP-T (DDPM, transformer)",
-        (PolicyKind::BcMse, crate::config::NoiseNetKind::Transformer) => "BC-MSE (transformer)",
-        (kind, _) => policy_name(kind),
-    }
-}
-
-/// The method name of a policy kind, for tables and progress bars.
-pub fn policy_name(kind: PolicyKind) -> &'static str {
-    match kind {
-        PolicyKind::Diffusion => "diffusion (DDPM, U-Net)",
-        PolicyKind::BcMse => "BC-MSE (same U-Net)",
-        PolicyKind::LstmGmm => "LSTM-GMM (BC-RNN)",
-        PolicyKind::Ibc => "IBC (energy MLP, DFO)",
-        PolicyKind::Edm => "EDM teacher (Heun, U-Net)",
-        PolicyKind::Consistency => "Consistency Policy (U-Net)",
-    }
 }
 
 /// Trains and evaluates the diffusion policy and BC-MSE from `base` (only `policy.kind`
@@ -73,7 +51,7 @@ pub fn run(base: &RunConfig, out_dir: &Path, opts: &TrainOptions) -> anyhow::Res
         let mut cfg = base.clone();
         cfg.policy.kind = kind;
         if !opts.quiet {
-            eprintln!("== {} ==", policy_name(kind));
+            eprintln!("== {} ==", kind.method_name());
         }
         rows.push(train_and_evaluate(&cfg, &out_dir.join(dir), opts)?);
     }

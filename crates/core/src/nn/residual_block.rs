@@ -14,8 +14,8 @@
 //!
 //! The dropout's place (after FiLM, before the second conv block, as in the residual blocks of
 //! DDPM/ADM U-Nets) is our reading of Consistency Policy's `diffusion_unet_with_dropout.py`, whose
-//! source we could not consult: SPEC.md §6 states only "dropout_rate 0.2 inside the residual
-//! blocks".
+//! source we could not consult: what is known of it is only "dropout_rate 0.2 inside the residual
+//! blocks" (docs/CONSISTENCY.md).
 use super::conv1d_block::Conv1dBlock;
 use super::layers::{Conv1d, Linear};
 use super::NnError;

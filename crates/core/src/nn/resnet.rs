@@ -16,7 +16,7 @@
 //! The norm N is a config choice ([`ResNetNorm`]):
 //! - GroupNorm(C/16, C) (Wu & He 2018), as LeRobot's `use_group_norm` and diffusion_policy's
 //!   `obs_encoder_group_norm` substitute for BatchNorm when training from scratch; key names stay
-//!   `bn1.weight`, `downsample.1.bias`, … (SPEC §2.1.5);
+//!   `bn1.weight`, `downsample.1.bias`, … (torchvision's names, as the reference checkpoints hold them);
 //! - BatchNorm2d in eval mode (frozen `running_mean`/`running_var`, ε = 1e-5), for ImageNet-style
 //!   weights; also keyed `num_batches_tracked`, as in torchvision.
 //!

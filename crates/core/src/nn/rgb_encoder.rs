@@ -1,5 +1,5 @@
 //! The image encoder of visuomotor Diffusion Policy (Chi et al., RSS 2023), as LeRobot's
-//! `DiffusionRgbEncoder` (SPEC §2.3): crop → ResNet-18 → SpatialSoftmax → Linear → ReLU.
+//! `DiffusionRgbEncoder` (lerobot's `modeling_diffusion.py`): crop → ResNet-18 → SpatialSoftmax → Linear → ReLU.
 //!
 //! For an image batch x (N, C, H, W), with K keypoints:
 //! - crop to (h, w) = `crop_shape`: in training a random crop when `crop_is_random` (one corner

@@ -1,6 +1,7 @@
 //! The Consistency Policy student (Prasad et al., "Consistency Policy: Accelerated Visuomotor
 //! Policies via Consistency Distillation", RSS 2024, `ctm_policy.py`): a CTM (Kim et al., ICLR
-//! 2024) distilled from an [`EdmPolicy`] teacher, acting in 1–3 network evaluations. SPEC.md §6;
+//! 2024) distilled from an [`EdmPolicy`] teacher, acting in 1–3 network evaluations
+//! (docs/CONSISTENCY.md);
 //! the maths is in [`crate::consistency`].
 //!
 //! - **Network**: the teacher's U-Net with `stop_time_cond`, cond = [emb(t) ‖ emb(s) ‖ global],

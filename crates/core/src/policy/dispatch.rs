@@ -122,7 +122,7 @@ impl Policy {
     pub fn unet(&self) -> Option<&DiffusionPolicy> {
         match &self.model {
             PolicyModel::Unet(p) => Some(p),
-            _ => None,
+            PolicyModel::LstmGmm(_) | PolicyModel::Ibc(_) | PolicyModel::Edm(_) | PolicyModel::Consistency(_) => None,
         }
     }
 
@@ -134,7 +134,7 @@ impl Policy {
                 self.cfg.scheduler = cfg.clone();
                 Ok(())
             }
-            _ => anyhow::bail!("a {} policy has no noise scheduler to change", self.cfg.kind.name()),
+            PolicyModel::Unet(_) | PolicyModel::LstmGmm(_) | PolicyModel::Ibc(_) | PolicyModel::Edm(_) | PolicyModel::Consistency(_) => anyhow::bail!("a {} policy has no noise scheduler to change", self.cfg.kind.name()),
         }
     }
 
@@ -155,7 +155,7 @@ impl Policy {
     pub fn weight_decay_groups(&self) -> anyhow::Result<Option<std::collections::BTreeMap<String, bool>>> {
         match &self.model {
             PolicyModel::Unet(p) => p.weight_decay_groups(),
-            _ => Ok(None),
+            PolicyModel::LstmGmm(_) | PolicyModel::Ibc(_) | PolicyModel::Edm(_) | PolicyModel::Consistency(_) => Ok(None),
         }
     }
 
@@ -186,7 +186,7 @@ impl Policy {
     pub fn load_pretrained(&self) -> anyhow::Result<()> {
         match &self.model {
             PolicyModel::Unet(p) => p.load_pretrained_backbone(),
-            _ => Ok(()),
+            PolicyModel::LstmGmm(_) | PolicyModel::Ibc(_) | PolicyModel::Edm(_) | PolicyModel::Consistency(_) => Ok(()),
         }
     }
 
@@ -194,7 +194,7 @@ impl Policy {
     pub fn image_config(&self) -> Option<&super::image_obs::ImageObsConfig> {
         match &self.model {
             PolicyModel::Unet(p) => p.image_config(),
-            _ => None,
+            PolicyModel::LstmGmm(_) | PolicyModel::Ibc(_) | PolicyModel::Edm(_) | PolicyModel::Consistency(_) => None,
         }
     }
 
@@ -203,7 +203,7 @@ impl Policy {
     pub fn after_step(&mut self) -> anyhow::Result<()> {
         match &mut self.model {
             PolicyModel::Consistency(p) => p.after_step(),
-            _ => Ok(()),
+            PolicyModel::Unet(_) | PolicyModel::LstmGmm(_) | PolicyModel::Ibc(_) | PolicyModel::Edm(_) => Ok(()),
         }
     }
 
@@ -268,7 +268,7 @@ impl Policy {
     ) -> anyhow::Result<Tensor> {
         match &self.model {
             PolicyModel::LstmGmm(p) => p.step_lazy(obs_t, state, noise),
-            _ => anyhow::bail!("a {} policy is not recurrent", self.cfg.kind.name()),
+            PolicyModel::Unet(_) | PolicyModel::Ibc(_) | PolicyModel::Edm(_) | PolicyModel::Consistency(_) => anyhow::bail!("a {} policy is not recurrent", self.cfg.kind.name()),
         }
     }
 }

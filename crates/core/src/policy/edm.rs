@@ -1,6 +1,6 @@
 //! The EDM policy: Consistency Policy's teacher (Prasad et al., RSS 2024, `edm_policy.py`), a
 //! diffusion policy over action chunks (Chi et al., RSS 2023) with Karras et al.'s EDM
-//! parameterization (NeurIPS 2022) instead of DDPM's. SPEC.md §6; the maths is in
+//! parameterization (NeurIPS 2022) instead of DDPM's (docs/CONSISTENCY.md); the maths is in
 //! [`crate::consistency::edm`].
 //!
 //! Observations condition the U-Net globally, as the DDPM policy's:

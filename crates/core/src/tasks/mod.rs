@@ -3,19 +3,18 @@ pub mod lerobot;
 pub mod obstacle;
 pub mod pusht;
 
-use crate::config::RunConfig;
+use crate::config::{RunConfig, TaskName};
 use crate::data::EpisodeData;
 
 /// The training data of `cfg.task`: generated demonstrations (`obstacle`), a replay buffer on
 /// disk (`pusht_lowdim`, `pusht_image`, `pusht_point_cloud`, `task.dataset`) or a LeRobot dataset root (`lerobot`, `task.dataset`).
 pub fn episodes_for(cfg: &RunConfig) -> anyhow::Result<EpisodeData> {
     let t = &cfg.task;
-    match t.name.as_str() {
-        "obstacle" => Ok(obstacle::demo_episodes(&t.obstacle, t.n_demos, t.demo_seed)),
-        "pusht_lowdim" => pusht::keypoint_episodes(std::path::Path::new(&t.dataset)),
-        "pusht_image" => pusht::image_episodes(std::path::Path::new(&t.dataset)),
-        "pusht_point_cloud" => pusht::point_cloud_episodes(std::path::Path::new(&t.dataset), &t.point_cloud.clone().unwrap_or_default(), t.demo_seed),
-        "lerobot" => lerobot::episodes(std::path::Path::new(&t.dataset), t.skip_video, cfg.policy.image.as_ref(), t.recompute_stats, t.video_loading),
-        other => anyhow::bail!("unknown task `{other}` (available: obstacle, pusht_lowdim, pusht_image, pusht_point_cloud, lerobot)"),
+    match t.name {
+        TaskName::Obstacle => Ok(obstacle::demo_episodes(&t.obstacle, t.n_demos, t.demo_seed)),
+        TaskName::PushtLowdim => pusht::keypoint_episodes(std::path::Path::new(&t.dataset)),
+        TaskName::PushtImage => pusht::image_episodes(std::path::Path::new(&t.dataset)),
+        TaskName::PushtPointCloud => pusht::point_cloud_episodes(std::path::Path::new(&t.dataset), &t.point_cloud.clone().unwrap_or_default(), t.demo_seed),
+        TaskName::Lerobot => lerobot::episodes(std::path::Path::new(&t.dataset), t.skip_video, cfg.policy.image.as_ref(), t.recompute_stats, t.video_loading),
     }
 }

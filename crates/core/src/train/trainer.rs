@@ -104,7 +104,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         None => AdamW::for_var_store(adam, policy.vs()),
     };
     let mut ema = Ema::new(policy.vs(), tc.ema.clone())?;
-    let lr_schedule = LrSchedule::from_name(&tc.lr_scheduler, tc.lr_warmup_steps, tc.steps)?;
+    let lr_schedule = LrSchedule::new(tc.lr_scheduler, tc.lr_warmup_steps, tc.steps);
     // Wall time goes on from the checkpoint's, so a resumed run's curves share one time axis.
     let (mut step, mut pending, mut elapsed0) = (0usize, Vec::new(), 0.0);
     if resuming {

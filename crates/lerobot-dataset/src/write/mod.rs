@@ -1,4 +1,4 @@
-//! Writing LeRobot v3.0 datasets that lerobot itself opens (SPEC.md §5):
+//! Writing LeRobot v3.0 datasets that lerobot itself opens (docs/INTEROP.md, "LeRobot datasets"):
 //!
 //! ```text
 //! meta/info.json                          codebase_version v3.0, fps, features, path templates

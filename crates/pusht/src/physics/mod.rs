@@ -4,7 +4,7 @@
 //! semantics) does not reproduce pymunk trajectories; trajectories drift by pixels within an
 //! episode and recorded demonstrations stop replaying to the same success labels. The reference
 //! is pymunk 6.11 / Chipmunk 7.0.3, so this module ports the parts of Chipmunk the scene uses, in
-//! the same order and with the same floating-point expressions (see PUSHT.md §4):
+//! the same order and with the same floating-point expressions (see docs/PUSHT.md §4):
 //!
 //! `cpSpaceStep(dt)`:
 //! 1. reset last step's arbiters to "normal";

@@ -1,4 +1,4 @@
-//! Push-T rendering, pixel-faithful to gym-pusht 0.1.8 (pygame 2 + `cv2.resize`), PUSHT.md §1/§4.
+//! Push-T rendering, pixel-faithful to gym-pusht 0.1.8 (pygame 2 + `cv2.resize`), docs/PUSHT.md §1/§4.
 //!
 //! - [`raster`]: a small scanline rasterizer porting pygame's `draw.c` fill rules;
 //! - [`scene`]: the scene (goal, walls, agent, block) as gym-pusht's `DrawOptions` draws it;

@@ -1,7 +1,7 @@
 //! A tiny scanline rasterizer that reproduces pygame 2's `pygame.draw` pixels.
 //!
 //! Why not tiny-skia or another 2-D library: the Push-T observation is defined by *pygame's*
-//! pixels (PUSHT.md §1 "Rendering", §4 "Rendering"). Anti-aliased or differently-filled edges
+//! pixels (docs/PUSHT.md §1 "Rendering", §4 "Rendering"). Anti-aliased or differently-filled edges
 //! shift the 96-px bilinear observation by a few intensity levels along every edge, which a
 //! policy trained on reference data would see as a domain gap. So this file ports the handful of
 //! integer algorithms of pygame's `src_c/draw.c` (pygame 2.x) that the Push-T scene uses, with the

@@ -1,6 +1,6 @@
 //! The reusable Push-T renderer: 512-px pygame-faithful scene, then OpenCV-exact 96-px observation.
 //!
-//! Pipeline (PUSHT.md §1 and §4 "Rendering"; gym-pusht `PushTEnv._draw` + `_get_img`):
+//! Pipeline (docs/PUSHT.md §1 and §4 "Rendering"; gym-pusht `PushTEnv._draw` + `_get_img`):
 //! `draw_scene` at 512×512 (pygame pixels, see [`super::scene`]) → the surface transposed to HWC
 //! (our canvas is already stored that way) → `cv2.resize(img, (96, 96))` (INTER_LINEAR, see
 //! [`super::resize`]). The `pixels` observation has no action marker.

@@ -3,7 +3,7 @@
 //! Reference: OpenCV 4.x `modules/imgproc/src/resize.cpp` (`resize` → `resizeGeneric_` with
 //! `HResizeLinear<uchar,int,short,INTER_RESIZE_COEF_SCALE>` and `VResizeLinear<uchar,int,short,
 //! FixedPtCast<int,uchar,INTER_RESIZE_COEF_BITS*2>, VResizeLinearVec_32s8u>`), as used by the
-//! reference observation (PUSHT.md §4 "Rendering"):
+//! reference observation (docs/PUSHT.md §4 "Rendering"):
 //!
 //! - source coordinate of destination pixel `d`: `f = (float)((d + 0.5)·scale − 0.5)` with
 //!   `scale = 1/(dsize/ssize)` in double, `s = floor(f)`, `f −= s`; clamped at the borders

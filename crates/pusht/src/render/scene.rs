@@ -1,4 +1,4 @@
-//! The Push-T scene at 512 px, drawn as gym-pusht 0.1.8 draws it (PUSHT.md §1 "Rendering").
+//! The Push-T scene at 512 px, drawn as gym-pusht 0.1.8 draws it (docs/PUSHT.md §1 "Rendering").
 //!
 //! Reference: `gym_pusht/envs/pusht.py::_draw` and `gym_pusht/envs/pymunk_override.py::DrawOptions`
 //! (the same code as diffusion_policy's `pymunk_override.py`):
@@ -86,13 +86,13 @@ fn to_pygame(p: [f64; 2]) -> [i32; 2] {
 /// bucket 4, bar id 5 → 0, stem id 6 → 1, so the order is bar, stem, agent; the static walls
 /// come last. So the agent is drawn over the block, and the walls over both. The reference
 /// frames confirm this (random-walk fixture: 69 of 80 frames bit-exact with this order against
-/// 40 of 80 with the order PUSHT.md §1 states).
+/// 40 of 80 with the order docs/PUSHT.md §1 states).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum DrawOrder {
     /// Block (bar then stem), agent, walls: Chipmunk's order, the default.
     #[default]
     BlockAgentWalls,
-    /// Walls, agent, block, as PUSHT.md §1 states; kept for comparison.
+    /// Walls, agent, block, as docs/PUSHT.md §1 states; kept for comparison.
     WallsAgentBlock,
 }
 
