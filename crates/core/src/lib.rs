@@ -24,6 +24,7 @@ pub mod eval;
 pub mod fixtures;
 pub mod interop;
 pub mod jobs;
+mod layer_check;
 pub mod nn;
 pub mod policy;
 pub mod progress;
