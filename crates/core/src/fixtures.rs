@@ -123,17 +123,3 @@ pub fn check_close_f32(label: &str, got: &[f32], want: &[f32], rel: f64) -> Resu
     check_close(label, &tch::Tensor::from_slice(got), &tch::Tensor::from_slice(want), rel)
 }
 
-/// The fixtures' float32 parity check: `got` has `want`'s shape, its error relative to max |want|
-/// is below 1e-5, and it is `allclose(want, rtol 1e-5, atol 1e-6)`. Prints the [`Deviation`]
-/// under `label` and returns it; an `Err` says what failed.
-pub fn check_parity(label: &str, got: &tch::Tensor, want: &tch::Tensor) -> Result<Deviation, String> {
-    if got.size() != want.size() {
-        return Err(format!("{label}: output shape {:?}, reference {:?}", got.size(), want.size()));
-    }
-    let dev = deviation(got, want).map_err(|e| format!("{label}: {e}"))?;
-    println!("{label} parity: {dev}");
-    if !(dev.rel_to_max < 1e-5) || !got.allclose(want, 1e-5, 1e-6, false) {
-        return Err(format!("{label}: not within rel 1e-5 / allclose(rtol 1e-5, atol 1e-6) of the reference: {dev}"));
-    }
-    Ok(dev)
-}

@@ -4,7 +4,7 @@
 //! count, dropout modes, variants and input-validation errors. Every fixture-driven test follows
 //! the variant the fixture's JSON describes (encoder-only, with or without observations, causal
 //! or not, MLP or Transformer condition encoder), so the suite runs on other fixtures of the form.
-use diffpolicy::fixtures::{check_close, check_parity, fixture, tol};
+use diffpolicy::fixtures::{check_close, fixture, tol};
 use diffpolicy::nn::{
     causal_mask, load_into, memory_mask, read_safetensors, save_safetensors_atomic, NnError, StateDictError, TransformerForDiffusion,
     TransformerForDiffusionConfig,
@@ -56,7 +56,7 @@ fn transformer_small_matches_reference_output() -> R<()> {
     let (sample, ts, want) = (get(&f, "io.sample")?, get(&f, "io.timestep")?, get(&f, "io.output")?);
     let cond = cond_of(&f)?;
     let got = tch::no_grad(|| net.forward(sample, ts, cond))?;
-    check_parity("transformer_small", &got, want)?;
+    check_close("transformer_small vs diffusion_policy", &got, want, tol::FORWARD)?;
     Ok(())
 }
 

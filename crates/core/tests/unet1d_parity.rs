@@ -1,7 +1,7 @@
 //! Parity of `ConditionalUnet1D` with `diffusion_policy`'s PyTorch module, on the golden fixture
 //! `unet1d_small.{json,safetensors}` (config read from the JSON, weights under `model.`), plus
 //! parameter counts for the Push-T low-dim network and input-validation errors.
-use diffpolicy::fixtures::{check_parity, fixture};
+use diffpolicy::fixtures::{check_close, fixture, tol};
 use diffpolicy::nn::{count_parameters, load_into, read_safetensors, ConditionalUnet1D, ConditionalUnet1DConfig, NnError};
 use std::collections::BTreeMap;
 use tch::nn::VarStore;
@@ -43,7 +43,7 @@ fn unet1d_small_matches_reference_output() -> R<()> {
     let (sample, ts, gc, want) = (get(&f, "io.sample")?, get(&f, "io.timestep")?, get(&f, "io.global_cond")?, get(&f, "io.output")?);
     assert_eq!(ts.kind(), Kind::Int64);
     let got = tch::no_grad(|| net.forward(sample, ts, Some(gc)))?;
-    check_parity("unet1d_small", &got, want)?;
+    check_close("unet1d_small vs diffusion_policy", &got, want, tol::FORWARD)?;
     Ok(())
 }
 
