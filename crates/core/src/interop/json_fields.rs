@@ -31,11 +31,6 @@ impl<'a> Fields<'a> {
         self.obj.keys()
     }
 
-    /// The raw value, if present.
-    pub fn raw(&self, field: &str) -> Option<&'a Value> {
-        self.obj.get(field)
-    }
-
     /// An error about `field` (named with the prefix).
     pub fn unsupported(&self, field: &str, reason: impl Into<String>) -> InteropError {
         InteropError::Unsupported { path: self.path.to_path_buf(), field: format!("{}{field}", self.prefix), reason: reason.into() }
