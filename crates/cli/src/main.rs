@@ -11,7 +11,8 @@ use diffpolicy::eval::obstacle::write_json;
 use diffpolicy::jobs::quickstart;
 use diffpolicy::policy::Sampling;
 use diffpolicy::progress::Progress;
-use diffpolicy::train::{checkpoint::Checkpoint, saved, TrainOptions};
+use diffpolicy::policy::checkpoint::Checkpoint;
+use diffpolicy::train::{saved, TrainOptions};
 
 #[derive(Parser)]
 #[command(name = "diffpolicy", version, about = "Diffusion Policy for robot learning, in Rust")]
@@ -799,7 +800,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Export { checkpoint, format: ExportFormat::Lerobot, out, state_dims, no_ema } => {
             let (policy, cfg, _) = saved::load_policy(&checkpoint, !no_ema)?;
             let opts = diffpolicy::interop::ExportOptions { state_dims };
-            let s = diffpolicy::interop::export_lerobot(&policy, &cfg, &out, &opts)
+            let s = diffpolicy::interop::export_lerobot(&policy, &cfg.lerobot_export_run(), &out, &opts)
                 .with_context(|| format!("exporting {} as a LeRobot pretrained_model", checkpoint.display()))?;
             let env = if s.env_dims > 0 { format!(", observation.environment_state = the first {}", s.env_dims) } else { String::new() };
             let cams = if s.cameras.is_empty() { String::new() } else { format!(", cameras {}", s.cameras.join(", ")) };
@@ -1003,7 +1004,7 @@ fn point_cloud_config(overrides: &[String]) -> anyhow::Result<diffpolicy_pusht::
 fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow::Result<(diffpolicy::policy::Policy, RunConfig)> {
     let (mut policy, mut cfg, _) = saved::load_policy(checkpoint, ema)?;
     if let Some(s) = sampler {
-        policy.apply_sampling_to(&Sampling::parse(s)?, &mut cfg)?;
+        cfg.apply_sampling(&mut policy, &Sampling::parse(s)?)?;
     }
     Ok((policy, cfg))
 }
@@ -1011,7 +1012,7 @@ fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow:
 fn inspect(path: &Path, list: bool) -> anyhow::Result<()> {
     let ck = Checkpoint::load(path)?;
     let (cfg, state) = saved::read_header(&ck, path)?;
-    let model: i64 = ck.tensors.iter().filter(|(k, _)| saved::is_policy_weight(k)).map(|(_, t)| t.numel() as i64).sum();
+    let model: i64 = ck.tensors.iter().filter(|(k, _)| diffpolicy::policy::checkpoint::is_policy_weight(k)).map(|(_, t)| t.numel() as i64).sum();
     println!("checkpoint  {}", path.display());
     println!("policy      {}  (T={}, T_o={}, T_e={})", cfg.policy.kind.name(), cfg.policy.horizon, cfg.policy.n_obs_steps, cfg.policy.n_action_steps);
     println!("step        {} of {}", state.step, cfg.train.steps);

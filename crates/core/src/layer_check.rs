@@ -1,21 +1,23 @@
-//! The layer order of this crate's modules, checked against their `crate::` paths (ARCHITECTURE.md,
-//! "Layers"): a module may name modules of its own layer or below, never above.
+//! The layers of diffpolicy's library code, checked against their `crate::` paths and their
+//! crates' manifests (ARCHITECTURE.md, "Layers"): a module may name modules of its own layer or
+//! below, never above; a crate may depend on the crates below it, never above.
 //!
-//! | layer | modules |
-//! |---|---|
-//! | 0, utilities | `fixtures`, `progress` |
-//! | 1, tensors and networks | `nn`, `diffusion`, `consistency` |
-//! | 2, policies | `data`, `policy` |
-//! | 3, reference formats | `interop` |
-//! | 4, training and evaluation | `config`, `train`, `tasks`, `eval`, `jobs`, `bench` |
+//! | layer | modules | crate |
+//! |---|---|---|
+//! | 0, utilities | `fixtures`, `progress` | `diffpolicy-nn` |
+//! | 1, tensors and networks | `nn`, `diffusion`, `consistency` | `diffpolicy-nn` |
+//! | 2, policies | `data`, `policy` | `diffpolicy-policy` |
+//! | 3, reference formats | `interop` (every file of its crate) | `diffpolicy-interop` |
+//! | 4, training and evaluation | `config`, `train`, `tasks`, `eval`, `jobs`, `bench` | `diffpolicy` |
+//! | 5, front ends | | `diffpolicy-serve`, then `diffpolicy-cli` |
 //!
-//! The backward edges that exist today are listed in [`KNOWN_BACKWARD`] (issue #20 removes them
-//! with the crate split). The check is a ratchet: a new backward edge fails, and so does a listed
-//! one that no longer exists, so the list can only shrink.
+//! Cargo refuses a dependency cycle between crates, so the module check matters within a crate
+//! (`fixtures`/`progress` below `nn`); the manifest check keeps each crate on the layers below it
+//! (the server on nn, policy and interop, not on training's datasets and plots).
 #![cfg(test)]
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 const LAYERS: &[(&str, u8)] = &[
     ("fixtures", 0),
@@ -34,18 +36,31 @@ const LAYERS: &[(&str, u8)] = &[
     ("bench", 4),
 ];
 
-/// Today's backward edges (from → to): the kinds read `config::PolicyConfig`/`PolicyKind` and load
-/// teachers through `train::saved`; interop builds `PolicyConfig`s and reads our own checkpoints
-/// through `train::saved`.
-const KNOWN_BACKWARD: &[(&str, &str)] = &[("interop", "config"), ("interop", "train"), ("policy", "config"), ("policy", "train")];
+/// The library crates in layer order (folder, package): each may depend only on those before it.
+const CRATES: &[(&str, &str)] = &[
+    ("nn", "diffpolicy-nn"),
+    ("policy", "diffpolicy-policy"),
+    ("interop", "diffpolicy-interop"),
+    ("core", "diffpolicy"),
+    ("serve", "diffpolicy-serve"),
+    ("cli", "diffpolicy-cli"),
+];
+
+/// Backward module edges allowed (from → to): none.
+const KNOWN_BACKWARD: &[(&str, &str)] = &[];
+
+/// The `crates/` folder.
+fn crates_dir() -> PathBuf {
+    PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("..")
+}
 
 fn layer(module: &str) -> Option<u8> {
     LAYERS.iter().find(|(m, _)| *m == module).map(|(_, l)| *l)
 }
 
 /// Every `crate::<module>` a file names outside comments, per top-level module: (from, to) →
-/// the files.
-fn edges(src_dir: &Path) -> BTreeMap<(String, String), BTreeSet<String>> {
+/// the files. `whole_crate`: every file of the crate is that one module (the interop crate).
+fn edges(src_dir: &Path, whole_crate: Option<&str>) -> BTreeMap<(String, String), BTreeSet<String>> {
     let mut out: BTreeMap<(String, String), BTreeSet<String>> = BTreeMap::new();
     let mut stack = vec![src_dir.to_path_buf()];
     while let Some(dir) = stack.pop() {
@@ -59,7 +74,10 @@ fn edges(src_dir: &Path) -> BTreeMap<(String, String), BTreeSet<String>> {
                 continue;
             }
             let rel = path.strip_prefix(src_dir).unwrap_or(&path).to_string_lossy().into_owned();
-            let from = rel.split('/').next().unwrap_or("").trim_end_matches(".rs").to_string();
+            let from = match whole_crate {
+                Some(m) if rel != "lib.rs" => m.to_string(),
+                _ => rel.split('/').next().unwrap_or("").trim_end_matches(".rs").to_string(),
+            };
             if layer(&from).is_none() {
                 continue; // lib.rs and this file
             }
@@ -80,9 +98,15 @@ fn edges(src_dir: &Path) -> BTreeMap<(String, String), BTreeSet<String>> {
 
 #[test]
 fn modules_only_point_down_but_for_the_known_edges() {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
-    let all = edges(&src);
-    assert!(all.contains_key(&("policy".to_string(), "nn".to_string())), "the scan found no edges: {all:?}");
+    let mut all = BTreeMap::new();
+    for (dir, whole_crate) in [("nn", None), ("policy", None), ("interop", Some("interop")), ("core", None)] {
+        for (edge, files) in edges(&crates_dir().join(dir).join("src"), whole_crate) {
+            all.entry(edge).or_insert_with(BTreeSet::new).extend(files.into_iter().map(|f| format!("{dir}/{f}")));
+        }
+    }
+    for edge in [("policy", "nn"), ("interop", "policy"), ("train", "policy"), ("consistency", "nn")] {
+        assert!(all.contains_key(&(edge.0.to_string(), edge.1.to_string())), "the scan missed the edge {edge:?}: {all:?}");
+    }
     let backward: BTreeMap<(String, String), BTreeSet<String>> =
         all.into_iter().filter(|((a, b), _)| layer(b).unwrap_or(0) > layer(a).unwrap_or(0)).collect();
     let known: BTreeSet<(String, String)> = KNOWN_BACKWARD.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect();
@@ -98,14 +122,47 @@ fn modules_only_point_down_but_for_the_known_edges() {
 /// The environment, task and dataset crates stay free of the tensor engine and of this crate.
 #[test]
 fn plain_crates_do_not_depend_on_the_engine() {
-    let crates = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let crates = crates_dir();
     for name in ["pusht", "obstacle", "replay-buffer", "lerobot-dataset", "numpy-rng"] {
         let manifest = crates.join(name).join("Cargo.toml");
         let text = std::fs::read_to_string(&manifest).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
-        let deps: Vec<&str> = text.lines().skip_while(|l| l.trim() != "[dependencies]").skip(1).take_while(|l| !l.starts_with('[')).collect();
-        for dep in deps {
-            let key = dep.split(['=', '.', ' ']).next().unwrap_or("");
-            assert!(!["tch", "torch-sys", "diffpolicy"].contains(&key), "{}: depends on {key}", manifest.display());
+        for key in dependencies(&text) {
+            let engine = ["tch", "torch-sys"].contains(&key) || CRATES.iter().any(|(_, p)| *p == key);
+            assert!(!engine, "{}: depends on {key}", manifest.display());
         }
+    }
+}
+
+/// The keys of a manifest's `[dependencies]` and `[dev-dependencies]` tables.
+fn dependencies(manifest: &str) -> Vec<&str> {
+    let mut out = Vec::new();
+    let mut inside = false;
+    for line in manifest.lines() {
+        if line.starts_with('[') {
+            inside = matches!(line.trim(), "[dependencies]" | "[dev-dependencies]");
+        } else if inside && !line.trim().is_empty() && !line.trim_start().starts_with('#') {
+            out.push(line.split(['=', '.', ' ']).next().unwrap_or(""));
+        }
+    }
+    out
+}
+
+/// Each library crate depends on crates of the layers below it only, dev-dependencies included,
+/// so that `cargo tree -p diffpolicy-serve` shows nothing of training (datasets, video, plots).
+#[test]
+fn crates_only_depend_down() {
+    for (i, (dir, package)) in CRATES.iter().enumerate() {
+        let manifest = crates_dir().join(dir).join("Cargo.toml");
+        let text = std::fs::read_to_string(&manifest).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
+        assert!(text.contains(&format!("name = \"{package}\"")), "{}: not the package {package}", manifest.display());
+        for key in dependencies(&text) {
+            if let Some(j) = CRATES.iter().position(|(_, p)| *p == key) {
+                assert!(j < i, "{package} depends on {key}, a crate of its own layer or above");
+            }
+        }
+    }
+    let serve = std::fs::read_to_string(crates_dir().join("serve/Cargo.toml")).expect("serve manifest");
+    for heavy in ["diffpolicy", "diffpolicy-lerobot-dataset", "diffpolicy-pusht", "plotters"] {
+        assert!(!dependencies(&serve).contains(&heavy), "the server depends on {heavy}");
     }
 }

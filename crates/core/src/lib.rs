@@ -1,5 +1,10 @@
 //! diffpolicy: Diffusion Policy (Chi et al., RSS 2023) for robot learning, on libtorch (`tch`).
 //!
+//! This crate is the top library layer — run configs, training, tasks, evaluation, jobs and
+//! benchmarks — and re-exports the crates below it under one name: `diffpolicy-nn` (`nn`,
+//! `diffusion`, `consistency`, `progress`, `fixtures`), `diffpolicy-policy` (`data`, `policy`) and
+//! `diffpolicy-interop` (`interop`). ARCHITECTURE.md draws the layers.
+//!
 //! Folders name the concepts:
 //! - [`diffusion`]: noise schedules, DDPM and DDIM sampling (diffusers' numerics);
 //! - [`nn`]: the noise-prediction networks and state-dict loading by reference key names;
@@ -15,28 +20,14 @@
 //! - [`progress`]: progress bars on a terminal, plain progress lines in logs;
 //! - [`fixtures`]: where the golden fixtures are, and the parity checks' tolerances;
 //! - [`config`]: TOML run configs with presets and `key=value` overrides.
-pub mod config;
 pub mod bench;
-pub mod consistency;
-pub mod data;
-pub mod diffusion;
+pub mod config;
 pub mod eval;
-pub mod fixtures;
-pub mod interop;
 pub mod jobs;
 mod layer_check;
-pub mod nn;
-pub mod policy;
-pub mod progress;
 pub mod tasks;
 pub mod train;
 
-pub use tch;
-
-/// Serializes users of libtorch's process-global random generator (training and seeded
-/// evaluation), so that two runs in one process cannot interleave their draws and lose their
-/// determinism. A panic in a previous holder does not poison it for the next.
-pub fn torch_rng_lock() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
+// The layers below, under the names they have always had here (`diffpolicy::nn`, …).
+pub use diffpolicy_interop as interop;
+pub use diffpolicy_policy::{consistency, data, diffusion, fixtures, nn, policy, progress, tch, torch_rng_lock};

@@ -12,7 +12,7 @@ use diffpolicy::train::saved;
 use tch::Tensor;
 
 fn data(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/checkpoints_v1").join(name)
+    PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("tests/data/checkpoints_v1").join(name)
 }
 
 #[test]

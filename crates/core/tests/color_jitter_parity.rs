@@ -8,7 +8,7 @@ use diffpolicy::nn::read_safetensors;
 
 #[test]
 fn adjustments_match_torchvision() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/color_jitter.safetensors");
+    let path = std::path::PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("tests/data/color_jitter.safetensors");
     let t = read_safetensors(&path).expect("tests/data/color_jitter.safetensors");
     let (x, f, h) = (&t["x"], &t["factor"], &t["hue_delta"]);
     for (name, got) in [

@@ -16,7 +16,7 @@ struct Fixture {
 
 #[test]
 fn dp3_encoder_matches_pytorch() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    let dir = std::path::PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("tests/data");
     let t = read_safetensors(&dir.join("dp3_encoder.safetensors")).expect("tests/data/dp3_encoder.safetensors");
     let meta: Fixture = serde_json::from_str(&std::fs::read_to_string(dir.join("dp3_encoder.json")).expect("tests/data/dp3_encoder.json")).expect("fixture JSON");
     assert_eq!(meta.configs.len(), 2);

@@ -78,7 +78,7 @@ fn dp_hybrid_encoder_keys_map_onto_rgb_encoder() {
 /// checkpoint folder: `model.safetensors` from the stored tensors and the one-camera LeRobot
 /// fixture, as `sources.json` names each key.
 fn dp_hybrid_dir(variant: &str) -> (tempfile::TempDir, std::collections::BTreeMap<String, tch::Tensor>) {
-    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dp_hybrid").join(variant);
+    let data = std::path::PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("tests/data/dp_hybrid").join(variant);
     let one = read_safetensors(fixture("lerobot_diffusion_small/pretrained_model/model.safetensors").expect("the LeRobot fixture is required")).unwrap();
     let weights: Vec<(String, tch::Tensor)> = common::weights_from_sources(&data, &one).into_iter().collect();
     let dir = tempfile::tempdir().unwrap();

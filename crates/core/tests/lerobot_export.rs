@@ -52,7 +52,7 @@ fn export_reads_back_to_the_same_actions_with_the_fixtures_layout() {
         let ckpt = train("pusht-dp-cpu", &[&format!("policy.scheduler.sampler=\"{sampler}\""), "eval.num_inference_steps=6"], &run);
         let (policy, cfg, _) = saved::load_policy(&ckpt, true).unwrap();
         let out = run.join("pretrained_model");
-        let summary = export_lerobot(&policy, &cfg, &out, &ExportOptions::default()).unwrap();
+        let summary = export_lerobot(&policy, &cfg.lerobot_export_run(), &out, &ExportOptions::default()).unwrap();
         assert_eq!((summary.state_dims, summary.env_dims), (2, 18));
         assert_eq!(CheckpointFormat::detect(&out).unwrap(), CheckpointFormat::LeRobot);
 
@@ -99,9 +99,9 @@ fn export_reads_back_to_the_same_actions_with_the_fixtures_layout() {
         }
 
         // An existing folder is never overwritten.
-        let again = export_lerobot(&policy, &cfg, &out, &ExportOptions::default()).err().unwrap();
+        let again = export_lerobot(&policy, &cfg.lerobot_export_run(), &out, &ExportOptions::default()).err().unwrap();
         assert!(format!("{again:#}").contains("already exists"), "{again:#}");
-        let bad = export_lerobot(&policy, &cfg, &run.join("x"), &ExportOptions { state_dims: Some(20) }).err().unwrap();
+        let bad = export_lerobot(&policy, &cfg.lerobot_export_run(), &run.join("x"), &ExportOptions { state_dims: Some(20) }).err().unwrap();
         assert!(format!("{bad:#}").contains("--state-dims 20"), "{bad:#}");
         assert!(!run.join("x").exists());
     }
@@ -109,7 +109,7 @@ fn export_reads_back_to_the_same_actions_with_the_fixtures_layout() {
     // Policies LeRobot's diffusion policy cannot express are refused by name.
     let bc = train("pusht-bc-cpu", &[], &dir.path().join("bc"));
     let (policy, cfg, _) = saved::load_policy(&bc, true).unwrap();
-    let err = export_lerobot(&policy, &cfg, &dir.path().join("bc-out"), &ExportOptions::default()).err().unwrap();
+    let err = export_lerobot(&policy, &cfg.lerobot_export_run(), &dir.path().join("bc-out"), &ExportOptions::default()).err().unwrap();
     assert!(format!("{err:#}").contains("bc_mse"), "{err:#}");
 }
 
@@ -189,7 +189,7 @@ fn an_image_policy_exports_to_the_fixtures_layout_and_reads_back_to_the_same_act
     );
     let (policy, cfg, _) = saved::load_policy(&ckpt, true).unwrap();
     let out = dir.path().join("pretrained_model");
-    let summary = export_lerobot(&policy, &cfg, &out, &ExportOptions::default()).unwrap();
+    let summary = export_lerobot(&policy, &cfg.lerobot_export_run(), &out, &ExportOptions::default()).unwrap();
     assert_eq!((summary.state_dims, summary.env_dims, summary.cameras.clone()), (2, 0, vec!["observation.image".to_string()]));
 
     let fixture = diffpolicy::fixtures::fixture("lerobot_diffusion_small").unwrap().join("pretrained_model");
@@ -256,7 +256,7 @@ fn a_two_camera_images_first_policy_exports_with_the_condition_reordered() {
     });
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("pretrained_model");
-    let summary = export_lerobot(&policy, &cfg, &out, &ExportOptions { state_dims: Some(2) }).unwrap();
+    let summary = export_lerobot(&policy, &cfg.lerobot_export_run(), &out, &ExportOptions { state_dims: Some(2) }).unwrap();
     assert_eq!(summary.cameras, vec!["observation.images.front".to_string(), "observation.images.wrist".to_string()]);
     assert_eq!(summary.env_dims, 2);
     let keys = keys_of(&out.join("model.safetensors"));

@@ -193,7 +193,7 @@ fn unsupported_processor_setting_names_the_field() {
 /// (written by lerobot 0.4.4 through `python/make_two_camera_fixture.py`): the weights not
 /// stored there come from the one-camera fixture, as `sources.json` names them.
 fn two_camera_dir(variant: &str) -> (tempfile::TempDir, PathBuf) {
-    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/lerobot_two_cameras").join(variant);
+    let data = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("tests/data/lerobot_two_cameras").join(variant);
     let tmp = tempfile::tempdir().unwrap();
     for e in std::fs::read_dir(&data).unwrap_or_else(|e| panic!("{}: {e}", data.display())) {
         let e = e.unwrap();

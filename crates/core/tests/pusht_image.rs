@@ -10,7 +10,7 @@ use diffpolicy::diffusion::ReplayNoise;
 use diffpolicy::eval::{evaluate_task, EvalOptions, TaskReport};
 use diffpolicy::interop::{FeatureDtype, LoadedPolicy};
 use diffpolicy::tasks::pusht::image_episodes;
-use diffpolicy::train::checkpoint::Checkpoint;
+use diffpolicy::policy::checkpoint::Checkpoint;
 use diffpolicy::train::{saved, train, TrainOptions};
 use diffpolicy_replay_buffer::ReplayBuffer;
 

@@ -6,7 +6,7 @@
 use diffpolicy::config::RunConfig;
 use diffpolicy::eval::{evaluate_task, EvalOptions, TaskReport};
 use diffpolicy::tasks::pusht::point_cloud_episodes;
-use diffpolicy::train::checkpoint::Checkpoint;
+use diffpolicy::policy::checkpoint::Checkpoint;
 use diffpolicy::train::saved;
 use diffpolicy_pusht::point_cloud::{attach_point_clouds, point_cloud, PointCloudConfig};
 use diffpolicy_replay_buffer::{Column, Field, ReplayBuffer, ReplayBufferWriter, WriterOptions};

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use diffpolicy::config::RunConfig;
 use diffpolicy::tasks::obstacle::demo_episodes;
-use diffpolicy::train::checkpoint::Checkpoint;
+use diffpolicy::policy::checkpoint::Checkpoint;
 use diffpolicy::train::{saved, train, TrainOptions};
 
 fn tiny() -> RunConfig {

@@ -9,7 +9,7 @@ use diffpolicy::nn::{
     causal_mask, load_into, memory_mask, read_safetensors, save_safetensors_atomic, NnError, StateDictError, TransformerForDiffusion,
     TransformerForDiffusionConfig,
 };
-use diffpolicy::train::optim::{AdamW, AdamWConfig};
+use diffpolicy::nn::optim::{AdamW, AdamWConfig};
 use std::collections::BTreeMap;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};

@@ -8,7 +8,7 @@ use diffpolicy_lerobot_dataset::{DatasetError, DatasetWriter, EpisodeData, Featu
 use diffpolicy_replay_buffer::{write_replay_buffer, ColumnData, Field, ReplayBuffer};
 
 fn shared_zarr() -> PathBuf {
-    let dir = std::env::var_os("DIFFPOLICY_SHARED_DATA").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
+    let dir = std::env::var_os("DIFFPOLICY_SHARED_DATA").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("../../../shared/data"));
     let p = dir.join("pusht_expert_v0.zarr");
     assert!(p.is_dir(), "shared data missing: {} (set DIFFPOLICY_SHARED_DATA)", p.display());
     p
@@ -132,7 +132,7 @@ fn writer_refuses_bad_input_naming_it() {
 
 #[test]
 fn a_dataset_lerobot_wrote_converts_to_zarr() {
-    let base = std::env::var_os("DIFFPOLICY_FIXTURES").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"));
+    let base = std::env::var_os("DIFFPOLICY_FIXTURES").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("../../../shared/fixtures"));
     let root = base.join("lerobot_dataset_v3/dataset");
     assert!(root.is_dir(), "fixture missing: {} (set DIFFPOLICY_FIXTURES)", root.display());
     let tmp = tempfile::tempdir().unwrap();

@@ -9,7 +9,7 @@ use safetensors::SafeTensors;
 fn fixture_dir() -> PathBuf {
     let base = std::env::var_os("DIFFPOLICY_FIXTURES")
         .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"));
+        .unwrap_or_else(|| PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("../../../shared/fixtures"));
     let dir = base.join("lerobot_dataset_v3");
     assert!(dir.is_dir(), "fixture missing: {} (set DIFFPOLICY_FIXTURES)", dir.display());
     dir

@@ -9,7 +9,7 @@ use diffpolicy_lerobot_dataset::video::frames_at;
 use diffpolicy_lerobot_dataset::{LeRobotDataset, Values, Window, DEFAULT_TOLERANCE_S};
 
 fn data() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data")
+    PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("tests/data")
 }
 
 fn mad(a: &[u8], b: &[u8]) -> f64 {

@@ -7,11 +7,11 @@ use std::path::{Path, PathBuf};
 use diffpolicy_lerobot_dataset::{LeRobotDataset, Values, Window};
 
 fn v21() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/lerobot_v21")
+    PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("tests/data/lerobot_v21")
 }
 
 fn v3() -> PathBuf {
-    let base = std::env::var_os("DIFFPOLICY_FIXTURES").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"));
+    let base = std::env::var_os("DIFFPOLICY_FIXTURES").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("../../../shared/fixtures"));
     let p = base.join("lerobot_dataset_v3/dataset");
     assert!(p.is_dir(), "fixture missing: {} (set DIFFPOLICY_FIXTURES)", p.display());
     p

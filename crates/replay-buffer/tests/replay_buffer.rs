@@ -6,14 +6,16 @@ use diffpolicy_replay_buffer::{
     ReplayBufferWriter, WriterOptions, TARGET_CHUNK_BYTES,
 };
 
-const SHARED: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../../shared/data/pusht_expert_v0.zarr"
-);
+/// The shared Push-T dataset, from the package folder cargo runs the test in (read at run time: a
+/// test binary reused from another checkout keeps that checkout's compile-time path).
+fn shared() -> String {
+    let here = std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string());
+    format!("{here}/../../../shared/data/pusht_expert_v0.zarr")
+}
 
 #[test]
 fn reads_the_shared_dataset() {
-    let rb = ReplayBuffer::open(SHARED).unwrap();
+    let rb = ReplayBuffer::open(&shared()).unwrap();
     assert_eq!(rb.n_steps(), 17913);
     assert_eq!(rb.n_episodes(), 200);
     assert_eq!(*rb.episode_ends().last().unwrap(), 17913);
@@ -89,7 +91,7 @@ fn copy_first_episodes(
 
 #[test]
 fn incremental_round_trip_of_real_episodes() {
-    let src = ReplayBuffer::open(SHARED).unwrap();
+    let src = ReplayBuffer::open(&shared()).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let dst = dir.path().join("copy.zarr");
     let ranges = copy_first_episodes(&src, &dst, 4, WriterOptions::default());
@@ -129,7 +131,7 @@ fn incremental_round_trip_of_real_episodes() {
 
 #[test]
 fn chunk_hint_reproduces_the_shared_chunking() {
-    let src = ReplayBuffer::open(SHARED).unwrap();
+    let src = ReplayBuffer::open(&shared()).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let dst = dir.path().join("hint.zarr");
     let opts = WriterOptions {
@@ -145,7 +147,7 @@ fn chunk_hint_reproduces_the_shared_chunking() {
     assert_eq!(a, b);
     // The .zarray documents are formatted like Python zarr's.
     let ours = std::fs::read_to_string(dst.join("data/img/.zarray")).unwrap();
-    let theirs = std::fs::read_to_string(Path::new(SHARED).join("data/img/.zarray")).unwrap();
+    let theirs = std::fs::read_to_string(Path::new(&shared()).join("data/img/.zarray")).unwrap();
     assert_eq!(ours.replace("225", "17913"), theirs);
 }
 

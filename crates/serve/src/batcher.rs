@@ -16,9 +16,9 @@ use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TryS
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use diffpolicy::diffusion::{DiffusionError, NoiseSource};
-use diffpolicy::interop::{LoadedPolicy, PolicySpec};
-use diffpolicy::policy::sampling::Sampling;
+use diffpolicy_nn::diffusion::{DiffusionError, NoiseSource};
+use diffpolicy_interop::{LoadedPolicy, PolicySpec};
+use diffpolicy_policy::policy::sampling::Sampling;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};

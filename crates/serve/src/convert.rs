@@ -4,7 +4,7 @@
 //! `observation.features["observation.state"]: expected shape [2], got [3]`.
 use std::collections::BTreeMap;
 
-use diffpolicy::interop::{FeatureDtype, FeatureSpec, PolicySpec};
+use diffpolicy_interop::{FeatureDtype, FeatureSpec, PolicySpec};
 use tch::Tensor;
 use tonic::Status;
 

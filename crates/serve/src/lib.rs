@@ -12,7 +12,7 @@
 //!                   arrive together (≤ max_batch, ≤ batch_wait), one batched network call,
 //!                   per-request seeded noise (ChaCha) so a sample does not depend on its batch
 //! ```
-//! The receding horizon is exactly the in-process one ([`diffpolicy::policy::runner`]): the
+//! The receding horizon is exactly the in-process one ([`diffpolicy_policy::policy::runner`]): the
 //! observation queue starts as T_o copies of a session's first observation, and a chunk's T_e
 //! actions from step `first_action_step` are executed before the next prediction.
 pub mod batcher;

@@ -1,4 +1,4 @@
-//! One client's receding horizon, as [`diffpolicy::policy::runner::RecedingHorizon`] keeps it
+//! One client's receding horizon, as [`diffpolicy_policy::policy::runner::RecedingHorizon`] keeps it
 //! in process: the last T_o observations (T_o copies of the first at the start) and the
 //! actions left of the last chunk, or, with temporal ensembling, the running ensemble.
 use std::collections::{BTreeMap, VecDeque};

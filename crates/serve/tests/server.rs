@@ -6,8 +6,8 @@ use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::time::Duration;
 
-use diffpolicy::fixtures::{check_close_f32, tol};
-use diffpolicy::nn::read_safetensors;
+use diffpolicy_nn::fixtures::{check_close_f32, tol};
+use diffpolicy_nn::nn::read_safetensors;
 use diffpolicy_serve::proto::policy_service_client::PolicyServiceClient;
 use diffpolicy_serve::proto::{
     value, ActRequest, DType, Image, InfoRequest, Observation, PredictChunkRequest, ResetRequest, Tensor as WireTensor, Value,
@@ -35,7 +35,7 @@ impl Running {
 }
 
 fn checkpoint() -> std::path::PathBuf {
-    diffpolicy::fixtures::fixture("lerobot_diffusion_small/pretrained_model").expect("fixture lerobot_diffusion_small")
+    diffpolicy_nn::fixtures::fixture("lerobot_diffusion_small/pretrained_model").expect("fixture lerobot_diffusion_small")
 }
 
 async fn start(cfg: ServeConfig) -> Running {
@@ -56,7 +56,7 @@ async fn start(cfg: ServeConfig) -> Running {
 }
 
 fn io() -> BTreeMap<String, Tensor> {
-    read_safetensors(&diffpolicy::fixtures::fixture("lerobot_diffusion_small/io.safetensors").unwrap()).unwrap()
+    read_safetensors(&diffpolicy_nn::fixtures::fixture("lerobot_diffusion_small/io.safetensors").unwrap()).unwrap()
 }
 
 fn values(t: &Tensor) -> Vec<f32> {

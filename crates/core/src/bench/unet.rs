@@ -8,7 +8,7 @@
 //!   [`crate::diffusion::Scheduler`] DDIM step; epsilon prediction, clip_sample, set_alpha_to_one,
 //!   η = 0, squaredcos_cap_v2, 100 training steps);
 //! - `train_b64`: a training step at batch `train_batch`: add_noise, forward, MSE loss, backward,
-//!   AdamW step (lr 1e-4, betas (0.95, 0.999), wd 1e-6; our [`crate::train::optim::AdamW`], the
+//!   AdamW step (lr 1e-4, betas (0.95, 0.999), wd 1e-6; our [`crate::nn::optim::AdamW`], the
 //!   one training uses), zero_grad.
 //!
 //! `python/bench_unet.py` does the same in plain PyTorch (the same architecture written out in
@@ -266,7 +266,7 @@ pub fn run_rust_round(opts: &BenchOptions) -> anyhow::Result<Timings> {
         Vec::new()
     } else {
         let b = opts.train_batch;
-        let mut opt = crate::train::optim::AdamW::for_var_store(crate::train::optim::AdamWConfig::default(), &vs);
+        let mut opt = crate::nn::optim::AdamW::for_var_store(crate::nn::optim::AdamWConfig::default(), &vs);
         let x0 = Tensor::f_randn([b, t, da], (Kind::Float, dev))?.f_clamp(-1.0, 1.0)?;
         let noise = Tensor::f_randn([b, t, da], (Kind::Float, dev))?;
         let ts = Tensor::f_randint(100, [b], (Kind::Int64, dev))?;

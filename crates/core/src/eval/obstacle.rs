@@ -101,6 +101,6 @@ pub fn evaluate(
 /// Writes a JSON report (pretty) atomically.
 pub fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(value)?;
-    crate::train::checkpoint::write_atomic(path, text.as_bytes())?;
+    crate::policy::checkpoint::write_atomic(path, text.as_bytes())?;
     Ok(())
 }

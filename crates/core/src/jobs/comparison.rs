@@ -63,7 +63,7 @@ pub fn run(opts: &ComparisonOptions, out_dir: &Path) -> anyhow::Result<Vec<Row>>
         let (mut policy, cfg, _) = saved::load_policy(&outcome.checkpoint, true)?;
         for setting in Sampling::for_kind(&opts.samplers, cfg.policy.kind) {
             let mut cfg = cfg.clone();
-            policy.apply_sampling_to(&setting, &mut cfg)?;
+            cfg.apply_sampling(&mut policy, &setting)?;
             let (inference, eval_dir) = match setting {
                 Sampling::Default => ("-".to_string(), run_dir.join("eval")),
                 s => (s.name(), run_dir.join(format!("eval-{}", s.name()))),

@@ -1,9 +1,7 @@
-//! Training: AdamW, the LR schedule, EMA weights, checkpoints and the loop itself.
-pub mod checkpoint;
+//! Training: the LR schedule, EMA weights, saving and resuming runs, and the loop itself.
 pub mod ema;
 pub mod lr_schedule;
 pub mod metrics;
-pub mod optim;
 pub mod plot;
 pub mod saved;
 pub mod trainer;

@@ -21,7 +21,7 @@ use crate::eval::{evaluate_task, EvalOptions};
 use crate::policy::Policy;
 use crate::train::ema::Ema;
 use crate::train::lr_schedule::LrSchedule;
-use crate::train::optim::{AdamW, AdamWConfig};
+use crate::nn::optim::{AdamW, AdamWConfig};
 use crate::train::{metrics, plot, saved};
 
 /// Options that are not part of the run's config.

@@ -2,7 +2,7 @@
 #![allow(dead_code)]
 use diffpolicy::config::RunConfig;
 use diffpolicy::data::EpisodeData;
-use diffpolicy::train::checkpoint::Checkpoint;
+use diffpolicy::policy::checkpoint::Checkpoint;
 use diffpolicy::train::{train, TrainOptions, TrainOutcome};
 
 /// Trains `cfg` straight through in `dir/straight`, and in `dir/resumed` stopped after

@@ -14,7 +14,7 @@ pub fn shared_dir() -> PathBuf {
         return parent;
     }
     // crates/pusht -> repo root -> ../shared, found by walking up from the manifest.
-    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let here = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string()));
     for dir in here.ancestors() {
         let cand = dir.join("shared");
         if cand.join("fixtures").is_dir() {

@@ -1,0 +1,298 @@
+//! [`LoadedPolicy`]: any checkpoint `diffpolicy` can run, behind one chunk-prediction call.
+//!
+//! `predict` and `serve` read three formats (see [`CheckpointFormat`]): a LeRobot diffusion
+//! `pretrained_model/`, a diffusion_policy low-dim `.ckpt` (or its converted folder), and our own
+//! training checkpoints. Each names its inputs differently; [`PolicySpec`] says what one
+//! expects, and [`LoadedPolicy::predict`] maps raw observation windows to raw actions.
+//!
+//! ```text
+//! inputs {key: (B, n_obs_steps, …)} ──► normalize ─► network ─► sample (B, horizon, Da)
+//!                                                                   │ unnormalize
+//!                                        action_pred (B, horizon, Da) ─► action = steps
+//!                                        [first_action_step, first_action_step + n_action_steps)
+//! ```
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use tch::{Device, Kind, Tensor};
+
+use super::diffusion_policy::{with_converted, DpLowdimPolicy, OBS_KEY};
+use super::dp_hybrid::{is_hybrid_cfg, join_low_dim, DpHybridPolicy};
+use super::lerobot::{FeatureType, LeRobotDiffusion};
+use super::predict::CheckpointFormat;
+use super::InteropError;
+use crate::diffusion::NoiseSource;
+use crate::policy::Policy;
+
+/// How a feature's values are given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FeatureDtype {
+    /// A float vector, (D,) per step.
+    Float32,
+    /// A camera image, (C, H, W) per step, float in [0, 1].
+    Image,
+}
+
+impl FeatureDtype {
+    /// The dtype, in words (`float32`, `image`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Float32 => "float32",
+            Self::Image => "image",
+        }
+    }
+}
+
+/// One input feature: its key and the shape of one step.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FeatureSpec {
+    pub key: String,
+    /// (D,) or (C, H, W).
+    pub shape: Vec<i64>,
+    pub dtype: FeatureDtype,
+}
+
+/// What a loaded policy reads and returns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicySpec {
+    /// The inputs, in the policy's condition order.
+    pub features: Vec<FeatureSpec>,
+    pub action_dim: i64,
+    pub n_obs_steps: usize,
+    pub horizon: usize,
+    pub n_action_steps: usize,
+    /// The first executed step of the predicted sequence (n_obs_steps − 1, or diffusion_policy's
+    /// `oa_step_convention = false` n_obs_steps).
+    pub first_action_step: usize,
+    /// The denoising steps a call uses.
+    pub num_inference_steps: usize,
+    pub format: CheckpointFormat,
+    /// The policy, in words (`diffusion (DP-C)`, `LeRobot diffusion`, …).
+    pub policy: String,
+}
+
+/// One prediction.
+#[derive(Debug)]
+pub struct Prediction {
+    /// (B, n_action_steps, Da), raw.
+    pub action: Tensor,
+    /// (B, horizon, Da), raw: the whole predicted sequence.
+    pub action_pred: Tensor,
+}
+
+/// The network behind a [`LoadedPolicy`].
+enum Inner {
+    LeRobot(LeRobotDiffusion),
+    DpLowdim(DpLowdimPolicy),
+    DpHybrid(Box<DpHybridPolicy>),
+    Diffpolicy(Box<Policy>),
+}
+
+/// A checkpoint of any format `diffpolicy` reads, ready to predict chunks.
+pub struct LoadedPolicy {
+    inner: Inner,
+    spec: PolicySpec,
+}
+
+impl LoadedPolicy {
+    /// Loads the checkpoint at `path` (format detected as [`CheckpointFormat::detect`]).
+    /// `num_inference_steps` overrides the checkpoint's own step count. Diffpolicy checkpoints
+    /// run their EMA weights, on `device` when it is available.
+    ///
+    /// # Errors
+    /// An unreadable or invalid checkpoint, or a recurrent policy (LSTM-GMM), which has no
+    /// chunk to predict.
+    pub fn load(path: &Path, device: Device, num_inference_steps: Option<usize>) -> Result<Self, InteropError> {
+        let format = CheckpointFormat::detect(path)?;
+        let (inner, spec) = match format {
+            CheckpointFormat::LeRobot => {
+                let p = LeRobotDiffusion::load(path, device)?;
+                let c = &p.config;
+                let features = c
+                    .input_features
+                    .iter()
+                    .map(|f| FeatureSpec {
+                        key: f.key.clone(),
+                        shape: f.shape.clone(),
+                        dtype: if f.ty == FeatureType::Visual { FeatureDtype::Image } else { FeatureDtype::Float32 },
+                    })
+                    .collect();
+                let spec = PolicySpec {
+                    features,
+                    action_dim: c.action.shape[0],
+                    n_obs_steps: c.n_obs_steps as usize,
+                    horizon: c.horizon as usize,
+                    n_action_steps: c.n_action_steps as usize,
+                    first_action_step: c.n_obs_steps as usize - 1,
+                    num_inference_steps: num_inference_steps.unwrap_or(c.num_inference_steps()),
+                    format,
+                    policy: "LeRobot diffusion (U-Net)".into(),
+                };
+                (Inner::LeRobot(p), spec)
+            }
+            CheckpointFormat::DiffusionPolicyCkpt | CheckpointFormat::DiffusionPolicyConverted => {
+                let load = |dir: &Path| dp_converted(dir, format, device, num_inference_steps);
+                return if format == CheckpointFormat::DiffusionPolicyCkpt { with_converted(path, load) } else { load(path) };
+            }
+            CheckpointFormat::Diffpolicy => {
+                let bad = |e: anyhow::Error| InteropError::Format { path: path.to_path_buf(), msg: format!("{e:#}") };
+                let (policy, header) = crate::policy::checkpoint::load_policy(path, true).map_err(bad)?;
+                if policy.is_recurrent() {
+                    return Err(InteropError::Format {
+                        path: path.to_path_buf(),
+                        msg: format!("a {} policy is recurrent (one action per step from its LSTM state): it predicts no chunk to serve", policy.kind().name()),
+                    });
+                }
+                let c = &policy.cfg;
+                let mut features = vec![FeatureSpec { key: OBS_KEY.into(), shape: vec![policy.obs_dim as i64], dtype: FeatureDtype::Float32 }];
+                if let Some(img) = policy.image_config() {
+                    let shape = img.encoder.image_shape.to_vec();
+                    features.extend(img.cameras.iter().map(|k| FeatureSpec { key: k.clone(), shape: shape.clone(), dtype: FeatureDtype::Image }));
+                }
+                let spec = PolicySpec {
+                    features,
+                    action_dim: policy.action_dim as i64,
+                    n_obs_steps: c.n_obs_steps,
+                    horizon: c.horizon,
+                    n_action_steps: c.n_action_steps,
+                    first_action_step: c.n_obs_steps.saturating_sub(1),
+                    num_inference_steps: resolve_steps(&policy, num_inference_steps.unwrap_or(header.num_inference_steps)),
+                    format,
+                    policy: c.method_name().to_string(),
+                };
+                (Inner::Diffpolicy(Box::new(policy)), spec)
+            }
+        };
+        Ok(Self { inner, spec })
+    }
+
+    /// What the policy reads and returns.
+    pub fn spec(&self) -> &PolicySpec {
+        &self.spec
+    }
+
+    /// Our own policy, when the checkpoint is one of ours (to switch its sampler).
+    pub fn diffpolicy_mut(&mut self) -> Option<&mut Policy> {
+        match &mut self.inner {
+            Inner::Diffpolicy(p) => Some(p),
+            _ => None,
+        }
+    }
+
+    /// Sets the denoising steps of later calls, and how the policy is described.
+    pub fn set_sampling(&mut self, steps: usize, description: String) {
+        self.spec.num_inference_steps = match &self.inner {
+            Inner::Diffpolicy(p) => resolve_steps(p, steps),
+            _ => steps,
+        };
+        self.spec.policy = description;
+    }
+
+    /// Predicts from raw observation windows. `noise` supplies x_T as its first draw and any
+    /// sampler noise after it.
+    ///
+    /// # Shapes
+    /// - `inputs`: every [`PolicySpec::features`] key, (B, n_obs_steps, …shape), raw (images
+    ///   float in [0, 1]);
+    /// - returns [`Prediction`]: (B, n_action_steps, Da) and (B, horizon, Da).
+    pub fn predict(&self, inputs: &BTreeMap<String, Tensor>, noise: &mut dyn NoiseSource) -> Result<Prediction, InteropError> {
+        for f in &self.spec.features {
+            if !inputs.contains_key(&f.key) {
+                let reads: Vec<String> =
+                    self.spec.features.iter().map(|f| format!("`{}` (B, {}, {})", f.key, self.spec.n_obs_steps, dims(&f.shape))).collect();
+                return Err(InteropError::Input {
+                    key: f.key.clone(),
+                    msg: format!("missing from the input (this {} reads {})", self.spec.format.describe(), reads.join(", ")),
+                });
+            }
+        }
+        let steps = Some(self.spec.num_inference_steps);
+        let obs = || inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input { key: OBS_KEY.into(), msg: "missing from the input".into() });
+        let seq = match &self.inner {
+            Inner::LeRobot(p) => p.predict_sequence(inputs, None, steps, noise)?,
+            Inner::DpLowdim(p) => p.predict_sequence(obs()?, None, steps, noise)?,
+            Inner::Diffpolicy(p) => return self.predict_ours(p, obs()?, inputs, noise),
+            Inner::DpHybrid(p) => return self.predict_ours(&p.policy, &join_low_dim(inputs, &p.config.low_dim)?, inputs, noise),
+        };
+        let action = seq.f_narrow(1, self.spec.first_action_step as i64, self.spec.n_action_steps as i64)?;
+        Ok(Prediction { action, action_pred: seq })
+    }
+
+    /// One of our policies (or one mapped onto ours) on `obs` and the spec's cameras.
+    fn predict_ours(&self, p: &Policy, obs: &Tensor, inputs: &BTreeMap<String, Tensor>, noise: &mut dyn NoiseSource) -> Result<Prediction, InteropError> {
+        let o = obs.f_to_kind(Kind::Float)?.f_to_device(p.device())?;
+        // A visuomotor policy's cameras, each (B, T_o, C, H, W), stacked at dim 2.
+        let cams: Vec<Tensor> = self
+            .spec
+            .features
+            .iter()
+            .filter(|f| f.dtype == FeatureDtype::Image)
+            .filter_map(|f| inputs.get(&f.key))
+            .map(|t| t.f_to_kind(Kind::Float).and_then(|t| t.f_to_device(p.device())))
+            .collect::<Result<_, _>>()?;
+        let images = if cams.is_empty() { None } else { Some(Tensor::f_stack(&cams, 2)?) };
+        let chunk = tch::no_grad(|| p.predict_action(&o, images.as_ref(), self.spec.num_inference_steps, noise))
+            .map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
+        Ok(Prediction { action: chunk.action, action_pred: chunk.action_pred })
+    }
+}
+
+/// A converted diffusion_policy checkpoint, low-dim or hybrid image (by its cfg's `_target_`).
+fn dp_converted(dir: &Path, format: CheckpointFormat, device: Device, num_inference_steps: Option<usize>) -> Result<LoadedPolicy, InteropError> {
+    let cfg_path = dir.join("config.json");
+    let text = std::fs::read_to_string(&cfg_path).map_err(|source| InteropError::Io { op: "reading", path: cfg_path.clone(), source })?;
+    let cfg: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| InteropError::Format { path: cfg_path.clone(), msg: format!("not valid JSON: {e}") })?;
+    if is_hybrid_cfg(&cfg) {
+        let p = DpHybridPolicy::load_converted(dir, device)?;
+        let c = &p.config.policy;
+        let img = c.image.as_ref().ok_or_else(|| InteropError::Format { path: cfg_path.clone(), msg: "no cameras".into() })?;
+        let low: Vec<FeatureSpec> =
+            p.config.low_dim.iter().map(|(k, d)| FeatureSpec { key: k.clone(), shape: vec![*d], dtype: FeatureDtype::Float32 }).collect();
+        let cams: Vec<FeatureSpec> = img
+            .cameras
+            .iter()
+            .map(|k| FeatureSpec { key: k.clone(), shape: img.encoder.image_shape.to_vec(), dtype: FeatureDtype::Image })
+            .collect();
+        let features = if img.images_first { cams.into_iter().chain(low).collect() } else { low.into_iter().chain(cams).collect() };
+        let spec = PolicySpec {
+            features,
+            action_dim: c.unet.input_dim,
+            n_obs_steps: c.n_obs_steps,
+            horizon: c.horizon,
+            n_action_steps: c.n_action_steps,
+            first_action_step: c.n_obs_steps - 1,
+            num_inference_steps: num_inference_steps.unwrap_or(c.scheduler.default_inference_steps()),
+            format,
+            policy: "diffusion_policy hybrid image diffusion (U-Net)".into(),
+        };
+        return Ok(LoadedPolicy { inner: Inner::DpHybrid(Box::new(p)), spec });
+    }
+    let p = DpLowdimPolicy::load_converted(dir, device)?;
+    let c = &p.config;
+    let spec = PolicySpec {
+        features: vec![FeatureSpec { key: OBS_KEY.into(), shape: vec![c.obs_dim], dtype: FeatureDtype::Float32 }],
+        action_dim: c.action_dim,
+        n_obs_steps: c.n_obs_steps as usize,
+        horizon: c.horizon as usize,
+        n_action_steps: c.n_action_steps as usize,
+        first_action_step: c.first_action_step() as usize,
+        num_inference_steps: num_inference_steps.unwrap_or(c.scheduler.default_inference_steps()),
+        format,
+        policy: "diffusion_policy low-dim diffusion (U-Net)".into(),
+    };
+    Ok(LoadedPolicy { inner: Inner::DpLowdim(p), spec })
+}
+
+/// A diffusion policy's step count, with 0 (its scheduler's own setting) made explicit.
+fn resolve_steps(policy: &Policy, steps: usize) -> usize {
+    match (steps, policy.unet()) {
+        (0, Some(p)) if policy.kind() == crate::policy::PolicyKind::Diffusion => p.scheduler().config().default_inference_steps(),
+        _ => steps,
+    }
+}
+
+/// `2, 96, 96` for a shape.
+fn dims(shape: &[i64]) -> String {
+    shape.iter().map(i64::to_string).collect::<Vec<_>>().join(", ")
+}

@@ -1,0 +1,326 @@
+//! The low-dimensional diffusion policy: diffusion over action chunks (Chi et al., RSS 2023, §3),
+//! or, with the same network, behaviour cloning by MSE regression.
+//!
+//! The noise network is the CNN `ConditionalUnet1D` ("DP-C", `policy.network = "unet"`), whose
+//! observations condition it globally, `cond = flatten(normalize(obs[:, :T_o]))` through FiLM;
+//! or the `TransformerForDiffusion` ("DP-T", `policy.network = "transformer"`), which reads
+//! the T_o normalized observations as condition tokens, `cond = normalize(obs[:, :T_o])`.
+//!
+//! **Diffusion** training draws `t ~ U{0..N−1}` and `ε ~ N(0, I)` per sample and regresses
+//! the network onto the scheduler's target (ε or x₀):
+//! `L = ‖ε_θ(√ᾱ_t·a₀ + √(1−ᾱ_t)·ε, t, cond) − ε‖²`. Inference runs DDPM or DDIM from
+//! `a_T ~ N(0, I)` and keeps the actions `[T_o − 1, T_o − 1 + T_e)`.
+//!
+//! **BC-MSE** feeds the network a zero chunk at `t = 0` and regresses `a₀` directly; averaging
+//! the modes of a multimodal demonstration set is exactly what it does.
+//!
+//! With `policy.image` the policy is visuomotor ([`super::image_obs`]): each call encodes the
+//! T_o camera frames once, and the U-Net's global condition is the normalized state joined with
+//! the image features per step (U-Net only).
+//!
+//! With `policy.point_cloud` it is DP3 ([`super::point_cloud_obs`]): each call encodes the T_o
+//! point clouds and states with DP3's PointNet encoder, and those features alone are the U-Net's
+//! global condition (U-Net only).
+//!
+//! Parameter paths equal diffusion_policy's policy state_dict: `model.*` for the network and
+//! `normalizer.params_dict.{obs,action}.*` for the normalizer; the image encoders are under
+//! `obs_encoder.*`.
+use tch::{nn::VarStore, Device, Kind, Tensor};
+
+use std::collections::BTreeMap;
+
+use crate::policy::config::{NoiseNetKind, PolicyConfig, PolicyKind};
+use crate::data::normalizer::LinearNormalizer;
+use crate::diffusion::{NoiseSource, Scheduler};
+use crate::nn::{ConditionalUnet1D, ConditionalUnet1DConfig, TransformerForDiffusion, TransformerForDiffusionConfig};
+use super::image_obs::ImageObsEncoder;
+use super::point_cloud_obs::PointCloudObsEncoder;
+
+/// The noise (or sample) prediction network.
+enum NoiseNet {
+    Unet(ConditionalUnet1D),
+    Transformer(TransformerForDiffusion),
+}
+
+/// A policy's network, scheduler and normalizer.
+pub struct DiffusionPolicy {
+    pub cfg: PolicyConfig,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    pub vs: VarStore,
+    net: NoiseNet,
+    /// The cameras' encoders of a visuomotor policy.
+    obs_encoder: Option<ImageObsEncoder>,
+    /// DP3's point-cloud encoder of a point-cloud policy.
+    point_encoder: Option<PointCloudObsEncoder>,
+    scheduler: Scheduler,
+    pub normalizer: LinearNormalizer,
+    /// Dropout on (the transformer's); off at inference.
+    training: bool,
+}
+
+/// A sampled chunk: the executable actions and the whole predicted horizon, unnormalized.
+pub struct ActionChunk {
+    /// (B, T_e, Da)
+    pub action: Tensor,
+    /// (B, T, Da)
+    pub action_pred: Tensor,
+}
+
+impl DiffusionPolicy {
+    /// Builds the network for `obs_dim`/`action_dim` data (the U-Net's `input_dim` and
+    /// `global_cond_dim` are set from them) with fresh weights.
+    pub fn new(
+        cfg: &PolicyConfig,
+        obs_dim: usize,
+        action_dim: usize,
+        normalizer: LinearNormalizer,
+        device: Device,
+    ) -> anyhow::Result<Self> {
+        anyhow::ensure!(cfg.kind.uses_unet(), "a {} policy does not run on the U-Net", cfg.kind.name());
+        normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
+        let mut cfg = cfg.clone();
+        let vs = VarStore::new(device);
+        let obs_encoder = match &cfg.image {
+            Some(img) => {
+                anyhow::ensure!(cfg.network == NoiseNetKind::Unet, "policy.image: image observations run on the U-Net only (policy.network = \"unet\")");
+                Some(ImageObsEncoder::new(&(vs.root() / "obs_encoder"), img)?)
+            }
+            None => None,
+        };
+        let point_encoder = match &cfg.point_cloud {
+            Some(pc) => {
+                anyhow::ensure!(cfg.network == NoiseNetKind::Unet, "policy.point_cloud: point clouds run on the U-Net only (policy.network = \"unet\")");
+                anyhow::ensure!(cfg.image.is_none(), "policy.point_cloud and policy.image cannot both be set");
+                Some(PointCloudObsEncoder::new(&(vs.root() / "obs_encoder"), pc, obs_dim)?)
+            }
+            None => None,
+        };
+        let net = match cfg.network {
+            NoiseNetKind::Unet => {
+                cfg.unet = unet_config_for(&cfg, obs_dim, action_dim);
+                NoiseNet::Unet(ConditionalUnet1D::new(&(vs.root() / "model"), &cfg.unet)?)
+            }
+            NoiseNetKind::Transformer => {
+                let t = transformer_config_for(&cfg, obs_dim, action_dim);
+                let net = TransformerForDiffusion::new(&(vs.root() / "model"), &t)?;
+                cfg.transformer = Some(t);
+                NoiseNet::Transformer(net)
+            }
+        };
+        let scheduler = Scheduler::new(&cfg.scheduler)?;
+        Ok(Self { cfg, obs_dim, action_dim, vs, net, obs_encoder, point_encoder, scheduler, normalizer, training: false })
+    }
+
+    /// Training mode switches dropout on (the transformer's; the U-Net's where `unet.dropout` > 0).
+    pub fn set_training(&mut self, on: bool) {
+        self.training = on;
+        if let NoiseNet::Unet(u) = &mut self.net {
+            u.set_training(on);
+        }
+    }
+
+    /// Which parameters get weight decay, by variable name, where the network has optimizer
+    /// groups (the transformer, as `TransformerForDiffusion.get_optim_groups`); `None` = all.
+    pub fn weight_decay_groups(&self) -> anyhow::Result<Option<BTreeMap<String, bool>>> {
+        match &self.net {
+            NoiseNet::Unet(_) => Ok(None),
+            NoiseNet::Transformer(t) => Ok(Some(t.optim_groups(&self.vs)?)),
+        }
+    }
+
+    /// The network's condition for one call, computed once per call (the image encoder never
+    /// runs per denoising step): the U-Net's flattened global condition, or the transformer's
+    /// T_o observation tokens.
+    ///
+    /// # Shapes
+    /// - `nobs`: (B, ≥T_o, Do) normalized; `images`: (B, ≥T_o, N, C, H, W) in [0, 1], for a
+    ///   visuomotor policy only
+    /// - returns (B, T_o·(Do + N·2K)) for the U-Net (B, T_o·F with DP3's point-cloud encoder),
+    ///   (B, T_o, Do) for the transformer
+    fn condition(&self, nobs: &Tensor, images: Option<&Tensor>, train: bool) -> anyhow::Result<Tensor> {
+        let b = nobs.size()[0];
+        let to = self.cfg.n_obs_steps as i64;
+        let window = nobs.f_narrow(1, 0, to)?;
+        if let Some(pc) = &self.point_encoder {
+            anyhow::ensure!(images.is_none(), "a point-cloud policy (policy.point_cloud) takes no camera images");
+            return Ok(pc.condition(&window)?);
+        }
+        Ok(match (&self.net, &self.obs_encoder, images) {
+            (NoiseNet::Unet(_), Some(enc), Some(img)) => {
+                anyhow::ensure!(img.dim() == 6 && img.size()[1] >= to, "images: expected (B, T_o = {to}, N, C, H, W), got {:?}", img.size());
+                enc.condition(&window, &img.f_narrow(1, 0, to)?, train)?
+            }
+            (_, Some(_), None) => anyhow::bail!("this policy is visuomotor (policy.image): it needs camera images"),
+            (_, None, Some(_)) => anyhow::bail!("this policy has no image encoder (policy.image is not set), but images were given"),
+            (NoiseNet::Unet(_), _, _) => window.f_reshape([b, -1])?,
+            (NoiseNet::Transformer(_), _, _) => window,
+        })
+    }
+
+    /// The network on a noisy chunk, given [`Self::condition`]'s condition.
+    ///
+    /// # Shapes
+    /// - `x`: (B, T, Da); `t`: (B,); `cond` as [`Self::condition`] → (B, T, Da)
+    fn predict(&self, x: &Tensor, t: &Tensor, cond: &Tensor, train: bool) -> anyhow::Result<Tensor> {
+        Ok(match &self.net {
+            NoiseNet::Unet(u) => u.forward(x, t, Some(cond))?,
+            NoiseNet::Transformer(tr) => tr.forward_t(x, t, Some(cond), train)?,
+        })
+    }
+
+    /// Whether the policy reads camera images.
+    pub fn is_visuomotor(&self) -> bool {
+        self.obs_encoder.is_some()
+    }
+
+    /// Starts a visuomotor policy's encoders from `policy.image.pretrained_backbone`, when set
+    /// (a fresh training run; a checkpoint holds the trained encoder).
+    pub fn load_pretrained_backbone(&self) -> anyhow::Result<()> {
+        if let Some(enc) = &self.obs_encoder {
+            enc.load_pretrained_backbone()?;
+        }
+        Ok(())
+    }
+
+    /// The cameras and encoder of a visuomotor policy.
+    pub fn image_config(&self) -> Option<&super::image_obs::ImageObsConfig> {
+        self.obs_encoder.as_ref().map(ImageObsEncoder::config)
+    }
+
+    /// Seconds spent in the image encoder and in the denoising loop for one call, for the
+    /// encoder/U-Net split of docs/PERFORMANCE.md.
+    ///
+    /// # Shapes
+    /// as [`Self::predict_action`].
+    pub fn time_split(&self, obs: &Tensor, images: Option<&Tensor>, num_inference_steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<(f64, f64)> {
+        let _guard = tch::no_grad_guard();
+        let t0 = std::time::Instant::now();
+        let nobs = self.normalizer.normalize("obs", obs)?;
+        let cond = self.condition(&nobs, images, false)?;
+        let encode_s = t0.elapsed().as_secs_f64();
+        let t1 = std::time::Instant::now();
+        let _ = self.sample_normalized(&cond, nobs.size()[0], num_inference_steps, noise)?;
+        Ok((encode_s, t1.elapsed().as_secs_f64()))
+    }
+
+    /// Replaces the noise scheduler (e.g. DDIM instead of DDPM at inference).
+    pub fn set_scheduler(&mut self, cfg: &crate::diffusion::SchedulerConfig) -> anyhow::Result<()> {
+        self.scheduler = Scheduler::new(cfg)?;
+        self.cfg.scheduler = cfg.clone();
+        Ok(())
+    }
+
+    pub fn scheduler(&self) -> &Scheduler {
+        &self.scheduler
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// Number of trainable parameters.
+    pub fn num_params(&self) -> i64 {
+        self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum()
+    }
+
+    /// Training loss for a batch of raw windows.
+    ///
+    /// # Shapes
+    /// - `obs`: (B, ≥T_o, Do), raw (unnormalized)
+    /// - `images`: (B, ≥T_o, N, C, H, W) in [0, 1], for a visuomotor policy
+    /// - `action`: (B, T, Da), raw
+    /// - returns a scalar
+    pub fn compute_loss(&self, obs: &Tensor, images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
+        let nobs = self.normalizer.normalize("obs", obs)?;
+        let nact = self.normalizer.normalize("action", action)?;
+        let b = nact.size()[0];
+        let cond = self.condition(&nobs, images, self.training)?;
+        match self.cfg.kind {
+            PolicyKind::Diffusion => {
+                let noise = nact.f_randn_like()?;
+                let n = self.scheduler.config().num_train_timesteps as i64;
+                let t = Tensor::f_randint(n, [b], (Kind::Int64, nact.device()))?;
+                let noisy = self.scheduler.f_add_noise(&nact, &noise, &t)?;
+                let pred = self.predict(&noisy, &t, &cond, self.training)?;
+                let target = self.scheduler.training_target(&nact, &noise);
+                Ok(pred.f_mse_loss(target, tch::Reduction::Mean)?)
+            }
+            // BC-MSE (`new` admits no other kind).
+            _ => {
+                let pred = self.bc_forward(&cond, b, nact.size()[1], self.training)?;
+                Ok(pred.f_mse_loss(&nact, tch::Reduction::Mean)?)
+            }
+        }
+    }
+
+    fn bc_forward(&self, cond: &Tensor, b: i64, horizon: i64, train: bool) -> anyhow::Result<Tensor> {
+        let zeros = Tensor::f_zeros([b, horizon, self.action_dim as i64], (Kind::Float, cond.device()))?;
+        let t = Tensor::f_zeros([b], (Kind::Int64, cond.device()))?;
+        self.predict(&zeros, &t, cond, train)
+    }
+
+    /// The normalized chunk (B, T, Da) for a condition: DDPM/DDIM from N(0, I), or BC's regression.
+    fn sample_normalized(&self, cond: &Tensor, b: i64, num_inference_steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<Tensor> {
+        let shape = [b, self.cfg.horizon as i64, self.action_dim as i64];
+        match self.cfg.kind {
+            PolicyKind::Diffusion => {
+                let x_t = noise.randn(&shape, Kind::Float, cond.device())?;
+                let steps = if num_inference_steps == 0 { self.scheduler.config().default_inference_steps() } else { num_inference_steps };
+                let mut model = |x: &Tensor, t: i64| -> anyhow::Result<Tensor> {
+                    let tt = Tensor::full([b], t, (Kind::Int64, x.device()));
+                    self.predict(x, &tt, cond, false)
+                };
+                self.scheduler.sample(x_t, steps, &mut model, noise)
+            }
+            _ => self.bc_forward(cond, b, shape[1], false),
+        }
+    }
+
+    /// Samples an action chunk for a batch of raw observation windows.
+    ///
+    /// # Shapes
+    /// - `obs`: (B, T_o, Do), raw; `images`: (B, T_o, N, C, H, W) in [0, 1], for a visuomotor policy
+    /// - returns actions (B, T_e, Da) and the whole horizon (B, T, Da), raw
+    pub fn predict_action(
+        &self,
+        obs: &Tensor,
+        images: Option<&Tensor>,
+        num_inference_steps: usize,
+        noise: &mut dyn NoiseSource,
+    ) -> anyhow::Result<ActionChunk> {
+        let _guard = tch::no_grad_guard();
+        let nobs = self.normalizer.normalize("obs", obs)?;
+        let cond = self.condition(&nobs, images, false)?;
+        let naction = self.sample_normalized(&cond, nobs.size()[0], num_inference_steps, noise)?;
+        let action_pred = self.normalizer.unnormalize("action", &naction)?;
+        let start = self.cfg.n_obs_steps as i64 - 1;
+        let action = action_pred.f_narrow(1, start, self.cfg.n_action_steps as i64)?;
+        Ok(ActionChunk { action, action_pred })
+    }
+}
+
+/// The U-Net config with its data-dependent dimensions filled in.
+pub fn unet_config_for(cfg: &PolicyConfig, obs_dim: usize, action_dim: usize) -> ConditionalUnet1DConfig {
+    let mut unet = cfg.unet.clone();
+    unet.input_dim = action_dim as i64;
+    let image_dim = cfg.image.as_ref().map_or(0, super::image_obs::ImageObsConfig::feature_dim);
+    let step_dim = match &cfg.point_cloud {
+        Some(pc) => pc.encoder.feature_dim(),
+        None => obs_dim as i64 + image_dim,
+    };
+    unet.global_cond_dim = Some(step_dim * cfg.n_obs_steps as i64);
+    unet
+}
+
+/// The transformer config with its data-dependent dimensions filled in (tokens of width Da,
+/// T_o observation tokens of width Do).
+pub fn transformer_config_for(cfg: &PolicyConfig, obs_dim: usize, action_dim: usize) -> TransformerForDiffusionConfig {
+    let mut t = cfg.transformer.clone().unwrap_or_else(|| TransformerForDiffusionConfig::new(0, 0, 0));
+    t.input_dim = action_dim as i64;
+    t.output_dim = action_dim as i64;
+    t.horizon = cfg.horizon as i64;
+    t.n_obs_steps = Some(cfg.n_obs_steps as i64);
+    t.cond_dim = obs_dim as i64;
+    t
+}
