@@ -1,6 +1,6 @@
 """Writes crates/core/tests/data/color_jitter.safetensors: torchvision's adjust_brightness,
 adjust_contrast, adjust_saturation and adjust_hue on fixed images, one factor per image, for the
-parity test of crates/core/src/data/augment.rs (crates/core/tests/color_jitter_parity.rs).
+parity test of crates/policy/src/data/augment.rs (crates/core/tests/parity/color_jitter_parity.rs).
 
     python python/make_color_jitter_fixture.py    # needs torch + torchvision (any recent pair)
 """

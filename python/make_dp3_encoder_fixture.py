@@ -1,6 +1,6 @@
 """Writes crates/core/tests/data/dp3_encoder.{safetensors,json}: DP3's point-cloud encoder (`DP3Encoder`
 with `PointNetEncoderXYZ`, and with `PointNetEncoderXYZRGB` for use_pc_color) on fixed inputs,
-for the parity test of crates/core/src/nn/pointnet.rs (crates/core/tests/dp3_encoder_parity.rs).
+for the parity test of crates/nn/src/nn/pointnet.rs (crates/core/tests/parity/dp3_encoder_parity.rs).
 
 The modules below restate DP3's `diffusion_policy_3d/model/vision/pointnet_extractor.py`
 (YanjieZe/3D-Diffusion-Policy; DP3 itself needs pytorch3d and its simulators to import) layer for

@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 
 use diffpolicy::config::{RunConfig, TaskName};
-use diffpolicy::eval::obstacle::write_json;
+use diffpolicy::atomic::write_json;
 use diffpolicy::jobs::quickstart;
 use diffpolicy::policy::Sampling;
 use diffpolicy::progress::Progress;

@@ -4,7 +4,7 @@
 //!
 //! | layer | modules | crate |
 //! |---|---|---|
-//! | 0, utilities | `fixtures`, `progress` | `diffpolicy-nn` |
+//! | 0, utilities | `fixtures`, `progress`, `atomic` | `diffpolicy-nn` |
 //! | 1, tensors and networks | `nn`, `diffusion`, `consistency` | `diffpolicy-nn` |
 //! | 2, policies | `data`, `policy` | `diffpolicy-policy` |
 //! | 3, reference formats | `interop` (every file of its crate) | `diffpolicy-interop` |
@@ -22,6 +22,7 @@ use std::path::{Path, PathBuf};
 const LAYERS: &[(&str, u8)] = &[
     ("fixtures", 0),
     ("progress", 0),
+    ("atomic", 0),
     ("nn", 1),
     ("diffusion", 1),
     ("consistency", 1),

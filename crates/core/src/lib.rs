@@ -30,4 +30,4 @@ pub mod train;
 
 // The layers below, under the names they have always had here (`diffpolicy::nn`, …).
 pub use diffpolicy_interop as interop;
-pub use diffpolicy_policy::{consistency, data, diffusion, fixtures, nn, policy, progress, tch, torch_rng_lock};
+pub use diffpolicy_policy::{atomic, consistency, data, diffusion, fixtures, nn, policy, progress, tch, torch_rng_lock};

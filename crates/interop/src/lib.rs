@@ -16,7 +16,7 @@
 //!   from safetensors in to safetensors out.
 use std::path::PathBuf;
 
-pub use diffpolicy_policy::{consistency, data, diffusion, fixtures, nn, policy, progress, tch, torch_rng_lock};
+pub use diffpolicy_policy::{atomic, consistency, data, diffusion, fixtures, nn, policy, progress, tch, torch_rng_lock};
 
 pub mod diffusion_policy;
 pub mod dp_hybrid;

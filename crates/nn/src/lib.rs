@@ -7,8 +7,10 @@
 //! - [`diffusion`]: noise schedules, DDPM and DDIM sampling (diffusers' numerics);
 //! - [`consistency`]: the Consistency Policy's maths (EDM schedule and scalings, CTM student,
 //!   distillation losses);
+//! - [`atomic`]: files written whole or not at all (checkpoints, outputs, reports);
 //! - [`progress`]: progress bars on a terminal, plain progress lines in logs;
 //! - [`fixtures`]: where the golden fixtures are, and the parity checks' tolerances.
+pub mod atomic;
 pub mod consistency;
 pub mod diffusion;
 pub mod fixtures;

@@ -11,4 +11,4 @@
 pub mod data;
 pub mod policy;
 
-pub use diffpolicy_nn::{consistency, diffusion, fixtures, nn, progress, tch, torch_rng_lock};
+pub use diffpolicy_nn::{atomic, consistency, diffusion, fixtures, nn, progress, tch, torch_rng_lock};

@@ -1,8 +1,8 @@
 //! Evaluation on the obstacle task: N seeded episodes stepped together, one batched policy
 //! call per re-plan, with success rate and the share of left and right passes.
-use std::path::Path;
 
 use anyhow::Context;
+use crate::atomic::write_json;
 use crate::progress::Progress;
 use serde::{Deserialize, Serialize};
 
@@ -96,11 +96,4 @@ pub fn evaluate(
         write_json(&dir.join("eval.json"), &report)?;
     }
     Ok(report)
-}
-
-/// Writes a JSON report (pretty) atomically.
-pub fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
-    let text = serde_json::to_string_pretty(value)?;
-    crate::policy::checkpoint::write_atomic(path, text.as_bytes())?;
-    Ok(())
 }

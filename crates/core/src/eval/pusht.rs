@@ -17,7 +17,7 @@ use diffpolicy_pusht::{EnvConfig, VecPushT};
 
 use super::{EvalOptions, RunInfo};
 use crate::diffusion::NoiseSource;
-use crate::eval::obstacle::write_json;
+use crate::atomic::write_json;
 use crate::policy::{Policy, RecedingHorizon};
 
 /// One episode's result.

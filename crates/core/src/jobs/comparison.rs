@@ -15,7 +15,7 @@ use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::RunConfig;
-use crate::eval::obstacle::write_json;
+use crate::atomic::write_json;
 use crate::policy::Sampling;
 use crate::train::{saved, TrainOptions};
 

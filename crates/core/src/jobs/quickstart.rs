@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 
 use super::TaskReport;
 use crate::config::{PolicyKind, RunConfig};
-use crate::eval::obstacle::{write_json, EvalReport};
+use crate::atomic::write_json;
+use crate::eval::obstacle::EvalReport;
 use crate::train::TrainOptions;
 
 /// One row of the comparison.

@@ -12,7 +12,7 @@
 //!   `sample`, the training target).
 //!
 //! Replays of diffusers 0.27.2 loops (`schedulers.safetensors`) agree to 1e-4 (see
-//! `tests/scheduler_parity.rs`).
+//! `tests/parity/scheduler_parity.rs`).
 pub mod config;
 pub mod ddim;
 pub mod ddpm;

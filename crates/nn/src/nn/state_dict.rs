@@ -6,7 +6,6 @@
 //! written, and all problems (missing keys, unexpected keys, shape mismatches) are reported
 //! together, sorted, in one [`StateDictError::Mismatch`].
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
@@ -134,53 +133,17 @@ pub fn load_into(vs: &mut VarStore, tensors: &BTreeMap<String, Tensor>, prefix: 
     Ok(LoadReport { loaded: vars.len(), ignored })
 }
 
-/// Writes named tensors to `path` atomically: into a temporary file in the same folder, fsynced,
-/// then renamed over `path` (and the folder fsynced, where the OS allows), so a crash leaves
+/// Writes named tensors to `path` atomically ([`crate::atomic::write_atomic`]): a crash leaves
 /// either the old file or the complete new one. Tensors are moved to the CPU and made contiguous.
 pub fn save_safetensors_atomic<S: AsRef<str>, T: AsRef<Tensor>>(path: impl AsRef<Path>, tensors: &[(S, T)]) -> Result<(), StateDictError> {
     let path = path.as_ref();
-    let file_name = path.file_name().ok_or_else(|| StateDictError::Io {
-        op: "writing",
-        path: path.to_path_buf(),
-        source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "the path has no file name"),
-    })?;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(file_name);
-    tmp_name.push(format!(".tmp.{}", std::process::id()));
-    let tmp = dir.join(tmp_name);
-
     let cpu: Vec<(&str, Tensor)> = tensors
         .iter()
         .map(|(n, t)| Ok((n.as_ref(), t.as_ref().f_to_device(Device::Cpu)?.f_contiguous()?)))
         .collect::<Result<_, tch::TchError>>()?;
-    let write = || -> Result<(), StateDictError> {
-        let views: Vec<(&str, &Tensor)> = cpu.iter().map(|(n, t)| (*n, t)).collect();
-        let bytes = serialize(&views).map_err(|msg| StateDictError::Format { path: path.to_path_buf(), msg })?;
-        let mut f = std::fs::File::create(&tmp).map_err(io("creating", &tmp))?;
-        f.write_all(&bytes).map_err(io("writing", &tmp))?;
-        f.sync_all().map_err(io("syncing", &tmp))?;
-        drop(f);
-        std::fs::rename(&tmp, path).map_err(io("renaming into place", path))?;
-        Ok(())
-    };
-    if let Err(e) = write() {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    // Persist the rename itself; opening a folder for sync is not possible everywhere.
-    if let Ok(d) = std::fs::File::open(&dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
-}
-
-fn io(op: &'static str, p: &Path) -> impl FnOnce(std::io::Error) -> StateDictError {
-    let path = p.to_path_buf();
-    move |source| StateDictError::Io { op, path, source }
+    let views: Vec<(&str, &Tensor)> = cpu.iter().map(|(n, t)| (*n, t)).collect();
+    let bytes = serialize(&views).map_err(|msg| StateDictError::Format { path: path.to_path_buf(), msg })?;
+    crate::atomic::write_atomic(path, &bytes).map_err(|e| StateDictError::Io { op: e.op, path: e.path, source: e.source })
 }
 
 /// A byte view of a contiguous CPU tensor for the safetensors serializer.

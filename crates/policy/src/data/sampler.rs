@@ -20,7 +20,7 @@
 //! `downsample_mask` keeps `max_n` of the `true` entries, chosen the same way. The numpy draw
 //! is reproduced exactly (`diffpolicy_numpy_rng::Generator`: `SeedSequence` → `PCG64` → Lemire-bounded integers →
 //! Floyd's algorithm or a tail shuffle, as numpy's `Generator.choice`), so the same seed picks
-//! the **same episodes** as diffusion_policy (checked against numpy 2.4 in `tests/sampler.rs`).
+//! the **same episodes** as diffusion_policy (checked against numpy 2.4 in `tests/parity/sampler.rs`).
 
 use diffpolicy_numpy_rng::Generator;
 /// Errors for invalid layouts or window requests.

@@ -12,8 +12,7 @@
 //! Files are written atomically: a temporary file in the same folder, fsynced, then renamed
 //! over the target. A crash mid-write leaves the previous checkpoint intact.
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::Context;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -154,21 +153,9 @@ impl Checkpoint {
 
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let io = |source| CheckpointError::Io { path: path.display().to_string(), source };
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
-    std::fs::create_dir_all(&dir).map_err(io)?;
-    let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
-    let tmp = dir.join(format!(".{file_name}.tmp-{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.map_err(io)
+    let io = |e: crate::atomic::AtomicWriteError| CheckpointError::Io { path: path.display().to_string(), source: e.source };
+    crate::atomic::create_parent(path).map_err(io)?;
+    crate::atomic::write_atomic(path, bytes).map_err(io)
 }
 
 /// The loop state stored beside the tensors (metadata `state`, JSON).

@@ -52,8 +52,10 @@ impl PolicyKind {
         }
     }
 
-    /// Whether the policy runs on the ConditionalUnet1D (`[policy.unet]`, `[policy.scheduler]`).
-    pub fn uses_unet(self) -> bool {
+    /// Whether the kind is [`super::DiffusionPolicy`]: a noise network chosen by `policy.network`
+    /// (the U-Net or the transformer), denoising (`diffusion`) or regressing (`bc_mse`) the chunk.
+    /// The EDM teacher and the consistency student run the U-Net too, as kinds of their own.
+    pub fn is_noise_net_kind(self) -> bool {
         matches!(self, PolicyKind::Diffusion | PolicyKind::BcMse)
     }
 

@@ -29,6 +29,7 @@ use crate::consistency::distill::distill_losses;
 use crate::consistency::{
     ctm, student_state_from_teacher, DistillConfig, DistillLosses, DistillNets, Karras, KarrasConfig, StudentSamplingConfig,
 };
+use super::model::PolicyModel;
 use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::NoiseSource;
 use crate::nn::{load_into, ConditionalUnet1D, ConditionalUnet1DConfig};
@@ -298,6 +299,30 @@ impl ConsistencyPolicy {
             |x: &Tensor, t: &Tensor, s: &Tensor| -> anyhow::Result<Tensor> { Ok(self.net.forward_with_stop_time(x, t, s, Some(&cond))?) };
         let naction = ctm::sample(&self.karras, &mut student, &x_init, chain, noise)?;
         self.cfg.windows.action_chunk(&self.normalizer, &naction)
+    }
+}
+
+impl PolicyModel for ConsistencyPolicy {
+    fn vs(&self) -> &VarStore {
+        &self.vs
+    }
+    fn vs_mut(&mut self) -> &mut VarStore {
+        &mut self.vs
+    }
+    fn normalizer(&self) -> &LinearNormalizer {
+        &self.normalizer
+    }
+    fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
+        ConsistencyPolicy::compute_loss(self, obs, action)
+    }
+    fn predict_action(&self, obs: &Tensor, _images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
+        ConsistencyPolicy::predict_action(self, obs, steps, noise)
+    }
+    fn set_training(&mut self, on: bool) {
+        ConsistencyPolicy::set_training(self, on)
+    }
+    fn after_step(&mut self) -> anyhow::Result<()> {
+        ConsistencyPolicy::after_step(self)
     }
 }
 

@@ -30,6 +30,7 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 use std::collections::BTreeMap;
 
 use crate::policy::config::{NoiseNetKind, PolicyConfig, PolicyKind};
+use super::model::PolicyModel;
 use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::{NoiseSource, Scheduler};
 use crate::nn::{ConditionalUnet1D, ConditionalUnet1DConfig, TransformerForDiffusion, TransformerForDiffusionConfig};
@@ -77,9 +78,10 @@ impl DiffusionPolicy {
         normalizer: LinearNormalizer,
         device: Device,
     ) -> anyhow::Result<Self> {
-        anyhow::ensure!(cfg.kind.uses_unet(), "a {} policy does not run on the U-Net", cfg.kind.name());
+        anyhow::ensure!(cfg.kind.is_noise_net_kind(), "a {} policy does not run on DiffusionPolicy's noise networks", cfg.kind.name());
         normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
-        let mut cfg = cfg.clone();
+        // The widths the data decides, filled in the one way the registry does ([`resolve_config`]).
+        let cfg = resolve_config(cfg, obs_dim, action_dim);
         let vs = VarStore::new(device);
         let obs_encoder = match &cfg.image {
             Some(img) => {
@@ -97,15 +99,10 @@ impl DiffusionPolicy {
             None => None,
         };
         let net = match cfg.network {
-            NoiseNetKind::Unet => {
-                cfg.unet = unet_config_for(&cfg, obs_dim, action_dim);
-                NoiseNet::Unet(ConditionalUnet1D::new(&(vs.root() / "model"), &cfg.unet)?)
-            }
+            NoiseNetKind::Unet => NoiseNet::Unet(ConditionalUnet1D::new(&(vs.root() / "model"), &cfg.unet)?),
             NoiseNetKind::Transformer => {
-                let t = transformer_config_for(&cfg, obs_dim, action_dim);
-                let net = TransformerForDiffusion::new(&(vs.root() / "model"), &t)?;
-                cfg.transformer = Some(t);
-                NoiseNet::Transformer(net)
+                let t = cfg.transformer.as_ref().ok_or_else(|| anyhow::anyhow!("internal: an unresolved transformer config"))?;
+                NoiseNet::Transformer(TransformerForDiffusion::new(&(vs.root() / "model"), t)?)
             }
         };
         let scheduler = Scheduler::new(&cfg.scheduler)?;
@@ -300,6 +297,17 @@ impl DiffusionPolicy {
     }
 }
 
+/// `cfg` with the noise network's data-dependent widths filled in for `obs_dim`/`action_dim`
+/// data (the U-Net's, or the transformer's); idempotent.
+pub fn resolve_config(cfg: &PolicyConfig, obs_dim: usize, action_dim: usize) -> PolicyConfig {
+    let mut out = cfg.clone();
+    match cfg.network {
+        NoiseNetKind::Unet => out.unet = unet_config_for(cfg, obs_dim, action_dim),
+        NoiseNetKind::Transformer => out.transformer = Some(transformer_config_for(cfg, obs_dim, action_dim)),
+    }
+    out
+}
+
 /// The U-Net config with its data-dependent dimensions filled in.
 pub fn unet_config_for(cfg: &PolicyConfig, obs_dim: usize, action_dim: usize) -> ConditionalUnet1DConfig {
     let mut unet = cfg.unet.clone();
@@ -323,4 +331,37 @@ pub fn transformer_config_for(cfg: &PolicyConfig, obs_dim: usize, action_dim: us
     t.n_obs_steps = Some(cfg.n_obs_steps as i64);
     t.cond_dim = obs_dim as i64;
     t
+}
+
+impl PolicyModel for DiffusionPolicy {
+    fn vs(&self) -> &VarStore {
+        &self.vs
+    }
+    fn vs_mut(&mut self) -> &mut VarStore {
+        &mut self.vs
+    }
+    fn normalizer(&self) -> &LinearNormalizer {
+        &self.normalizer
+    }
+    fn compute_loss(&self, obs: &Tensor, images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
+        DiffusionPolicy::compute_loss(self, obs, images, action)
+    }
+    fn predict_action(&self, obs: &Tensor, images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
+        DiffusionPolicy::predict_action(self, obs, images, steps, noise)
+    }
+    fn reads_images(&self) -> bool {
+        true
+    }
+    fn image_config(&self) -> Option<&super::image_obs::ImageObsConfig> {
+        DiffusionPolicy::image_config(self)
+    }
+    fn set_training(&mut self, on: bool) {
+        DiffusionPolicy::set_training(self, on)
+    }
+    fn weight_decay_groups(&self) -> anyhow::Result<Option<BTreeMap<String, bool>>> {
+        DiffusionPolicy::weight_decay_groups(self)
+    }
+    fn load_pretrained(&self) -> anyhow::Result<()> {
+        self.load_pretrained_backbone()
+    }
 }

@@ -20,6 +20,7 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use super::diffusion::ActionChunk;
 use crate::consistency::{Karras, KarrasConfig};
+use super::model::PolicyModel;
 use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::NoiseSource;
 use crate::nn::{ConditionalUnet1D, ConditionalUnet1DConfig};
@@ -375,5 +376,26 @@ pub(crate) mod tests {
         }
         let mut wrong = ReplayNoise::new(vec![z(&[4, 4, 2])]);
         assert!(p.predict_action(&obs, 1, &mut wrong).is_err(), "replayed noise of another shape");
+    }
+}
+
+impl PolicyModel for EdmPolicy {
+    fn vs(&self) -> &VarStore {
+        &self.vs
+    }
+    fn vs_mut(&mut self) -> &mut VarStore {
+        &mut self.vs
+    }
+    fn normalizer(&self) -> &LinearNormalizer {
+        &self.normalizer
+    }
+    fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
+        EdmPolicy::compute_loss(self, obs, action)
+    }
+    fn predict_action(&self, obs: &Tensor, _images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
+        EdmPolicy::predict_action(self, obs, steps, noise)
+    }
+    fn set_training(&mut self, on: bool) {
+        EdmPolicy::set_training(self, on)
     }
 }

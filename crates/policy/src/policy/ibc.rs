@@ -32,6 +32,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::diffusion::ActionChunk;
 use super::lstm_gmm::{sample_categorical, std_normal_cdf};
+use super::model::PolicyModel;
 use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::NoiseSource;
 use crate::nn::Linear;
@@ -302,5 +303,26 @@ impl IbcPolicy {
         };
         let action = self.normalizer.unnormalize("action", &naction)?;
         Ok(ActionChunk { action_pred: action.shallow_clone(), action })
+    }
+}
+
+impl PolicyModel for IbcPolicy {
+    fn vs(&self) -> &VarStore {
+        &self.vs
+    }
+    fn vs_mut(&mut self) -> &mut VarStore {
+        &mut self.vs
+    }
+    fn normalizer(&self) -> &LinearNormalizer {
+        &self.normalizer
+    }
+    fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
+        IbcPolicy::compute_loss(self, obs, action)
+    }
+    fn predict_action(&self, obs: &Tensor, _images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
+        IbcPolicy::predict_action(self, obs, steps, noise)
+    }
+    fn set_training(&mut self, on: bool) {
+        IbcPolicy::set_training(self, on)
     }
 }

@@ -44,6 +44,7 @@ use tch::nn::{Init, Path, VarStore};
 use tch::{Device, Kind, Tensor};
 
 use super::diffusion::ActionChunk;
+use super::model::PolicyModel;
 use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::NoiseSource;
 use crate::nn::Linear;
@@ -482,5 +483,29 @@ impl LstmGmmPolicy {
     /// Forgets the rollout state (call at every episode start).
     pub fn reset(&mut self) {
         self.rollout = None;
+    }
+}
+
+impl PolicyModel for LstmGmmPolicy {
+    fn vs(&self) -> &VarStore {
+        &self.vs
+    }
+    fn vs_mut(&mut self) -> &mut VarStore {
+        &mut self.vs
+    }
+    fn normalizer(&self) -> &LinearNormalizer {
+        &self.normalizer
+    }
+    fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
+        LstmGmmPolicy::compute_loss(self, obs, action)
+    }
+    fn predict_action(&self, obs: &Tensor, _images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
+        LstmGmmPolicy::predict_action(self, obs, steps, noise)
+    }
+    fn is_recurrent(&self) -> bool {
+        true
+    }
+    fn step_recurrent(&self, obs_t: &Tensor, state: &mut Option<RnnState>, noise: &mut dyn NoiseSource) -> anyhow::Result<Tensor> {
+        self.step_lazy(obs_t, state, noise)
     }
 }

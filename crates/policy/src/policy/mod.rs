@@ -12,12 +12,15 @@ pub mod edm;
 pub mod ibc;
 pub mod image_obs;
 pub mod lstm_gmm;
+pub mod model;
 pub mod point_cloud_obs;
+pub mod registry;
 pub mod runner;
 pub mod sampling;
 
 pub use config::{NoiseNetKind, PolicyConfig, PolicyKind};
 pub use diffusion::{ActionChunk, DiffusionPolicy};
-pub use dispatch::{Policy, PolicyModel};
+pub use dispatch::Policy;
+pub use model::PolicyModel;
 pub use runner::RecedingHorizon;
 pub use sampling::Sampling;

@@ -15,7 +15,8 @@
 //! its own configured inference (`default`).
 use anyhow::Context;
 
-use super::dispatch::{Policy, PolicyModel};
+use super::consistency::ConsistencyPolicy;
+use super::dispatch::Policy;
 use crate::policy::config::PolicyKind;
 use crate::consistency::StudentSamplingConfig;
 use crate::diffusion::SamplerKind;
@@ -26,9 +27,10 @@ pub enum Sampling {
     /// DDPM or DDIM with this many steps, or the configured count where `None` (diffusion
     /// policies).
     Diffusion(SamplerKind, Option<usize>),
-    /// Consistency Policy with 1 or 3 student evaluations; `true`: the initial sample scaled
-    /// to σ_max (N(0, σ_max²·I), as consistency models sample) instead of the reference's N(0, I).
-    Consistency(usize, bool),
+    /// Consistency Policy with 1 or 3 student evaluations (`cm-N`, or `cms-N` with
+    /// `scaled_initial_noise`: the initial sample scaled to σ_max, N(0, σ_max²·I), as consistency
+    /// models sample, instead of the reference's N(0, I)).
+    Consistency { steps: usize, scaled_initial_noise: bool },
     /// The EDM teacher's Heun sampler over its σ grid.
     Heun,
     /// Whatever the checkpoint's config says.
@@ -56,7 +58,7 @@ impl Sampling {
             "ddim" => Self::Diffusion(SamplerKind::Ddim, Some(steps)),
             "cm" | "cms" => {
                 anyhow::ensure!(steps == 1 || steps == 3, "sampler `{item}`: the consistency policy samples in 1 or 3 steps");
-                Self::Consistency(steps, kind == "cms")
+                Self::Consistency { steps, scaled_initial_noise: kind == "cms" }
             }
             other => anyhow::bail!("sampler `{item}`: `{other}` is not ddpm, ddim, cm or cms"),
         })
@@ -74,8 +76,8 @@ impl Sampling {
             Self::Diffusion(SamplerKind::Ddim, Some(n)) => format!("ddim-{n}"),
             Self::Diffusion(SamplerKind::Ddpm, None) => "ddpm".into(),
             Self::Diffusion(SamplerKind::Ddim, None) => "ddim".into(),
-            Self::Consistency(n, false) => format!("cm-{n}"),
-            Self::Consistency(n, true) => format!("cms-{n}"),
+            Self::Consistency { steps: n, scaled_initial_noise: false } => format!("cm-{n}"),
+            Self::Consistency { steps: n, scaled_initial_noise: true } => format!("cms-{n}"),
             Self::Heun => "heun".into(),
             Self::Default => "default".into(),
         }
@@ -85,7 +87,7 @@ impl Sampling {
     pub fn applies_to(&self, kind: PolicyKind) -> bool {
         match self {
             Self::Diffusion(..) => kind == PolicyKind::Diffusion,
-            Self::Consistency(..) => kind == PolicyKind::Consistency,
+            Self::Consistency { .. } => kind == PolicyKind::Consistency,
             Self::Heun => kind == PolicyKind::Edm,
             Self::Default => true,
         }
@@ -111,15 +113,19 @@ impl Policy {
     /// A setting that does not apply to this policy's kind.
     pub fn apply_sampling(&mut self, s: &Sampling, configured_steps: usize) -> anyhow::Result<usize> {
         anyhow::ensure!(s.applies_to(self.kind()), "sampler `{}` does not apply to a {} policy", s.name(), self.kind().name());
-        match (s, &mut self.model) {
-            (Sampling::Diffusion(kind, steps), _) => {
+        match s {
+            Sampling::Diffusion(kind, steps) => {
                 let mut sc = self.cfg.scheduler.clone();
                 sc.sampler = *kind;
                 self.set_scheduler(&sc)?;
                 Ok(steps.unwrap_or(configured_steps))
             }
-            (Sampling::Consistency(steps, scaled), PolicyModel::Consistency(p)) => {
+            Sampling::Consistency { steps, scaled_initial_noise: scaled } => {
                 let sampling = if *steps == 1 { StudentSamplingConfig::default() } else { StudentSamplingConfig::three_step() };
+                let kind = self.kind();
+                let p = self
+                    .downcast_mut::<ConsistencyPolicy>()
+                    .ok_or_else(|| anyhow::anyhow!("internal: a consistency setting on a {} policy", kind.name()))?;
                 p.set_sampling(&sampling)?;
                 p.set_initial_noise_scaling(*scaled)?;
                 let mut c = self.cfg.consistency.clone().unwrap_or_default();
@@ -128,9 +134,8 @@ impl Policy {
                 self.cfg.consistency = Some(c);
                 Ok(*steps)
             }
-            (Sampling::Heun, _) => Ok(0),
-            (Sampling::Default, _) => Ok(configured_steps),
-            (Sampling::Consistency(..), _) => anyhow::bail!("internal: a consistency setting on a {} policy", self.kind().name()),
+            Sampling::Heun => Ok(0),
+            Sampling::Default => Ok(configured_steps),
         }
     }
 }
@@ -150,7 +155,7 @@ mod tests {
         let list = Sampling::parse_list("ddpm-100, ddim-8,cm-1,heun").unwrap();
         assert_eq!(list.len(), 4);
         assert_eq!(Sampling::for_kind(&list, PolicyKind::Diffusion).len(), 2);
-        assert_eq!(Sampling::for_kind(&list, PolicyKind::Consistency), vec![Sampling::Consistency(1, false)]);
+        assert_eq!(Sampling::for_kind(&list, PolicyKind::Consistency), vec![Sampling::Consistency { steps: 1, scaled_initial_noise: false }]);
         assert_eq!(Sampling::for_kind(&list, PolicyKind::Edm), vec![Sampling::Heun]);
         assert_eq!(Sampling::for_kind(&list, PolicyKind::BcMse), vec![Sampling::Default]);
     }

@@ -245,15 +245,18 @@ fn a_two_camera_images_first_policy_exports_with_the_condition_reordered() {
         Policy::new(&cfg.policy, 4, 2, normalizer, Device::Cpu).unwrap()
     };
     // Non-trivial BatchNorm statistics, so that exporting them is checked too.
-    tch::no_grad(|| {
-        for (name, mut t) in policy.vs_mut().variables() {
-            if name.ends_with("running_var") {
-                let _ = t.copy_(&(t.rand_like() + 0.5));
-            } else if name.ends_with("running_mean") {
-                let _ = t.copy_(&(t.randn_like() * 0.1));
+    {
+        let _rng = diffpolicy::torch_rng_lock();
+        tch::no_grad(|| {
+            for (name, mut t) in policy.vs_mut().variables() {
+                if name.ends_with("running_var") {
+                    let _ = t.copy_(&(t.rand_like() + 0.5));
+                } else if name.ends_with("running_mean") {
+                    let _ = t.copy_(&(t.randn_like() * 0.1));
+                }
             }
-        }
-    });
+        });
+    }
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("pretrained_model");
     let summary = export_lerobot(&policy, &cfg.lerobot_export_run(), &out, &ExportOptions { state_dims: Some(2) }).unwrap();

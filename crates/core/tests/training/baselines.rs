@@ -10,10 +10,8 @@ use tch::{Device, Kind, Tensor};
 /// libtorch's generator is global and the tests of this binary run on parallel threads: every
 /// test that draws random numbers holds this lock so its seed fixes its draws. One intra-op
 /// thread keeps the small tests fast on a shared machine.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 fn seeded(seed: i64) -> std::sync::MutexGuard<'static, ()> {
-    let guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let guard = diffpolicy::torch_rng_lock();
     tch::set_num_threads(1);
     tch::manual_seed(seed);
     guard

@@ -8,7 +8,7 @@ use diffpolicy::interop::{predict_tensors, CheckpointFormat, DpLowdimPolicy, Pre
 use diffpolicy::nn::read_safetensors;
 use tch::Device;
 
-mod common;
+use crate::common;
 
 #[test]
 fn reproduces_diffusion_policy_actions() {

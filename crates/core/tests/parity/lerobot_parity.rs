@@ -12,7 +12,7 @@ use diffpolicy::interop::{InteropError, LeRobotDiffusion};
 use diffpolicy::nn::{read_safetensors, save_safetensors_atomic};
 use tch::{Device, Tensor};
 
-mod common;
+use crate::common;
 
 fn model_dir() -> PathBuf {
     fixture("lerobot_diffusion_small/pretrained_model").expect("the LeRobot fixture is required")

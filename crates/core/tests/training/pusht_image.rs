@@ -14,7 +14,7 @@ use diffpolicy::policy::checkpoint::Checkpoint;
 use diffpolicy::train::{saved, train, TrainOptions};
 use diffpolicy_replay_buffer::ReplayBuffer;
 
-mod common;
+use crate::common;
 use tch::{Device, Kind, Tensor};
 
 fn zarr() -> std::path::PathBuf {
@@ -83,7 +83,10 @@ fn visuomotor_policy_trains_resumes_exactly_evaluates_on_pixels_and_serves() {
     let obs = Tensor::from_slice(&[200f32, 300., 210., 305.]).view([1, 2, 2]);
     let image = Tensor::linspace(0.0, 1.0, 2 * 3 * 96 * 96, (Kind::Float, Device::Cpu)).view([1, 2, 3, 96, 96]);
     // x_T and the 4 DDPM steps' noise, replayed on both sides.
-    let noise: Vec<Tensor> = (0..5).map(|_| Tensor::randn([1, 16, 2], (Kind::Float, Device::Cpu))).collect();
+    let noise: Vec<Tensor> = {
+        let _rng = diffpolicy::torch_rng_lock();
+        (0..5).map(|_| Tensor::randn([1, 16, 2], (Kind::Float, Device::Cpu))).collect()
+    };
     let inputs = BTreeMap::from([("obs".to_string(), obs.shallow_clone()), ("image".to_string(), image.shallow_clone())]);
     let served = loaded.predict(&inputs, &mut ReplayNoise::new(noise.iter().map(Tensor::shallow_clone).collect())).unwrap();
     let direct = policy.predict_action(&obs, Some(&image.unsqueeze(2)), 4, &mut ReplayNoise::new(noise)).unwrap();
@@ -101,9 +104,12 @@ fn a_fresh_run_starts_from_the_pretrained_backbone_and_its_checkpoint_needs_no_f
     use diffpolicy::nn::{save_safetensors_atomic, ResNet18, ResNetNorm};
     let dir = tempfile::tempdir().unwrap();
     let backbone = dir.path().join("resnet18.safetensors");
-    let vs = tch::nn::VarStore::new(Device::Cpu);
-    let r = ResNet18::new(&vs.root(), 3, ResNetNorm::GroupNorm).unwrap();
-    let tv: Vec<(String, Tensor)> = r.named_tensors().into_iter().map(|(k, t)| (sequential_to_torchvision_key(&k), t.copy())).collect();
+    let tv: Vec<(String, Tensor)> = {
+        let _rng = diffpolicy::torch_rng_lock();
+        let vs = tch::nn::VarStore::new(Device::Cpu);
+        let r = ResNet18::new(&vs.root(), 3, ResNetNorm::GroupNorm).unwrap();
+        r.named_tensors().into_iter().map(|(k, t)| (sequential_to_torchvision_key(&k), t.copy())).collect()
+    };
     save_safetensors_atomic(&backbone, &tv).unwrap();
     // lr 0: the one step leaves the loaded weights as they are.
     let cfg = tiny()
