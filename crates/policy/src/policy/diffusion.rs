@@ -334,15 +334,7 @@ pub fn transformer_config_for(cfg: &PolicyConfig, obs_dim: usize, action_dim: us
 }
 
 impl PolicyModel for DiffusionPolicy {
-    fn vs(&self) -> &VarStore {
-        &self.vs
-    }
-    fn vs_mut(&mut self) -> &mut VarStore {
-        &mut self.vs
-    }
-    fn normalizer(&self) -> &LinearNormalizer {
-        &self.normalizer
-    }
+    super::model::weights_in_fields!();
     fn compute_loss(&self, obs: &Tensor, images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
         DiffusionPolicy::compute_loss(self, obs, images, action)
     }

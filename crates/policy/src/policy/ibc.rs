@@ -307,15 +307,7 @@ impl IbcPolicy {
 }
 
 impl PolicyModel for IbcPolicy {
-    fn vs(&self) -> &VarStore {
-        &self.vs
-    }
-    fn vs_mut(&mut self) -> &mut VarStore {
-        &mut self.vs
-    }
-    fn normalizer(&self) -> &LinearNormalizer {
-        &self.normalizer
-    }
+    super::model::weights_in_fields!();
     fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
         IbcPolicy::compute_loss(self, obs, action)
     }

@@ -487,15 +487,7 @@ impl LstmGmmPolicy {
 }
 
 impl PolicyModel for LstmGmmPolicy {
-    fn vs(&self) -> &VarStore {
-        &self.vs
-    }
-    fn vs_mut(&mut self) -> &mut VarStore {
-        &mut self.vs
-    }
-    fn normalizer(&self) -> &LinearNormalizer {
-        &self.normalizer
-    }
+    super::model::weights_in_fields!();
     fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
         LstmGmmPolicy::compute_loss(self, obs, action)
     }

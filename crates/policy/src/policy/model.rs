@@ -97,3 +97,21 @@ pub trait PolicyModel: Any + Send {
         anyhow::bail!("this policy is not recurrent")
     }
 }
+
+/// The three accessors of a kind that keeps its weights in a `vs: VarStore` field and its
+/// normalizer in a `normalizer: LinearNormalizer` field (all six do): `impl PolicyModel for X {
+/// weights_in_fields!(); … }`.
+macro_rules! weights_in_fields {
+    () => {
+        fn vs(&self) -> &tch::nn::VarStore {
+            &self.vs
+        }
+        fn vs_mut(&mut self) -> &mut tch::nn::VarStore {
+            &mut self.vs
+        }
+        fn normalizer(&self) -> &crate::data::normalizer::LinearNormalizer {
+            &self.normalizer
+        }
+    };
+}
+pub(crate) use weights_in_fields;

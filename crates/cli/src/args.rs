@@ -1,0 +1,549 @@
+//! The command line's flags, defined once (clap derive), and the argument groups they share.
+use super::*;
+
+#[derive(Parser)]
+#[command(name = "diffpolicy", version, about = "Diffusion Policy for robot learning, in Rust")]
+pub(crate) struct Cli {
+    #[command(subcommand)]
+    pub(crate) command: Command,
+}
+
+#[derive(Subcommand)]
+pub(crate) enum Command {
+    /// The main job: train a diffusion policy and BC-MSE on the obstacle task, evaluate both, print a table.
+    Quickstart {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Output folder.
+        #[arg(long, default_value = "runs/quickstart")]
+        out: PathBuf,
+    },
+    /// Train a policy (continue an interrupted run with --resume).
+    Train {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Run folder (checkpoints/, metrics.jsonl, loss.png).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue from OUT/checkpoints/latest.safetensors.
+        #[arg(long)]
+        resume: bool,
+        /// Also evaluate the final checkpoint (into OUT/eval).
+        #[arg(long)]
+        eval: bool,
+        /// Train on this dataset: a LeRobot v3.0 root (its low-dimensional features; no
+        /// evaluation) or a zarr replay buffer (keypoint Push-T), detected from its layout.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+    },
+    /// The Push-T comparison table: train (or resume) and evaluate each preset with the same
+    /// data and protocol; writes OUT/summary.{md,json}, OUT/scores.png and each run's curves.
+    Compare {
+        /// Comma-separated presets, one run each.
+        #[arg(long, default_value = "pusht-dp-cpu,pusht-bc-cpu,pusht-lstm-gmm-cpu,pusht-ibc-cpu")]
+        presets: String,
+        /// Inference settings, each evaluated from the same checkpoint for the runs it applies to:
+        /// ddpm-N, ddim-N (diffusion), cm-1, cm-3 (consistency), heun (edm).
+        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3")]
+        samplers: String,
+        /// Overrides applied to every run (--set train.steps=2000), or to one preset
+        /// (--set pusht-ibc-cpu:train.eval_every=0)
+        #[arg(long = "set", value_name = "[PRESET:]KEY=VALUE")]
+        overrides: Vec<String>,
+        #[arg(long, default_value = "runs/pusht-compare")]
+        out: PathBuf,
+    },
+    /// Evaluate a checkpoint in closed loop.
+    Eval {
+        /// A diffpolicy checkpoint (.safetensors).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Output folder for eval.json and rollouts.png (default: beside the checkpoint's run).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        episodes: Option<usize>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Denoising steps (default: the scheduler's).
+        #[arg(long, visible_alias = "steps")]
+        inference_steps: Option<NonZeroUsize>,
+        /// Sampler: ddpm or ddim (with the checkpoint's or --inference-steps' step count), or a
+        /// named setting: ddpm-N, ddim-N, cm-1, cm-3, cms-1, cms-3 (the initial sample scaled to σ_max), heun (default: the checkpoint's).
+        #[arg(long)]
+        sampler: Option<String>,
+        /// Use the raw weights even if the run kept EMA weights.
+        #[arg(long)]
+        no_ema: bool,
+        /// Override evaluation settings of the checkpoint's config (`eval.*`), e.g. move the
+        /// point-cloud camera: --set eval.camera.yaw_deg=30
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        /// CPU threads for the network (default: libtorch's, one per core).
+        #[arg(long)]
+        threads: Option<Threads>,
+    },
+    /// Print a checkpoint's config, step, parameter count and tensors.
+    Inspect {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// List every tensor with its shape.
+        #[arg(long)]
+        tensors: bool,
+    },
+    /// Generate scripted demonstrations of the obstacle task and plot them.
+    Demos {
+        #[arg(long, default_value_t = 200)]
+        n: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output folder (demos.png, demos.json).
+        #[arg(long, visible_alias = "output", default_value = "runs/demos")]
+        out: PathBuf,
+    },
+    /// Print a resolved config (a preset, a file, and overrides) as TOML, or list the presets.
+    Config {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// List the built-in presets, one line each, instead.
+        #[arg(long)]
+        list: bool,
+    },
+    /// Benchmarks, side by side with PyTorch in the project's venv.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+    /// Write a checkpoint in another framework's format: `--format lerobot` writes a LeRobot
+    /// diffusion `pretrained_model/` folder (config.json, model.safetensors, processors).
+    Export {
+        /// A diffpolicy checkpoint (.safetensors) of a U-Net diffusion policy.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Output format.
+        #[arg(long, value_enum, default_value_t = ExportFormat::Lerobot)]
+        format: ExportFormat,
+        /// The new folder to write (it must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// How many trailing observation features are the robot state (observation.state); the
+        /// rest become observation.environment_state. Default: 2 for keypoint Push-T, all of them
+        /// for an image policy (whose cameras become observation.image / observation.images.NAME).
+        #[arg(long)]
+        state_dims: Option<usize>,
+        /// Export the raw weights even if the run kept EMA weights.
+        #[arg(long)]
+        no_ema: bool,
+    },
+    /// Run a policy offline on recorded observation windows: a LeRobot pretrained_model/ folder, a
+    /// diffusion_policy .ckpt (low-dim or hybrid image) or one of ours; IN holds `observation.*` (LeRobot), `obs` (low-dim)
+    /// or diffusion_policy's `shape_meta` keys (e.g. `image`, `agent_pos`) as windows, and an optional `noise`; OUT gets `actions`.
+    Predict {
+        /// A LeRobot `pretrained_model/` directory or a diffusion_policy `.ckpt`.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Input safetensors: (B, n_obs_steps, ...) windows named like the policy's features, plus optional `noise`.
+        #[arg(long)]
+        input: PathBuf,
+        /// Output safetensors, holding `actions` (B, n_action_steps, action_dim), unnormalized.
+        #[arg(long)]
+        output: PathBuf,
+        /// Seed for the noise that the input does not supply.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Denoising steps (default: the checkpoint's).
+        #[arg(long, visible_alias = "steps")]
+        inference_steps: Option<NonZeroUsize>,
+    },
+    /// Serve a policy over gRPC (proto/diffpolicy/v1/policy.proto): sessions with receding-horizon
+    /// queues, batched network calls, optional temporal ensembling. Stops cleanly on SIGINT/SIGTERM.
+    Serve(ServeArgs),
+    /// LeRobot datasets (v3.0): print what one holds, write the windowed items LeRobotDataset returns, convert to and from zarr, time the loader.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
+    /// The Push-T environment: replay recorded actions, render episode videos, generate expert demos.
+    Pusht {
+        #[command(subcommand)]
+        command: PushtCommand,
+    },
+}
+
+#[derive(Subcommand)]
+pub(crate) enum BenchCommand {
+    /// Batch-1 latency of one policy call (one action chunk), for one or more checkpoints and
+    /// inference settings side by side, with speed-ups against the first row.
+    Policy {
+        /// diffpolicy checkpoints (.safetensors); repeat the flag to time several side by side.
+        #[arg(long, required = true)]
+        checkpoint: Vec<PathBuf>,
+        /// Inference settings, each timed for the checkpoints it applies to: ddpm-N, ddim-N
+        /// (diffusion), cm-1, cm-3 (consistency), heun (edm); other kinds run their own.
+        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3")]
+        samplers: String,
+        /// libtorch threads.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
+        /// Timed calls per setting and round (each round's median is kept).
+        #[arg(long, default_value_t = 21)]
+        reps: usize,
+        /// Rounds over all settings, alternating (the report takes the median over rounds).
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// End-to-end control rate of a closed Push-T loop (batch 1) that asks for a chunk every T_e
+    /// steps: mean, synchronous (1/p99 step) and pipelined (T_e/chunk) rates, per setting.
+    Control {
+        /// A diffpolicy checkpoint trained on keypoint Push-T.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Inference settings that apply to the checkpoint's kind (as for `bench policy`).
+        #[arg(long, default_value = "ddpm-100,ddim-10,cm-1,cm-3")]
+        samplers: String,
+        /// libtorch threads.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
+        /// Episodes per setting (reset seeds from --seed).
+        #[arg(long, default_value_t = 2)]
+        episodes: usize,
+        #[arg(long, default_value_t = 300)]
+        max_steps: usize,
+        #[arg(long, default_value_t = 100000)]
+        seed: u64,
+        /// Write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The policy server over loopback: round-trip overhead beyond the model's compute (p50/p99),
+    /// then a load test of concurrent closed-loop clients (throughput, latency, batch sizes, memory).
+    Serve {
+        /// Any checkpoint `serve` reads (e.g. the two-camera one from python/make_two_camera_lerobot.py).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Named inference setting for diffpolicy checkpoints (ddim-10, cm-1, …).
+        #[arg(long)]
+        sampler: Option<String>,
+        /// Denoising steps per chunk (default: the checkpoint's).
+        #[arg(long = "inference-steps", visible_alias = "steps")]
+        steps: Option<NonZeroUsize>,
+        /// libtorch threads of the server's model thread.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
+        /// Sequential requests timed for the overhead (after 20 warm-up requests).
+        #[arg(long, default_value_t = 300)]
+        requests: usize,
+        /// Concurrent clients of the load test (0: skip it).
+        #[arg(long, default_value_t = 32)]
+        clients: usize,
+        /// Seconds the load test runs.
+        #[arg(long, default_value_t = 60.0)]
+        duration: f64,
+        /// Longest batch wait of the server, in milliseconds.
+        #[arg(long, default_value_t = 2.0)]
+        batch_wait_ms: f64,
+        /// Write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The Push-T lowdim ConditionalUnet1D (dims 256/512/1024): batch-1 forward, DDIM-10 chunk, b64 training step.
+    Unet {
+        /// libtorch threads.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
+        /// Alternating Rust / PyTorch rounds (the report takes medians).
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        #[arg(long, default_value_t = 15)]
+        reps: usize,
+        #[arg(long, default_value_t = 3)]
+        train_reps: usize,
+        /// Diffusion-step embedding width (128: DP's Push-T yaml; 256: the constructor default).
+        #[arg(long, default_value_t = 128)]
+        dsed: i64,
+        #[arg(long)]
+        skip_train: bool,
+        /// Measure the calling thread's CPU time (use with --threads 1 on a busy machine).
+        #[arg(long)]
+        cpu_time: bool,
+        /// Only time the Rust side.
+        #[arg(long)]
+        no_python: bool,
+        /// Write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+pub(crate) enum DatasetCommand {
+    /// Episodes, frames, fps, features and stats of a LeRobot dataset.
+    Info {
+        /// The dataset root (the folder with meta/info.json), as --root or positionally.
+        #[arg(value_name = "ROOT", required_unless_present = "root", conflicts_with = "root")]
+        path: Option<PathBuf>,
+        #[arg(long, hide = true)]
+        root: Option<PathBuf>,
+    },
+    /// The items `LeRobotDataset(root, delta_timestamps)[i]` returns for the given frames, as
+    /// safetensors: `{i}.{feature}` and `{i}.{feature}_is_pad` for every observation feature and the action.
+    Items {
+        #[arg(long)]
+        root: PathBuf,
+        /// Observation offsets, in frames (`-1,0`), ranges (`0..16`) or seconds (`-0.1s,0s`).
+        #[arg(long, allow_hyphen_values = true)]
+        obs_offsets: String,
+        /// Action offsets, the same syntax.
+        #[arg(long, allow_hyphen_values = true)]
+        action_offsets: String,
+        /// Global frame indices, comma-separated.
+        #[arg(long)]
+        indices: String,
+        #[arg(long)]
+        output: PathBuf,
+        /// Leave out video features (faster when only state and action are wanted).
+        #[arg(long)]
+        skip_video: bool,
+    },
+    /// Converts a diffusion_policy zarr replay buffer to a LeRobot v3.0 dataset (AV1 video), or a
+    /// LeRobot dataset back to a replay buffer; the direction follows the input. Keys map by rule
+    /// (`img` ⇄ `observation.image`, `K` ⇄ `observation.K`, `action` ⇄ `action`).
+    Convert {
+        /// A replay buffer (`.zarr` folder) or a LeRobot dataset root.
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        /// Frames per second of the LeRobot dataset (a replay buffer records none).
+        #[arg(long, default_value_t = 10.0)]
+        fps: f64,
+        /// Task text of every episode.
+        #[arg(long, default_value = "Push the T-shaped block onto the target.")]
+        task: String,
+        /// AV1 base quantizer, 0 (best) to 255.
+        #[arg(long, default_value_t = 60)]
+        quantizer: usize,
+        /// rav1e speed preset, 0 (slowest) to 10.
+        #[arg(long, default_value_t = 10)]
+        speed: u8,
+        /// AV1 encoder threads.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
+        /// Replace an existing output.
+        #[arg(long)]
+        overwrite: bool,
+    },
+    /// Loader throughput (samples/s): shuffled batches of windows (every observation feature
+    /// and the action), built by worker threads with prefetch and a bounded frame cache.
+    Bench {
+        #[arg(long)]
+        root: PathBuf,
+        #[arg(long, allow_hyphen_values = true, default_value = "-1,0")]
+        obs_offsets: String,
+        #[arg(long, allow_hyphen_values = true, default_value = "0..16")]
+        action_offsets: String,
+        #[arg(long, default_value_t = 64)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        /// Batches timed (after one warm-up batch).
+        #[arg(long, default_value_t = 50)]
+        batches: usize,
+        /// Decoded frames kept (0: decode every frame every time).
+        #[arg(long, default_value_t = diffpolicy_lerobot_dataset::DEFAULT_FRAME_CACHE)]
+        frame_cache: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Write {samples_per_s, ...} here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+pub(crate) enum PushtCommand {
+    /// Replay recorded actions from each episode's first state and write the resulting states and coverage.
+    ///
+    /// IN is a safetensors file with `E.states` (N+1, 5) and `E.actions` (N, 2) per episode prefix E,
+    /// or a zarr replay buffer (then `--episode` picks one episode; default all).
+    Replay {
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        #[arg(long)]
+        episode: Option<usize>,
+    },
+    /// Render an episode of a zarr replay buffer as an animated GIF (goal, action target, coverage).
+    Video {
+        /// A zarr replay buffer, e.g. ../shared/data/pusht_expert_v0.zarr
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        #[arg(long)]
+        output: PathBuf,
+        /// Re-simulate the recorded actions in f64 from the first state instead of drawing the stored states.
+        #[arg(long)]
+        resimulate: bool,
+        #[arg(long, default_value_t = 256)]
+        size: usize,
+    },
+    /// Run the scripted expert over seeded episodes: success rate, mean max reward, eval.json and GIFs.
+    Expert {
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        start_seed: u64,
+        #[arg(long, default_value_t = 2024)]
+        expert_seed: u64,
+        #[arg(long, default_value_t = 300)]
+        max_steps: usize,
+        /// Write GIFs of the first K episodes.
+        #[arg(long, default_value_t = 3)]
+        videos: usize,
+        #[arg(long, default_value = "runs/pusht-expert")]
+        out: PathBuf,
+    },
+    /// Generate scripted-expert demonstrations into a zarr replay buffer (diffusion_policy's layout).
+    Demos {
+        #[arg(long, default_value_t = 200)]
+        n: usize,
+        /// The zarr replay buffer to write.
+        #[arg(long, visible_alias = "out")]
+        output: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        start_seed: u64,
+        #[arg(long, default_value_t = 2024)]
+        expert_seed: u64,
+        /// Skip the 96x96 frames.
+        #[arg(long)]
+        no_images: bool,
+        /// Replace OUTPUT if it exists.
+        #[arg(long)]
+        overwrite: bool,
+    },
+    /// Copy a replay buffer, adding `data/point_cloud` (N, points, 3 or 6) rendered from its
+    /// states by the virtual depth camera (DP3's dataset layout; `pusht_point_cloud` trains on it).
+    AttachPointClouds {
+        /// A zarr replay buffer with data/state, e.g. ../shared/data/pusht_expert_v0.zarr
+        #[arg(long)]
+        input: PathBuf,
+        /// The new replay buffer (it must not exist).
+        #[arg(long)]
+        output: PathBuf,
+        /// The point clouds as a run config's `task.point_cloud` (default: 512 xyz points, the
+        /// default camera); e.g. --set num_points=1024 --set camera.yaw_deg=30 --set color=true
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        /// FPS seed of frame 0 (frame i uses SEED + i).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Draw one frame's point cloud (what DP3 sees) from the camera and from turned cameras,
+    /// seen from above and coloured by height, into a PNG.
+    PointCloud {
+        /// A zarr replay buffer with data/state.
+        #[arg(long)]
+        input: PathBuf,
+        /// The frame (a global step index).
+        #[arg(long, default_value_t = 0)]
+        frame: usize,
+        /// Camera yaws to draw, in degrees, one panel each.
+        #[arg(long, default_value = "0,30,90", value_delimiter = ',')]
+        yaws: Vec<f64>,
+        /// The point clouds as `task.point_cloud` (e.g. --set num_points=256)
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        #[arg(long)]
+        output: PathBuf,
+    },
+}
+
+/// What `export --format` writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum ExportFormat {
+    /// A LeRobot diffusion `pretrained_model/` folder.
+    Lerobot,
+}
+
+/// A `--threads` count: at least 1 (clap refuses 0 and negative numbers, naming the flag).
+pub(crate) type Threads = NonZeroUsize;
+
+/// libtorch's thread count for `n`.
+pub(crate) fn torch_threads(n: Threads) -> i32 {
+    i32::try_from(n.get()).unwrap_or(i32::MAX)
+}
+
+/// Sets libtorch's intra-op threads.
+pub(crate) fn set_threads(n: Threads) {
+    tch::set_num_threads(torch_threads(n));
+}
+
+#[derive(Args)]
+pub(crate) struct ConfigArgs {
+    /// Built-in preset (`diffpolicy config --list` lists them).
+    #[arg(long, default_value = "obstacle")]
+    pub(crate) preset: String,
+    /// A TOML config file (replaces the preset).
+    #[arg(long)]
+    pub(crate) config: Option<PathBuf>,
+    /// Override a key, e.g. --set train.steps=500 --set policy.kind=bc_mse
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub(crate) overrides: Vec<String>,
+}
+
+impl ConfigArgs {
+    pub(crate) fn resolve(&self) -> anyhow::Result<RunConfig> {
+        let base = match &self.config {
+            Some(path) => RunConfig::from_file(path)?,
+            None => RunConfig::preset(&self.preset)?,
+        };
+        Ok(base.with_overrides(&self.overrides)?)
+    }
+}
+
+/// `diffpolicy serve`'s flags (defaults: [`diffpolicy_serve::ServeConfig::default`]).
+#[derive(clap::Args, Debug)]
+pub(crate) struct ServeArgs {
+    /// A diffpolicy .safetensors checkpoint, a LeRobot `pretrained_model/` directory or a diffusion_policy `.ckpt`.
+    #[arg(long)]
+    pub(crate) checkpoint: PathBuf,
+    /// Address to listen on (port 0: any free port; the bound address is printed).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub(crate) listen: std::net::SocketAddr,
+    /// Denoising steps per chunk (default: the checkpoint's).
+    #[arg(long = "inference-steps", visible_alias = "steps")]
+    pub(crate) steps: Option<NonZeroUsize>,
+    /// Named inference setting for diffpolicy checkpoints: ddpm-N, ddim-N, cm-1, cm-3, heun.
+    #[arg(long)]
+    pub(crate) sampler: Option<String>,
+    /// Most requests served by one network call.
+    #[arg(long, default_value_t = 32)]
+    pub(crate) max_batch: usize,
+    /// Longest wait, in milliseconds, for requests already arriving before a partial batch runs.
+    #[arg(long, default_value_t = 2.0)]
+    pub(crate) batch_wait_ms: f64,
+    /// Requests allowed to wait for the model; more get RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = 256)]
+    pub(crate) max_queue: usize,
+    /// Open sessions allowed (sessions idle for 10 minutes are evicted to make room).
+    #[arg(long, default_value_t = 1024)]
+    pub(crate) max_sessions: usize,
+    /// Largest request decoded, in bytes.
+    #[arg(long, default_value_t = 4 << 20)]
+    pub(crate) max_message_bytes: usize,
+    /// ACT-style temporal ensembling with this coefficient (ACT uses 0.01): predict at every step
+    /// and average the overlapping chunks. Off by default.
+    #[arg(long)]
+    pub(crate) temporal_ensemble: Option<f64>,
+    /// Seed of the noise for requests that bring none.
+    #[arg(long, default_value_t = 0)]
+    pub(crate) seed: u64,
+    /// libtorch threads for the network (default: libtorch's, one per core).
+    #[arg(long)]
+    pub(crate) threads: Option<Threads>,
+}

@@ -1,0 +1,71 @@
+//! `diffpolicy bench`: the benchmarks (U-Net against PyTorch, chunk latency, closed-loop control
+//! rate, the server under load), each printing a table and optionally writing JSON.
+use super::*;
+
+pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
+    match command {
+        BenchCommand::Policy { checkpoint, samplers, threads, reps, rounds, json } => {
+            set_threads(threads);
+            let opts = diffpolicy::bench::policy::LatencyOptions { checkpoints: checkpoint, samplers: Sampling::parse_list(&samplers)?, rounds, reps };
+            let rows = diffpolicy::bench::policy::run(&opts)?;
+            println!("batch 1, {threads} threads, median over {rounds} rounds of the median of {reps} calls\n");
+            print!("{}", diffpolicy::bench::policy::table(&rows));
+            if let Some(path) = json {
+                write_json(&path, &rows)?;
+            }
+        }
+        BenchCommand::Serve { checkpoint, sampler, steps, threads, requests, clients, duration, batch_wait_ms, json } => {
+            anyhow::ensure!(duration.is_finite() && duration > 0.0 && batch_wait_ms.is_finite() && batch_wait_ms >= 0.0, "--duration must be a positive number and --batch-wait-ms a non-negative one");
+            let opts = diffpolicy_serve::bench::BenchOptions {
+                server: diffpolicy_serve::ServeConfig {
+                    checkpoint,
+                    sampler,
+                    num_inference_steps: steps.map(NonZeroUsize::get),
+                    threads: Some(threads.get()),
+                    batch_wait: std::time::Duration::from_secs_f64(batch_wait_ms / 1000.0),
+                    ..Default::default()
+                },
+                requests,
+                warmup: 20,
+                clients,
+                duration: std::time::Duration::from_secs_f64(duration),
+            };
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+            let report = rt.block_on(diffpolicy_serve::bench::run(&opts))?;
+            println!("loopback, server and clients in one process, {threads} libtorch threads\n");
+            print!("{}", diffpolicy_serve::bench::table(&report));
+            if let Some(path) = json {
+                write_json(&path, &report)?;
+            }
+        }
+        BenchCommand::Control { checkpoint, samplers, threads, episodes, max_steps, seed, json } => {
+            set_threads(threads);
+            let (mut policy, cfg, _) = saved::load_policy(&checkpoint, true)?;
+            anyhow::ensure!(cfg.task.name == TaskName::PushtLowdim, "bench control runs keypoint Push-T; {} is a {} policy", checkpoint.display(), cfg.task.name);
+            let mut rows = Vec::new();
+            for s in Sampling::for_kind(&Sampling::parse_list(&samplers)?, cfg.policy.kind) {
+                let r = diffpolicy::bench::control::run(&mut policy, &s, episodes, max_steps, seed)?;
+                eprintln!("{}: {:.0} Hz mean, {:.0} Hz synchronous, chunk {:.2} ms", r.sampler, r.mean_hz, r.sync_hz, r.chunk_ms);
+                rows.push(r);
+            }
+            println!("closed-loop keypoint Push-T, batch 1, {threads} threads, {episodes} episodes per setting\n");
+            print!("{}", diffpolicy::bench::control::table(&rows));
+            if let Some(path) = json {
+                write_json(&path, &rows)?;
+            }
+        }
+        BenchCommand::Unet { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, no_python, json } => {
+            let mut o = diffpolicy::bench::BenchOptions { threads: torch_threads(threads), rounds, reps, train_reps, dsed, skip_train, cpu_time, ..Default::default() };
+            if no_python {
+                o.python = None;
+            }
+            let report = diffpolicy::bench::run_unet_bench(&o)?;
+            print!("{}", report.table());
+            if let Some(p) = json {
+                write_json(&p, &report)?;
+                println!("wrote {}", p.display());
+            }
+        }
+    }
+    Ok(())
+}

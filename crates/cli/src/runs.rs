@@ -1,0 +1,119 @@
+//! Commands over training runs and their checkpoints (`eval`, `compare`, `inspect`, `train
+//! --dataset`), and the helpers they share.
+use super::*;
+
+pub(crate) fn default_eval_dir(checkpoint: &Path) -> PathBuf {
+    // run/checkpoints/latest.safetensors -> run/eval
+    checkpoint.parent().and_then(Path::parent).map(|p| p.join("eval")).unwrap_or_else(|| PathBuf::from("eval"))
+}
+
+pub(crate) fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow::Result<(diffpolicy::policy::Policy, RunConfig)> {
+    let (mut policy, mut cfg, _) = saved::load_policy(checkpoint, ema)?;
+    if let Some(s) = sampler {
+        cfg.apply_sampling(&mut policy, &Sampling::parse(s)?)?;
+    }
+    Ok((policy, cfg))
+}
+
+pub(crate) fn inspect(path: &Path, list: bool) -> anyhow::Result<()> {
+    let ck = Checkpoint::load(path)?;
+    let (cfg, state) = saved::read_header(&ck, path)?;
+    let model: i64 = ck.tensors.iter().filter(|(k, _)| diffpolicy::policy::checkpoint::is_policy_weight(k)).map(|(_, t)| t.numel() as i64).sum();
+    println!("checkpoint  {}", path.display());
+    println!("policy      {}  (T={}, T_o={}, T_e={})", cfg.policy.kind.name(), cfg.policy.horizon, cfg.policy.n_obs_steps, cfg.policy.n_action_steps);
+    println!("step        {} of {}", state.step, cfg.train.steps);
+    println!("parameters  {model}");
+    println!("data        {} ({} episodes; obs {} / action {})", state.data_origin, state.n_episodes, state.obs_dim, state.action_dim);
+    println!("config hash {}", cfg.hash()?);
+    if list {
+        for (k, t) in &ck.tensors {
+            println!("  {k:70} {:?} {:?}", t.size(), t.kind());
+        }
+    }
+    println!("\n# resolved config\n{}", cfg.to_toml()?);
+    Ok(())
+}
+
+/// Points `cfg` at the dataset at `path`, detecting its layout: a LeRobot root (meta/info.json)
+/// becomes task `lerobot`, a zarr replay buffer (.zgroup) task `pusht_lowdim` (`pusht_image`
+/// when the policy has `[policy.image]`).
+pub(crate) fn use_dataset(cfg: &mut diffpolicy::config::RunConfig, path: &std::path::Path, eval: bool) -> anyhow::Result<()> {
+    if path.join("meta").join("info.json").is_file() {
+        anyhow::ensure!(!eval, "--eval: a LeRobot dataset comes with no simulator to evaluate in");
+        cfg.task.name = TaskName::Lerobot;
+        if cfg.train.eval_every > 0 {
+            eprintln!("note: {} is a LeRobot dataset, which has no simulator: in-loop evaluation is off", path.display());
+            cfg.train.eval_every = 0;
+        }
+    } else if path.join(".zgroup").is_file() {
+        // Push-T from a replay buffer: keypoints, or the camera for a visuomotor preset.
+        cfg.task.name = if cfg.policy.image.is_some() { TaskName::PushtImage } else { TaskName::PushtLowdim };
+    } else {
+        anyhow::bail!("--dataset {}: neither a LeRobot dataset (no meta/info.json) nor a zarr replay buffer (no .zgroup)", path.display());
+    }
+    cfg.task.dataset = path.display().to_string();
+    cfg.validate()?;
+    Ok(())
+}
+
+/// `diffpolicy eval`'s flags besides the checkpoint and the output folder.
+pub(crate) struct EvalFlags {
+    pub(crate) episodes: Option<usize>,
+    pub(crate) seed: Option<u64>,
+    pub(crate) inference_steps: Option<NonZeroUsize>,
+    pub(crate) sampler: Option<String>,
+    pub(crate) no_ema: bool,
+    pub(crate) overrides: Vec<String>,
+    pub(crate) threads: Option<Threads>,
+}
+
+/// `diffpolicy eval`: the checkpoint's closed-loop evaluation on its task (`eval.*` overrides only).
+pub(crate) fn eval(checkpoint: &Path, out: Option<PathBuf>, flags: EvalFlags) -> anyhow::Result<()> {
+    let EvalFlags { episodes, seed, inference_steps, sampler, no_ema, overrides, threads } = flags;
+    if let Some(n) = threads {
+        set_threads(n);
+    }
+    let (policy, mut cfg) = load_for_eval(checkpoint, !no_ema, sampler.as_deref())?;
+    if let Some(bad) = overrides.iter().find(|o| !o.starts_with("eval.")) {
+        anyhow::bail!("--set {bad}: eval only changes evaluation settings (eval.*)");
+    }
+    if overrides.iter().any(|o| o.starts_with("eval.camera.")) && cfg.eval.camera.is_none() {
+        // Start the evaluation camera from the training camera, then move it.
+        cfg.eval.camera = Some(cfg.task.point_cloud.clone().unwrap_or_default().camera);
+    }
+    cfg = cfg.with_overrides(&overrides)?;
+    cfg.eval.episodes = episodes.unwrap_or(cfg.eval.episodes);
+    cfg.eval.seed = seed.unwrap_or(cfg.eval.seed);
+    cfg.eval.num_inference_steps = inference_steps.map_or(cfg.eval.num_inference_steps, NonZeroUsize::get);
+    let out = out.unwrap_or_else(|| default_eval_dir(checkpoint));
+    let report = diffpolicy::jobs::evaluate_checkpoint(&policy, checkpoint, &out, &cfg, false)?;
+    println!("{}; wrote {}", report.summary(), out.join("eval.json").display());
+    Ok(())
+}
+
+/// `diffpolicy compare`: trains and evaluates each preset (with its `preset:key=value`
+/// overrides, or the shared `key=value` ones) and writes the comparison table.
+pub(crate) fn compare(presets: &str, samplers: &str, overrides: &[String], out: &Path) -> anyhow::Result<()> {
+    let names: Vec<&str> = presets.split(',').map(str::trim).filter(|n| !n.is_empty()).collect();
+    for o in overrides {
+        if let Some((preset, _)) = o.split_once(':').filter(|(p, _)| !p.contains('=')) {
+            anyhow::ensure!(names.contains(&preset), "--set {o}: `{preset}` is not one of --presets {presets}");
+        }
+    }
+    let mut runs = Vec::new();
+    for &name in &names {
+        let mine: Vec<String> = overrides
+            .iter()
+            .filter_map(|o| match o.split_once(':') {
+                Some((preset, kv)) if !preset.contains('=') => (preset == name).then(|| kv.to_string()),
+                _ => Some(o.clone()),
+            })
+            .collect();
+        runs.push((name.to_string(), RunConfig::preset(name)?.with_overrides(&mine)?));
+    }
+    let opts = diffpolicy::jobs::comparison::ComparisonOptions { runs, samplers: Sampling::parse_list(samplers)?, quiet: false };
+    let rows = diffpolicy::jobs::comparison::run(&opts, out)?;
+    println!("\n{}", diffpolicy::jobs::comparison::table(&rows));
+    println!("Wrote {0}/summary.md, {0}/summary.json and {0}/scores.png", out.display());
+    Ok(())
+}
