@@ -81,23 +81,65 @@ impl DpHybridConfig {
             return Err(unsupported("policy._target_", format!("{target:?} is not supported here (supported: {HYBRID_TARGET})")));
         }
         let f = Fields::new(path, policy, "policy.");
-        if let Some(k) = f.keys().find(|k| !POLICY_KEYS.contains(&k.as_str())) {
-            return Err(f.unsupported(k, "unknown policy argument (it would reach the scheduler's step)"));
-        }
-        let flag = |k: &str, default: bool| f.get(k, default, "a boolean");
-        if !flag("obs_as_global_cond", true)? {
-            return Err(unsupported("policy.obs_as_global_cond", "only global conditioning is supported (inpainting is not)".into()));
-        }
-        if !flag("eval_fixed_crop", false)? {
-            return Err(unsupported(
-                "policy.eval_fixed_crop",
-                "false: robomimic's crop randomizer then crops at random at evaluation too, which no other implementation reproduces; \
-                 only eval_fixed_crop = true (a centre crop, as the published configs) is supported"
-                    .into(),
-            ));
-        }
+        check_policy_flags(&f)?;
+        let meta = ShapeMeta::parse(text, path)?;
+        let image = image_config(&f, &meta)?;
+        let unet = unet_config(&f, meta.action_dim)?;
+        let (horizon, n_obs_steps, n_action_steps) = windows(&f, &unet)?;
+        let mut policy = PolicyConfig {
+            kind: PolicyKind::Diffusion,
+            horizon,
+            n_obs_steps,
+            n_action_steps,
+            network: NoiseNetKind::Unet,
+            unet,
+            transformer: None,
+            scheduler: scheduler_from_cfg(policy, path)?,
+            lstm_gmm: None,
+            ibc: None,
+            edm: None,
+            consistency: None,
+            image: Some(image),
+            point_cloud: None,
+        };
+        let obs_dim = meta.low_dim.iter().map(|(_, d)| *d as usize).sum();
+        policy.unet = unet_config_for(&policy, obs_dim, meta.action_dim as usize);
+        let state_dict = cfg.pointer("/_converted/state_dict").and_then(Value::as_str).unwrap_or("unknown").to_string();
+        Ok(Self { policy, low_dim: meta.low_dim, state_dict })
+    }
+}
 
-        // shape_meta, in document order.
+/// Refuses unknown policy arguments and the settings this port does not implement.
+fn check_policy_flags(f: &Fields) -> Result<(), InteropError> {
+    if let Some(k) = f.keys().find(|k| !POLICY_KEYS.contains(&k.as_str())) {
+        return Err(f.unsupported(k, "unknown policy argument (it would reach the scheduler's step)"));
+    }
+    let flag = |k: &str, default: bool| f.get(k, default, "a boolean");
+    if !flag("obs_as_global_cond", true)? {
+        return Err(f.unsupported("obs_as_global_cond", "only global conditioning is supported (inpainting is not)"));
+    }
+    if !flag("eval_fixed_crop", false)? {
+        return Err(f.unsupported(
+            "eval_fixed_crop",
+            "false: robomimic's crop randomizer then crops at random at evaluation too, which no other implementation reproduces; \
+             only eval_fixed_crop = true (a centre crop, as the published configs) is supported"
+        ));
+    }
+    Ok(())
+}
+
+/// `policy.shape_meta`, in document order: the cameras (same shape each), the low-dim keys and
+/// which come first in the condition.
+struct ShapeMeta {
+    cameras: Vec<(String, [i64; 3])>,
+    low_dim: Vec<(String, i64)>,
+    images_first: bool,
+    action_dim: i64,
+}
+
+impl ShapeMeta {
+    fn parse(text: &str, path: &Path) -> Result<Self, InteropError> {
+        let unsupported = |field: &str, reason: String| InteropError::Unsupported { path: path.to_path_buf(), field: field.to_string(), reason };
         #[derive(Deserialize)]
         struct Doc {
             policy: PolicyDoc,
@@ -154,72 +196,65 @@ impl DpHybridConfig {
             ));
         }
         let images_first = kinds.first().copied().unwrap_or(true);
-
-        // The constructor's defaults where the cfg leaves an argument out (crop_shape (76, 76),
-        // dsed 256, down_dims (256, 512, 1024), kernel 5, 8 groups, FiLM scale on).
-        let crop_shape: Option<[i64; 2]> = f.get("crop_shape", Some([76, 76]), "null or [height, width]")?;
-        let encoder = RgbEncoderConfig {
-            image_shape,
-            crop_shape,
-            crop_is_random: true,
-            norm: if flag("obs_encoder_group_norm", false)? { ResNetNorm::GroupNorm } else { ResNetNorm::BatchNorm },
-            // robomimic's default image config (32 spatial-softmax keypoints); checked against the
-            // weights' shapes on load.
-            spatial_softmax_num_keypoints: 32,
-        };
-        encoder.validate().map_err(|e| unsupported("policy.crop_shape", e.to_string()))?;
-        let image = ImageObsConfig {
-            cameras: cameras.iter().map(|(k, _)| k.clone()).collect(),
-            encoder,
-            separate_encoder_per_camera: cameras.len() > 1,
-            images_first,
-            color_jitter: None,
-            pretrained_backbone: String::new(),
-        };
-        let n_obs_steps = f.required_positive("n_obs_steps")?;
-        let down_dims: Vec<i64> = f.get("down_dims", vec![256, 512, 1024], "a list of integers")?;
-        let unet = ConditionalUnet1DConfig {
-            input_dim: action_dim,
-            local_cond_dim: None,
-            global_cond_dim: None, // filled in below, from the windows and the encoder
-            diffusion_step_embed_dim: f.positive("diffusion_step_embed_dim", 256)?,
-            down_dims,
-            kernel_size: f.positive("kernel_size", 5)?,
-            n_groups: f.positive("n_groups", 8)?,
-            cond_predict_scale: flag("cond_predict_scale", true)?,
-            stop_time_cond: false,
-            dropout: 0.0,
-        };
-        unet.validate().map_err(|e| unsupported("policy.down_dims", e.to_string()))?;
-        let horizon = f.required_positive("horizon")?;
-        let n_action_steps = f.required_positive("n_action_steps")?;
-        if n_obs_steps - 1 + n_action_steps > horizon {
-            return Err(unsupported("policy.n_action_steps", format!("the chunk [{}, {}) exceeds the horizon {horizon}", n_obs_steps - 1, n_obs_steps - 1 + n_action_steps)));
-        }
-        if horizon % unet.horizon_factor() != 0 {
-            return Err(unsupported("policy.horizon", format!("{horizon} is not divisible by the U-Net's downsampling factor {}", unet.horizon_factor())));
-        }
-        let mut policy = PolicyConfig {
-            kind: PolicyKind::Diffusion,
-            horizon: horizon as usize,
-            n_obs_steps: n_obs_steps as usize,
-            n_action_steps: n_action_steps as usize,
-            network: NoiseNetKind::Unet,
-            unet,
-            transformer: None,
-            scheduler: scheduler_from_cfg(policy, path)?,
-            lstm_gmm: None,
-            ibc: None,
-            edm: None,
-            consistency: None,
-            image: Some(image),
-            point_cloud: None,
-        };
-        let obs_dim = low_dim.iter().map(|(_, d)| *d as usize).sum();
-        policy.unet = unet_config_for(&policy, obs_dim, action_dim as usize);
-        let state_dict = cfg.pointer("/_converted/state_dict").and_then(Value::as_str).unwrap_or("unknown").to_string();
-        Ok(Self { policy, low_dim, state_dict })
+        Ok(Self { cameras, low_dim, images_first, action_dim })
     }
+}
+
+/// The cameras' encoder, with the constructor's defaults where the cfg leaves an argument out
+/// (crop_shape (76, 76); robomimic's 32 spatial-softmax keypoints, checked against the weights).
+fn image_config(f: &Fields, meta: &ShapeMeta) -> Result<ImageObsConfig, InteropError> {
+    let crop_shape: Option<[i64; 2]> = f.get("crop_shape", Some([76, 76]), "null or [height, width]")?;
+    let encoder = RgbEncoderConfig {
+        image_shape: meta.cameras[0].1,
+        crop_shape,
+        crop_is_random: true,
+        norm: if f.get("obs_encoder_group_norm", false, "a boolean")? { ResNetNorm::GroupNorm } else { ResNetNorm::BatchNorm },
+        spatial_softmax_num_keypoints: 32,
+    };
+    encoder.validate().map_err(|e| f.unsupported("crop_shape", e.to_string()))?;
+    Ok(ImageObsConfig {
+        cameras: meta.cameras.iter().map(|(k, _)| k.clone()).collect(),
+        encoder,
+        separate_encoder_per_camera: meta.cameras.len() > 1,
+        images_first: meta.images_first,
+        color_jitter: None,
+        pretrained_backbone: String::new(),
+    })
+}
+
+/// The U-Net, with the constructor's defaults (dsed 256, down_dims (256, 512, 1024), kernel 5,
+/// 8 groups, FiLM scale on); its global condition width is filled in from the windows later.
+fn unet_config(f: &Fields, action_dim: i64) -> Result<ConditionalUnet1DConfig, InteropError> {
+    let down_dims: Vec<i64> = f.get("down_dims", vec![256, 512, 1024], "a list of integers")?;
+    let unet = ConditionalUnet1DConfig {
+        input_dim: action_dim,
+        local_cond_dim: None,
+        global_cond_dim: None,
+        diffusion_step_embed_dim: f.positive("diffusion_step_embed_dim", 256)?,
+        down_dims,
+        kernel_size: f.positive("kernel_size", 5)?,
+        n_groups: f.positive("n_groups", 8)?,
+        cond_predict_scale: f.get("cond_predict_scale", true, "a boolean")?,
+        stop_time_cond: false,
+        dropout: 0.0,
+    };
+    unet.validate().map_err(|e| f.unsupported("down_dims", e.to_string()))?;
+    Ok(unet)
+}
+
+/// (horizon, n_obs_steps, n_action_steps), checked against each other and the U-Net's
+/// downsampling.
+fn windows(f: &Fields, unet: &ConditionalUnet1DConfig) -> Result<(usize, usize, usize), InteropError> {
+    let n_obs_steps = f.required_positive("n_obs_steps")?;
+    let horizon = f.required_positive("horizon")?;
+    let n_action_steps = f.required_positive("n_action_steps")?;
+    if n_obs_steps - 1 + n_action_steps > horizon {
+        return Err(f.unsupported("n_action_steps", format!("the chunk [{}, {}) exceeds the horizon {horizon}", n_obs_steps - 1, n_obs_steps - 1 + n_action_steps)));
+    }
+    if horizon % unet.horizon_factor() != 0 {
+        return Err(f.unsupported("horizon", format!("{horizon} is not divisible by the U-Net's downsampling factor {}", unet.horizon_factor())));
+    }
+    Ok((horizon as usize, n_obs_steps as usize, n_action_steps as usize))
 }
 
 /// Whether a converted cfg is a hybrid image policy's.

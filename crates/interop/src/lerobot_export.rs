@@ -115,56 +115,83 @@ pub fn lerobot_camera_key(name: &str) -> String {
 /// point-cloud policy, a sampler setting it lacks, degenerate normalizer ranges, cameras whose
 /// LeRobot keys collide), bad `state_dims`, an existing `out`, or an I/O error.
 pub fn export_lerobot(policy: &Policy, run: &ExportRun, out: &Path, opts: &ExportOptions) -> anyhow::Result<ExportSummary> {
-    let p = &policy.cfg;
-    anyhow::ensure!(
-        p.kind == PolicyKind::Diffusion && p.network == NoiseNetKind::Unet,
-        "LeRobot's diffusion policy is the U-Net diffusion policy; this checkpoint is a {} policy{}",
-        p.kind.name(),
-        if p.network == NoiseNetKind::Transformer { " on the transformer" } else { "" }
-    );
-    anyhow::ensure!(p.point_cloud.is_none(), "policy.point_cloud: LeRobot's diffusion policy has no point-cloud encoder (DP3)");
-    let image = policy.image_config();
-    let d = policy.obs_dim;
-    let s = match opts.state_dims {
-        Some(s) => s,
-        None if image.is_some() => d,
-        None => match run.default_state_dims {
+    let layout = Layout::check(policy, run, out, opts)?;
+    let weights = lerobot_weights(policy, &layout)?;
+    let stats = lerobot_stats(policy, &layout)?;
+    let norm_map = norm_map(&layout);
+    let config = config_json(policy, run, &layout, &norm_map);
+    let (pre, post) = processor_files(policy, &layout, &norm_map);
+    let texts = [(CONFIG_FILE, config), ("policy_preprocessor.json", pre), ("policy_postprocessor.json", post)];
+    let tensors = [(MODEL_FILE, &weights), (PRE_STATS_FILE, &stats), (POST_STATS_FILE, &stats)];
+    write_folder(out, &texts, &tensors)?;
+    let Layout { state_dims, env_dims, cameras } = layout;
+    Ok(ExportSummary { dir: out.to_path_buf(), state_dims, env_dims, cameras, tensors: weights.len() })
+}
+
+/// How our observation vector and cameras become LeRobot's features: the last `state_dims`
+/// features are `observation.state`, the first `env_dims` `observation.environment_state`.
+struct Layout {
+    state_dims: usize,
+    env_dims: usize,
+    /// The cameras' LeRobot keys, in condition order.
+    cameras: Vec<String>,
+}
+
+impl Layout {
+    /// Refuses what LeRobot's diffusion policy cannot express (see [`export_lerobot`]).
+    fn check(policy: &Policy, run: &ExportRun, out: &Path, opts: &ExportOptions) -> anyhow::Result<Self> {
+        let p = &policy.cfg;
+        anyhow::ensure!(
+            p.kind == PolicyKind::Diffusion && p.network == NoiseNetKind::Unet,
+            "LeRobot's diffusion policy is the U-Net diffusion policy; this checkpoint is a {} policy{}",
+            p.kind.name(),
+            if p.network == NoiseNetKind::Transformer { " on the transformer" } else { "" }
+        );
+        anyhow::ensure!(p.point_cloud.is_none(), "policy.point_cloud: LeRobot's diffusion policy has no point-cloud encoder (DP3)");
+        let image = policy.image_config();
+        let d = policy.obs_dim;
+        let s = match opts.state_dims {
             Some(s) => s,
-            None => anyhow::bail!(
-                "task `{}`: say how many trailing observation features are the robot state (--state-dims); LeRobot needs them apart from the environment state",
-                run.task
-            ),
-        },
-    };
-    if image.is_some() {
-        anyhow::ensure!((1..=d).contains(&s), "--state-dims {s}: must be between 1 and the {d} observation features");
-    } else {
+            None if image.is_some() => d,
+            None => match run.default_state_dims {
+                Some(s) => s,
+                None => anyhow::bail!(
+                    "task `{}`: say how many trailing observation features are the robot state (--state-dims); LeRobot needs them apart from the environment state",
+                    run.task
+                ),
+            },
+        };
+        if image.is_some() {
+            anyhow::ensure!((1..=d).contains(&s), "--state-dims {s}: must be between 1 and the {d} observation features");
+        } else {
+            anyhow::ensure!(
+                (1..d).contains(&s),
+                "--state-dims {s}: must leave at least one of the {d} observation features for observation.environment_state (LeRobot's diffusion policy needs a camera or the environment state)"
+            );
+        }
+        let cameras: Vec<String> = image.map_or(Vec::new(), |i| i.cameras.iter().map(|c| lerobot_camera_key(c)).collect());
+        for (i, c) in cameras.iter().enumerate() {
+            anyhow::ensure!(
+                !cameras[..i].contains(c) && c != STATE_KEY && c != ENV_STATE_KEY && c != ACTION_KEY,
+                "policy.image.cameras: two cameras, or a camera and a state feature, become the same LeRobot key `{c}`"
+            );
+        }
+        anyhow::ensure!(!out.exists(), "{} already exists; export writes a new folder", out.display());
+        let sc = &p.scheduler;
+        anyhow::ensure!(sc.eta == 0.0, "policy.scheduler.eta = {}: LeRobot's DDIM runs with eta 0", sc.eta);
         anyhow::ensure!(
-            (1..d).contains(&s),
-            "--state-dims {s}: must leave at least one of the {d} observation features for observation.environment_state (LeRobot's diffusion policy needs a camera or the environment state)"
+            sc.set_alpha_to_one && sc.steps_offset == 0,
+            "policy.scheduler: LeRobot's schedulers use set_alpha_to_one = true and steps_offset = 0"
         );
+        Ok(Self { state_dims: s, env_dims: d - s, cameras })
     }
-    let cameras: Vec<String> = image.map_or(Vec::new(), |i| i.cameras.iter().map(|c| lerobot_camera_key(c)).collect());
-    for (i, c) in cameras.iter().enumerate() {
-        anyhow::ensure!(
-            !cameras[..i].contains(c) && c != STATE_KEY && c != ENV_STATE_KEY && c != ACTION_KEY,
-            "policy.image.cameras: two cameras, or a camera and a state feature, become the same LeRobot key `{c}`"
-        );
-    }
-    anyhow::ensure!(!out.exists(), "{} already exists; export writes a new folder", out.display());
-    let sc = &p.scheduler;
-    anyhow::ensure!(sc.eta == 0.0, "policy.scheduler.eta = {}: LeRobot's DDIM runs with eta 0", sc.eta);
-    anyhow::ensure!(
-        sc.set_alpha_to_one && sc.steps_offset == 0,
-        "policy.scheduler: LeRobot's schedulers use set_alpha_to_one = true and steps_offset = 0"
-    );
+}
 
-    let (obs_min, obs_max) = min_max(policy, "obs", d)?;
-    let (act_min, act_max) = min_max(policy, "action", policy.action_dim)?;
-    let env = d - s;
+/// The policy's weights under LeRobot's names, with the observation columns of the FiLM weights
+/// permuted into LeRobot's condition order.
+fn lerobot_weights(policy: &Policy, layout: &Layout) -> anyhow::Result<Vec<(String, Tensor)>> {
+    let (p, image, d, env) = (&policy.cfg, policy.image_config(), policy.obs_dim, layout.env_dims);
     let to = p.n_obs_steps;
-
-    // The weights, renamed and with the observation columns of the FiLM weights permuted.
     let dsed = p.unet.diffusion_step_embed_dim;
     let cols = Tensor::from_slice(&condition_columns(dsed, to, d, env, image.map_or(0, |i| i.feature_dim() as usize), image.is_some_and(|i| i.images_first)));
     let mut weights: Vec<(String, Tensor)> = Vec::new();
@@ -182,25 +209,40 @@ pub fn export_lerobot(policy: &Policy, run: &ExportRun, out: &Path, opts: &Expor
         }
     }
 
-    let shape = image.map(|i| i.encoder.image_shape.to_vec());
-    let features = |withaction: bool| {
-        let mut f = vec![(STATE_KEY.to_string(), json!({"type": "STATE", "shape": [s]}))];
-        f.extend(cameras.iter().map(|c| (c.clone(), json!({"type": "VISUAL", "shape": shape}))));
-        if env > 0 {
-            f.push((ENV_STATE_KEY.to_string(), json!({"type": "ENV", "shape": [env]})));
-        }
-        if withaction {
-            f.push((ACTION_KEY.to_string(), json!({"type": "ACTION", "shape": [policy.action_dim]})));
-        }
-        f
-    };
-    // In the fixture's order; ENV only where there is an environment state.
+    Ok(weights)
+}
+
+/// LeRobot's features: the state, the cameras, the environment state and (`with_action`) the action.
+fn features(policy: &Policy, layout: &Layout, with_action: bool) -> Vec<(String, Value)> {
+    let shape = policy.image_config().map(|i| i.encoder.image_shape.to_vec());
+    let mut f = vec![(STATE_KEY.to_string(), json!({"type": "STATE", "shape": [layout.state_dims]}))];
+    f.extend(layout.cameras.iter().map(|c| (c.clone(), json!({"type": "VISUAL", "shape": shape}))));
+    if layout.env_dims > 0 {
+        f.push((ENV_STATE_KEY.to_string(), json!({"type": "ENV", "shape": [layout.env_dims]})));
+    }
+    if with_action {
+        f.push((ACTION_KEY.to_string(), json!({"type": "ACTION", "shape": [policy.action_dim]})));
+    }
+    f
+}
+
+/// The normalization mode of each feature type, in the fixture's order; ENV only where there
+/// is an environment state.
+fn norm_map(layout: &Layout) -> Value {
     let mut modes = vec![("VISUAL", json!("MEAN_STD")), ("STATE", json!("MIN_MAX"))];
-    if env > 0 {
+    if layout.env_dims > 0 {
         modes.push(("ENV", json!("MIN_MAX")));
     }
     modes.push(("ACTION", json!("MIN_MAX")));
-    let norm_map = ordered_value(&modes);
+    ordered_value(&modes)
+}
+
+/// The processors' statistics: our min/max per feature, and mean = std = 0.5 for the cameras
+/// (our images are in [0, 1] and the encoder maps them to [-1, 1] itself).
+fn lerobot_stats(policy: &Policy, layout: &Layout) -> anyhow::Result<Vec<(String, Tensor)>> {
+    let (image, env) = (policy.image_config(), layout.env_dims);
+    let (obs_min, obs_max) = min_max(policy, "obs", policy.obs_dim)?;
+    let (act_min, act_max) = min_max(policy, "action", policy.action_dim)?;
     let mut stats: Vec<(String, Tensor)> = vec![
         (format!("{ACTION_KEY}.max"), Tensor::from_slice(&act_max)),
         (format!("{ACTION_KEY}.min"), Tensor::from_slice(&act_min)),
@@ -213,20 +255,27 @@ pub fn export_lerobot(policy: &Policy, run: &ExportRun, out: &Path, opts: &Expor
     }
     if let Some(img) = image {
         let half = Tensor::f_full([img.encoder.image_shape[0], 1, 1], 0.5, (tch::Kind::Float, tch::Device::Cpu))?;
-        for c in &cameras {
+        for c in &layout.cameras {
             stats.push((format!("{c}.mean"), half.shallow_clone()));
             stats.push((format!("{c}.std"), half.shallow_clone()));
         }
     }
     stats.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(stats)
+}
+
+/// LeRobot's `config.json` for the policy and its training run.
+fn config_json(policy: &Policy, run: &ExportRun, layout: &Layout, norm_map: &Value) -> String {
+    let (p, image) = (&policy.cfg, policy.image_config());
+    let (sc, to, dsed) = (&p.scheduler, p.n_obs_steps, p.unet.diffusion_step_embed_dim);
     let enc = image.map(|i| (&i.encoder, i.separate_encoder_per_camera));
 
-    let config = ordered(&[
+    ordered(&[
         // The policy type, which lerobot's `PreTrainedConfig.from_pretrained` needs (its
         // `save_pretrained` writes it first; the fixture's config.json lacks it).
         ("type", json!("diffusion")),
         ("n_obs_steps", json!(to)),
-        ("input_features", ordered_value(&borrowed(&features(false)))),
+        ("input_features", ordered_value(&borrowed(&features(policy, layout, false)))),
         ("output_features", json!({ACTION_KEY: {"type": "ACTION", "shape": [policy.action_dim]}})),
         ("device", json!("cpu")),
         ("use_amp", json!(false)),
@@ -275,7 +324,11 @@ pub fn export_lerobot(policy: &Policy, run: &ExportRun, out: &Path, opts: &Expor
         ("optimizer_weight_decay", json!(run.weight_decay)),
         ("scheduler_name", json!("cosine")),
         ("scheduler_warmup_steps", json!(run.lr_warmup_steps)),
-    ]);
+    ])
+}
+
+/// The pre- and postprocessor pipelines (`policy_preprocessor.json`, `policy_postprocessor.json`).
+fn processor_files(policy: &Policy, layout: &Layout, norm_map: &Value) -> (String, String) {
     let normalizer_step = |registry: &str, feats: Value, file: &str| {
         ordered_value(&[
             ("registry_name", json!(registry)),
@@ -292,7 +345,7 @@ pub fn export_lerobot(policy: &Policy, run: &ExportRun, out: &Path, opts: &Expor
                 json!({"registry_name": "rename_observations_processor", "config": {"rename_map": {}}}),
                 json!({"registry_name": "to_batch_processor", "config": {}}),
                 device_step.clone(),
-                normalizer_step("normalizer_processor", ordered_value(&borrowed(&features(true))), PRE_STATS_FILE),
+                normalizer_step("normalizer_processor", ordered_value(&borrowed(&features(policy, layout, true))), PRE_STATS_FILE),
             ]),
         ),
     ]);
@@ -307,6 +360,11 @@ pub fn export_lerobot(policy: &Policy, run: &ExportRun, out: &Path, opts: &Expor
         ),
     ]);
 
+    (pre, post)
+}
+
+/// Writes the folder `out` whole or not at all: into a sibling temporary folder, renamed into place.
+fn write_folder(out: &Path, texts: &[(&str, String)], tensors: &[(&str, &Vec<(String, Tensor)>)]) -> anyhow::Result<()> {
     let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
     let name = out.file_name().with_context(|| format!("{}: not a folder name", out.display()))?.to_string_lossy();
@@ -314,19 +372,19 @@ pub fn export_lerobot(policy: &Policy, run: &ExportRun, out: &Path, opts: &Expor
     let write = || -> anyhow::Result<()> {
         std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
         let text = |path: PathBuf, body: String| std::fs::write(&path, body).with_context(|| format!("cannot write {}", path.display()));
-        text(tmp.join(CONFIG_FILE), config.clone())?;
-        text(tmp.join("policy_preprocessor.json"), pre.clone())?;
-        text(tmp.join("policy_postprocessor.json"), post.clone())?;
-        save_safetensors_atomic(tmp.join(MODEL_FILE), &weights)?;
-        save_safetensors_atomic(tmp.join(PRE_STATS_FILE), &stats)?;
-        save_safetensors_atomic(tmp.join(POST_STATS_FILE), &stats)?;
+        for (file, body) in texts {
+            text(tmp.join(file), body.clone())?;
+        }
+        for (file, named) in tensors {
+            save_safetensors_atomic(tmp.join(file), named)?;
+        }
         std::fs::rename(&tmp, out).with_context(|| format!("cannot move {} to {}", tmp.display(), out.display()))
     };
     if let Err(e) = write() {
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);
     }
-    Ok(ExportSummary { dir: out.to_path_buf(), state_dims: s, env_dims: env, cameras, tensors: weights.len() })
+    Ok(())
 }
 
 /// For each column of LeRobot's FiLM condition, the column of ours it reads (see the
