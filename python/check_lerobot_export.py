@@ -7,7 +7,7 @@ Each DIR holds `pretrained_model/` (the export) and `io.safetensors`: the raw ob
 (B, horizon, action_dim) and `expected.actions`, what diffpolicy computed from them. The
 `lerobot_export` tests write such folders when `DIFFPOLICY_EXPORT_DUMP=ROOT` is set:
 
-    DIFFPOLICY_EXPORT_DUMP=/tmp/exports cargo test -p diffpolicy --test training lerobot_export
+    DIFFPOLICY_EXPORT_DUMP=/tmp/exports cargo test -p diffpolicy --test lerobot_export
     ~/.cache/lerobot-venv/bin/python python/check_lerobot_export.py /tmp/exports/*
 
 Needs lerobot (0.4.4 was used) in its own venv: it pins its own torch. The policy is loaded with

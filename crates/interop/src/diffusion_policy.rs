@@ -50,13 +50,13 @@ pub fn python_interpreter() -> PathBuf {
 pub fn convert_ckpt(ckpt: &Path, out_dir: &Path) -> Result<(), InteropError> {
     let io = |op: &'static str, path: &Path| {
         let path = path.to_path_buf();
-        move |source| InteropError::Io { op, path, source }
+        move |source| InteropError::Io(crate::atomic::FileError { op, path, source })
     };
-    std::fs::create_dir_all(out_dir).map_err(io("creating", out_dir))?;
+    std::fs::create_dir_all(out_dir).map_err(io("create", out_dir))?;
     let script = out_dir.join("convert_dp_ckpt.py");
-    std::fs::write(&script, CONVERTER_SCRIPT).map_err(io("writing", &script))?;
+    std::fs::write(&script, CONVERTER_SCRIPT).map_err(io("write", &script))?;
     let python = python_interpreter();
-    let out = std::process::Command::new(&python).arg(&script).arg(ckpt).arg(out_dir).output().map_err(io("running the converter with", &python))?;
+    let out = std::process::Command::new(&python).arg(&script).arg(ckpt).arg(out_dir).output().map_err(io("run the converter with", &python))?;
     if !out.status.success() {
         return Err(InteropError::Format {
             path: ckpt.to_path_buf(),
@@ -248,7 +248,7 @@ impl DpLowdimPolicy {
     /// Loads `dir/{config.json, model.safetensors}` as written by the converter.
     pub fn load_converted(dir: &Path, device: Device) -> Result<Self, InteropError> {
         let cfg_path = dir.join("config.json");
-        let text = std::fs::read_to_string(&cfg_path).map_err(|source| InteropError::Io { op: "reading", path: cfg_path.clone(), source })?;
+        let text = crate::atomic::read_to_string(&cfg_path)?;
         let cfg: Value =
             serde_json::from_str(&text).map_err(|e| InteropError::Format { path: cfg_path.clone(), msg: format!("not valid JSON: {e}") })?;
         let config = DpLowdimConfig::from_json(&cfg, &cfg_path)?;

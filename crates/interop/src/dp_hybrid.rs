@@ -278,7 +278,7 @@ impl DpHybridPolicy {
     /// diffusion_policy's names), an image normalizer other than the range one, or I/O errors.
     pub fn load_converted(dir: &Path, device: Device) -> Result<Self, InteropError> {
         let cfg_path = dir.join("config.json");
-        let text = std::fs::read_to_string(&cfg_path).map_err(|source| InteropError::Io { op: "reading", path: cfg_path.clone(), source })?;
+        let text = crate::atomic::read_to_string(&cfg_path)?;
         let config = DpHybridConfig::from_json(&text, &cfg_path)?;
         let model_path = dir.join("model.safetensors");
         let weights = read_safetensors(&model_path)?;

@@ -37,16 +37,8 @@ pub use predict::{predict_file, predict_tensors, CheckpointFormat, PredictOption
 #[derive(Debug, thiserror::Error)]
 pub enum InteropError {
     /// A file could not be read or written.
-    #[error("{op} {path}")]
-    Io {
-        /// What was being done.
-        op: &'static str,
-        /// The file.
-        path: PathBuf,
-        /// The OS error.
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::atomic::FileError),
     /// A file is not what it should be (bad JSON, a missing processor step, …).
     #[error("{path}: {msg}")]
     Format {

@@ -104,6 +104,10 @@ impl LoadedPolicy {
     /// chunk to predict.
     pub fn load(path: &Path, device: Device, num_inference_steps: Option<usize>) -> Result<Self, InteropError> {
         let format = CheckpointFormat::detect(path)?;
+        // Building a network draws its initial weights (then overwritten) from libtorch's global
+        // generator: hold the lock so that a seeded run elsewhere in the process keeps its stream.
+        // Our own checkpoints take it in `checkpoint::load_policy`.
+        let _rng = (format != CheckpointFormat::Diffpolicy).then(crate::torch_rng_lock);
         let (inner, spec) = match format {
             CheckpointFormat::LeRobot => {
                 let p = LeRobotDiffusion::load(path, device)?;
@@ -240,7 +244,7 @@ impl LoadedPolicy {
 /// A converted diffusion_policy checkpoint, low-dim or hybrid image (by its cfg's `_target_`).
 fn dp_converted(dir: &Path, format: CheckpointFormat, device: Device, num_inference_steps: Option<usize>) -> Result<LoadedPolicy, InteropError> {
     let cfg_path = dir.join("config.json");
-    let text = std::fs::read_to_string(&cfg_path).map_err(|source| InteropError::Io { op: "reading", path: cfg_path.clone(), source })?;
+    let text = crate::atomic::read_to_string(&cfg_path)?;
     let cfg: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| InteropError::Format { path: cfg_path.clone(), msg: format!("not valid JSON: {e}") })?;
     if is_hybrid_cfg(&cfg) {

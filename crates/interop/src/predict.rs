@@ -96,7 +96,7 @@ impl CheckpointFormat {
         }
         let cfg = path.join(CONFIG_FILE);
         if path.is_dir() && cfg.is_file() && path.join(MODEL_FILE).is_file() {
-            let text = std::fs::read_to_string(&cfg).map_err(|source| InteropError::Io { op: "reading", path: cfg.clone(), source })?;
+            let text = crate::atomic::read_to_string(&cfg)?;
             let v: serde_json::Value =
                 serde_json::from_str(&text).map_err(|e| InteropError::Format { path: cfg.clone(), msg: format!("not valid JSON: {e}") })?;
             return Ok(if v.get("policy").is_some_and(serde_json::Value::is_object) { Self::DiffusionPolicyConverted } else { Self::LeRobot });

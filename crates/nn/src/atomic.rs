@@ -1,14 +1,15 @@
 //! Files written whole or not at all: the bytes go to a temporary file in the same folder, which
 //! is fsynced and renamed over the target (then the folder is fsynced, where the OS allows), so a
 //! crash leaves either the old file or the complete new one. Checkpoints, safetensors outputs,
-//! eval.json and every report go through [`write_atomic`].
+//! eval.json and every report go through [`write_atomic`]. [`FileError`] is the one I/O error.
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// A failed atomic write: what was being done, to which file.
+/// A failed file operation: what was being done (`read`, `write`, `rename into place`, …), to
+/// which file. Every crate's I/O errors carry one, so a message always names the file.
 #[derive(Debug, thiserror::Error)]
 #[error("cannot {op} {path}")]
-pub struct AtomicWriteError {
+pub struct FileError {
     pub op: &'static str,
     pub path: PathBuf,
     #[source]
@@ -17,10 +18,10 @@ pub struct AtomicWriteError {
 
 /// Writes `bytes` to `path` atomically; on error the temporary file is removed and `path` is
 /// untouched. The folder must exist ([`create_parent`] makes it).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), AtomicWriteError> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FileError> {
     let fail = |op: &'static str, p: &Path| {
         let path = p.to_path_buf();
-        move |source| AtomicWriteError { op, path, source }
+        move |source| FileError { op, path, source }
     };
     let file_name = path.file_name().ok_or_else(|| {
         fail("write", path)(std::io::Error::new(std::io::ErrorKind::InvalidInput, "the path has no file name"))
@@ -33,7 +34,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), AtomicWriteError> {
     tmp_name.push(file_name);
     tmp_name.push(format!(".tmp.{}", std::process::id()));
     let tmp = dir.join(tmp_name);
-    let write = || -> Result<(), AtomicWriteError> {
+    let write = || -> Result<(), FileError> {
         let mut f = std::fs::File::create(&tmp).map_err(fail("create", &tmp))?;
         f.write_all(bytes).map_err(fail("write", &tmp))?;
         f.sync_all().map_err(fail("sync", &tmp))?;
@@ -51,11 +52,21 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), AtomicWriteError> {
     Ok(())
 }
 
+/// Reads a text file, naming it on failure.
+pub fn read_to_string(path: &Path) -> Result<String, FileError> {
+    std::fs::read_to_string(path).map_err(|source| FileError { op: "read", path: path.to_path_buf(), source })
+}
+
+/// Reads a file's bytes, naming it on failure.
+pub fn read(path: &Path) -> Result<Vec<u8>, FileError> {
+    std::fs::read(path).map_err(|source| FileError { op: "read", path: path.to_path_buf(), source })
+}
+
 /// Creates the folder `path` goes in, if it is missing.
-pub fn create_parent(path: &Path) -> Result<(), AtomicWriteError> {
+pub fn create_parent(path: &Path) -> Result<(), FileError> {
     match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => {
-            std::fs::create_dir_all(d).map_err(|source| AtomicWriteError { op: "create the folder of", path: path.to_path_buf(), source })
+            std::fs::create_dir_all(d).map_err(|source| FileError { op: "create the folder of", path: path.to_path_buf(), source })
         }
         _ => Ok(()),
     }

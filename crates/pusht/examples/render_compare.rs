@@ -2,6 +2,7 @@
 //! rounding variant (the defaults are `BlockAgentWalls` + `Simd`, the only bit-exact pair).
 //!
 //! `cargo run --release -p diffpolicy-pusht --example render_compare`
+use diffpolicy_pusht::render::{pixel_diff, PixelDiff};
 use diffpolicy_pusht::render::{DrawOrder, Renderer, VerticalRounding, OBS_BYTES};
 use safetensors::SafeTensors;
 
@@ -15,21 +16,6 @@ fn load_png(name: &str) -> Vec<u8> {
         .into_raw()
 }
 
-/// (MAD, max abs difference, differing pixels).
-fn stats(a: &[u8], b: &[u8]) -> (f64, u8, usize) {
-    let (mut sum, mut mx, mut npx) = (0u64, 0u8, 0usize);
-    for (pa, pb) in a.chunks_exact(3).zip(b.chunks_exact(3)) {
-        let mut diff = false;
-        for k in 0..3 {
-            let d = pa[k].abs_diff(pb[k]);
-            sum += d as u64;
-            mx = mx.max(d);
-            diff |= d != 0;
-        }
-        npx += diff as usize;
-    }
-    (sum as f64 / a.len() as f64, mx, npx)
-}
 
 fn f64s(t: &safetensors::tensor::TensorView<'_>) -> Vec<f64> {
     t.data()
@@ -50,11 +36,11 @@ fn main() {
     for order in [DrawOrder::BlockAgentWalls, DrawOrder::WallsAgentBlock] {
         for rounding in [VerticalRounding::Simd, VerticalRounding::Scalar] {
             let mut r = Renderer::with_options(order, rounding);
-            let (m, mx, n) = stats(r.render_512(&seed3).data(), &ref512);
+            let PixelDiff { mad: m, max: mx, pixels: n } = pixel_diff(r.render_512(&seed3).data(), &ref512);
             let mut o96 = vec![0u8; OBS_BYTES];
             r.resize_512_to_96(&ref512, &mut o96);
-            let (rm, rmx, rn) = stats(&o96, &ref96);
-            let (om, omx, on) = stats(&r.render_obs_96(&seed3), &ref96);
+            let PixelDiff { mad: rm, max: rmx, pixels: rn } = pixel_diff(&o96, &ref96);
+            let PixelDiff { mad: om, max: omx, pixels: on } = pixel_diff(&r.render_obs_96(&seed3), &ref96);
             println!(
                 "{order:?}/{rounding:?}: sample512 MAD {m:.5} max {mx} px {n} | resize(ref512) MAD {rm:.5} max {rmx} px {rn} | sample96 MAD {om:.5} max {omx} px {on}"
             );
@@ -75,7 +61,7 @@ fn main() {
                         sv[5 * k + 3],
                         sv[5 * k + 4],
                     ];
-                    let (m, mx, _) = stats(
+                    let PixelDiff { mad: m, max: mx, .. } = pixel_diff(
                         &r.render_obs_96(&s),
                         &frames.data()[j * OBS_BYTES..(j + 1) * OBS_BYTES],
                     );

@@ -9,6 +9,7 @@
 //! Besides the targets, each test asserts a regression guard near the measured level (the sample
 //! frames are bit-exact; the remaining differences elsewhere are single 96-px pixels where the
 //! reference also draws Chipmunk's collision points, which a 5-d state cannot reproduce).
+use diffpolicy_pusht::render::{pixel_diff, PixelDiff};
 use diffpolicy_pusht::render::{Renderer, OBS_BYTES};
 use diffpolicy_replay_buffer::ReplayBuffer;
 use safetensors::SafeTensors;
@@ -27,24 +28,6 @@ fn load_png(name: &str) -> Vec<u8> {
         .into_raw()
 }
 
-/// (MAD, max abs difference, number of differing pixels).
-fn diff(a: &[u8], b: &[u8]) -> (f64, u8, usize) {
-    assert_eq!(a.len(), b.len());
-    let mut sum = 0u64;
-    let mut mx = 0u8;
-    let mut n = 0;
-    for (pa, pb) in a.chunks_exact(3).zip(b.chunks_exact(3)) {
-        let mut any = false;
-        for k in 0..3 {
-            let d = pa[k].abs_diff(pb[k]);
-            sum += d as u64;
-            mx = mx.max(d);
-            any |= d != 0;
-        }
-        n += any as usize;
-    }
-    (sum as f64 / a.len() as f64, mx, n)
-}
 
 fn f64s(t: &safetensors::tensor::TensorView<'_>) -> Vec<f64> {
     t.data()
@@ -84,7 +67,7 @@ fn seed3_state_is_the_datasets_episode_3_start() {
 fn sample_frame_512_matches() {
     let mut r = Renderer::new();
     let img = r.render_512(&seed3_state()).data().to_vec();
-    let (mad, mx, n) = diff(&img, &load_png("sample_frame_512.png"));
+    let PixelDiff { mad, max: mx, pixels: n } = pixel_diff(&img, &load_png("sample_frame_512.png"));
     println!("sample_frame_512: MAD {mad:.6} max {mx} differing pixels {n}");
     assert!(mad < TARGET_MAD, "MAD {mad}");
     assert!(mad < HOPED_MAD, "MAD {mad}");
@@ -98,10 +81,10 @@ fn sample_frame_96_matches() {
     let mut out = vec![0u8; OBS_BYTES];
     r.resize_512_to_96(&load_png("sample_frame_512.png"), &mut out);
     let ref96 = load_png("sample_frame_96.png");
-    let (rmad, rmx, rn) = diff(&out, &ref96);
+    let PixelDiff { mad: rmad, max: rmx, pixels: rn } = pixel_diff(&out, &ref96);
     println!("resize(sample_512) vs sample_96: MAD {rmad:.6} max {rmx} differing pixels {rn}");
     let obs = r.render_obs_96(&seed3_state());
-    let (mad, mx, n) = diff(&obs, &ref96);
+    let PixelDiff { mad, max: mx, pixels: n } = pixel_diff(&obs, &ref96);
     println!("render_obs_96(seed 3) vs sample_96: MAD {mad:.6} max {mx} differing pixels {n}");
     assert!(rmad < HOPED_MAD && mad < HOPED_MAD);
     assert_eq!(
@@ -137,7 +120,7 @@ fn fixture_frames_match() {
                 states[5 * k + 4],
             ];
             let obs = r.render_obs_96(&s);
-            let (mad, mx, _) = diff(&obs, &frames.data()[j * OBS_BYTES..(j + 1) * OBS_BYTES]);
+            let PixelDiff { mad, max: mx, .. } = pixel_diff(&obs, &frames.data()[j * OBS_BYTES..(j + 1) * OBS_BYTES]);
             total += mad;
             worst = worst.max(mad);
             exact += (mx == 0) as usize;
@@ -167,7 +150,7 @@ fn dataset_frames_match() {
     for i in 0..n {
         let s: [f64; 5] = std::array::from_fn(|k| states[5 * i + k] as f64);
         r.render_obs_96_into(&s, &mut obs);
-        let (mad, mx, _) = diff(&obs, &imgs[i * OBS_BYTES..(i + 1) * OBS_BYTES]);
+        let PixelDiff { mad, max: mx, .. } = pixel_diff(&obs, &imgs[i * OBS_BYTES..(i + 1) * OBS_BYTES]);
         total += mad;
         if mad > worst.0 {
             worst = (mad, i);

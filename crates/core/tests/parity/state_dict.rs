@@ -134,7 +134,7 @@ fn missing_and_corrupt_files_name_the_file() -> R<()> {
     let dir = tempfile::tempdir()?;
     let missing = dir.path().join("nope.safetensors");
     let err = read_safetensors(&missing).unwrap_err();
-    assert!(matches!(err, StateDictError::Io { .. }), "{err:?}");
+    assert!(matches!(err, StateDictError::Io(_)), "{err:?}");
     assert!(err.to_string().contains("nope.safetensors"), "{err}");
 
     let corrupt = dir.path().join("corrupt.safetensors");
@@ -154,6 +154,6 @@ fn missing_and_corrupt_files_name_the_file() -> R<()> {
 
     // Saving into a folder that does not exist fails with the path, and leaves nothing.
     let err = save_safetensors_atomic(dir.path().join("no_dir").join("x.safetensors"), &[("w", Tensor::ones([1], (Kind::Float, Device::Cpu)))]).unwrap_err();
-    assert!(matches!(err, StateDictError::Io { .. }) && err.to_string().contains("no_dir"), "{err}");
+    assert!(matches!(err, StateDictError::Io(_)) && err.to_string().contains("no_dir"), "{err}");
     Ok(())
 }

@@ -209,7 +209,7 @@ impl LeRobotConfig {
     /// Reads `dir/config.json`.
     pub fn from_dir(dir: &Path) -> Result<Self, InteropError> {
         let path = dir.join(CONFIG_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|source| InteropError::Io { op: "reading", path: path.clone(), source })?;
+        let text = crate::atomic::read_to_string(&path)?;
         Self::from_json(&text, &path)
     }
 

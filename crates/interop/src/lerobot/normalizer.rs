@@ -154,12 +154,12 @@ pub(super) fn read_processor(dir: &Path, pipeline: &str, registry: &str) -> Resu
         let suffix = format!("_{registry}.safetensors");
         let prefix = format!("{pipeline}_step_");
         let found = std::fs::read_dir(dir)
-            .map_err(|source| InteropError::Io { op: "listing", path: dir.to_path_buf(), source })?
+            .map_err(|source| InteropError::Io(crate::atomic::FileError { op: "list", path: dir.to_path_buf(), source }))?
             .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
             .find(|n| n.starts_with(&prefix) && n.ends_with(&suffix));
         return Ok(found.map(|n| ProcessorStep { eps: 1e-8, norm_map: None, features: None, state_file: dir.join(n), rename_map: BTreeMap::new() }));
     }
-    let text = std::fs::read_to_string(&json_path).map_err(|source| InteropError::Io { op: "reading", path: json_path.clone(), source })?;
+    let text = crate::atomic::read_to_string(&json_path)?;
     let v: Value = serde_json::from_str(&text).map_err(|e| format(format!("not valid JSON: {e}")))?;
     let steps = v.get("steps").and_then(Value::as_array).ok_or_else(|| format("no `steps` list".into()))?;
     let mut rename_map = BTreeMap::new();

@@ -14,16 +14,8 @@ use tch::{Device, Kind, Tensor};
 #[derive(Debug, thiserror::Error)]
 pub enum StateDictError {
     /// The file could not be read or written.
-    #[error("{op} {path}")]
-    Io {
-        /// What was being done ("reading", "writing", …).
-        op: &'static str,
-        /// The file.
-        path: PathBuf,
-        /// The OS error.
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::atomic::FileError),
     /// The file is not a valid safetensors file (or holds an unsupported dtype).
     #[error("{path} is not a readable safetensors file: {msg}")]
     Format {
@@ -71,7 +63,7 @@ fn mismatch_message(prefix: &str, missing: &[String], unexpected: &[String], sha
 /// Reads every tensor of a safetensors file into a sorted map (tensors on the CPU).
 pub fn read_safetensors(path: impl AsRef<Path>) -> Result<BTreeMap<String, Tensor>, StateDictError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| StateDictError::Io { op: "reading", path: path.to_path_buf(), source })?;
+    let bytes = crate::atomic::read(path)?;
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| StateDictError::Format { path: path.to_path_buf(), msg: e.to_string() })?;
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
@@ -143,7 +135,7 @@ pub fn save_safetensors_atomic<S: AsRef<str>, T: AsRef<Tensor>>(path: impl AsRef
         .collect::<Result<_, tch::TchError>>()?;
     let views: Vec<(&str, &Tensor)> = cpu.iter().map(|(n, t)| (*n, t)).collect();
     let bytes = serialize(&views).map_err(|msg| StateDictError::Format { path: path.to_path_buf(), msg })?;
-    crate::atomic::write_atomic(path, &bytes).map_err(|e| StateDictError::Io { op: e.op, path: e.path, source: e.source })
+    Ok(crate::atomic::write_atomic(path, &bytes)?)
 }
 
 /// A byte view of a contiguous CPU tensor for the safetensors serializer.

@@ -153,7 +153,7 @@ impl Checkpoint {
 
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let io = |e: crate::atomic::AtomicWriteError| CheckpointError::Io { path: path.display().to_string(), source: e.source };
+    let io = |e: crate::atomic::FileError| CheckpointError::Io { path: path.display().to_string(), source: e.source };
     crate::atomic::create_parent(path).map_err(io)?;
     crate::atomic::write_atomic(path, bytes).map_err(io)
 }

@@ -116,8 +116,7 @@ impl ConsistencyPolicy {
         device: Device,
     ) -> anyhow::Result<Self> {
         cfg.validate()?;
-        anyhow::ensure!(obs_dim >= 1 && action_dim >= 1, "obs_dim and action_dim must be >= 1");
-        normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
+        super::model::check_data_dims(obs_dim, action_dim, &normalizer)?;
         let unet = ConditionalUnet1DConfig { stop_time_cond: true, ..cfg.windows.unet_with_dims(&cfg.unet, obs_dim, action_dim) };
         let cfg = ConsistencyConfig { unet, ..cfg.clone() };
         let karras = Karras::new(&cfg.karras)?;
@@ -304,12 +303,7 @@ impl ConsistencyPolicy {
 
 impl PolicyModel for ConsistencyPolicy {
     super::model::weights_in_fields!();
-    fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
-        ConsistencyPolicy::compute_loss(self, obs, action)
-    }
-    fn predict_action(&self, obs: &Tensor, _images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
-        ConsistencyPolicy::predict_action(self, obs, steps, noise)
-    }
+    super::model::without_images!(ConsistencyPolicy);
     fn set_training(&mut self, on: bool) {
         ConsistencyPolicy::set_training(self, on)
     }

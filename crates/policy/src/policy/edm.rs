@@ -155,8 +155,7 @@ impl EdmPolicy {
     /// these widths, or a U-Net that cannot be built.
     pub fn new(cfg: &EdmConfig, obs_dim: usize, action_dim: usize, normalizer: LinearNormalizer, device: Device) -> anyhow::Result<Self> {
         cfg.validate()?;
-        anyhow::ensure!(obs_dim >= 1 && action_dim >= 1, "obs_dim and action_dim must be >= 1");
-        normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
+        super::model::check_data_dims(obs_dim, action_dim, &normalizer)?;
         let cfg = EdmConfig { unet: cfg.windows.unet_with_dims(&cfg.unet, obs_dim, action_dim), ..cfg.clone() };
         let vs = VarStore::new(device);
         let net = ConditionalUnet1D::new(&(vs.root() / "model"), &cfg.unet)?;
@@ -381,12 +380,7 @@ pub(crate) mod tests {
 
 impl PolicyModel for EdmPolicy {
     super::model::weights_in_fields!();
-    fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
-        EdmPolicy::compute_loss(self, obs, action)
-    }
-    fn predict_action(&self, obs: &Tensor, _images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
-        EdmPolicy::predict_action(self, obs, steps, noise)
-    }
+    super::model::without_images!(EdmPolicy);
     fn set_training(&mut self, on: bool) {
         EdmPolicy::set_training(self, on)
     }

@@ -131,8 +131,7 @@ impl IbcPolicy {
         device: Device,
     ) -> anyhow::Result<Self> {
         cfg.validate()?;
-        anyhow::ensure!(obs_dim >= 1 && action_dim >= 1, "obs_dim and action_dim must be ≥ 1");
-        normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
+        super::model::check_data_dims(obs_dim, action_dim, &normalizer)?;
         let vs = VarStore::new(device);
         let input = (obs_dim * cfg.n_obs_steps + action_dim * cfg.n_action_steps) as i64;
         let hid = cfg.hidden_dim as i64;
@@ -308,12 +307,7 @@ impl IbcPolicy {
 
 impl PolicyModel for IbcPolicy {
     super::model::weights_in_fields!();
-    fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
-        IbcPolicy::compute_loss(self, obs, action)
-    }
-    fn predict_action(&self, obs: &Tensor, _images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
-        IbcPolicy::predict_action(self, obs, steps, noise)
-    }
+    super::model::without_images!(IbcPolicy);
     fn set_training(&mut self, on: bool) {
         IbcPolicy::set_training(self, on)
     }

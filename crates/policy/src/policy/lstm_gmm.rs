@@ -293,8 +293,7 @@ impl LstmGmmPolicy {
         device: Device,
     ) -> anyhow::Result<Self> {
         cfg.validate()?;
-        anyhow::ensure!(obs_dim >= 1 && action_dim >= 1, "obs_dim and action_dim must be ≥ 1");
-        normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
+        super::model::check_data_dims(obs_dim, action_dim, &normalizer)?;
         let vs = VarStore::new(device);
         let root = vs.root() / "nets" / "policy" / "nets";
         let (h, k, da) = (cfg.rnn_hidden_dim as i64, cfg.num_modes as i64, action_dim as i64);
@@ -488,12 +487,7 @@ impl LstmGmmPolicy {
 
 impl PolicyModel for LstmGmmPolicy {
     super::model::weights_in_fields!();
-    fn compute_loss(&self, obs: &Tensor, _images: Option<&Tensor>, action: &Tensor) -> anyhow::Result<Tensor> {
-        LstmGmmPolicy::compute_loss(self, obs, action)
-    }
-    fn predict_action(&self, obs: &Tensor, _images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
-        LstmGmmPolicy::predict_action(self, obs, steps, noise)
-    }
+    super::model::without_images!(LstmGmmPolicy);
     fn is_recurrent(&self) -> bool {
         true
     }

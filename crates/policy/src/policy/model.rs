@@ -115,3 +115,32 @@ macro_rules! weights_in_fields {
     };
 }
 pub(crate) use weights_in_fields;
+
+/// The loss and the prediction of a kind that reads no images, through its own
+/// `compute_loss(obs, action)` and `predict_action(obs, steps, noise)`: `impl PolicyModel for X {
+/// without_images!(X); … }` ([`super::Policy`] refuses images for such a kind before the call).
+macro_rules! without_images {
+    ($ty:ty) => {
+        fn compute_loss(&self, obs: &tch::Tensor, _images: Option<&tch::Tensor>, action: &tch::Tensor) -> anyhow::Result<tch::Tensor> {
+            <$ty>::compute_loss(self, obs, action)
+        }
+        fn predict_action(
+            &self,
+            obs: &tch::Tensor,
+            _images: Option<&tch::Tensor>,
+            steps: usize,
+            noise: &mut dyn crate::diffusion::NoiseSource,
+        ) -> anyhow::Result<super::diffusion::ActionChunk> {
+            <$ty>::predict_action(self, obs, steps, noise)
+        }
+    };
+}
+pub(crate) use without_images;
+
+/// What every kind's constructor checks of the data: at least one observation and one action
+/// feature, and a normalizer fitted to those widths.
+pub fn check_data_dims(obs_dim: usize, action_dim: usize, normalizer: &LinearNormalizer) -> anyhow::Result<()> {
+    anyhow::ensure!(obs_dim >= 1 && action_dim >= 1, "obs_dim and action_dim must be >= 1");
+    normalizer.check_dims(&[("obs", obs_dim), ("action", action_dim)])?;
+    Ok(())
+}

@@ -14,6 +14,7 @@
 //! (float32 states) the mean absolute difference is about 0.0007 levels, 69/80 and 14583/17913
 //! frames bit-exact; the rest differ by single pixels where the reference draws Chipmunk's
 //! collision points.
+pub mod diff;
 pub mod error;
 pub mod font;
 pub mod gif;
@@ -24,6 +25,7 @@ pub mod resize;
 pub mod scene;
 
 pub use error::RenderError;
+pub use diff::{pixel_diff, PixelDiff};
 pub use gif::{write_rollout_gif, write_rollout_gif_opts, FrameInfo, GifOptions};
 pub use raster::{Canvas, Rgb};
 pub use renderer::{render_512, render_obs_96, Renderer, OBS_BYTES, OBS_SIZE};

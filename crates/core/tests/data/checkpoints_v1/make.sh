@@ -2,7 +2,7 @@
 # How the checkpoints in this folder were made: by the `diffpolicy` binary of commit 4809b21 (before
 # the crate split and the policy trait of issue #20), two training steps of each policy kind on the
 # obstacle task with tiny networks, then `diffpolicy predict` on a fixed observation window with
-# seed 0. tests/training/checkpoints_v1.rs loads them with the current code and must get the same actions:
+# seed 0. tests/checkpoints_v1.rs loads them with the current code and must get the same actions:
 # a checkpoint written by an older diffpolicy keeps loading and predicting the same.
 #
 #   BIN=path/to/diffpolicy crates/core/tests/data/checkpoints_v1/make.sh

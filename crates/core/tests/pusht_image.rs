@@ -14,7 +14,7 @@ use diffpolicy::policy::checkpoint::Checkpoint;
 use diffpolicy::train::{saved, train, TrainOptions};
 use diffpolicy_replay_buffer::ReplayBuffer;
 
-use crate::common;
+mod common;
 use tch::{Device, Kind, Tensor};
 
 fn zarr() -> std::path::PathBuf {

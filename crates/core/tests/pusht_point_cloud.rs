@@ -11,7 +11,7 @@ use diffpolicy::train::saved;
 use diffpolicy_pusht::point_cloud::{attach_point_clouds, point_cloud, PointCloudConfig};
 use diffpolicy_replay_buffer::{Column, Field, ReplayBuffer, ReplayBufferWriter, WriterOptions};
 
-use crate::common;
+mod common;
 
 /// The first `n` episodes' states and actions of the shared dataset, as a new replay buffer.
 fn slice(dir: &std::path::Path, n: usize) -> std::path::PathBuf {
