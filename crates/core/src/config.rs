@@ -11,8 +11,8 @@ use sha2::Digest;
 
 pub use crate::policy::config::{NoiseNetKind, PolicyConfig, PolicyKind};
 use crate::policy::{Policy, Sampling};
-use crate::train::ema::EmaConfig;
-pub use crate::train::lr_schedule::LrScheduleKind;
+use crate::nn::ema::EmaConfig;
+pub use crate::nn::lr_schedule::LrScheduleKind;
 
 /// Errors from reading, patching or validating a configuration.
 #[derive(Debug, thiserror::Error)]

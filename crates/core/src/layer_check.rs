@@ -109,15 +109,60 @@ fn modules_only_point_down_but_for_the_known_edges() {
         assert!(all.contains_key(&(edge.0.to_string(), edge.1.to_string())), "the scan missed the edge {edge:?}: {all:?}");
     }
     let backward: BTreeMap<(String, String), BTreeSet<String>> =
-        all.into_iter().filter(|((a, b), _)| layer(b).unwrap_or(0) > layer(a).unwrap_or(0)).collect();
+        all.clone().into_iter().filter(|((a, b), _)| layer(b).unwrap_or(0) > layer(a).unwrap_or(0)).collect();
     let known: BTreeSet<(String, String)> = KNOWN_BACKWARD.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect();
     let new: Vec<String> = backward.iter().filter(|(k, _)| !known.contains(*k)).map(|((a, b), f)| format!("{a} -> {b} in {f:?}")).collect();
     assert!(new.is_empty(), "modules reaching up a layer (see this file's table):\n{}", new.join("\n"));
     let gone: Vec<&(String, String)> = known.iter().filter(|k| !backward.contains_key(*k)).collect();
     assert!(gone.is_empty(), "backward edges no longer present: remove them from KNOWN_BACKWARD: {gone:?}");
+    // No cycle within a layer either: the module graph is a DAG.
+    if let Some(cycle) = find_cycle(&all.keys().cloned().collect()) {
+        panic!("an import cycle: {}", cycle.join(" -> "));
+    }
     for ((a, b), files) in &backward {
         println!("known backward edge {a} -> {b}: {files:?}");
     }
+}
+
+/// A cycle of the directed graph `edges` (from, to), as the modules along it, if there is one.
+fn find_cycle(edges: &BTreeSet<(String, String)>) -> Option<Vec<String>> {
+    fn visit(u: &str, edges: &BTreeSet<(String, String)>, state: &mut BTreeMap<String, u8>, path: &mut Vec<String>) -> Option<Vec<String>> {
+        state.insert(u.to_string(), 1);
+        path.push(u.to_string());
+        for (_, v) in edges.iter().filter(|(a, _)| a == u) {
+            match state.get(v) {
+                Some(1) => {
+                    let start = path.iter().position(|m| m == v).unwrap_or(0);
+                    return Some(path[start..].iter().cloned().chain([v.clone()]).collect());
+                }
+                Some(_) => {}
+                None => {
+                    if let Some(c) = visit(v, edges, state, path) {
+                        return Some(c);
+                    }
+                }
+            }
+        }
+        path.pop();
+        state.insert(u.to_string(), 2);
+        None
+    }
+    let mut state = BTreeMap::new();
+    for (u, _) in edges {
+        if !state.contains_key(u) {
+            if let Some(c) = visit(u, edges, &mut state, &mut Vec::new()) {
+                return Some(c);
+            }
+        }
+    }
+    None
+}
+
+#[test]
+fn the_cycle_finder_finds_cycles() {
+    let e = |pairs: &[(&str, &str)]| pairs.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect::<BTreeSet<_>>();
+    assert_eq!(find_cycle(&e(&[("a", "b"), ("b", "c")])), None);
+    assert_eq!(find_cycle(&e(&[("a", "b"), ("b", "c"), ("c", "a")])), Some(vec!["a".into(), "b".into(), "c".into(), "a".into()]));
 }
 
 /// The environment, task and dataset crates stay free of the tensor engine and of this crate.

@@ -1,6 +1,4 @@
 //! Training: the LR schedule, EMA weights, saving and resuming runs, and the loop itself.
-pub mod ema;
-pub mod lr_schedule;
 pub mod metrics;
 pub mod plot;
 pub mod saved;

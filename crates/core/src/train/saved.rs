@@ -11,7 +11,7 @@ use crate::nn::state_dict;
 use crate::policy::Policy;
 use crate::policy::checkpoint::{self, model_weights, Checkpoint, FORMAT};
 use crate::policy::checkpoint::LoopState;
-use crate::train::ema::Ema;
+use crate::nn::ema::Ema;
 use crate::nn::optim::AdamW;
 
 /// Where the loop is: written into each checkpoint beside the tensors.

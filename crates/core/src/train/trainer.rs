@@ -19,8 +19,8 @@ use crate::data::sampler;
 use crate::diffusion::TorchNoise;
 use crate::eval::{evaluate_task, EvalOptions};
 use crate::policy::Policy;
-use crate::train::ema::Ema;
-use crate::train::lr_schedule::LrSchedule;
+use crate::nn::ema::Ema;
+use crate::nn::lr_schedule::LrSchedule;
 use crate::nn::optim::{AdamW, AdamWConfig};
 use crate::train::{metrics, plot, saved};
 

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 
 use diffpolicy::fixtures::{check_close, fixture, tol};
-use diffpolicy::train::ema::{Ema, EmaConfig};
+use diffpolicy::nn::ema::{Ema, EmaConfig};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 

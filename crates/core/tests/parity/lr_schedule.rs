@@ -1,5 +1,5 @@
 //! LR factors against diffusers' `get_scheduler` formulas, evaluated by hand.
-use diffpolicy::train::lr_schedule::{LrSchedule, LrScheduleKind};
+use diffpolicy::nn::lr_schedule::{LrSchedule, LrScheduleKind};
 
 fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= 1e-12

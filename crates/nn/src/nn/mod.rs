@@ -11,7 +11,8 @@
 //!   `DiffusionRgbEncoder`);
 //! - [`pointnet`]: DP3's point-cloud encoder (a PointNet with a state MLP, `DP3Encoder`);
 //! - [`state_dict`]: safetensors reading/writing and name-checked loading into a `VarStore`;
-//! - [`optim`]: AdamW with its moments in tensors we own (so a resumed run is exact).
+//! - [`optim`]: AdamW with its moments in tensors we own (so a resumed run is exact);
+//! - [`ema`], [`lr_schedule`]: diffusion_policy's EMA of the weights, and diffusers' LR schedules.
 //!
 //! And those of its transformer variant:
 //! - [`attention`]: multi-head attention and pre-norm Transformer layers (Vaswani et al. 2017);
@@ -22,7 +23,9 @@
 //! (`down_modules.0.0.blocks.0.block.0.weight`, …) and checkpoints load by name.
 pub mod attention;
 pub mod conv1d_block;
+pub mod ema;
 pub mod layers;
+pub mod lr_schedule;
 pub mod optim;
 pub mod embedding;
 pub mod pointnet;

@@ -484,7 +484,7 @@ mod tests {
     use tch::{nn::VarStore, Device, Kind};
 
     fn tiny(stop_time_cond: bool) -> ConditionalUnet1DConfig {
-        ConditionalUnet1DConfig { stop_time_cond, ..crate::consistency::testing::tiny_unet(6) }
+        ConditionalUnet1DConfig { stop_time_cond, diffusion_step_embed_dim: 8, down_dims: vec![8, 16], cond_predict_scale: true, ..ConditionalUnet1DConfig::new(2, Some(6)) }
     }
 
     #[test]
