@@ -44,8 +44,8 @@ pub(crate) enum Command {
         presets: String,
         /// Inference settings, each evaluated from the same checkpoint for the runs it applies to:
         /// ddpm-N, ddim-N (diffusion), cm-1, cm-3 (consistency), heun (edm).
-        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3")]
-        samplers: String,
+        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3", value_parser = sampler_list)]
+        samplers: SamplerList,
         /// Overrides applied to every run (--set train.steps=2000), or to one preset
         /// (--set pusht-ibc-cpu:train.eval_every=0)
         #[arg(long = "set", value_name = "[PRESET:]KEY=VALUE")]
@@ -70,8 +70,8 @@ pub(crate) enum Command {
         inference_steps: Option<NonZeroUsize>,
         /// Sampler: ddpm or ddim (with the checkpoint's or --inference-steps' step count), or a
         /// named setting: ddpm-N, ddim-N, cm-1, cm-3, cms-1, cms-3 (the initial sample scaled to σ_max), heun (default: the checkpoint's).
-        #[arg(long)]
-        sampler: Option<String>,
+        #[arg(long, value_parser = sampling)]
+        sampler: Option<Sampling>,
         /// Use the raw weights even if the run kept EMA weights.
         #[arg(long)]
         no_ema: bool,
@@ -180,8 +180,8 @@ pub(crate) enum BenchCommand {
         checkpoint: Vec<PathBuf>,
         /// Inference settings, each timed for the checkpoints it applies to: ddpm-N, ddim-N
         /// (diffusion), cm-1, cm-3 (consistency), heun (edm); other kinds run their own.
-        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3")]
-        samplers: String,
+        #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3", value_parser = sampler_list)]
+        samplers: SamplerList,
         /// libtorch threads.
         #[arg(long, default_value = "2")]
         threads: Threads,
@@ -202,8 +202,8 @@ pub(crate) enum BenchCommand {
         #[arg(long)]
         checkpoint: PathBuf,
         /// Inference settings that apply to the checkpoint's kind (as for `bench policy`).
-        #[arg(long, default_value = "ddpm-100,ddim-10,cm-1,cm-3")]
-        samplers: String,
+        #[arg(long, default_value = "ddpm-100,ddim-10,cm-1,cm-3", value_parser = sampler_list)]
+        samplers: SamplerList,
         /// libtorch threads.
         #[arg(long, default_value = "2")]
         threads: Threads,
@@ -225,7 +225,7 @@ pub(crate) enum BenchCommand {
         #[arg(long)]
         checkpoint: PathBuf,
         /// Named inference setting for diffpolicy checkpoints (ddim-10, cm-1, …).
-        #[arg(long)]
+        #[arg(long, value_parser = sampler_name)]
         sampler: Option<String>,
         /// Denoising steps per chunk (default: the checkpoint's).
         #[arg(long = "inference-steps", visible_alias = "steps")]
@@ -470,6 +470,26 @@ pub(crate) enum ExportFormat {
     Lerobot,
 }
 
+/// A comma-separated list of inference settings (`--samplers ddpm-100,ddim-16,cm-1`), parsed
+/// with the command line.
+#[derive(Clone, Debug)]
+pub(crate) struct SamplerList(pub(crate) Vec<Sampling>);
+
+/// `--samplers`: every name must parse ([`Sampling::parse_list`]).
+fn sampler_list(s: &str) -> Result<SamplerList, String> {
+    Sampling::parse_list(s).map(SamplerList).map_err(|e| format!("{e:#}"))
+}
+
+/// `--sampler` of `eval`: one inference setting ([`Sampling::parse`]).
+fn sampling(s: &str) -> Result<Sampling, String> {
+    Sampling::parse(s).map_err(|e| format!("{e:#}"))
+}
+
+/// `--sampler` of the server: a name that parses, passed on as the server's config spells it.
+fn sampler_name(s: &str) -> Result<String, String> {
+    Sampling::parse(s).map(|x| x.name()).map_err(|e| format!("{e:#}"))
+}
+
 /// A `--threads` count: at least 1 (clap refuses 0 and negative numbers, naming the flag).
 pub(crate) type Threads = NonZeroUsize;
 
@@ -519,7 +539,7 @@ pub(crate) struct ServeArgs {
     #[arg(long = "inference-steps", visible_alias = "steps")]
     pub(crate) steps: Option<NonZeroUsize>,
     /// Named inference setting for diffpolicy checkpoints: ddpm-N, ddim-N, cm-1, cm-3, heun.
-    #[arg(long)]
+    #[arg(long, value_parser = sampler_name)]
     pub(crate) sampler: Option<String>,
     /// Most requests served by one network call.
     #[arg(long, default_value_t = 32)]

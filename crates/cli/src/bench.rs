@@ -6,7 +6,7 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Policy { checkpoint, samplers, threads, reps, rounds, json } => {
             set_threads(threads);
-            let opts = diffpolicy::bench::policy::LatencyOptions { checkpoints: checkpoint, samplers: Sampling::parse_list(&samplers)?, rounds, reps };
+            let opts = diffpolicy::bench::policy::LatencyOptions { checkpoints: checkpoint, samplers: samplers.0, rounds, reps };
             let rows = diffpolicy::bench::policy::run(&opts)?;
             println!("batch 1, {threads} threads, median over {rounds} rounds of the median of {reps} calls\n");
             print!("{}", diffpolicy::bench::policy::table(&rows));
@@ -43,7 +43,7 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
             let (mut policy, cfg, _) = saved::load_policy(&checkpoint, true)?;
             anyhow::ensure!(cfg.task.name == TaskName::PushtLowdim, "bench control runs keypoint Push-T; {} is a {} policy", checkpoint.display(), cfg.task.name);
             let mut rows = Vec::new();
-            for s in Sampling::for_kind(&Sampling::parse_list(&samplers)?, cfg.policy.kind) {
+            for s in Sampling::for_kind(&samplers.0, cfg.policy.kind) {
                 let r = diffpolicy::bench::control::run(&mut policy, &s, episodes, max_steps, seed)?;
                 eprintln!("{}: {:.0} Hz mean, {:.0} Hz synchronous, chunk {:.2} ms", r.sampler, r.mean_hz, r.sync_hz, r.chunk_ms);
                 rows.push(r);

@@ -62,7 +62,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("trained {} steps in {:.0} s (final loss {:.4}); checkpoint {}", o.step, o.wall_s, o.final_loss, o.checkpoint.display());
             }
         }
-        Command::Compare { presets, samplers, overrides, out } => compare(&presets, &samplers, &overrides, &out)?,
+        Command::Compare { presets, samplers, overrides, out } => compare(&presets, &samplers.0, &overrides, &out)?,
         Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, overrides, threads } => {
             eval(&checkpoint, out, EvalFlags { episodes, seed, inference_steps, sampler, no_ema, overrides, threads })?
         }
@@ -132,5 +132,12 @@ mod tests {
         parse(&["config", "--list"]).unwrap();
         let e = parse(&["export", "--checkpoint", "x", "--out", "o", "--format", "onnx"]).unwrap_err();
         assert!(e.contains("onnx") && e.contains("lerobot"), "an unknown format lists the known ones: {e}");
+        // Inference settings are checked when parsed, naming the flag, before any checkpoint loads.
+        for bad in [&["eval", "--checkpoint", "x", "--sampler", "ddim-0"][..], &["serve", "--checkpoint", "x", "--sampler", "euler"], &["bench", "policy", "--checkpoint", "x", "--samplers", "ddpm-100,cm-2"], &["compare", "--samplers", "heun,nope"]] {
+            let e = parse(bad).unwrap_err();
+            assert!(e.contains("--sampler"), "{bad:?}: {e}");
+        }
+        parse(&["eval", "--checkpoint", "x", "--sampler", "cms-3"]).unwrap();
+        parse(&["bench", "control", "--checkpoint", "x", "--samplers", "ddim-10,cm-1"]).unwrap();
     }
 }

@@ -7,10 +7,10 @@ pub(crate) fn default_eval_dir(checkpoint: &Path) -> PathBuf {
     checkpoint.parent().and_then(Path::parent).map(|p| p.join("eval")).unwrap_or_else(|| PathBuf::from("eval"))
 }
 
-pub(crate) fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<&str>) -> anyhow::Result<(diffpolicy::policy::Policy, RunConfig)> {
+pub(crate) fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<Sampling>) -> anyhow::Result<(diffpolicy::policy::Policy, RunConfig)> {
     let (mut policy, mut cfg, _) = saved::load_policy(checkpoint, ema)?;
     if let Some(s) = sampler {
-        cfg.apply_sampling(&mut policy, &Sampling::parse(s)?)?;
+        cfg.apply_sampling(&mut policy, &s)?;
     }
     Ok((policy, cfg))
 }
@@ -61,7 +61,7 @@ pub(crate) struct EvalFlags {
     pub(crate) episodes: Option<usize>,
     pub(crate) seed: Option<u64>,
     pub(crate) inference_steps: Option<NonZeroUsize>,
-    pub(crate) sampler: Option<String>,
+    pub(crate) sampler: Option<Sampling>,
     pub(crate) no_ema: bool,
     pub(crate) overrides: Vec<String>,
     pub(crate) threads: Option<Threads>,
@@ -73,7 +73,7 @@ pub(crate) fn eval(checkpoint: &Path, out: Option<PathBuf>, flags: EvalFlags) ->
     if let Some(n) = threads {
         set_threads(n);
     }
-    let (policy, mut cfg) = load_for_eval(checkpoint, !no_ema, sampler.as_deref())?;
+    let (policy, mut cfg) = load_for_eval(checkpoint, !no_ema, sampler)?;
     if let Some(bad) = overrides.iter().find(|o| !o.starts_with("eval.")) {
         anyhow::bail!("--set {bad}: eval only changes evaluation settings (eval.*)");
     }
@@ -93,7 +93,7 @@ pub(crate) fn eval(checkpoint: &Path, out: Option<PathBuf>, flags: EvalFlags) ->
 
 /// `diffpolicy compare`: trains and evaluates each preset (with its `preset:key=value`
 /// overrides, or the shared `key=value` ones) and writes the comparison table.
-pub(crate) fn compare(presets: &str, samplers: &str, overrides: &[String], out: &Path) -> anyhow::Result<()> {
+pub(crate) fn compare(presets: &str, samplers: &[Sampling], overrides: &[String], out: &Path) -> anyhow::Result<()> {
     let names: Vec<&str> = presets.split(',').map(str::trim).filter(|n| !n.is_empty()).collect();
     for o in overrides {
         if let Some((preset, _)) = o.split_once(':').filter(|(p, _)| !p.contains('=')) {
@@ -111,7 +111,7 @@ pub(crate) fn compare(presets: &str, samplers: &str, overrides: &[String], out: 
             .collect();
         runs.push((name.to_string(), RunConfig::preset(name)?.with_overrides(&mine)?));
     }
-    let opts = diffpolicy::jobs::comparison::ComparisonOptions { runs, samplers: Sampling::parse_list(samplers)?, quiet: false };
+    let opts = diffpolicy::jobs::comparison::ComparisonOptions { runs, samplers: samplers.to_vec(), quiet: false };
     let rows = diffpolicy::jobs::comparison::run(&opts, out)?;
     println!("\n{}", diffpolicy::jobs::comparison::table(&rows));
     println!("Wrote {0}/summary.md, {0}/summary.json and {0}/scores.png", out.display());
