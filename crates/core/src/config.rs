@@ -288,8 +288,8 @@ impl RunConfig {
         if t.batch_size == 0 {
             return invalid("train.batch_size", "must be at least 1".into());
         }
-        if t.lr_scheduler == LrScheduleKind::Constant && t.lr_warmup_steps > 0 {
-            return invalid("train.lr_warmup_steps", format!("`constant` has no warm-up (got {}); use `constant_with_warmup`", t.lr_warmup_steps));
+        if let Err(e) = crate::nn::lr_schedule::LrSchedule::check(t.lr_scheduler, t.lr_warmup_steps) {
+            return invalid("train.lr_warmup_steps", e.to_string());
         }
         if !(0.0..1.0).contains(&t.val_ratio) {
             return invalid("train.val_ratio", "must be in [0, 1)".into());

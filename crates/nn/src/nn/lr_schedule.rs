@@ -58,13 +58,20 @@ impl LrSchedule {
             "linear" => LrScheduleKind::Linear,
             other => return Err(LrScheduleError::UnknownName(other.to_string())),
         };
+        Self::check(kind, warmup_steps)?;
+        Ok(Self::new(kind, warmup_steps, total_steps))
+    }
+
+    /// The one rule between a schedule and its warm-up: `constant` has none (use
+    /// `constant_with_warmup`). Config validation and [`Self::from_name`] both ask here.
+    pub fn check(kind: LrScheduleKind, warmup_steps: usize) -> Result<(), LrScheduleError> {
         if kind == LrScheduleKind::Constant && warmup_steps > 0 {
             return Err(LrScheduleError::Invalid {
                 field: "warmup_steps",
-                reason: format!("`constant` has no warmup (got {warmup_steps}); use `constant_with_warmup`"),
+                reason: format!("`constant` has no warm-up (got {warmup_steps}); use `constant_with_warmup`"),
             });
         }
-        Ok(Self::new(kind, warmup_steps, total_steps))
+        Ok(())
     }
 
     /// The LR multiplier at optimizer step `step` (0-based).
