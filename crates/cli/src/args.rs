@@ -35,6 +35,12 @@ pub(crate) enum Command {
         /// evaluation) or a zarr replay buffer (keypoint Push-T), detected from its layout.
         #[arg(long)]
         dataset: Option<PathBuf>,
+        /// Data-parallel training in N local processes (c10d, Gloo on CPU): each trains on
+        /// train.batch_size windows of a global batch of N × train.batch_size and takes
+        /// cores / N threads. Under torchrun or srun, leave it out: the ranks come from
+        /// RANK, WORLD_SIZE, MASTER_ADDR and MASTER_PORT (docs/DISTRIBUTED.md).
+        #[arg(long, value_name = "N")]
+        nproc_per_node: Option<NonZeroUsize>,
     },
     /// The Push-T comparison table: train (or resume) and evaluate each preset with the same
     /// data and protocol; writes OUT/summary.{md,json}, OUT/scores.png and each run's curves.

@@ -18,6 +18,7 @@ mod args;
 mod bench;
 mod runs;
 mod dataset;
+mod launch;
 mod pusht;
 mod serve;
 
@@ -47,19 +48,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("\n{}", quickstart::table(&rows));
             println!("Wrote {}/summary.md; rollout plots in {}/*/eval/rollouts.png", out.display(), out.display());
         }
-        Command::Train { config, out, resume, eval, dataset } => {
+        Command::Train { config, out, resume, eval, dataset, nproc_per_node } => {
+            let distributed = diffpolicy::distributed::LaunchEnv::from_env()?;
+            if let Some(n) = nproc_per_node {
+                anyhow::ensure!(distributed.is_none(), "--nproc-per-node: WORLD_SIZE is set, so this process is already a rank of a launch (torchrun, srun); leave the flag out");
+                return launch::local_ranks(n.get());
+            }
             let mut cfg = config.resolve()?;
             if let Some(path) = dataset {
                 use_dataset(&mut cfg, &path, eval)?;
             }
-            let opts = TrainOptions { resume, ..Default::default() };
-            if eval {
+            let main_rank = distributed.as_ref().is_none_or(|e| e.rank == 0);
+            let opts = TrainOptions { resume, distributed, ..Default::default() };
+            if !main_rank {
+                diffpolicy::jobs::prepare_and_train(&cfg, &out, &opts)?;
+            } else if eval {
                 let (o, report) = diffpolicy::jobs::train_and_evaluate(&cfg, &out, &opts)?;
                 println!("trained {} steps in {:.0} s (final loss {:.4})", o.step, o.wall_s, o.final_loss);
                 println!("{}; wrote {}", report.summary(), out.join("eval").join("eval.json").display());
             } else {
                 let o = diffpolicy::jobs::prepare_and_train(&cfg, &out, &opts)?;
                 println!("trained {} steps in {:.0} s (final loss {:.4}); checkpoint {}", o.step, o.wall_s, o.final_loss, o.checkpoint.display());
+                if o.world_size > 1 {
+                    println!("{} ranks; rank 0 spent {:.2} s of {:.1} s averaging gradients (waiting for the other ranks included)", o.world_size, o.comm_s, o.wall_s);
+                }
             }
         }
         Command::Compare { presets, samplers, overrides, out } => compare(&presets, &samplers.0, &overrides, &out)?,

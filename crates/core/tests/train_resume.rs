@@ -24,7 +24,7 @@ fn tiny() -> RunConfig {
 }
 
 fn quiet(resume: bool, stop_after: Option<usize>) -> TrainOptions {
-    TrainOptions { resume, quiet: true, stop_after }
+    TrainOptions { resume, quiet: true, stop_after, ..Default::default() }
 }
 
 fn max_diff(a: &Checkpoint, b: &Checkpoint) -> f64 {

@@ -18,7 +18,10 @@ use crate::train::{saved, train, TrainOptions, TrainOutcome};
 pub fn prepare_and_train(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
     let data = crate::tasks::episodes_for(cfg)?;
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    std::fs::write(run_dir.join("config.toml"), cfg.to_toml()?).with_context(|| format!("cannot write {}", run_dir.display()))?;
+    // In a data-parallel run rank 0 writes the run's files.
+    if opts.distributed.as_ref().is_none_or(|e| e.rank == 0) {
+        std::fs::write(run_dir.join("config.toml"), cfg.to_toml()?).with_context(|| format!("cannot write {}", run_dir.display()))?;
+    }
     train(cfg, &data, run_dir, opts)
 }
 
@@ -37,6 +40,7 @@ pub fn evaluate_checkpoint(policy: &Policy, checkpoint: &Path, out_dir: &Path, c
 /// used EMA) into `run_dir/eval`.
 pub fn train_and_evaluate(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<(TrainOutcome, TaskReport)> {
     let outcome = prepare_and_train(cfg, run_dir, opts)?;
+    anyhow::ensure!(opts.distributed.as_ref().is_none_or(|e| e.rank == 0), "train_and_evaluate: only rank 0 evaluates (call prepare_and_train on the other ranks)");
     let (policy, cfg, _) = saved::load_policy(&outcome.checkpoint, true)?;
     let report = evaluate_checkpoint(&policy, &outcome.checkpoint, &run_dir.join("eval"), &cfg, opts.quiet)?;
     Ok((outcome, report))

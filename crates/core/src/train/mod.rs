@@ -1,4 +1,5 @@
-//! Training: the LR schedule, EMA weights, saving and resuming runs, and the loop itself.
+//! Training: saving and resuming runs, data-parallel ranks, metrics and plots, and the loop itself.
+pub mod data_parallel;
 pub mod metrics;
 pub mod plot;
 pub mod saved;

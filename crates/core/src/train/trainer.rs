@@ -22,7 +22,9 @@ use crate::policy::Policy;
 use crate::nn::ema::Ema;
 use crate::nn::lr_schedule::LrSchedule;
 use crate::nn::optim::{AdamW, AdamWConfig};
+use crate::train::data_parallel::DataParallel;
 use crate::train::{metrics, plot, saved};
+use diffpolicy_distributed::LaunchEnv;
 
 /// Options that are not part of the run's config.
 #[derive(Clone, Debug, Default)]
@@ -33,6 +35,9 @@ pub struct TrainOptions {
     pub quiet: bool,
     /// Stop after this many steps in this invocation (simulates an interruption; tests).
     pub stop_after: Option<usize>,
+    /// Train as one rank of a data-parallel group (see [`data_parallel`](super::data_parallel));
+    /// `train.batch_size` is then the batch of each rank.
+    pub distributed: Option<LaunchEnv>,
 }
 
 /// What a training run produced.
@@ -43,6 +48,10 @@ pub struct TrainOutcome {
     pub final_loss: f64,
     pub wall_s: f64,
     pub num_params: i64,
+    /// Ranks in the run (1 without data parallelism).
+    pub world_size: usize,
+    /// Seconds this invocation spent averaging gradients across ranks (0 with one).
+    pub comm_s: f64,
 }
 
 /// The step's seed: a SplitMix64 mix of the run seed and the step.
@@ -61,10 +70,18 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     let _rng = crate::torch_rng_lock();
     let t0 = Instant::now();
     let tc = &cfg.train;
-    if tc.threads > 0 {
-        tch::set_num_threads(tc.threads as i32);
-    }
     let device = Device::cuda_if_available();
+    let timeout = diffpolicy_distributed::process_group::timeout_from_env()?;
+    let dp = DataParallel::join(opts.distributed.as_ref(), device, timeout)?;
+    // Ranks on one machine share its cores: by default each takes cores / local ranks.
+    let threads = match (tc.threads, opts.distributed.as_ref()) {
+        (0, Some(env)) if env.world_size > 1 => (std::thread::available_parallelism().map_or(1, |n| n.get()) / env.local_world_size).max(1),
+        (t, _) => t,
+    };
+    if threads > 0 {
+        tch::set_num_threads(threads as i32);
+    }
+    let quiet = opts.quiet || !dp.is_main();
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
     let ckpt_path = saved::latest_path(run_dir);
 
@@ -98,6 +115,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         policy.load_pretrained()?; // a pretrained image backbone, when configured
     }
     policy.attach_teacher(!resuming)?; // consistency distillation only
+    dp.broadcast_from_main(&sorted_variables(policy.vs()))?;
     let adam = AdamWConfig { lr: tc.lr, betas: tc.betas, eps: tc.eps, weight_decay: tc.weight_decay };
     let mut opt = match policy.weight_decay_groups()? {
         Some(groups) => AdamW::for_var_store_with(adam, policy.vs(), |name| groups.get(name).copied().unwrap_or(true)),
@@ -113,12 +131,14 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         (step, pending, elapsed0) = (state.step, state.pending_losses, state.elapsed_s);
         tracing::info!("resumed from {} at step {step}", ckpt_path.display());
     }
-    let mut log = metrics::MetricsLog::open::<metrics::Record>(&run_dir.join("metrics.jsonl"), step)?;
-    let mut eval_log = metrics::MetricsLog::open::<metrics::EvalRecord>(&run_dir.join("evals.jsonl"), step)?;
+    dp.check_same_step(step)?;
+    // Rank 0 alone keeps the logs (opening one rewrites it up to the resumed step).
+    let mut log = dp.is_main().then(|| metrics::MetricsLog::open::<metrics::Record>(&run_dir.join("metrics.jsonl"), step)).transpose()?;
+    let mut eval_log = dp.is_main().then(|| metrics::MetricsLog::open::<metrics::EvalRecord>(&run_dir.join("evals.jsonl"), step)).transpose()?;
     // In-loop evaluations run on a second copy of the network holding the EMA (or live) weights.
-    let mut eval_policy = if tc.eval_every > 0 { Some(Policy::new(p, data.obs_dim, data.action_dim, normalizer, device)?) } else { None };
+    let mut eval_policy = if tc.eval_every > 0 && dp.is_main() { Some(Policy::new(p, data.obs_dim, data.action_dim, normalizer, device)?) } else { None };
 
-    let pb = Progress::new(tc.steps as u64, format!("train {:?}", p.kind), "steps", opts.quiet);
+    let pb = Progress::new(tc.steps as u64, format!("train {:?}", p.kind), "steps", quiet);
     pb.set_position(step as u64);
 
     let elapsed = || elapsed0 + t0.elapsed().as_secs_f64();
@@ -128,14 +148,19 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         // One step: seeded batch and noise, loss, backward, clip, AdamW, EMA.
         let seed = step_seed(tc.seed, step);
         tch::manual_seed(seed as i64);
-        let idx = windows.batch_indices(tc.seed, step, tc.batch_size);
+        let global_batch = dp.global_batch(tc.batch_size);
+        let idx = dp.local_rows(&windows.batch_indices(tc.seed, step, global_batch));
         let batch = windows.batch(&idx)?.to_device(device);
         if step + 1 < stop {
-            windows.prefetch(&windows.batch_indices(tc.seed, step + 1, tc.batch_size));
+            windows.prefetch(&dp.local_rows(&windows.batch_indices(tc.seed, step + 1, global_batch)));
         }
-        let loss = policy.compute_loss(&batch.obs, batch.images.as_ref(), &batch.action)?;
+        let loss = {
+            let _shard = dp.shard_draws();
+            policy.compute_loss(&batch.obs, batch.images.as_ref(), &batch.action)?
+        };
         opt.zero_grad();
         loss.f_backward()?;
+        let l = dp.average_gradients(&opt, &loss, step)?;
         let grad_norm = if tc.grad_clip_norm > 0.0 { Some(opt.clip_grad_norm(tc.grad_clip_norm)) } else { None };
         let lr = tc.lr * lr_schedule.lr_factor(step);
         opt.step(lr);
@@ -143,16 +168,19 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         policy.after_step()?;
         step += 1;
 
-        let l = loss.double_value(&[]);
         anyhow::ensure!(l.is_finite(), "loss became {l} at step {step}: lower train.lr or enable train.grad_clip_norm");
         last_loss = l;
         pending.push(l);
         pb.inc(1);
+        let (Some(log), Some(eval_log)) = (log.as_mut(), eval_log.as_mut()) else {
+            pending.clear(); // not rank 0: no logs, checkpoints or evaluations
+            continue;
+        };
         if step % tc.log_every.max(1) == 0 || step == tc.steps {
             let train_loss = pending.iter().sum::<f64>() / pending.len() as f64;
             policy.set_training(false);
             let val_loss = match &val_windows {
-                Some(v) => Some(validation_loss(&policy, v, tc.seed, tc.batch_size, device)?),
+                Some(v) => Some(validation_loss(&policy, v, tc.seed, dp.global_batch(tc.batch_size), device)?),
                 None => None,
             };
             policy.set_training(true);
@@ -164,12 +192,16 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
             saved::save(&ckpt_path, cfg, &policy, &ema, &opt, saved::Progress { step, pending_losses: &pending, elapsed_s: elapsed() }, data)?;
         }
         if let Some(ep) = eval_policy.as_mut().filter(|_| step % tc.eval_every.max(1) == 0 || step == tc.steps) {
-            let r = evaluate_in_loop(cfg, &policy, &ema, ep, step, elapsed(), opts.quiet)?;
+            let r = evaluate_in_loop(cfg, &policy, &ema, ep, step, elapsed(), quiet)?;
             eval_log.write(&r)?;
             pb.println(format!("step {step}: closed-loop mean score {:.3}, success {:.0}% ({} episodes)", r.mean_score, 100.0 * r.success_rate, r.episodes));
         }
     }
     pb.finish();
+    if !dp.is_main() {
+        let (world_size, comm_s) = (dp.world_size(), dp.comm_seconds());
+        return Ok(TrainOutcome { step, checkpoint: ckpt_path, final_loss: last_loss, wall_s: t0.elapsed().as_secs_f64(), num_params: policy.num_params(), world_size, comm_s });
+    }
     if step < tc.steps {
         saved::save(&ckpt_path, cfg, &policy, &ema, &opt, saved::Progress { step, pending_losses: &pending, elapsed_s: elapsed() }, data)?;
     }
@@ -183,7 +215,16 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         final_loss: last_loss,
         wall_s: t0.elapsed().as_secs_f64(),
         num_params: policy.num_params(),
+        world_size: dp.world_size(),
+        comm_s: dp.comm_seconds(),
     })
+}
+
+/// The store's variables sorted by name: the same order on every rank.
+fn sorted_variables(vs: &tch::nn::VarStore) -> Vec<tch::Tensor> {
+    let mut named: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named.into_iter().map(|(_, t)| t).collect()
 }
 
 /// Mean loss over a fixed, seeded set of validation windows (at most 4 batches).

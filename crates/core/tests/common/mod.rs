@@ -9,7 +9,7 @@ use diffpolicy::train::{train, TrainOptions, TrainOutcome};
 /// `stop_after` steps then resumed; asserts that both end at `cfg.train.steps` with a finite loss
 /// and bit-identical checkpoints (same tensors, same values). Returns the straight run.
 pub fn train_and_check_exact_resume(cfg: &RunConfig, data: &EpisodeData, dir: &std::path::Path, stop_after: usize) -> TrainOutcome {
-    let quiet = |resume, stop_after| TrainOptions { resume, quiet: true, stop_after };
+    let quiet = |resume, stop_after| TrainOptions { resume, quiet: true, stop_after, ..Default::default() };
     let full = train(cfg, data, &dir.join("straight"), &quiet(false, None)).unwrap();
     assert_eq!(full.step, cfg.train.steps);
     assert!(full.final_loss.is_finite());

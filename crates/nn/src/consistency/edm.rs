@@ -296,7 +296,7 @@ impl Karras {
     /// # Shapes
     /// Returns (batch,), float32.
     pub fn sample_log_normal(&self, batch: i64, device: Device) -> anyhow::Result<Tensor> {
-        let z = Tensor::f_randn([batch], (Kind::Float, device))?;
+        let z = crate::nn::batch_shard::rows(batch, |g| Tensor::f_randn([g], (Kind::Float, device)))?;
         Ok(z.f_mul_scalar(self.cfg.p_std)?.f_add_scalar(self.cfg.p_mean)?.f_exp()?)
     }
 
@@ -332,7 +332,8 @@ impl Karras {
     pub fn training_loss(&self, net: &mut Network, x0: &Tensor) -> anyhow::Result<Tensor> {
         let Some(&b) = x0.size().first() else { anyhow::bail!("training_loss: x0 must be (B, T, D)") };
         let sigma = self.sample_log_normal(b, x0.device())?;
-        let noise = x0.f_randn_like()?;
+        let shape = x0.size();
+        let noise = crate::nn::batch_shard::rows(b, |g| Tensor::f_randn([&[g], &shape[1..]].concat().as_slice(), (x0.kind(), x0.device())))?;
         self.loss_at(net, x0, &sigma, &noise)
     }
 

@@ -12,6 +12,7 @@
 //! - [`pointnet`]: DP3's point-cloud encoder (a PointNet with a state MLP, `DP3Encoder`);
 //! - [`state_dict`]: safetensors reading/writing and name-checked loading into a `VarStore`;
 //! - [`optim`]: AdamW with its moments in tensors we own (so a resumed run is exact);
+//! - [`batch_shard`]: per-row random draws of a data-parallel rank's share of a batch;
 //! - [`ema`], [`lr_schedule`]: diffusion_policy's EMA of the weights, and diffusers' LR schedules.
 //!
 //! And those of its transformer variant:
@@ -22,6 +23,7 @@
 //! tree, so the `VarStore` keys equal `diffusion_policy`'s `state_dict()` keys exactly
 //! (`down_modules.0.0.blocks.0.block.0.weight`, …) and checkpoints load by name.
 pub mod attention;
+pub mod batch_shard;
 pub mod conv1d_block;
 pub mod ema;
 pub mod layers;

@@ -114,6 +114,12 @@ impl AdamW {
         }
     }
 
+    /// The defined gradients, in parameter order (handles sharing the gradients' storage, so
+    /// an in-place change, such as data-parallel averaging, is the optimizer's).
+    pub fn gradients(&self) -> Vec<Tensor> {
+        self.slots.iter().map(|s| s.param.grad()).filter(|g| g.defined()).collect()
+    }
+
     /// Global L2 norm of the gradients (0 when none are defined).
     pub fn grad_norm(&self) -> f64 {
         let _guard = tch::no_grad_guard();

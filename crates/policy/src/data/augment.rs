@@ -16,6 +16,7 @@
 //! an item's T_o stacked frames share theirs, as in LeRobot).
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
+use crate::nn::batch_shard;
 
 /// Jitter strengths; 0 switches a component off.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -84,7 +85,7 @@ impl ColorJitter {
         let spread = |f: Tensor| -> Result<Tensor, AugmentError> { Ok(if group == 1 { f } else { f.f_repeat_interleave_self_int(group, 0, None)? }) };
         let factor = |a: f64| -> Result<Tensor, AugmentError> {
             let lo = (1.0 - a).max(0.0);
-            spread(Tensor::f_rand([n], (Kind::Float, x.device()))?.f_mul_scalar(1.0 + a - lo)?.f_add_scalar(lo)?)
+            spread(batch_shard::rows(n, |g| Tensor::f_rand([g], (Kind::Float, x.device())))?.f_mul_scalar(1.0 + a - lo)?.f_add_scalar(lo)?)
         };
         let order = Tensor::f_randperm(4, (Kind::Int64, Device::Cpu))?;
         let mut y = x.shallow_clone();
@@ -94,7 +95,7 @@ impl ColorJitter {
                 1 if self.contrast > 0.0 => adjust_contrast(&y, &factor(self.contrast)?)?,
                 2 if self.saturation > 0.0 => adjust_saturation(&y, &factor(self.saturation)?)?,
                 3 if self.hue > 0.0 => {
-                    let d = spread(Tensor::f_rand([n], (Kind::Float, x.device()))?.f_mul_scalar(2.0 * self.hue)?.f_sub_scalar(self.hue)?)?;
+                    let d = spread(batch_shard::rows(n, |g| Tensor::f_rand([g], (Kind::Float, x.device())))?.f_mul_scalar(2.0 * self.hue)?.f_sub_scalar(self.hue)?)?;
                     adjust_hue(&y, &d)?
                 }
                 _ => y,

@@ -34,6 +34,7 @@ use super::model::PolicyModel;
 use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::{NoiseSource, Scheduler};
 use crate::nn::{ConditionalUnet1D, ConditionalUnet1DConfig, TransformerForDiffusion, TransformerForDiffusionConfig};
+use crate::nn::batch_shard;
 use super::image_obs::ImageObsEncoder;
 use super::point_cloud_obs::PointCloudObsEncoder;
 
@@ -235,9 +236,11 @@ impl DiffusionPolicy {
         let cond = self.condition(&nobs, images, self.training)?;
         match self.cfg.kind {
             PolicyKind::Diffusion => {
-                let noise = nact.f_randn_like()?;
+                // Per-row draws at the global batch size when this is a data-parallel shard.
+                let shape = nact.size();
+                let noise = batch_shard::rows(b, |g| Tensor::f_randn([&[g], &shape[1..]].concat().as_slice(), (nact.kind(), nact.device())))?;
                 let n = self.scheduler.config().num_train_timesteps as i64;
-                let t = Tensor::f_randint(n, [b], (Kind::Int64, nact.device()))?;
+                let t = batch_shard::rows(b, |g| Tensor::f_randint(n, [g], (Kind::Int64, nact.device())))?;
                 let noisy = self.scheduler.f_add_noise(&nact, &noise, &t)?;
                 let pred = self.predict(&noisy, &t, &cond, self.training)?;
                 let target = self.scheduler.training_target(&nact, &noise);
