@@ -14,7 +14,8 @@ Timings (median over --reps after --warmup untimed runs), torch.set_num_threads(
   train_b64_ms  : a training step at batch 64 (add_noise, forward, MSE, backward, AdamW step,
                   zero_grad(set_to_none)).
 With --cpu-time the calling thread's CPU time is measured instead of wall-clock time (meaningful
-with --threads 1, where every kernel and CPU autograd runs on the calling thread).
+with --threads 1, where every kernel and CPU autograd runs on the calling thread). With
+--device cuda the network runs on the GPU and every timed call ends with torch.cuda.synchronize().
 Prints one JSON object on stdout.
 """
 import argparse, json, math, statistics, time
@@ -146,13 +147,18 @@ def ddim_step(acp, eps, t, x, n_train, n_inf):
 CLOCK = time.perf_counter_ns  # --cpu-time switches to time.thread_time_ns
 
 
+SYNC = lambda: None  # --device cuda: torch.cuda.synchronize
+
+
 def timed(fn, warmup, reps):
     for _ in range(warmup):
         fn()
+    SYNC()
     ts = []
     for _ in range(reps):
         t0 = CLOCK()
         fn()
+        SYNC()
         ts.append((CLOCK() - t0) * 1e-6)
     return statistics.median(ts), ts
 
@@ -174,10 +180,15 @@ def main():
     ap.add_argument("--train-batch", type=int, default=64)
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--cpu-time", action="store_true", help="time the calling thread's CPU time (use with --threads 1)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda")
     a = ap.parse_args()
-    global CLOCK
+    global CLOCK, SYNC
     if a.cpu_time:
         CLOCK = time.thread_time_ns
+    dev = torch.device(a.device)
+    if dev.type == "cuda":
+        SYNC = torch.cuda.synchronize
+    torch.set_default_device(dev)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     net = ConditionalUnet1D(2, 40, a.dsed, (256, 512, 1024), 5, 8, True)
@@ -185,7 +196,7 @@ def main():
     acp = squaredcos_alphas_cumprod(100)
     out = {"impl": "pytorch-eager", "torch": torch.__version__, "threads": torch.get_num_threads(), "params": n_params,
            "dsed": a.dsed, "horizon": a.horizon, "train_batch": a.train_batch,
-           "clock": "thread_cpu" if a.cpu_time else "wall"}
+           "clock": "thread_cpu" if a.cpu_time else "wall", "device": str(dev)}
 
     x1 = torch.randn(1, a.horizon, 2)
     g1 = torch.randn(1, 40)

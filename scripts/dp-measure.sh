@@ -55,6 +55,13 @@ img=(train.lr_warmup_steps=10 train.max_train_episodes=20)
 train pusht-image-cpu "$OUT/img-2x4" 4 2 1 100 "${img[@]}"
 train pusht-image-cpu "$OUT/img-1x8" 8 1 2 100 "${img[@]}"
 echo "image policy (pusht-image-cpu), 2 x 4 vs 1 x 8, eps 1e-8: $(maxdiff "$OUT/img-2x4" "$OUT/img-1x8")"
+# The control: the same one-process run with 1 libtorch thread instead of 2 (no data parallelism,
+# only another summation order in the kernels).
+train pusht-image-cpu "$OUT/img-1x8-t1" 8 1 1 100 "${img[@]}"
+echo "control: 1 x 8 with 1 thread vs 2 threads, eps 1e-8: $(maxdiff "$OUT/img-1x8-t1" "$OUT/img-1x8")"
+train pusht-image-cpu "$OUT/img-2x4-eps" 4 2 1 100 "${img[@]}" train.eps=1e-3
+train pusht-image-cpu "$OUT/img-1x8-eps" 8 1 2 100 "${img[@]}" train.eps=1e-3
+echo "image policy, 2 x 4 vs 1 x 8, eps 1e-3: $(maxdiff "$OUT/img-2x4-eps" "$OUT/img-1x8-eps")"
 
 echo "## 2. throughput, U-Net at a global batch of 64"
 train pusht-dp-cpu "$OUT/tp-1x64" 64 1 2 250

@@ -29,8 +29,27 @@ fn main() {
         .define("GLOG_USE_GLOG_EXPORT", None)
         .file("src/c10d_shim.cpp");
     if cuda {
+        // ProcessGroupNCCL.hpp includes CUDA's and NCCL's headers: a CUDA toolkit's (CUDA_HOME,
+        // else /usr/local/cuda) and the ones pip's nvidia-* wheels put beside torch (nccl.h from
+        // nvidia-nccl-cu*, cuda_runtime.h from nvidia-cuda-runtime; the toolkit's crt/ comes
+        // with a toolkit or with pip's nvidia-cuda-crt).
+        let site = root.parent().map(|p| p.join("nvidia"));
+        let mut dirs: Vec<PathBuf> = Vec::new();
+        if let Ok(home) = std::env::var("CUDA_HOME") {
+            dirs.push(PathBuf::from(home).join("include"));
+        }
+        dirs.push(PathBuf::from("/usr/local/cuda/include"));
+        if let Some(site) = site {
+            for sub in ["cu13", "cu12", "cuda_runtime", "nccl"] {
+                dirs.push(site.join(sub).join("include"));
+            }
+        }
+        for d in dirs.into_iter().filter(|d| d.is_dir()) {
+            build.include(d);
+        }
         build.define("USE_C10D_NCCL", None).define("DIFFPOLICY_NCCL", None);
     }
+    println!("cargo:rerun-if-env-changed=CUDA_HOME");
     build.compile("diffpolicy_c10d");
     println!("cargo:rustc-link-search=native={}", lib.display());
     println!("cargo:rustc-link-lib=torch_cpu");

@@ -70,7 +70,11 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     let _rng = crate::torch_rng_lock();
     let t0 = Instant::now();
     let tc = &cfg.train;
-    let device = Device::cuda_if_available();
+    // A data-parallel rank takes the GPU of its local rank, as torchrun's scripts do.
+    let device = match (Device::cuda_if_available(), opts.distributed.as_ref()) {
+        (Device::Cuda(_), Some(env)) if env.world_size > 1 => Device::Cuda(env.local_rank),
+        (d, _) => d,
+    };
     let timeout = diffpolicy_distributed::process_group::timeout_from_env()?;
     let dp = DataParallel::join(opts.distributed.as_ref(), device, timeout)?;
     // Ranks on one machine share its cores: by default each takes cores / local ranks.
@@ -78,6 +82,12 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
         (0, Some(env)) if env.world_size > 1 => (std::thread::available_parallelism().map_or(1, |n| n.get()) / env.local_world_size).max(1),
         (t, _) => t,
     };
+    if let Some(env) = opts.distributed.as_ref().filter(|e| e.world_size > 1 && threads > 0) {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if threads * env.local_world_size > cores {
+            tracing::warn!("{} local ranks × train.threads={threads} exceed the {cores} cores: OpenMP threads will spin against each other", env.local_world_size);
+        }
+    }
     if threads > 0 {
         tch::set_num_threads(threads as i32);
     }
