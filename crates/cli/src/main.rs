@@ -59,6 +59,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 use_dataset(&mut cfg, &path, eval)?;
             }
             let main_rank = distributed.as_ref().is_none_or(|e| e.rank == 0);
+            if resume && main_rank && !saved::latest_path(&out).exists() {
+                eprintln!("note: --resume: {} holds no checkpoint yet, so this starts a new run", out.display());
+            }
             let opts = TrainOptions { resume, distributed, ..Default::default() };
             if !main_rank {
                 diffpolicy::jobs::prepare_and_train(&cfg, &out, &opts)?;

@@ -288,6 +288,25 @@ impl RunConfig {
         if t.batch_size == 0 {
             return invalid("train.batch_size", "must be at least 1".into());
         }
+        if t.steps == 0 {
+            return invalid("train.steps", "must be at least 1".into());
+        }
+        // AdamW's hyper-parameters: a negative learning rate climbs the loss, a zero one trains nothing.
+        if !(t.lr.is_finite() && t.lr > 0.0) {
+            return invalid("train.lr", format!("must be a positive number, got {}", t.lr));
+        }
+        if !(t.eps.is_finite() && t.eps > 0.0) {
+            return invalid("train.eps", format!("must be a positive number, got {}", t.eps));
+        }
+        if let Some(b) = t.betas.iter().find(|b| !(0.0..1.0).contains(*b)) {
+            return invalid("train.betas", format!("each must be in [0, 1), got {b}"));
+        }
+        if !(t.weight_decay.is_finite() && t.weight_decay >= 0.0) {
+            return invalid("train.weight_decay", format!("must be 0 or positive, got {}", t.weight_decay));
+        }
+        if !(t.grad_clip_norm.is_finite() && t.grad_clip_norm >= 0.0) {
+            return invalid("train.grad_clip_norm", format!("must be 0 (off) or positive, got {}", t.grad_clip_norm));
+        }
         if let Err(e) = crate::nn::lr_schedule::LrSchedule::check(t.lr_scheduler, t.lr_warmup_steps) {
             return invalid("train.lr_warmup_steps", e.to_string());
         }

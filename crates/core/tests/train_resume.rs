@@ -89,6 +89,11 @@ fn resume_with_a_different_config_is_refused() {
     let other = cfg.clone().with_overrides(&["train.lr=0.5".into()]).unwrap();
     let msg = train(&other, &data, dir.path(), &quiet(true, None)).unwrap_err().to_string();
     assert!(msg.contains("config differs") && msg.contains("train.lr"), "{msg}");
+    // Through the job that writes config.toml, the refusal comes first and the file is kept.
+    std::fs::write(dir.path().join("config.toml"), cfg.to_toml().unwrap()).unwrap();
+    let msg = diffpolicy::jobs::prepare_and_train(&other, dir.path(), &quiet(true, None)).unwrap_err().to_string();
+    assert!(msg.contains("config differs"), "{msg}");
+    assert_eq!(std::fs::read_to_string(dir.path().join("config.toml")).unwrap(), cfg.to_toml().unwrap(), "a refused resume left config.toml alone");
     // The thread count cannot change the numbers: a resume may change it.
     let threads = cfg.with_overrides(&["train.threads=1".into()]).unwrap();
     let out = train(&threads, &data, dir.path(), &quiet(true, Some(2))).unwrap();

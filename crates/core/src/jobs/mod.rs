@@ -16,6 +16,11 @@ use crate::train::{saved, train, TrainOptions, TrainOutcome};
 
 /// Loads `cfg.task`'s data, writes `run_dir/config.toml` and trains into `run_dir`.
 pub fn prepare_and_train(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
+    // A resume that will be refused must not overwrite the run's config.toml first.
+    let latest = saved::latest_path(run_dir);
+    if opts.resume && latest.exists() {
+        saved::check_resumable(&latest, cfg)?;
+    }
     let data = crate::tasks::episodes_for(cfg)?;
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
     // In a data-parallel run rank 0 writes the run's files.

@@ -75,9 +75,15 @@ fn run_config(header: &checkpoint::Header, path: &Path) -> anyhow::Result<RunCon
 }
 
 /// Restores policy weights, EMA and optimizer from `path`; returns the loop state to continue from.
-pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut Policy, ema: &mut Ema, opt: &mut AdamW) -> anyhow::Result<LoopState> {
+/// Fails unless the checkpoint at `path` was written by a run of `cfg` (the check
+/// [`restore`] makes), so that a caller can refuse a resume before it changes anything.
+pub fn check_resumable(path: &Path, cfg: &RunConfig) -> anyhow::Result<()> {
     let ck = Checkpoint::load(path)?;
-    let (saved_cfg, state) = read_header(&ck, path)?;
+    let (saved_cfg, _) = read_header(&ck, path)?;
+    ensure_same_run(&saved_cfg, cfg, path)
+}
+
+fn ensure_same_run(saved_cfg: &RunConfig, cfg: &RunConfig, path: &Path) -> anyhow::Result<()> {
     // Threads and how video is loaded may change between sessions: they leave the numbers alone.
     if saved_cfg.results_relevant() != cfg.results_relevant() {
         anyhow::bail!(
@@ -88,6 +94,13 @@ pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut Policy, ema: &mut Ema,
             cfg.hash()?
         );
     }
+    Ok(())
+}
+
+pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut Policy, ema: &mut Ema, opt: &mut AdamW) -> anyhow::Result<LoopState> {
+    let ck = Checkpoint::load(path)?;
+    let (saved_cfg, state) = read_header(&ck, path)?;
+    ensure_same_run(&saved_cfg, cfg, path)?;
     let model = model_weights(&ck, false);
     state_dict::load_into(policy.vs_mut(), &model, "").with_context(|| format!("checkpoint {}", path.display()))?;
     let ema_step: u64 = ck.meta("ema_step", path)?.parse().with_context(|| format!("checkpoint {}: bad ema_step", path.display()))?;

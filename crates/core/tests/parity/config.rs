@@ -93,3 +93,23 @@ fn task_and_lr_schedule_names_are_checked_when_parsed() {
     let msg = base.with_overrides(&["task.name=\"pusht_lowdim\"".into(), "task.dataset=\"\"".into()]).unwrap_err().to_string();
     assert!(msg.contains("task.dataset"), "{msg}");
 }
+
+#[test]
+fn training_hyper_parameters_that_cannot_train_are_refused_naming_the_key() {
+    let base = RunConfig::preset("obstacle").unwrap();
+    for (set, key) in [
+        ("train.steps=0", "train.steps"),
+        ("train.lr=-1.0", "train.lr"),
+        ("train.lr=0.0", "train.lr"),
+        ("train.lr=nan", "train.lr"),
+        ("train.eps=0.0", "train.eps"),
+        ("train.betas=[0.9, 1.0]", "train.betas"),
+        ("train.weight_decay=-0.1", "train.weight_decay"),
+        ("train.grad_clip_norm=inf", "train.grad_clip_norm"),
+    ] {
+        let msg = base.clone().with_overrides(&[set.into()]).unwrap_err().to_string();
+        assert!(msg.contains(key), "{set}: {msg}");
+    }
+    // What the presets use stays accepted.
+    base.with_overrides(&["train.grad_clip_norm=0.0".into(), "train.weight_decay=0.0".into(), "train.steps=1".into()]).unwrap();
+}
