@@ -291,9 +291,10 @@ impl RunConfig {
         if t.steps == 0 {
             return invalid("train.steps", "must be at least 1".into());
         }
-        // AdamW's hyper-parameters: a negative learning rate climbs the loss, a zero one trains nothing.
-        if !(t.lr.is_finite() && t.lr > 0.0) {
-            return invalid("train.lr", format!("must be a positive number, got {}", t.lr));
+        // AdamW's hyper-parameters. A negative learning rate climbs the loss; 0 is allowed (it
+        // keeps the weights, as a check of the initial ones does).
+        if !(t.lr.is_finite() && t.lr >= 0.0) {
+            return invalid("train.lr", format!("must be 0 or positive, got {}", t.lr));
         }
         if !(t.eps.is_finite() && t.eps > 0.0) {
             return invalid("train.eps", format!("must be a positive number, got {}", t.eps));

@@ -74,7 +74,6 @@ fn run_config(header: &checkpoint::Header, path: &Path) -> anyhow::Result<RunCon
     Ok(RunConfig::from_toml_str(&header.config_toml, &format!("config stored in {}", path.display()))?)
 }
 
-/// Restores policy weights, EMA and optimizer from `path`; returns the loop state to continue from.
 /// Fails unless the checkpoint at `path` was written by a run of `cfg` (the check
 /// [`restore`] makes), so that a caller can refuse a resume before it changes anything.
 pub fn check_resumable(path: &Path, cfg: &RunConfig) -> anyhow::Result<()> {
@@ -97,6 +96,7 @@ fn ensure_same_run(saved_cfg: &RunConfig, cfg: &RunConfig, path: &Path) -> anyho
     Ok(())
 }
 
+/// Restores policy weights, EMA and optimizer from `path`; returns the loop state to continue from.
 pub fn restore(path: &Path, cfg: &RunConfig, policy: &mut Policy, ema: &mut Ema, opt: &mut AdamW) -> anyhow::Result<LoopState> {
     let ck = Checkpoint::load(path)?;
     let (saved_cfg, state) = read_header(&ck, path)?;

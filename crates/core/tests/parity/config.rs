@@ -100,7 +100,6 @@ fn training_hyper_parameters_that_cannot_train_are_refused_naming_the_key() {
     for (set, key) in [
         ("train.steps=0", "train.steps"),
         ("train.lr=-1.0", "train.lr"),
-        ("train.lr=0.0", "train.lr"),
         ("train.lr=nan", "train.lr"),
         ("train.eps=0.0", "train.eps"),
         ("train.betas=[0.9, 1.0]", "train.betas"),
@@ -111,5 +110,5 @@ fn training_hyper_parameters_that_cannot_train_are_refused_naming_the_key() {
         assert!(msg.contains(key), "{set}: {msg}");
     }
     // What the presets use stays accepted.
-    base.with_overrides(&["train.grad_clip_norm=0.0".into(), "train.weight_decay=0.0".into(), "train.steps=1".into()]).unwrap();
+    base.with_overrides(&["train.grad_clip_norm=0.0".into(), "train.weight_decay=0.0".into(), "train.steps=1".into(), "train.lr=0.0".into()]).unwrap();
 }
