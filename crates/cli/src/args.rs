@@ -188,7 +188,14 @@ pub(crate) enum BenchCommand {
         /// (diffusion), cm-1, cm-3 (consistency), heun (edm); other kinds run their own.
         #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3", value_parser = sampler_list)]
         samplers: SamplerList,
-        /// libtorch threads.
+        /// Engines timed side by side: tch (libtorch), native (the libtorch-free runtime),
+        /// native-gemm (its layers on the `gemm` crate, f32); each where it runs the checkpoint.
+        #[arg(long, default_value = "tch", value_parser = runtime_list)]
+        runtimes: RuntimeList,
+        /// Weight precisions of the native runtime: f32, bf16, int8.
+        #[arg(long, default_value = "f32", value_parser = precision_list)]
+        precisions: PrecisionList,
+        /// libtorch threads (and the native runtime's).
         #[arg(long, default_value = "2")]
         threads: Threads,
         /// Timed calls per setting and round (each round's median is kept).
@@ -484,6 +491,28 @@ pub(crate) struct SamplerList(pub(crate) Vec<Sampling>);
 /// `--samplers`: every name must parse ([`Sampling::parse_list`]).
 fn sampler_list(s: &str) -> Result<SamplerList, String> {
     Sampling::parse_list(s).map(SamplerList).map_err(|e| format!("{e:#}"))
+}
+
+/// `--runtimes`: engines to compare (`tch,native,native-gemm`).
+#[derive(Clone, Debug)]
+pub(crate) struct RuntimeList(pub(crate) Vec<diffpolicy::bench::policy::Runtime>);
+
+fn runtime_list(s: &str) -> Result<RuntimeList, String> {
+    s.split(',')
+        .map(|n| diffpolicy::bench::policy::Runtime::parse(n.trim()).ok_or_else(|| format!("unknown runtime `{n}` (expected tch, native or native-gemm)")))
+        .collect::<Result<Vec<_>, _>>()
+        .map(RuntimeList)
+}
+
+/// `--precisions`: weight precisions of the native runtime (`f32,bf16,int8`).
+#[derive(Clone, Debug)]
+pub(crate) struct PrecisionList(pub(crate) Vec<diffpolicy::runtime::Precision>);
+
+fn precision_list(s: &str) -> Result<PrecisionList, String> {
+    s.split(',')
+        .map(|n| diffpolicy::runtime::Precision::parse(n.trim()).ok_or_else(|| format!("unknown precision `{n}` (expected f32, bf16 or int8)")))
+        .collect::<Result<Vec<_>, _>>()
+        .map(PrecisionList)
 }
 
 /// `--sampler` of `eval`: one inference setting ([`Sampling::parse`]).

@@ -4,11 +4,20 @@ use super::*;
 
 pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
     match command {
-        BenchCommand::Policy { checkpoint, samplers, threads, reps, rounds, json } => {
+        BenchCommand::Policy { checkpoint, samplers, runtimes, precisions, threads, reps, rounds, json } => {
             set_threads(threads);
-            let opts = diffpolicy::bench::policy::LatencyOptions { checkpoints: checkpoint, samplers: samplers.0, rounds, reps };
+            let opts = diffpolicy::bench::policy::LatencyOptions {
+                checkpoints: checkpoint,
+                samplers: samplers.0,
+                rounds,
+                reps,
+                runtimes: runtimes.0,
+                precisions: precisions.0,
+                threads: threads.get(),
+            };
             let rows = diffpolicy::bench::policy::run(&opts)?;
-            println!("batch 1, {threads} threads, median over {rounds} rounds of the median of {reps} calls\n");
+            println!("batch 1, {threads} threads, median over {rounds} rounds of the median of {reps} calls");
+            println!("CPU: {}\n", diffpolicy::runtime::cpu::CpuFeatures::detect().describe());
             print!("{}", diffpolicy::bench::policy::table(&rows));
             if let Some(path) = json {
                 write_json(&path, &rows)?;

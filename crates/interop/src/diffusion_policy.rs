@@ -24,7 +24,7 @@ use tch::{Device, Kind, Tensor};
 use super::json_fields::Fields;
 use super::{sample_chunk, InteropError};
 use crate::data::normalizer::LinearNormalizer;
-use crate::diffusion::{NoiseSource, SamplerKind, Scheduler, SchedulerConfig};
+use crate::diffusion::{FromDiffusers, NoiseSource, SamplerKind, Scheduler, SchedulerConfig};
 use crate::nn::{load_into, read_safetensors, ConditionalUnet1D, ConditionalUnet1DConfig};
 
 /// The converter, embedded so that an installed binary can run it anywhere.

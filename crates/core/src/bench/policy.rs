@@ -6,6 +6,12 @@
 //! the reported figure is the median over rounds of each round's median, so a change of machine
 //! load hits every row alike. The first row is the baseline: every row carries
 //! `baseline_ms / ms` (above 1 means faster than the baseline).
+//!
+//! Each checkpoint runs on every runtime asked for: `tch` (libtorch), `native` (the libtorch-free
+//! runtime's own kernels, in each asked precision) and `native-gemm` (the runtime's layers on the
+//! `gemm` crate's f32 products), so the engines are compared side by side in one run. The native
+//! runtime runs what it supports (see `diffpolicy_runtime::policy`); other checkpoints and
+//! settings get tch rows only.
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -13,7 +19,81 @@ use serde::{Deserialize, Serialize};
 
 use crate::diffusion::TorchNoise;
 use crate::policy::{Policy, Sampling};
+use crate::runtime::policy::{GaussianNoise, LoadOptions, NativePolicy};
+use crate::runtime::{Backend, Precision};
 use crate::train::saved;
+
+/// An inference engine to time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Runtime {
+    /// libtorch through tch (f32).
+    Tch,
+    /// The libtorch-free runtime on its own kernels.
+    Native,
+    /// The libtorch-free runtime's layers on the `gemm` crate (f32 only).
+    NativeGemm,
+}
+
+impl Runtime {
+    /// The name used on the command line and in tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Runtime::Tch => "tch",
+            Runtime::Native => "native",
+            Runtime::NativeGemm => "native-gemm",
+        }
+    }
+
+    /// Parses `tch`, `native` or `native-gemm`.
+    pub fn parse(s: &str) -> Option<Self> {
+        [Runtime::Tch, Runtime::Native, Runtime::NativeGemm].into_iter().find(|r| r.name() == s)
+    }
+}
+
+/// A loaded policy on one engine.
+enum Engine {
+    Tch(Box<Policy>),
+    Native(Box<NativePolicy>),
+}
+
+impl Engine {
+    fn times_ms(&self, steps: usize, reps: usize) -> anyhow::Result<Vec<f64>> {
+        match self {
+            Engine::Tch(p) => chunk_times_ms(p, steps, reps),
+            Engine::Native(p) => native_chunk_times_ms(p, steps, reps),
+        }
+    }
+}
+
+/// As [`chunk_times_ms`] for the native runtime: zero observations, seeded noise.
+fn native_chunk_times_ms(policy: &NativePolicy, steps: usize, reps: usize) -> anyhow::Result<Vec<f64>> {
+    let obs = vec![0.0f32; policy.n_obs_steps * policy.obs_dim];
+    let mut noise = GaussianNoise::new(0);
+    let mut call = || -> anyhow::Result<f64> {
+        let t0 = Instant::now();
+        let chunk = policy.predict_action(&obs, 1, steps, &mut |z: &mut [f32]| noise.fill(z))?;
+        std::hint::black_box(&chunk);
+        Ok(t0.elapsed().as_secs_f64() * 1e3)
+    };
+    call()?;
+    (0..reps.max(1)).map(|_| call()).collect()
+}
+
+/// The native policy of a checkpoint for a setting, or why there is none.
+fn native_policy(path: &Path, runtime: Runtime, precision: Precision, s: &Sampling, threads: usize) -> anyhow::Result<(NativePolicy, usize)> {
+    let backend = if runtime == Runtime::NativeGemm { Backend::GemmCrate } else { Backend::Native };
+    let mut p = NativePolicy::load(path, &LoadOptions { precision, backend, threads, prefer_ema: true })?;
+    let steps = match s {
+        Sampling::Diffusion(kind, steps) => {
+            p.set_sampler(*kind)?;
+            steps.unwrap_or(p.num_inference_steps)
+        }
+        Sampling::Default => p.num_inference_steps,
+        other => anyhow::bail!("the native runtime has no `{}` sampler", other.name()),
+    };
+    Ok((p, steps))
+}
 
 /// Median wall time (ms) of one batch-1 policy call on a fixed observation window, after one
 /// warm-up call.
@@ -68,6 +148,12 @@ pub fn median(values: &[f64]) -> f64 {
 #[derive(Serialize, Deserialize, Clone, Debug)]
 pub struct LatencyRow {
     pub checkpoint: PathBuf,
+    /// `tch`, `native` or `native-gemm`.
+    #[serde(default = "tch_name")]
+    pub runtime: String,
+    /// The weights' precision (`f32`, `bf16`, `int8`).
+    #[serde(default = "f32_name")]
+    pub precision: String,
     /// The policy kind (`diffusion`, `consistency`, …).
     pub kind: String,
     /// The inference setting (`ddim-10`, `cm-1`, …; `default` for a kind's configured one).
@@ -89,6 +175,14 @@ pub struct LatencyRow {
     pub denoise_ms: Option<f64>,
 }
 
+fn tch_name() -> String {
+    "tch".into()
+}
+
+fn f32_name() -> String {
+    "f32".into()
+}
+
 /// Median (encoder, denoising) milliseconds of an image or point-cloud policy's batch-1 call.
 fn split_ms(policy: &Policy, num_inference_steps: usize, reps: usize) -> anyhow::Result<Option<(f64, f64)>> {
     let (obs, images) = bench_inputs(policy)?;
@@ -108,6 +202,12 @@ pub struct LatencyOptions {
     pub samplers: Vec<Sampling>,
     pub rounds: usize,
     pub reps: usize,
+    /// Engines, each timed on every checkpoint and setting it runs.
+    pub runtimes: Vec<Runtime>,
+    /// Weight precisions of the native runtime (tch and native-gemm run f32).
+    pub precisions: Vec<Precision>,
+    /// The native runtime's threads (tch's are set globally).
+    pub threads: usize,
 }
 
 /// Loads every checkpoint (EMA weights where kept) and times each applicable setting.
@@ -116,40 +216,82 @@ pub struct LatencyOptions {
 /// A checkpoint that does not load, or a policy call that fails.
 pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
     anyhow::ensure!(!opts.checkpoints.is_empty(), "bench policy: give at least one --checkpoint");
-    let mut cases: Vec<(PathBuf, Policy, Sampling, usize)> = Vec::new();
+    anyhow::ensure!(!opts.runtimes.is_empty(), "bench policy: give at least one runtime");
+    struct Case {
+        path: PathBuf,
+        runtime: Runtime,
+        precision: Precision,
+        engine: Engine,
+        sampling: Sampling,
+        steps: usize,
+        kind: String,
+        params: i64,
+        actions_per_call: usize,
+    }
+    let mut cases: Vec<Case> = Vec::new();
     for path in &opts.checkpoints {
         let (_, cfg, _) = saved::load_policy(path, true)?;
         for s in Sampling::for_kind(&opts.samplers, cfg.policy.kind) {
             // One policy per setting, so that switching settings between rounds costs nothing.
             let (mut policy, _, _) = saved::load_policy(path, true)?;
             let steps = policy.apply_sampling(&s, cfg.eval.num_inference_steps)?;
-            cases.push((path.clone(), policy, s, steps));
+            let (kind, params) = (policy.kind().name().to_string(), policy.num_params());
+            let actions_per_call = if policy.is_recurrent() { 1 } else { policy.cfg.n_action_steps };
+            let mut policy = Some(policy);
+            for &runtime in &opts.runtimes {
+                let precisions = if runtime == Runtime::Native { opts.precisions.clone() } else { vec![Precision::F32] };
+                for precision in precisions {
+                    let (engine, steps) = match runtime {
+                        Runtime::Tch => match policy.take() {
+                            Some(p) => (Engine::Tch(Box::new(p)), steps),
+                            None => continue,
+                        },
+                        _ => match native_policy(path, runtime, precision, &s, opts.threads) {
+                            Ok((p, native_steps)) => (Engine::Native(Box::new(p)), if native_steps == 0 { steps } else { native_steps }),
+                            Err(e) => {
+                                eprintln!("{} {}: no {} row: {e:#}", short(path), s.name(), runtime.name());
+                                continue;
+                            }
+                        },
+                    };
+                    cases.push(Case { path: path.clone(), runtime, precision, engine, sampling: s.clone(), steps, kind: kind.clone(), params, actions_per_call });
+                }
+            }
         }
     }
+    anyhow::ensure!(!cases.is_empty(), "bench policy: no runtime runs these checkpoints");
     let mut round_medians = vec![Vec::new(); cases.len()];
     let mut mins = vec![f64::INFINITY; cases.len()];
     for _ in 0..opts.rounds.max(1) {
-        for (k, (_, policy, _, steps)) in cases.iter().enumerate() {
-            let times = chunk_times_ms(policy, *steps, opts.reps)?;
+        for (k, c) in cases.iter().enumerate() {
+            let times = c.engine.times_ms(c.steps, opts.reps)?;
             mins[k] = times.iter().copied().fold(mins[k], f64::min);
             round_medians[k].push(median(&times));
         }
     }
     let ms: Vec<f64> = round_medians.iter().map(|m| median(m)).collect();
-    let splits = cases.iter().map(|(_, policy, _, steps)| split_ms(policy, *steps, opts.reps)).collect::<anyhow::Result<Vec<_>>>()?;
+    let splits = cases
+        .iter()
+        .map(|c| match &c.engine {
+            Engine::Tch(p) => split_ms(p, c.steps, opts.reps),
+            Engine::Native(_) => Ok(None),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     Ok(cases
         .iter()
         .enumerate()
-        .map(|(k, (path, policy, s, _))| LatencyRow {
+        .map(|(k, c)| LatencyRow {
             encoder_ms: splits[k].map(|(e, _)| e),
             denoise_ms: splits[k].map(|(_, d)| d),
-            checkpoint: path.clone(),
-            kind: policy.kind().name().to_string(),
-            sampler: s.name(),
-            params: policy.num_params(),
+            checkpoint: c.path.clone(),
+            runtime: c.runtime.name().to_string(),
+            precision: c.precision.name().to_string(),
+            kind: c.kind.clone(),
+            sampler: c.sampling.name(),
+            params: c.params,
             ms: ms[k],
             ms_min: mins[k],
-            actions_per_call: if policy.is_recurrent() { 1 } else { policy.cfg.n_action_steps },
+            actions_per_call: c.actions_per_call,
             speedup_vs_first: ms[0] / ms[k],
         })
         .collect())
@@ -158,7 +300,7 @@ pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
 /// The rows as a Markdown table.
 pub fn table(rows: &[LatencyRow]) -> String {
     let mut s = String::from(
-        "| checkpoint | kind | sampler | params | ms per call (median) | min | actions per call | speed-up vs first row | obs encoder / denoising ms |\n|---|---|---|---:|---:|---:|---:|---:|---:|\n",
+        "| checkpoint | kind | sampler | runtime | weights | params | ms per call (median) | min | actions per call | speed-up vs first row | obs encoder / denoising ms |\n|---|---|---|---|---|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let split = match (r.encoder_ms, r.denoise_ms) {
@@ -166,10 +308,12 @@ pub fn table(rows: &[LatencyRow]) -> String {
             _ => "—".into(),
         };
         s += &format!(
-            "| {} | {} | {} | {:.2}M | {:.2} | {:.2} | {} | {:.1}× | {split} |\n",
+            "| {} | {} | {} | {} | {} | {:.2}M | {:.2} | {:.2} | {} | {:.2}× | {split} |\n",
             short(&r.checkpoint),
             r.kind,
             r.sampler,
+            r.runtime,
+            r.precision,
             r.params as f64 / 1e6,
             r.ms,
             r.ms_min,

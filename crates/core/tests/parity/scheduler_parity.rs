@@ -4,7 +4,7 @@
 //! (1e-4); `betas`, `alphas_cumprod` and `add_noise.*` are checked too.
 use std::collections::HashMap;
 
-use diffpolicy::diffusion::{
+use diffpolicy::diffusion::{FromDiffusers, 
     NoiseSource, PredictionType, ReplayNoise, SamplerKind, Scheduler, SchedulerConfig, TorchNoise,
 };
 use diffpolicy::fixtures::{check_close, fixture, tol};

@@ -1,89 +1,23 @@
 //! [`SchedulerConfig`]: what defines a noise scheduler, serde-friendly, with diffusion_policy's
 //! defaults (100 training steps, `squaredcos_cap_v2`, epsilon prediction, clipping to [−1, 1]).
 //!
-//! [`SchedulerConfig::from_diffusers`] maps a diffusers scheduler config (the `scheduler_config.json`
+//! [`FromDiffusers::from_diffusers`] maps a diffusers scheduler config (the `scheduler_config.json`
 //! of a `DDPMScheduler`/`DDIMScheduler`, or diffusion_policy's `noise_scheduler` kwargs) onto it,
 //! refusing any setting this port does not implement (thresholding, other spacings, other
 //! variance types, trained betas, zero-SNR rescaling) instead of silently ignoring it.
-use serde::{Deserialize, Serialize};
-
 use super::schedule::BetaSchedule;
 use super::DiffusionError;
 
-/// What the network predicts.
-#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PredictionType {
-    /// The noise ε (diffusers `"epsilon"`).
-    #[serde(rename = "epsilon")]
-    Epsilon,
-    /// The clean sample x_0 (diffusers `"sample"`).
-    #[serde(rename = "sample")]
-    Sample,
+// The config types are the tch-free runtime's (one definition for both engines).
+pub use diffpolicy_runtime::scheduler::{PredictionType, SamplerKind, SchedulerConfig};
+
+/// Building a [`SchedulerConfig`] from a diffusers scheduler config.
+pub trait FromDiffusers: Sized {
+    /// See the implementation on [`SchedulerConfig`].
+    fn from_diffusers(value: &serde_json::Value, sampler: SamplerKind, num_inference_steps: Option<usize>) -> Result<Self, DiffusionError>;
 }
 
-/// Which reverse sampler `Scheduler::step` runs.
-#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum SamplerKind {
-    /// Ancestral DDPM (`DDPMScheduler`, `fixed_small` variance).
-    #[serde(rename = "ddpm")]
-    Ddpm,
-    /// DDIM (`DDIMScheduler`), deterministic when `eta` = 0.
-    #[serde(rename = "ddim")]
-    Ddim,
-}
-
-/// A noise scheduler's definition. Defaults are diffusion_policy's Push-T settings.
-#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct SchedulerConfig {
-    /// N, the number of training diffusion steps.
-    pub num_train_timesteps: usize,
-    pub beta_schedule: BetaSchedule,
-    /// First β of the `linear` schedule (ignored by `squaredcos_cap_v2`).
-    pub beta_start: f64,
-    /// Last β of the `linear` schedule (ignored by `squaredcos_cap_v2`).
-    pub beta_end: f64,
-    pub prediction_type: PredictionType,
-    /// Clip the x_0 estimate to [−clip_sample_range, clip_sample_range].
-    pub clip_sample: bool,
-    pub clip_sample_range: f64,
-    /// DDIM: ᾱ_prev at the last step is 1 (else ᾱ_0).
-    pub set_alpha_to_one: bool,
-    /// Added to every inference timestep ("leading" spacing).
-    pub steps_offset: usize,
-    pub sampler: SamplerKind,
-    /// Default number of inference steps (`None`: `num_train_timesteps`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub num_inference_steps: Option<usize>,
-    /// DDIM η (0: deterministic). Must be 0 for DDPM.
-    pub eta: f64,
-}
-
-impl Default for SchedulerConfig {
-    fn default() -> Self {
-        Self {
-            num_train_timesteps: 100,
-            beta_schedule: BetaSchedule::SquaredcosCapV2,
-            beta_start: 1e-4,
-            beta_end: 0.02,
-            prediction_type: PredictionType::Epsilon,
-            clip_sample: true,
-            clip_sample_range: 1.0,
-            set_alpha_to_one: true,
-            steps_offset: 0,
-            sampler: SamplerKind::Ddpm,
-            num_inference_steps: None,
-            eta: 0.0,
-        }
-    }
-}
-
-impl SchedulerConfig {
-    /// The inference step count used when the caller does not choose one.
-    pub fn default_inference_steps(&self) -> usize {
-        self.num_inference_steps.unwrap_or(self.num_train_timesteps)
-    }
-
+impl FromDiffusers for SchedulerConfig {
     /// Maps a diffusers scheduler config (JSON object) onto a `SchedulerConfig`.
     ///
     /// Keys read: `num_train_timesteps`, `beta_schedule`, `beta_start`, `beta_end`,
@@ -97,7 +31,7 @@ impl SchedulerConfig {
     /// `beta_schedule` = `linear`, `clip_sample_range` = 1.0).
     ///
     /// `sampler` chooses the class; when the JSON has `_class_name` it must agree.
-    pub fn from_diffusers(
+    fn from_diffusers(
         value: &serde_json::Value,
         sampler: SamplerKind,
         num_inference_steps: Option<usize>,

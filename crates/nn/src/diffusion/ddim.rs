@@ -19,12 +19,7 @@ use tch::Tensor;
 use super::noise::NoiseSource;
 use super::{DiffusionError, PredictionType, SchedulerConfig};
 
-/// The DDIM variance v = (1−ᾱ_prev)/(1−ᾱ_t)·(1 − ᾱ_t/ᾱ_prev) (diffusers `_get_variance`), float32.
-pub fn ddim_variance(alpha_prod_t: f32, alpha_prod_t_prev: f32) -> f32 {
-    let beta_prod_t = 1.0f32 - alpha_prod_t;
-    let beta_prod_t_prev = 1.0f32 - alpha_prod_t_prev;
-    (beta_prod_t_prev / beta_prod_t) * (1.0f32 - alpha_prod_t / alpha_prod_t_prev)
-}
+pub use diffpolicy_runtime::scheduler::ddim_variance;
 
 /// One DDIM step x_t → x_prev.
 ///

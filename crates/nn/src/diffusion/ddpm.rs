@@ -19,12 +19,7 @@ use tch::Tensor;
 use super::noise::NoiseSource;
 use super::{DiffusionError, PredictionType, SchedulerConfig};
 
-/// The DDPM `fixed_small` posterior variance σ² = max((1 − ᾱ_prev)/(1 − ᾱ_t)·(1 − ᾱ_t/ᾱ_prev), 1e-20).
-pub fn fixed_small_variance(alpha_prod_t: f32, alpha_prod_t_prev: f32) -> f32 {
-    let current_beta_t = 1.0f32 - alpha_prod_t / alpha_prod_t_prev;
-    let variance = (1.0f32 - alpha_prod_t_prev) / (1.0f32 - alpha_prod_t) * current_beta_t;
-    variance.max(1e-20f32)
-}
+pub use diffpolicy_runtime::scheduler::fixed_small_variance;
 
 /// One DDPM step x_t → x_{prev_t}.
 ///

@@ -20,7 +20,7 @@ pub mod noise;
 pub mod schedule;
 pub mod scheduler;
 
-pub use config::{PredictionType, SamplerKind, SchedulerConfig};
+pub use config::{FromDiffusers, PredictionType, SamplerKind, SchedulerConfig};
 pub use noise::{NoiseSource, ReplayNoise, TorchNoise};
 pub use schedule::BetaSchedule;
 pub use scheduler::Scheduler;

@@ -1,0 +1,37 @@
+//! diffpolicy's inference runtime without libtorch.
+//!
+//! It loads the checkpoints that training writes (one safetensors file with the run config in its
+//! metadata) and runs the inference path of the diffusion policies: the normalizer, the
+//! `ConditionalUnet1D` with FiLM, and the DDPM / DDIM samplers with diffusers' numerics, on
+//! hand-written CPU kernels with f32, bf16 or int8 weights ([`kernels::gemm`]). What it cannot
+//! run (another kind, another network, a layer it does not implement) it refuses by name.
+//!
+//! The crate depends on no tensor library: a robot's computer needs this crate's binary, not a
+//! 2 GB libtorch. Training, and the policies it does not run, stay on `diffpolicy-nn` (tch); the
+//! parity tests in `diffpolicy`'s test suite compare the two on the same checkpoints.
+//!
+//! | module | what |
+//! |---|---|
+//! | [`cpu`] | instruction sets detected at run time, the kernel path taken |
+//! | [`kernels`] | the packed matrix product (f32 / bf16 / int8 weights; AVX2+FMA or portable) |
+//! | [`tensor`] | `Seq`, the (C, B, T) activations |
+//! | [`weights`] | named tensors from safetensors, each taken once and shape-checked |
+//! | [`layers`] | Conv1d, ConvTranspose1d, Linear, GroupNorm, Mish |
+//! | [`unet1d`] | `ConditionalUnet1D` |
+//! | [`scheduler`] | DDPM and DDIM steps (diffusers' numerics) |
+//! | [`normalizer`] | diffusion_policy's LinearNormalizer (affine per dimension) |
+//! | [`policy`] | a checkpoint loaded for inference: raw observations in, an action chunk out |
+pub mod cpu;
+pub mod error;
+pub mod kernels;
+pub mod layers;
+pub mod normalizer;
+pub mod policy;
+pub mod scheduler;
+pub mod tensor;
+pub mod unet1d;
+pub mod weights;
+
+pub use error::{Result, RuntimeError};
+pub use kernels::gemm::{Backend, Exec, Precision};
+pub use policy::NativePolicy;

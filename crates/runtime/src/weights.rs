@@ -1,0 +1,115 @@
+//! Named f32 weights read from a safetensors file, taken one by one by the layers that use them.
+//!
+//! Every tensor a network takes is checked for its shape, and [`Weights::finish`] refuses the
+//! tensors nobody took: a checkpoint with a layer the runtime does not implement is refused with
+//! that layer's name, never run without it.
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, SafeTensors};
+
+use crate::error::{Result, RuntimeError};
+
+/// One tensor: its shape and values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// A set of named tensors and the names already taken.
+#[derive(Debug, Default)]
+pub struct Weights {
+    tensors: BTreeMap<String, Tensor>,
+    taken: BTreeSet<String>,
+    prefix: String,
+}
+
+/// The values of a safetensors tensor as f32 (f32, bf16 and f16 are read; integer tensors are
+/// converted; anything else is refused by name).
+fn to_f32(name: &str, dtype: Dtype, bytes: &[u8]) -> std::result::Result<Vec<f32>, String> {
+    let chunks = |n: usize| bytes.chunks_exact(n);
+    Ok(match dtype {
+        Dtype::F32 => chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        Dtype::BF16 => chunks(2).map(|c| crate::kernels::gemm::bf16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
+        Dtype::F64 => chunks(8).map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32).collect(),
+        Dtype::I64 => chunks(8).map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32).collect(),
+        Dtype::I32 => chunks(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32).collect(),
+        Dtype::BOOL | Dtype::U8 => bytes.iter().map(|&b| b as f32).collect(),
+        other => return Err(format!("tensor `{name}` has dtype {other:?}, which the native runtime does not read")),
+    })
+}
+
+impl Weights {
+    /// Every tensor of a safetensors buffer (`path` names it in errors), and its metadata.
+    pub fn from_safetensors(bytes: &[u8], path: &Path) -> Result<(Self, BTreeMap<String, String>)> {
+        let fmt = |message: String| RuntimeError::Format { path: path.display().to_string(), message };
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| fmt(e.to_string()))?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| fmt(e.to_string()))?;
+        let mut tensors = BTreeMap::new();
+        for (name, view) in st.tensors() {
+            let data = to_f32(&name, view.dtype(), view.data()).map_err(fmt)?;
+            tensors.insert(name, Tensor { shape: view.shape().to_vec(), data });
+        }
+        let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
+        Ok((Self { tensors, taken: BTreeSet::new(), prefix: String::new() }, metadata))
+    }
+
+    /// Weights from a map of tensors (tests, converted checkpoints).
+    pub fn from_map(tensors: BTreeMap<String, Tensor>) -> Self {
+        Self { tensors, taken: BTreeSet::new(), prefix: String::new() }
+    }
+
+    /// A copy of the tensors under `prefix.`, renamed without it (errors still name them in full).
+    pub fn subset(&self, prefix: &str) -> Self {
+        let pre = format!("{prefix}.");
+        let tensors = self.tensors.iter().filter_map(|(k, v)| k.strip_prefix(&pre).map(|s| (s.to_string(), v.clone()))).collect();
+        Self { tensors, taken: BTreeSet::new(), prefix: format!("{}{pre}", self.prefix) }
+    }
+
+    /// Whether a tensor of that name exists.
+    pub fn contains(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+
+    /// The names of all tensors.
+    pub fn names(&self) -> impl Iterator<Item = &String> {
+        self.tensors.keys()
+    }
+
+    /// The tensor `name`, checked to have `shape`.
+    pub fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let full = format!("{}{name}", self.prefix);
+        let t = self.tensors.get(name).ok_or_else(|| RuntimeError::MissingTensor(full.clone()))?;
+        if t.shape != shape {
+            return Err(RuntimeError::Shape { name: full, expected: shape.to_vec(), got: t.shape.clone() });
+        }
+        self.taken.insert(name.to_string());
+        Ok(t.data.clone())
+    }
+
+    /// The values of tensor `name`, if present, without taking it.
+    pub fn values(&self, name: &str) -> Option<Vec<f32>> {
+        self.tensors.get(name).map(|t| t.data.clone())
+    }
+
+    /// The shape of tensor `name`, if present.
+    pub fn shape(&self, name: &str) -> Option<&[usize]> {
+        self.tensors.get(name).map(|t| t.shape.as_slice())
+    }
+
+    /// Refuses the tensors nobody took (layers the runtime does not implement).
+    pub fn finish(self) -> Result<()> {
+        let left: Vec<String> = self.tensors.keys().filter(|k| !self.taken.contains(*k)).map(|k| format!("{}{k}", self.prefix)).collect();
+        if left.is_empty() {
+            return Ok(());
+        }
+        let shown: Vec<&str> = left.iter().take(5).map(|s| s.as_str()).collect();
+        Err(RuntimeError::Unsupported(format!(
+            "{} weight tensor(s) belong to layers it does not implement: {}{}",
+            left.len(),
+            shown.join(", "),
+            if left.len() > 5 { ", …" } else { "" }
+        )))
+    }
+}
