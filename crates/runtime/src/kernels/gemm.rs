@@ -28,6 +28,10 @@ pub const MR: usize = 16;
 /// The widest block of output columns a micro-kernel call keeps in registers.
 const NR: usize = 6;
 
+/// The multiply-adds below which a product stays on one thread: handing work to the pool costs
+/// some microseconds, more than a small product takes (measured with `examples/chunk.rs`).
+const PARALLEL_MIN_WORK: usize = 1 << 20;
+
 /// How the weights are stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -261,7 +265,7 @@ impl PackedMatrix {
         }
         let work = m * k * n;
         let run_panel = |p: usize, rows: &mut [f32]| self.panel(p, x, n, rows, exec.path);
-        if exec.threads > 1 && work >= 1 << 16 {
+        if exec.threads > 1 && work >= PARALLEL_MIN_WORK {
             exec.install(|| out.par_chunks_mut(MR * n).enumerate().for_each(|(p, rows)| run_panel(p, rows)));
         } else {
             for (p, rows) in out.chunks_mut(MR * n).enumerate() {
@@ -272,7 +276,7 @@ impl PackedMatrix {
 
     fn matmul_gemm_crate(&self, a: &[f32], x: &[f32], n: usize, out: &mut [f32], exec: &Exec) {
         let (m, k) = (self.m, self.k);
-        let par = if exec.threads > 1 && m * k * n >= 1 << 16 { gemm::Parallelism::Rayon(exec.threads) } else { gemm::Parallelism::None };
+        let par = if exec.threads > 1 && m * k * n >= PARALLEL_MIN_WORK { gemm::Parallelism::Rayon(exec.threads) } else { gemm::Parallelism::None };
         // SAFETY: the pointers cover m×k, k×n and m×n row-major f32 matrices (checked above), with
         // column stride 1 and row strides k, n, n; dst is not read (read_dst = false).
         exec.install(|| unsafe {
