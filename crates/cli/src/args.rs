@@ -88,6 +88,8 @@ pub(crate) enum Command {
         /// CPU threads for the network (default: libtorch's, one per core).
         #[arg(long)]
         threads: Option<Threads>,
+        #[command(flatten)]
+        runtime: RuntimeArgs,
     },
     /// Print a checkpoint's config, step, parameter count and tensors.
     Inspect {
@@ -160,6 +162,8 @@ pub(crate) enum Command {
         /// Denoising steps (default: the checkpoint's).
         #[arg(long, visible_alias = "steps")]
         inference_steps: Option<NonZeroUsize>,
+        #[command(flatten)]
+        runtime: RuntimeArgs,
     },
     /// Serve a policy over gRPC (proto/diffpolicy/v1/policy.proto): sessions with receding-horizon
     /// queues, batched network calls, optional temporal ensembling. Stops cleanly on SIGINT/SIGTERM.
@@ -493,6 +497,34 @@ fn sampler_list(s: &str) -> Result<SamplerList, String> {
     Sampling::parse_list(s).map(SamplerList).map_err(|e| format!("{e:#}"))
 }
 
+/// `--runtime` and `--precision`: the engine that runs a diffpolicy checkpoint's inference.
+#[derive(clap::Args, Clone, Debug)]
+pub(crate) struct RuntimeArgs {
+    /// tch (libtorch), native (the libtorch-free runtime: diffusion and BC-MSE on the U-Net,
+    /// low-dim observations) or auto (native where it runs the checkpoint and matches tch on a
+    /// probe chunk, else tch).
+    #[arg(long, default_value = "auto", value_parser = runtime_kind)]
+    pub(crate) runtime: diffpolicy::policy::Runtime,
+    /// The native runtime's weights: f32, bf16 or int8 (bf16 and int8 need --runtime native).
+    #[arg(long, default_value = "f32", value_parser = precision)]
+    pub(crate) precision: diffpolicy::runtime::Precision,
+}
+
+impl RuntimeArgs {
+    /// The selection, with the native engine on `threads` threads (0: every core).
+    pub(crate) fn selection(&self, threads: usize) -> diffpolicy::policy::RuntimeSelection {
+        diffpolicy::policy::RuntimeSelection { runtime: self.runtime, precision: self.precision, threads, ema: true }
+    }
+}
+
+fn runtime_kind(s: &str) -> Result<diffpolicy::policy::Runtime, String> {
+    diffpolicy::policy::Runtime::parse(s).ok_or_else(|| format!("unknown runtime `{s}` (expected tch, native or auto)"))
+}
+
+fn precision(s: &str) -> Result<diffpolicy::runtime::Precision, String> {
+    diffpolicy::runtime::Precision::parse(s).ok_or_else(|| format!("unknown precision `{s}` (expected f32, bf16 or int8)"))
+}
+
 /// `--runtimes`: engines to compare (`tch,native,native-gemm`).
 #[derive(Clone, Debug)]
 pub(crate) struct RuntimeList(pub(crate) Vec<diffpolicy::bench::policy::Runtime>);
@@ -601,4 +633,6 @@ pub(crate) struct ServeArgs {
     /// libtorch threads for the network (default: libtorch's, one per core).
     #[arg(long)]
     pub(crate) threads: Option<Threads>,
+    #[command(flatten)]
+    pub(crate) runtime: RuntimeArgs,
 }

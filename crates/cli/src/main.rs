@@ -78,8 +78,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::Compare { presets, samplers, overrides, out } => compare(&presets, &samplers.0, &overrides, &out)?,
-        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, overrides, threads } => {
-            eval(&checkpoint, out, EvalFlags { episodes, seed, inference_steps, sampler, no_ema, overrides, threads })?
+        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, overrides, threads, runtime } => {
+            eval(&checkpoint, out, EvalFlags { episodes, seed, inference_steps, sampler, no_ema, overrides, threads, runtime })?
         }
         Command::Inspect { checkpoint, tensors } => inspect(&checkpoint, tensors)?,
         Command::Demos { n, seed, out } => {
@@ -109,8 +109,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("wrote {} ({} tensors; observation.state = the last {} observation features{env}{cams})", s.dir.display(), s.tensors, s.state_dims);
         }
         Command::Serve(args) => serve(args)?,
-        Command::Predict { checkpoint, input, output, seed, inference_steps } => {
-            let opts = diffpolicy::interop::PredictOptions { seed, num_inference_steps: inference_steps.map(NonZeroUsize::get), ..Default::default() };
+        Command::Predict { checkpoint, input, output, seed, inference_steps, runtime } => {
+            let opts = diffpolicy::interop::PredictOptions {
+                seed,
+                num_inference_steps: inference_steps.map(NonZeroUsize::get),
+                runtime: runtime.selection(0),
+                ..Default::default()
+            };
             let s = diffpolicy::interop::predict_file(&checkpoint, &input, &output, &opts)?;
             println!("{}: wrote actions {:?} to {}{}", s.format, s.actions_shape, output.display(), if s.noise_from_input { "" } else { " (noise drawn from the seed)" });
         }

@@ -65,15 +65,18 @@ pub(crate) struct EvalFlags {
     pub(crate) no_ema: bool,
     pub(crate) overrides: Vec<String>,
     pub(crate) threads: Option<Threads>,
+    pub(crate) runtime: crate::args::RuntimeArgs,
 }
 
 /// `diffpolicy eval`: the checkpoint's closed-loop evaluation on its task (`eval.*` overrides only).
 pub(crate) fn eval(checkpoint: &Path, out: Option<PathBuf>, flags: EvalFlags) -> anyhow::Result<()> {
-    let EvalFlags { episodes, seed, inference_steps, sampler, no_ema, overrides, threads } = flags;
+    let EvalFlags { episodes, seed, inference_steps, sampler, no_ema, overrides, threads, runtime } = flags;
     if let Some(n) = threads {
         set_threads(n);
     }
-    let (policy, mut cfg) = load_for_eval(checkpoint, !no_ema, sampler)?;
+    let (mut policy, mut cfg) = load_for_eval(checkpoint, !no_ema, sampler)?;
+    let selection = diffpolicy::policy::RuntimeSelection { ema: !no_ema, ..runtime.selection(threads.map_or(0, |n| n.get())) };
+    eprintln!("inference on the {}", policy.select_runtime(checkpoint, &selection)?);
     if let Some(bad) = overrides.iter().find(|o| !o.starts_with("eval.")) {
         anyhow::bail!("--set {bad}: eval only changes evaluation settings (eval.*)");
     }

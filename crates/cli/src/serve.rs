@@ -18,6 +18,7 @@ pub(crate) fn serve(a: ServeArgs) -> anyhow::Result<()> {
         temporal_ensemble: a.temporal_ensemble,
         seed: a.seed,
         threads: a.threads.map(|n| n.get()),
+        runtime: a.runtime.selection(a.threads.map_or(0, |n| n.get())),
         ..Default::default()
     };
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;

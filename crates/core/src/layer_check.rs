@@ -9,7 +9,7 @@
 //! | 2, policies | `data`, `policy` | `diffpolicy-policy` |
 //! | 3, reference formats | `interop` (every file of its crate) | `diffpolicy-interop` |
 //! | 4, training and evaluation | `config`, `train`, `tasks`, `eval`, `jobs`, `bench` | `diffpolicy` |
-//! | 5, front ends | | `diffpolicy-serve`, then `diffpolicy-cli` |
+//! | 5, front ends | | `diffpolicy-serve`, then `diffpolicy-cli`; `diffpolicy-deploy` (the runtime alone, no libtorch) |
 //!
 //! Cargo refuses a dependency cycle between crates, so the module check matters within a crate
 //! (`fixtures`/`progress` below `nn`); the manifest check keeps each crate on the layers below it
@@ -47,6 +47,7 @@ const CRATES: &[(&str, &str)] = &[
     ("core", "diffpolicy"),
     ("serve", "diffpolicy-serve"),
     ("cli", "diffpolicy-cli"),
+    ("deploy", "diffpolicy-deploy"),
 ];
 
 /// Backward module edges allowed (from → to): none.

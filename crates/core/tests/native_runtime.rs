@@ -28,7 +28,7 @@ fn draws(count: usize, len: usize, seed: u64) -> Vec<Vec<f32>> {
 
 #[test]
 fn native_chunks_match_tch_on_the_same_noise() {
-    for (name, steps) in [("diffusion", 0), ("diffusion", 7), ("diffusion_ddim", 0), ("bc_mse", 0)] {
+    for (name, steps) in [("diffusion", 0), ("diffusion", 7), ("diffusion_ddim", 0), ("bc_mse", 0), ("consistency", 0), ("consistency", 1)] {
         let ckpt = data(&format!("{name}.safetensors"));
         let (policy, cfg, _) = saved::load_policy(&ckpt, true).unwrap_or_else(|e| panic!("{name}: {e:#}"));
         let native = NativePolicy::load(&ckpt, &LoadOptions::default()).unwrap_or_else(|e| panic!("{name}: {e}"));
@@ -85,4 +85,76 @@ fn what_the_runtime_does_not_run_is_refused_by_name() {
     assert!(err.contains("x.safetensors"), "{err}");
     let err = NativePolicy::load(&dir.path().join("missing.safetensors"), &LoadOptions::default()).unwrap_err().to_string();
     assert!(err.contains("missing.safetensors"), "{err}");
+}
+
+#[test]
+fn a_policy_runs_on_the_engine_selected_and_evaluates_the_same_on_both() {
+    use diffpolicy::policy::{Runtime, RuntimeSelection};
+    let ckpt = data("diffusion.safetensors");
+    let (mut policy, mut cfg, _) = saved::load_policy(&ckpt, true).unwrap();
+    // auto: native, after matching tch on its probe chunk.
+    let info = policy.select_runtime(&ckpt, &RuntimeSelection::default()).unwrap();
+    assert_eq!((info.runtime, policy.engine().0), ("native", "native"), "{info}");
+    // bf16 needs an explicit --runtime native; tch runs f32 only.
+    for runtime in [Runtime::Auto, Runtime::Tch] {
+        let sel = RuntimeSelection { runtime, precision: Precision::Bf16, ..Default::default() };
+        assert!(policy.select_runtime(&ckpt, &sel).unwrap_err().to_string().contains("--runtime native"));
+    }
+    // auto falls back to tch, saying why; native is refused, naming what is missing.
+    let tckpt = data("transformer.safetensors");
+    let (mut transformer, _, _) = saved::load_policy(&tckpt, true).unwrap();
+    let info = transformer.select_runtime(&tckpt, &RuntimeSelection::default()).unwrap();
+    assert_eq!(info.runtime, "tch");
+    assert!(info.reason.contains("policy.network"), "{info}");
+    let native_only = RuntimeSelection { runtime: Runtime::Native, ..Default::default() };
+    assert!(format!("{:#}", transformer.select_runtime(&tckpt, &native_only).unwrap_err()).contains("policy.network"));
+
+    // The same seeded closed-loop evaluation on both engines: the same noise, the same episodes.
+    cfg.eval.episodes = 6;
+    cfg.eval.num_inference_steps = 8;
+    let dir = tempfile::tempdir().unwrap();
+    let mut reports = Vec::new();
+    for runtime in [Runtime::Tch, Runtime::Native] {
+        policy.select_runtime(&ckpt, &RuntimeSelection { runtime, ..Default::default() }).unwrap();
+        let r = diffpolicy::jobs::evaluate_checkpoint(&policy, &ckpt, &dir.path().join(runtime.name()), &cfg, true).unwrap();
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join(runtime.name()).join("eval.json")).unwrap()).unwrap();
+        assert_eq!(json["runtime"], runtime.name(), "eval.json says which engine ran");
+        reports.push((r.summary(), json));
+    }
+    println!("tch: {}\nnative: {}", reports[0].0, reports[1].0);
+    let strip = |v: &serde_json::Value| {
+        let mut v = v.clone();
+        for k in ["wall_s", "policy_s", "runtime"] {
+            v[k] = serde_json::Value::Null;
+        }
+        v["plots"] = serde_json::Value::Null;
+        v
+    };
+    let (a, b) = (strip(&reports[0].1), strip(&reports[1].1));
+    assert_eq!(a["episodes"], b["episodes"], "the same outcomes, episode by episode");
+}
+
+#[test]
+fn the_consistency_student_samples_the_same_on_both_engines_in_every_setting() {
+    use diffpolicy::policy::{Runtime, RuntimeSelection, Sampling};
+    let ckpt = data("consistency.safetensors");
+    let (b, to) = (2i64, 2i64);
+    for name in ["cm-1", "cm-3", "cms-1", "cms-3"] {
+        let s = Sampling::parse(name).unwrap();
+        let mut chunks = Vec::new();
+        for runtime in [Runtime::Tch, Runtime::Native] {
+            let (mut policy, _, _) = saved::load_policy(&ckpt, true).unwrap();
+            policy.select_runtime(&ckpt, &RuntimeSelection { runtime, ..Default::default() }).unwrap();
+            let steps = policy.apply_sampling(&s, 0).unwrap();
+            let (h, da, d) = (policy.cfg.horizon as i64, policy.action_dim as i64, policy.obs_dim as i64);
+            let obs = Tensor::from_slice(&(0..b * to * d).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>()).reshape([b, to, d]);
+            let mut replay = ReplayNoise::new(draws(4, (b * h * da) as usize, 5).into_iter().map(|v| Tensor::from_slice(&v).reshape([b, h, da])).collect());
+            let chunk = policy.predict_action(&obs, None, steps, &mut replay).unwrap_or_else(|e| panic!("{name} {runtime:?}: {e:#}"));
+            assert_eq!(policy.engine().0, runtime.name());
+            chunks.push((Vec::<f32>::try_from(&chunk.action_pred.flatten(0, -1).contiguous()).unwrap(), replay.consumed()));
+        }
+        assert_eq!(chunks[0].1, chunks[1].1, "{name}: the same number of draws");
+        let dev = check_close_f32(name, &chunks[1].0, &chunks[0].0, tol::SAMPLER).unwrap_or_else(|e| panic!("{e}"));
+        println!("{name}: {dev}");
+    }
 }

@@ -22,7 +22,7 @@ use super::lerobot::{FeatureType, LeRobotDiffusion};
 use super::predict::CheckpointFormat;
 use super::InteropError;
 use crate::diffusion::NoiseSource;
-use crate::policy::Policy;
+use crate::policy::{Policy, Runtime, RuntimeSelection};
 
 /// How a feature's values are given.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -92,6 +92,8 @@ enum Inner {
 pub struct LoadedPolicy {
     inner: Inner,
     spec: PolicySpec,
+    /// The engine the network runs on, in words (`tch runtime, f32 weights (…)`).
+    engine: String,
 }
 
 impl LoadedPolicy {
@@ -103,7 +105,26 @@ impl LoadedPolicy {
     /// An unreadable or invalid checkpoint, or a recurrent policy (LSTM-GMM), which has no
     /// chunk to predict.
     pub fn load(path: &Path, device: Device, num_inference_steps: Option<usize>) -> Result<Self, InteropError> {
+        let tch = RuntimeSelection { runtime: Runtime::Tch, ..Default::default() };
+        Self::load_on(path, device, num_inference_steps, &tch)
+    }
+
+    /// [`LoadedPolicy::load`] on the engine `runtime` selects ([`Policy::select_runtime`]): our
+    /// own checkpoints can run on the libtorch-free runtime; the reference formats run on tch
+    /// (`auto` takes tch for them, `native` is refused).
+    pub fn load_on(path: &Path, device: Device, num_inference_steps: Option<usize>, runtime: &RuntimeSelection) -> Result<Self, InteropError> {
         let format = CheckpointFormat::detect(path)?;
+        let bad = |e: anyhow::Error| InteropError::Format { path: path.to_path_buf(), msg: format!("{e:#}") };
+        let mut loaded = Self::load_format(path, format, device, num_inference_steps)?;
+        if let Inner::Diffpolicy(p) = &mut loaded.inner {
+            loaded.engine = p.select_runtime(path, runtime).map_err(bad)?.to_string();
+        } else if runtime.runtime == Runtime::Native {
+            return Err(bad(anyhow::anyhow!("the native runtime runs diffpolicy checkpoints; a {} runs on --runtime tch", format.describe())));
+        }
+        Ok(loaded)
+    }
+
+    fn load_format(path: &Path, format: CheckpointFormat, device: Device, num_inference_steps: Option<usize>) -> Result<Self, InteropError> {
         // Building a network draws its initial weights (then overwritten) from libtorch's global
         // generator: hold the lock so that a seeded run elsewhere in the process keeps its stream.
         // Our own checkpoints take it in `checkpoint::load_policy`.
@@ -167,7 +188,12 @@ impl LoadedPolicy {
                 (Inner::Diffpolicy(Box::new(policy)), spec)
             }
         };
-        Ok(Self { inner, spec })
+        Ok(Self { inner, spec, engine: TCH_ENGINE.into() })
+    }
+
+    /// The engine the network runs on, in words.
+    pub fn engine(&self) -> &str {
+        &self.engine
     }
 
     /// What the policy reads and returns.
@@ -241,6 +267,9 @@ impl LoadedPolicy {
     }
 }
 
+/// How a policy on libtorch is described.
+const TCH_ENGINE: &str = "tch runtime, f32 weights";
+
 /// A converted diffusion_policy checkpoint, low-dim or hybrid image (by its cfg's `_target_`).
 fn dp_converted(dir: &Path, format: CheckpointFormat, device: Device, num_inference_steps: Option<usize>) -> Result<LoadedPolicy, InteropError> {
     let cfg_path = dir.join("config.json");
@@ -270,7 +299,7 @@ fn dp_converted(dir: &Path, format: CheckpointFormat, device: Device, num_infere
             format,
             policy: "diffusion_policy hybrid image diffusion (U-Net)".into(),
         };
-        return Ok(LoadedPolicy { inner: Inner::DpHybrid(Box::new(p)), spec });
+        return Ok(LoadedPolicy { inner: Inner::DpHybrid(Box::new(p)), spec, engine: TCH_ENGINE.into() });
     }
     let p = DpLowdimPolicy::load_converted(dir, device)?;
     let c = &p.config;
@@ -285,7 +314,7 @@ fn dp_converted(dir: &Path, format: CheckpointFormat, device: Device, num_infere
         format,
         policy: "diffusion_policy low-dim diffusion (U-Net)".into(),
     };
-    Ok(LoadedPolicy { inner: Inner::DpLowdim(p), spec })
+    Ok(LoadedPolicy { inner: Inner::DpLowdim(p), spec, engine: TCH_ENGINE.into() })
 }
 
 /// A diffusion policy's step count, with 0 (its scheduler's own setting) made explicit.

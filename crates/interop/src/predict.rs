@@ -42,11 +42,18 @@ pub struct PredictOptions {
     pub seed: u64,
     /// Denoising steps (default: the checkpoint's).
     pub num_inference_steps: Option<usize>,
+    /// The engine (default: tch).
+    pub runtime: crate::policy::RuntimeSelection,
 }
 
 impl Default for PredictOptions {
     fn default() -> Self {
-        Self { device: Device::Cpu, seed: 0, num_inference_steps: None }
+        Self {
+            device: Device::Cpu,
+            seed: 0,
+            num_inference_steps: None,
+            runtime: crate::policy::RuntimeSelection { runtime: crate::policy::Runtime::Tch, ..Default::default() },
+        }
     }
 }
 
@@ -118,7 +125,7 @@ pub fn predict_tensors(
     inputs: &BTreeMap<String, Tensor>,
     opts: &PredictOptions,
 ) -> Result<(Tensor, CheckpointFormat), InteropError> {
-    let policy = LoadedPolicy::load(checkpoint, opts.device, opts.num_inference_steps)?;
+    let policy = LoadedPolicy::load_on(checkpoint, opts.device, opts.num_inference_steps, &opts.runtime)?;
     let obs: BTreeMap<String, Tensor> =
         inputs.iter().filter(|(k, _)| k.as_str() != NOISE_KEY).map(|(k, t)| (k.clone(), t.shallow_clone())).collect();
     let _rng = crate::torch_rng_lock();

@@ -19,8 +19,10 @@
 //! | [`layers`] | Conv1d, ConvTranspose1d, Linear, GroupNorm, Mish |
 //! | [`unet1d`] | `ConditionalUnet1D` |
 //! | [`scheduler`] | DDPM and DDIM steps (diffusers' numerics) |
+//! | [`consistency`] | Consistency Policy's student: EDM preconditioning, CTM jumps, 1–3 step sampling |
 //! | [`normalizer`] | diffusion_policy's LinearNormalizer (affine per dimension) |
 //! | [`policy`] | a checkpoint loaded for inference: raw observations in, an action chunk out |
+pub mod consistency;
 pub mod cpu;
 pub mod error;
 pub mod kernels;

@@ -20,6 +20,7 @@ use std::path::Path;
 
 use serde::Deserialize;
 
+use crate::consistency::{ConsistencyConfig, SamplingConfig, Student};
 use crate::error::{Result, RuntimeError};
 use crate::kernels::gemm::{Backend, Exec, Precision};
 use crate::layers::PackOptions;
@@ -54,6 +55,8 @@ impl Default for LoadOptions {
 pub enum Kind {
     Diffusion,
     BcMse,
+    /// Consistency Policy's student ([`crate::consistency`]).
+    Consistency,
 }
 
 /// The `[policy]` fields the runtime reads; the others must be absent (they would change what runs).
@@ -68,6 +71,8 @@ struct PolicyTable {
     unet: UnetConfig,
     #[serde(default)]
     scheduler: SchedulerConfig,
+    #[serde(default)]
+    consistency: Option<ConsistencyConfig>,
     #[serde(flatten)]
     rest: toml::Table,
 }
@@ -103,6 +108,8 @@ pub struct NativePolicy {
     pub precision: Precision,
     unet: ConditionalUnet1D,
     scheduler: Scheduler,
+    /// The consistency student's sampling (that kind only).
+    student: Option<Student>,
     obs_norm: FieldNormalizer,
     action_norm: FieldNormalizer,
     exec: Exec,
@@ -113,7 +120,7 @@ impl NativePolicy {
     pub fn load(path: &Path, opts: &LoadOptions) -> Result<Self> {
         let p = path.display().to_string();
         let bytes = std::fs::read(path).map_err(|source| RuntimeError::Io { path: p.clone(), source })?;
-        let (ws, meta) = Weights::from_safetensors(&bytes, path)?;
+        let (ws, meta) = Weights::from_safetensors_where(&bytes, path, |name| !name.starts_with("optim."))?;
         let fmt = |message: String| RuntimeError::Format { path: p.clone(), message };
         let get = |key: &str| meta.get(key).ok_or_else(|| fmt(format!("missing metadata key `{key}`")));
         if get("format")? != FORMAT {
@@ -154,7 +161,14 @@ impl NativePolicy {
         let kind = match policy.kind.as_str() {
             "diffusion" => Kind::Diffusion,
             "bc_mse" => Kind::BcMse,
-            other => return unsupported(format!("policy.kind = \"{other}\" (it runs `diffusion` and `bc_mse`; use --runtime tch)")),
+            "consistency" => Kind::Consistency,
+            other => return unsupported(format!("policy.kind = \"{other}\" (it runs `diffusion`, `bc_mse` and `consistency`; use --runtime tch)")),
+        };
+        let student = match (kind, &policy.consistency) {
+            (Kind::Consistency, Some(c)) => Some(Student::new(c)?),
+            (Kind::Consistency, None) => return Err(RuntimeError::Config { key: "policy.consistency".into(), message: "a consistency checkpoint without its table".into() }),
+            (_, Some(_)) => return unsupported("a [policy.consistency] table on another kind".into()),
+            (_, None) => None,
         };
         if let Some(n) = policy.network.as_deref().filter(|n| *n != "unet") {
             return unsupported(format!("policy.network = \"{n}\" (it runs the U-Net only; use --runtime tch)"));
@@ -170,6 +184,8 @@ impl NativePolicy {
         // The data-dependent widths, as the tensor policy fills them in for low-dim observations.
         unet_cfg.input_dim = state.action_dim;
         unet_cfg.global_cond_dim = Some(state.obs_dim * to);
+        // The student's U-Net conditions on the stop time too (set by the policy, not stored).
+        unet_cfg.stop_time_cond |= kind == Kind::Consistency;
         if h % unet_cfg.horizon_factor() != 0 {
             return Err(RuntimeError::Config { key: "policy.horizon".into(), message: format!("must be divisible by {}", unet_cfg.horizon_factor()) });
         }
@@ -188,6 +204,7 @@ impl NativePolicy {
             precision: opts.precision,
             unet,
             scheduler: Scheduler::new(&policy.scheduler)?,
+            student,
             obs_norm: FieldNormalizer::load(all, "obs", state.obs_dim)?,
             action_norm: FieldNormalizer::load(all, "action", state.action_dim)?,
             exec: Exec::new(opts.threads, opts.backend),
@@ -199,7 +216,25 @@ impl NativePolicy {
     pub fn set_sampler(&mut self, kind: SamplerKind) -> Result<()> {
         let mut cfg = self.scheduler.config().clone();
         cfg.sampler = kind;
-        self.scheduler = Scheduler::new(&cfg)?;
+        self.set_scheduler_config(&cfg)
+    }
+
+    /// Replaces the scheduler (validated as at load).
+    pub fn set_scheduler_config(&mut self, cfg: &SchedulerConfig) -> Result<()> {
+        self.scheduler = Scheduler::new(cfg)?;
+        Ok(())
+    }
+
+    /// Sets the consistency student's sampling (`cm-1`, `cm-3`, the initial-noise scaling).
+    ///
+    /// # Errors
+    /// Another kind, or a chain outside the grid.
+    pub fn set_student_sampling(&mut self, sampling: &SamplingConfig, scale_initial_noise: bool) -> Result<()> {
+        let s = self.student.as_ref().ok_or_else(|| RuntimeError::Unsupported("only the consistency student has student sampling".into()))?;
+        let mut karras = s.karras.clone();
+        karras.scale_initial_noise = scale_initial_noise;
+        let cfg = ConsistencyConfig { karras, sampling: sampling.clone(), teacher_checkpoint: None, teacher_ema: None, distill: None };
+        self.student = Some(Student::new(&cfg)?);
         Ok(())
     }
 
@@ -226,6 +261,33 @@ impl NativePolicy {
         let seq = Seq::from_btc(x, b, self.horizon, self.action_dim);
         let out = self.unet.forward(&seq, &vec![t; b], None, cond, &self.exec)?;
         Ok(out.to_btc())
+    }
+
+    /// The student's 1 + len(chain) jumps into `x` ((B, T, D_a) row-major).
+    fn sample_student(&self, x: &mut [f32], b: usize, steps: usize, cond: &[f32], noise: &mut dyn FnMut(&mut [f32])) -> Result<()> {
+        let s = self.student.as_ref().ok_or_else(|| RuntimeError::Unsupported("internal: a consistency kind without its student".into()))?;
+        let chain = s.chain_for(steps)?;
+        let k = &s.karras;
+        noise(x);
+        if k.scale_initial_noise {
+            let m = k.sigma_max as f32;
+            x.iter_mut().for_each(|v| *v *= m);
+        }
+        let (h, da) = (self.horizon, self.action_dim);
+        let mut net = |xin: &[f32], t: f32, st: f32| -> Result<Vec<f32>> {
+            let seq = Seq::from_btc(xin, b, h, da);
+            Ok(self.unet.forward(&seq, &vec![t; b], Some(&vec![st; b]), cond, &self.exec)?.to_btc())
+        };
+        let s_min = k.sigma_min as f32;
+        s.jump(x, k.sigma_max as f32, s_min, &mut net)?;
+        for &sigma in chain {
+            let mut eps = vec![0.0f32; x.len()];
+            noise(&mut eps);
+            let sg = sigma as f32;
+            x.iter_mut().zip(&eps).for_each(|(v, e)| *v += e * sg);
+            s.jump(x, sg, s_min, &mut net)?;
+        }
+        Ok(())
     }
 
     /// Samples an action chunk for B raw observation windows.
@@ -265,6 +327,7 @@ impl NativePolicy {
                 }
             }
             Kind::BcMse => x = self.predict_noise(&x, b, 0.0, &cond)?,
+            Kind::Consistency => self.sample_student(&mut x, b, steps, &cond, noise)?,
         }
         self.action_norm.unnormalize(&mut x);
         let start = to - 1;

@@ -43,11 +43,20 @@ fn to_f32(name: &str, dtype: Dtype, bytes: &[u8]) -> std::result::Result<Vec<f32
 impl Weights {
     /// Every tensor of a safetensors buffer (`path` names it in errors), and its metadata.
     pub fn from_safetensors(bytes: &[u8], path: &Path) -> Result<(Self, BTreeMap<String, String>)> {
+        Self::from_safetensors_where(bytes, path, |_| true)
+    }
+
+    /// The tensors of a safetensors buffer whose names `keep` accepts (the others are not
+    /// converted: a training checkpoint's optimizer moments are half its size), and its metadata.
+    pub fn from_safetensors_where(bytes: &[u8], path: &Path, keep: impl Fn(&str) -> bool) -> Result<(Self, BTreeMap<String, String>)> {
         let fmt = |message: String| RuntimeError::Format { path: path.display().to_string(), message };
         let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| fmt(e.to_string()))?;
         let st = SafeTensors::deserialize(bytes).map_err(|e| fmt(e.to_string()))?;
         let mut tensors = BTreeMap::new();
         for (name, view) in st.tensors() {
+            if !keep(&name) {
+                continue;
+            }
             let data = to_f32(&name, view.dtype(), view.data()).map_err(fmt)?;
             tensors.insert(name, Tensor { shape: view.shape().to_vec(), data });
         }

@@ -125,7 +125,8 @@ impl Batcher {
 }
 
 fn load(cfg: &ServeConfig) -> anyhow::Result<LoadedPolicy> {
-    let mut policy = LoadedPolicy::load(&cfg.checkpoint, Device::cuda_if_available(), cfg.num_inference_steps)?;
+    let mut policy = LoadedPolicy::load_on(&cfg.checkpoint, Device::cuda_if_available(), cfg.num_inference_steps, &cfg.runtime)?;
+    tracing::info!("inference on the {}", policy.engine());
     if let Some(name) = &cfg.sampler {
         let s = Sampling::parse(name)?;
         let configured = policy.spec().num_inference_steps;

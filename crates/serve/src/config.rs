@@ -36,6 +36,8 @@ pub struct ServeConfig {
     pub seed: u64,
     /// libtorch intra-op threads (default: libtorch's).
     pub threads: Option<usize>,
+    /// The engine of diffpolicy checkpoints (default: tch).
+    pub runtime: diffpolicy_policy::policy::RuntimeSelection,
 }
 
 impl ServeConfig {
@@ -73,6 +75,7 @@ impl Default for ServeConfig {
             temporal_ensemble: None,
             seed: 0,
             threads: None,
+            runtime: diffpolicy_policy::policy::RuntimeSelection { runtime: diffpolicy_policy::policy::Runtime::Tch, ..Default::default() },
         }
     }
 }

@@ -133,6 +133,19 @@ pub struct RunInfo {
     /// Seconds spent inside those calls (the rest of `wall_s` is the environment).
     #[serde(default)]
     pub policy_s: f64,
+    /// The engine of the policy calls (`tch` or `native`) and its weights' precision.
+    #[serde(default = "tch_name")]
+    pub runtime: String,
+    #[serde(default = "f32_name")]
+    pub precision: String,
+}
+
+fn tch_name() -> String {
+    "tch".into()
+}
+
+fn f32_name() -> String {
+    "f32".into()
 }
 
 impl RunInfo {
@@ -148,6 +161,8 @@ impl RunInfo {
             wall_s,
             policy_calls: runner.plans,
             policy_s: runner.policy_s,
+            runtime: policy.engine().0.into(),
+            precision: policy.engine().1.name().into(),
         })
     }
 

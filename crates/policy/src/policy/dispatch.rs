@@ -38,7 +38,10 @@ pub struct Policy {
     pub cfg: PolicyConfig,
     pub obs_dim: usize,
     pub action_dim: usize,
-    model: Box<dyn PolicyModel>,
+    pub(super) model: Box<dyn PolicyModel>,
+    /// The libtorch-free engine, when [`Policy::select_runtime`] attached it: then
+    /// [`Policy::predict_action`] runs there (see [`super::engine`]).
+    pub(super) native: Option<Box<diffpolicy_runtime::NativePolicy>>,
 }
 
 impl Policy {
@@ -52,7 +55,7 @@ impl Policy {
     ) -> anyhow::Result<Self> {
         let cfg = registry::resolve(cfg, obs_dim, action_dim);
         let model = registry::build(&cfg, obs_dim, action_dim, normalizer, device)?;
-        Ok(Self { cfg, obs_dim, action_dim, model })
+        Ok(Self { cfg, obs_dim, action_dim, model, native: None })
     }
 
     pub fn kind(&self) -> PolicyKind {
@@ -101,6 +104,9 @@ impl Policy {
         match self.downcast_mut::<DiffusionPolicy>() {
             Some(p) if kind == PolicyKind::Diffusion => p.set_scheduler(cfg)?,
             _ => anyhow::bail!("a {} policy has no noise scheduler to change", kind.name()),
+        }
+        if let Some(n) = &mut self.native {
+            n.set_scheduler_config(cfg)?;
         }
         self.cfg.scheduler = cfg.clone();
         Ok(())
@@ -202,7 +208,10 @@ impl Policy {
         noise: &mut dyn NoiseSource,
     ) -> anyhow::Result<ActionChunk> {
         self.check_images(images)?;
-        self.model.predict_action(obs, images, num_inference_steps, noise)
+        match &self.native {
+            Some(n) => super::engine::predict_native(n, obs, num_inference_steps, noise),
+            None => self.model.predict_action(obs, images, num_inference_steps, noise),
+        }
     }
 
     /// One closed-loop step of a recurrent policy; `state` starts as `None` and is created (and

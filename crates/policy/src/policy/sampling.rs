@@ -129,6 +129,11 @@ impl Policy {
                 p.set_sampling(&sampling)?;
                 p.set_initial_noise_scaling(*scaled)?;
                 let mut c = self.cfg.consistency.clone().unwrap_or_default();
+                if let Some(n) = &mut self.native {
+                    // The native engine's own copy of the sampling table, through its TOML form.
+                    let table: diffpolicy_runtime::consistency::SamplingConfig = toml::Value::try_from(&sampling)?.try_into()?;
+                    n.set_student_sampling(&table, *scaled)?;
+                }
                 c.sampling = sampling;
                 c.karras.scale_initial_noise = *scaled;
                 self.cfg.consistency = Some(c);

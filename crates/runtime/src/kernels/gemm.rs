@@ -30,7 +30,7 @@ const NR: usize = 6;
 
 /// The multiply-adds below which a product stays on one thread: handing work to the pool costs
 /// some microseconds, more than a small product takes (measured with `examples/chunk.rs`).
-const PARALLEL_MIN_WORK: usize = 1 << 20;
+const PARALLEL_MIN_WORK: usize = 1 << 22;
 
 /// How the weights are stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]

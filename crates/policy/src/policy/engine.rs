@@ -1,0 +1,212 @@
+//! Which engine runs a policy's inference: libtorch (tch, every kind) or the libtorch-free
+//! runtime (`diffpolicy_runtime`: diffusion and BC-MSE on the U-Net with low-dimensional
+//! observations, f32 / bf16 / int8 weights).
+//!
+//! [`Policy::select_runtime`] attaches the native engine to a loaded policy; from then on
+//! [`Policy::predict_action`] runs on it, with the noise still drawn from the caller's
+//! [`NoiseSource`] (x_T first, then each step's z, in the tensor policy's shapes), so the two
+//! engines sample from the same draws and a seeded evaluation compares them on equal terms.
+//!
+//! `auto` (the default of `predict`, `eval`, `serve`) takes the native engine in f32 when it runs
+//! the checkpoint and its chunk on a probe window matches tch's to [`AUTO_PARITY`]; otherwise tch,
+//! saying why. bf16 and int8 are never chosen automatically: they change the numbers (see
+//! docs/PERFORMANCE.md for by how much).
+use std::path::Path;
+
+use tch::{Device, Kind, Tensor};
+
+use super::diffusion::ActionChunk;
+use super::dispatch::Policy;
+use crate::diffusion::{NoiseSource, ReplayNoise};
+use diffpolicy_runtime::policy::{GaussianNoise, LoadOptions, NativePolicy};
+use diffpolicy_runtime::{Backend, Precision};
+
+/// The largest relative difference (max |native − tch| / max |tch|) of the probe chunk for which
+/// `auto` runs the native engine: 10× the sampler loops' parity tolerance.
+pub const AUTO_PARITY: f64 = 1e-4;
+
+/// The engine asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Runtime {
+    /// libtorch through tch.
+    Tch,
+    /// The libtorch-free runtime (an error where it cannot run the checkpoint).
+    Native,
+    /// Native in f32 where it runs the checkpoint and passes the probe, else tch.
+    Auto,
+}
+
+impl Runtime {
+    /// Parses `tch`, `native` or `auto`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "tch" => Some(Runtime::Tch),
+            "native" => Some(Runtime::Native),
+            "auto" => Some(Runtime::Auto),
+            _ => None,
+        }
+    }
+
+    /// The name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Runtime::Tch => "tch",
+            Runtime::Native => "native",
+            Runtime::Auto => "auto",
+        }
+    }
+}
+
+/// What to run inference on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RuntimeSelection {
+    pub runtime: Runtime,
+    /// The native engine's weights (tch runs f32; a non-f32 precision needs `native`).
+    pub precision: Precision,
+    /// The native engine's threads (0: the available cores).
+    pub threads: usize,
+    /// Whether the tensor policy holds the checkpoint's EMA weights (where it has them), so that
+    /// the native engine loads the same ones.
+    pub ema: bool,
+}
+
+impl Default for RuntimeSelection {
+    fn default() -> Self {
+        Self { runtime: Runtime::Auto, precision: Precision::F32, threads: 0, ema: true }
+    }
+}
+
+/// The engine a policy runs on, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EngineInfo {
+    /// `tch` or `native`.
+    pub runtime: &'static str,
+    pub precision: Precision,
+    /// Why (for `auto`), or what was asked.
+    pub reason: String,
+}
+
+impl std::fmt::Display for EngineInfo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} runtime, {} weights ({})", self.runtime, self.precision.name(), self.reason)
+    }
+}
+
+impl Policy {
+    /// Attaches the engine `sel` asks for to this policy, loaded from `path`.
+    ///
+    /// # Errors
+    /// `native` on a checkpoint the runtime cannot run (naming what it lacks), or a non-f32
+    /// precision with `tch` or `auto`.
+    pub fn select_runtime(&mut self, path: &Path, sel: &RuntimeSelection) -> anyhow::Result<EngineInfo> {
+        self.native = None;
+        let tch = |reason: String| EngineInfo { runtime: "tch", precision: Precision::F32, reason };
+        match sel.runtime {
+            Runtime::Tch => {
+                anyhow::ensure!(sel.precision == Precision::F32, "--precision {} needs --runtime native (tch runs f32 weights)", sel.precision.name());
+                Ok(tch("asked for".into()))
+            }
+            Runtime::Native => {
+                self.native = Some(Box::new(self.load_native(path, sel)?));
+                Ok(EngineInfo { runtime: "native", precision: sel.precision, reason: "asked for".into() })
+            }
+            Runtime::Auto => {
+                anyhow::ensure!(sel.precision == Precision::F32, "--precision {} needs --runtime native (auto picks f32 only)", sel.precision.name());
+                let native = match self.load_native(path, sel) {
+                    Ok(n) => n,
+                    Err(e) => return Ok(tch(format!("{e:#}"))),
+                };
+                let dev = self.probe(&native)?;
+                if dev <= AUTO_PARITY {
+                    self.native = Some(Box::new(native));
+                    Ok(EngineInfo { runtime: "native", precision: Precision::F32, reason: format!("auto: matches tch to {dev:.1e} on a probe chunk") })
+                } else {
+                    Ok(tch(format!("auto: the native chunk differs from tch's by {dev:.1e} relative (> {AUTO_PARITY:.0e})")))
+                }
+            }
+        }
+    }
+
+    /// The engine [`Self::predict_action`] runs on.
+    pub fn engine(&self) -> (&'static str, Precision) {
+        match &self.native {
+            Some(n) => ("native", n.precision),
+            None => ("tch", Precision::F32),
+        }
+    }
+
+    fn load_native(&self, path: &Path, sel: &RuntimeSelection) -> anyhow::Result<NativePolicy> {
+        anyhow::ensure!(self.device() == Device::Cpu, "the native runtime runs on the CPU; this policy is on {:?}", self.device());
+        let mut n = NativePolicy::load(path, &LoadOptions { precision: sel.precision, backend: Backend::Native, threads: sel.threads, prefer_ema: sel.ema })?;
+        // The tensor policy's settings rule: its scheduler (a sampler switched by `--sampler`)
+        // and its meaning of 0 steps (the scheduler's default).
+        n.set_scheduler_config(&self.cfg.scheduler)?;
+        n.num_inference_steps = 0;
+        anyhow::ensure!(
+            (n.obs_dim, n.action_dim, n.horizon) == (self.obs_dim, self.action_dim, self.cfg.horizon),
+            "internal: the native policy's dimensions differ from the tensor policy's"
+        );
+        Ok(n)
+    }
+
+    /// max |native − tch| / max |tch| of one chunk (4 denoising steps) on a probe window.
+    fn probe(&self, native: &NativePolicy) -> anyhow::Result<f64> {
+        let (to, d, h, da) = (self.cfg.n_obs_steps, self.obs_dim, self.cfg.horizon, self.action_dim);
+        let obs: Vec<f32> = (0..to * d).map(|i| ((i * 7 % 13) as f32 / 6.0 - 1.0) * 0.5).collect();
+        let steps = 4.min(self.cfg.scheduler.num_train_timesteps);
+        let mut g = GaussianNoise::new(0);
+        let draws: Vec<Vec<f32>> = (0..=steps)
+            .map(|_| {
+                let mut v = vec![0.0f32; h * da];
+                g.fill(&mut v);
+                v
+            })
+            .collect();
+        let mut replay = ReplayNoise::new(draws.iter().map(|v| Tensor::from_slice(v).reshape([1, h as i64, da as i64])).collect());
+        let obs_t = Tensor::from_slice(&obs).reshape([1, to as i64, d as i64]);
+        let want = self.model.predict_action(&obs_t, None, steps, &mut replay)?;
+        let want = Vec::<f32>::try_from(&want.action_pred.f_flatten(0, -1)?.f_contiguous()?)?;
+        let mut it = draws.iter();
+        let got = native.predict_action(&obs, 1, steps, &mut |z: &mut [f32]| match it.next() {
+            Some(v) => z.copy_from_slice(v),
+            None => z.fill(0.0),
+        })?;
+        let scale = want.iter().fold(0.0f64, |a, v| a.max(v.abs() as f64)).max(1e-12);
+        Ok(got.action_pred.iter().zip(&want).fold(0.0f64, |a, (g, w)| a.max((g - w).abs() as f64)) / scale)
+    }
+}
+
+/// A chunk on the native engine, with the noise drawn from `noise` in the tensor policy's shapes.
+///
+/// # Shapes
+/// - `obs`: (B, ≥T_o, Do), raw; returns (B, T_e, Da) and (B, T, Da), raw, on the CPU
+pub(crate) fn predict_native(native: &NativePolicy, obs: &Tensor, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
+    let size = obs.size();
+    anyhow::ensure!(size.len() == 3, "obs must be (B, T_o, Do), got {size:?}");
+    let b = size[0] as usize;
+    let flat = Vec::<f32>::try_from(&obs.f_to_device(Device::Cpu)?.f_to_kind(Kind::Float)?.f_flatten(0, -1)?.f_contiguous()?)?;
+    let shape = [b as i64, native.horizon as i64, native.action_dim as i64];
+    let mut failure = None;
+    let chunk = native.predict_action(&flat, b, steps, &mut |z: &mut [f32]| {
+        let drawn = noise.randn(&shape, Kind::Float, Device::Cpu).map_err(anyhow::Error::from).and_then(|t| {
+            let v = Vec::<f32>::try_from(&t.f_flatten(0, -1)?.f_contiguous()?)?;
+            anyhow::ensure!(v.len() == z.len(), "a noise draw of {} values, expected {}", v.len(), z.len());
+            Ok(v)
+        });
+        match drawn {
+            Ok(v) => z.copy_from_slice(&v),
+            Err(e) => {
+                z.fill(0.0);
+                failure.get_or_insert(e);
+            }
+        }
+    })?;
+    if let Some(e) = failure {
+        return Err(e.context("drawing the native runtime's noise"));
+    }
+    let te = native.n_action_steps as i64;
+    Ok(ActionChunk {
+        action: Tensor::f_from_slice(&chunk.action)?.f_reshape([b as i64, te, native.action_dim as i64])?,
+        action_pred: Tensor::f_from_slice(&chunk.action_pred)?.f_reshape(shape)?,
+    })
+}
