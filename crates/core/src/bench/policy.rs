@@ -90,6 +90,13 @@ fn native_policy(path: &Path, runtime: Runtime, precision: Precision, s: &Sampli
             steps.unwrap_or(p.num_inference_steps)
         }
         Sampling::Default => p.num_inference_steps,
+        Sampling::Consistency { steps, scaled_initial_noise } => {
+            // The chains `Policy::apply_sampling` sets, through their TOML form.
+            let sampling = if *steps == 1 { crate::consistency::StudentSamplingConfig::default() } else { crate::consistency::StudentSamplingConfig::three_step() };
+            let table: crate::runtime::consistency::SamplingConfig = toml::Value::try_from(&sampling)?.try_into()?;
+            p.set_student_sampling(&table, *scaled_initial_noise)?;
+            *steps
+        }
         other => anyhow::bail!("the native runtime has no `{}` sampler", other.name()),
     };
     Ok((p, steps))
@@ -264,6 +271,10 @@ pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
     let mut mins = vec![f64::INFINITY; cases.len()];
     for _ in 0..opts.rounds.max(1) {
         for (k, c) in cases.iter().enumerate() {
+            // A pause between rows: libtorch's OpenMP workers spin for a while after their last
+            // parallel region, and would take the core of the next row (a native one runs 2× slower
+            // right after tch rows without it). Sleeping workers cost nothing.
+            std::thread::sleep(std::time::Duration::from_millis(300));
             let times = c.engine.times_ms(c.steps, opts.reps)?;
             mins[k] = times.iter().copied().fold(mins[k], f64::min);
             round_medians[k].push(median(&times));

@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# The native runtime against tch, side by side in one process: batch-1 chunk latency of the
+# CPU-sized U-Net (DDIM-10), the consistency student (cm-1, cm-3) and the paper-sized U-Net (one
+# network call, ddim-1), each in f32 (tch, native, native on the gemm crate) and bf16 / int8
+# (native). Timing does not depend on training, so the checkpoints are 2-step runs of the presets.
+#
+#   scripts/native-bench.sh [OUT_DIR] [THREADS]
+#
+# libgomp's worker threads (libtorch's) spin after each parallel region and would steal the core
+# of the next row; the bench pauses 0.3 s between rows so that they are asleep. (Making them
+# sleep at once with OMP_WAIT_POLICY=PASSIVE slows tch itself 2.5x: not a fair baseline.)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-/tmp/native-bench}
+THREADS=${2:-2}
+B=${DIFFPOLICY_BIN:-target/release/diffpolicy}
+mkdir -p "$OUT"
+quick() { # preset, out, extra overrides...
+  local preset=$1 out=$2; shift 2
+  [[ -f $out/checkpoints/latest.safetensors ]] || "$B" train --config "configs/$preset.toml" --out "$out" \
+    --set train.steps=2 --set train.eval_every=0 --set train.batch_size=8 --set train.checkpoint_every=2 --set train.threads=1 "$@" >/dev/null
+}
+quick pusht-dp-cpu "$OUT/pusht-dp-cpu"
+quick pusht-dp "$OUT/pusht-dp"
+quick pusht-edm-cpu "$OUT/pusht-edm-cpu"
+quick pusht-cp-cpu "$OUT/pusht-cp-cpu" --set "policy.consistency.teacher_checkpoint=$OUT/pusht-edm-cpu/checkpoints/latest.safetensors"
+lscpu | grep 'Model name'
+run() { "$B" bench policy --runtimes tch,native,native-gemm --precisions f32,bf16,int8 --threads "$THREADS" "$@"; }
+run --checkpoint "$OUT/pusht-dp-cpu/checkpoints/latest.safetensors" --samplers ddim-10 --json "$OUT/dp-cpu.json"
+run --checkpoint "$OUT/pusht-cp-cpu/checkpoints/latest.safetensors" --samplers cm-1,cm-3 --json "$OUT/cp-cpu.json"
+run --checkpoint "$OUT/pusht-dp/checkpoints/latest.safetensors" --samplers ddim-1 --reps 7 --json "$OUT/dp.json"
+# tch alone in its process: the baseline undisturbed by the other engine.
+"$B" bench policy --runtimes tch --threads "$THREADS" --checkpoint "$OUT/pusht-dp-cpu/checkpoints/latest.safetensors" --samplers ddim-10
