@@ -262,6 +262,8 @@ pub(crate) enum BenchCommand {
         /// Longest batch wait of the server, in milliseconds.
         #[arg(long, default_value_t = 2.0)]
         batch_wait_ms: f64,
+        #[command(flatten)]
+        runtime: RuntimeArgs,
         /// Write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,

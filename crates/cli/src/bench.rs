@@ -23,7 +23,7 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
                 write_json(&path, &rows)?;
             }
         }
-        BenchCommand::Serve { checkpoint, sampler, steps, threads, requests, clients, duration, batch_wait_ms, json } => {
+        BenchCommand::Serve { checkpoint, sampler, steps, threads, requests, clients, duration, batch_wait_ms, runtime, json } => {
             anyhow::ensure!(duration.is_finite() && duration > 0.0 && batch_wait_ms.is_finite() && batch_wait_ms >= 0.0, "--duration must be a positive number and --batch-wait-ms a non-negative one");
             let opts = diffpolicy_serve::bench::BenchOptions {
                 server: diffpolicy_serve::ServeConfig {
@@ -32,6 +32,7 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
                     num_inference_steps: steps.map(NonZeroUsize::get),
                     threads: Some(threads.get()),
                     batch_wait: std::time::Duration::from_secs_f64(batch_wait_ms / 1000.0),
+                    runtime: runtime.selection(threads.get()),
                     ..Default::default()
                 },
                 requests,

@@ -27,6 +27,8 @@ use crate::cpu::KernelPath;
 pub const MR: usize = 16;
 /// The widest block of output columns a micro-kernel call keeps in registers.
 const NR: usize = 6;
+/// The slice of k a panel is swept in when there are several column blocks (16 KB of f32 weights).
+const KC: usize = 256;
 
 /// The multiply-adds below which a product stays on one thread: handing work to the pool costs
 /// some microseconds, more than a small product takes (measured with `examples/chunk.rs`).
@@ -264,7 +266,10 @@ impl PackedMatrix {
             return;
         }
         let work = m * k * n;
-        let run_panel = |p: usize, rows: &mut [f32]| self.panel(p, x, n, rows, exec.path);
+        // Several column blocks: X is repacked block by block ([block][k][NR], zero-padded), so
+        // that the micro-kernel reads each k's NR values from one place instead of a strided row.
+        let packed = (n > NR).then(|| pack_columns(x, k, n));
+        let run_panel = |p: usize, rows: &mut [f32]| self.panel(p, x, packed.as_deref(), n, rows, exec.path);
         if exec.threads > 1 && work >= PARALLEL_MIN_WORK {
             exec.install(|| out.par_chunks_mut(MR * n).enumerate().for_each(|(p, rows)| run_panel(p, rows)));
         } else {
@@ -290,31 +295,50 @@ impl PackedMatrix {
     }
 
     /// The rows of panel p: `rows` is (valid rows) × N of the output.
-    fn panel(&self, p: usize, x: &[f32], n: usize, rows: &mut [f32], path: KernelPath) {
+    ///
+    /// With more columns than one block holds, k runs in slices of [`KC`] so that the panel's
+    /// slice (KC·16 weights) stays in L1 while every column block uses it; the slices' sums are
+    /// added into `rows`, and the scale and bias applied once at the end.
+    fn panel(&self, p: usize, x: &[f32], packed: Option<&[f32]>, n: usize, rows: &mut [f32], path: KernelPath) {
         let k = self.k;
         let valid = rows.len() / n;
-        let mut n0 = 0;
-        while n0 < n {
-            let nr = (n - n0).min(NR);
-            let mut acc = [[0.0f32; MR]; NR];
-            match path {
-                #[cfg(target_arch = "x86_64")]
-                KernelPath::Avx2Fma => {
-                    // SAFETY: this path is chosen only where AVX2 and FMA were detected
-                    // (`Exec::new`, `Exec::with_path`); the panel holds k·MR values from p·k·MR on,
-                    // and X's rows have n ≥ n0 + nr values.
-                    unsafe { avx2::block(&self.store, p, k, &x[n0..], n, nr, &mut acc) }
+        let kc = if n > NR { KC } else { k.max(1) };
+        rows.iter_mut().for_each(|v| *v = 0.0);
+        let mut k0 = 0;
+        while k0 < k {
+            let kl = (k - k0).min(kc);
+            let mut n0 = 0;
+            while n0 < n {
+                let nr = (n - n0).min(NR);
+                let mut acc = [[0.0f32; MR]; NR];
+                // X's rows k0.. for these columns: in the packed block (stride NR) or in X itself.
+                let (xs, ldx) = match packed {
+                    Some(pk) => (&pk[(n0 / NR) * k * NR + k0 * NR..], NR),
+                    None => (&x[k0 * n + n0..], n),
+                };
+                match path {
+                    #[cfg(target_arch = "x86_64")]
+                    KernelPath::Avx2Fma => {
+                        // SAFETY: this path is chosen only where AVX2 and FMA were detected
+                        // (`Exec::new`, `Exec::with_path`); the panel holds k·MR values from p·k·MR
+                        // on (k0 + kl ≤ k), and X's rows k0.. have n ≥ n0 + nr values.
+                        unsafe { avx2::block(&self.store, p * k + k0, kl, xs, ldx, nr, &mut acc) }
+                    }
+                    _ => portable_block(&self.store, p * k + k0, kl, xs, ldx, nr, &mut acc),
                 }
-                _ => portable_block(&self.store, p, k, &x[n0..], n, nr, &mut acc),
-            }
-            for r in 0..valid {
-                let row = p * MR + r;
-                let (scale, bias) = (self.row_scale(row), self.bias.as_ref().map_or(0.0, |b| b[row]));
-                for j in 0..nr {
-                    rows[r * n + n0 + j] = acc[j][r] * scale + bias;
+                for r in 0..valid {
+                    for j in 0..nr {
+                        rows[r * n + n0 + j] += acc[j][r];
+                    }
                 }
+                n0 += nr;
             }
-            n0 += nr;
+            k0 += kl;
+        }
+        for r in 0..valid {
+            let row = p * MR + r;
+            let (scale, bias) = (self.row_scale(row), self.bias.as_ref().map_or(0.0, |b| b[row]));
+            rows[r * n..(r + 1) * n].iter_mut().for_each(|v| *v = *v * scale + bias);
         }
     }
 
@@ -326,9 +350,24 @@ impl PackedMatrix {
     }
 }
 
-/// The micro-kernel in plain Rust: acc[j][r] = Σ_k A[16p + r][k] · X[k][j].
-fn portable_block(store: &Store, p: usize, k: usize, x: &[f32], ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
-    let base = p * k * MR;
+/// X (K × N, row-major) as column blocks of NR: block b holds, for each k, X[k][b·NR .. b·NR + NR]
+/// (zeros past N).
+fn pack_columns(x: &[f32], k: usize, n: usize) -> Vec<f32> {
+    let blocks = n.div_ceil(NR);
+    let mut out = vec![0.0f32; blocks * k * NR];
+    for b in 0..blocks {
+        let (n0, w) = (b * NR, (n - b * NR).min(NR));
+        for kk in 0..k {
+            out[(b * k + kk) * NR..(b * k + kk) * NR + w].copy_from_slice(&x[kk * n + n0..kk * n + n0 + w]);
+        }
+    }
+    out
+}
+
+/// The micro-kernel in plain Rust: acc[j][r] = Σ_{kk < k} W[start + kk][r] · X[kk][j], with
+/// W the packed values (`start` counts k-rows of 16 values from the store's beginning).
+fn portable_block(store: &Store, start: usize, k: usize, x: &[f32], ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
+    let base = start * MR;
     for kk in 0..k {
         let mut w = [0.0f32; MR];
         match store {
@@ -418,14 +457,14 @@ mod avx2 {
         }
     }
 
-    /// acc[j][r] = Σ_k A[16p + r][k] · X[k][j] for j < nr.
+    /// acc[j][r] = Σ_{kk < k} W[start + kk][r] · X[kk][j] for j < nr, W the packed k-rows of 16.
     ///
     /// # Safety
-    /// The CPU has AVX2 and FMA; `store` holds panel p (k·MR values from p·k·MR); `x` has k rows
-    /// of stride `ldx` with at least `nr` ≤ NR values each.
+    /// The CPU has AVX2 and FMA; `store` holds (start + k)·MR values; `x` has k rows of stride
+    /// `ldx` with at least `nr` ≤ NR values each.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn block(store: &Store, p: usize, k: usize, x: &[f32], ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
-        let base = p * k * MR;
+    pub(super) unsafe fn block(store: &Store, start: usize, k: usize, x: &[f32], ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
+        let base = start * MR;
         let xp = x.as_ptr();
         match store {
             Store::F32(v) => typed::<F32>(v.as_ptr().add(base), k, xp, ldx, nr, acc),
