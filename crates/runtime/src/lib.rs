@@ -2,7 +2,8 @@
 //!
 //! It loads the checkpoints that training writes (one safetensors file with the run config in its
 //! metadata) and runs the inference path of the diffusion policies: the normalizer, the
-//! `ConditionalUnet1D` with FiLM, and the DDPM / DDIM samplers with diffusers' numerics, on
+//! `ConditionalUnet1D` with FiLM, the DDPM / DDIM samplers with diffusers' numerics and the
+//! Consistency Policy student's 1–3 jumps, on
 //! hand-written CPU kernels with f32, bf16 or int8 weights ([`kernels::gemm`]). What it cannot
 //! run (another kind, another network, a layer it does not implement) it refuses by name.
 //!
