@@ -532,10 +532,12 @@ fn precision(s: &str) -> Result<diffpolicy::runtime::Precision, String> {
 pub(crate) struct RuntimeList(pub(crate) Vec<diffpolicy::bench::policy::Runtime>);
 
 fn runtime_list(s: &str) -> Result<RuntimeList, String> {
-    s.split(',')
-        .map(|n| diffpolicy::bench::policy::Runtime::parse(n.trim()).ok_or_else(|| format!("unknown runtime `{n}` (expected tch, native or native-gemm)")))
-        .collect::<Result<Vec<_>, _>>()
-        .map(RuntimeList)
+    comma_list(s, diffpolicy::bench::policy::Runtime::parse, "runtime", "tch, native or native-gemm").map(RuntimeList)
+}
+
+/// A comma-separated list, each name parsed by `parse` (an unknown one is named, with what is expected).
+fn comma_list<T>(s: &str, parse: fn(&str) -> Option<T>, what: &str, expected: &str) -> Result<Vec<T>, String> {
+    s.split(',').map(|n| parse(n.trim()).ok_or_else(|| format!("unknown {what} `{n}` (expected {expected})"))).collect()
 }
 
 /// `--precisions`: weight precisions of the native runtime (`f32,bf16,int8`).
@@ -543,10 +545,7 @@ fn runtime_list(s: &str) -> Result<RuntimeList, String> {
 pub(crate) struct PrecisionList(pub(crate) Vec<diffpolicy::runtime::Precision>);
 
 fn precision_list(s: &str) -> Result<PrecisionList, String> {
-    s.split(',')
-        .map(|n| diffpolicy::runtime::Precision::parse(n.trim()).ok_or_else(|| format!("unknown precision `{n}` (expected f32, bf16 or int8)")))
-        .collect::<Result<Vec<_>, _>>()
-        .map(PrecisionList)
+    comma_list(s, diffpolicy::runtime::Precision::parse, "precision", "f32, bf16 or int8").map(PrecisionList)
 }
 
 /// `--sampler` of `eval`: one inference setting ([`Sampling::parse`]).

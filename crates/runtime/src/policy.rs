@@ -138,19 +138,9 @@ impl NativePolicy {
         let use_ema = flag("train", "use_ema").and_then(|v| v.as_bool()).unwrap_or(false);
         let steps = flag("eval", "num_inference_steps").and_then(|v| v.as_integer()).unwrap_or(0).max(0) as usize;
         let ema = opts.prefer_ema && use_ema;
-        let model = if ema {
-            ws.subset("ema")
-        } else {
-            let live = ws.names().filter(|k| !["ema.", "optim.", "normalizer."].iter().any(|pre| k.starts_with(pre))).cloned().collect::<Vec<_>>();
-            let mut map = std::collections::BTreeMap::new();
-            for k in live {
-                if let Some(t) = ws.shape(&k).map(|s| s.to_vec()).zip(ws.values(&k)) {
-                    map.insert(k, crate::weights::Tensor { shape: t.0, data: t.1 });
-                }
-            }
-            Weights::from_map(map)
-        };
-        let mut s = Self::from_parts(policy, state, model.subset("model"), &ws, opts)?;
+        // The network's weights: `ema.model.*` (the EMA copy) or the live `model.*`.
+        let model = ws.subset(if ema { "ema.model" } else { "model" });
+        let mut s = Self::from_parts(policy, state, model, &ws, opts)?;
         s.num_inference_steps = steps;
         s.ema = ema;
         Ok(s)

@@ -3,7 +3,7 @@
 //! Every tensor a network takes is checked for its shape, and [`Weights::finish`] refuses the
 //! tensors nobody took: a checkpoint with a layer the runtime does not implement is refused with
 //! that layer's name, never run without it.
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use safetensors::tensor::{Dtype, SafeTensors};
@@ -17,11 +17,11 @@ pub struct Tensor {
     pub data: Vec<f32>,
 }
 
-/// A set of named tensors and the names already taken.
+/// A set of named tensors; a tensor taken leaves the set, so what is left at the end is what no
+/// layer used.
 #[derive(Debug, Default)]
 pub struct Weights {
     tensors: BTreeMap<String, Tensor>,
-    taken: BTreeSet<String>,
     prefix: String,
 }
 
@@ -61,19 +61,14 @@ impl Weights {
             tensors.insert(name, Tensor { shape: view.shape().to_vec(), data });
         }
         let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
-        Ok((Self { tensors, taken: BTreeSet::new(), prefix: String::new() }, metadata))
-    }
-
-    /// Weights from a map of tensors (tests, converted checkpoints).
-    pub fn from_map(tensors: BTreeMap<String, Tensor>) -> Self {
-        Self { tensors, taken: BTreeSet::new(), prefix: String::new() }
+        Ok((Self { tensors, prefix: String::new() }, metadata))
     }
 
     /// A copy of the tensors under `prefix.`, renamed without it (errors still name them in full).
     pub fn subset(&self, prefix: &str) -> Self {
         let pre = format!("{prefix}.");
         let tensors = self.tensors.iter().filter_map(|(k, v)| k.strip_prefix(&pre).map(|s| (s.to_string(), v.clone()))).collect();
-        Self { tensors, taken: BTreeSet::new(), prefix: format!("{}{pre}", self.prefix) }
+        Self { tensors, prefix: format!("{}{pre}", self.prefix) }
     }
 
     /// Whether a tensor of that name exists.
@@ -81,20 +76,14 @@ impl Weights {
         self.tensors.contains_key(name)
     }
 
-    /// The names of all tensors.
-    pub fn names(&self) -> impl Iterator<Item = &String> {
-        self.tensors.keys()
-    }
-
-    /// The tensor `name`, checked to have `shape`.
+    /// The tensor `name`, checked to have `shape`, moved out of the set.
     pub fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
         let full = format!("{}{name}", self.prefix);
         let t = self.tensors.get(name).ok_or_else(|| RuntimeError::MissingTensor(full.clone()))?;
         if t.shape != shape {
             return Err(RuntimeError::Shape { name: full, expected: shape.to_vec(), got: t.shape.clone() });
         }
-        self.taken.insert(name.to_string());
-        Ok(t.data.clone())
+        Ok(self.tensors.remove(name).map(|t| t.data).unwrap_or_default())
     }
 
     /// The values of tensor `name`, if present, without taking it.
@@ -109,7 +98,7 @@ impl Weights {
 
     /// Refuses the tensors nobody took (layers the runtime does not implement).
     pub fn finish(self) -> Result<()> {
-        let left: Vec<String> = self.tensors.keys().filter(|k| !self.taken.contains(*k)).map(|k| format!("{}{k}", self.prefix)).collect();
+        let left: Vec<String> = self.tensors.keys().map(|k| format!("{}{k}", self.prefix)).collect();
         if left.is_empty() {
             return Ok(());
         }

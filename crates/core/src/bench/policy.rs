@@ -70,14 +70,12 @@ impl Engine {
 fn native_chunk_times_ms(policy: &NativePolicy, steps: usize, reps: usize) -> anyhow::Result<Vec<f64>> {
     let obs = vec![0.0f32; policy.n_obs_steps * policy.obs_dim];
     let mut noise = GaussianNoise::new(0);
-    let mut call = || -> anyhow::Result<f64> {
+    after_warm_up(reps, || {
         let t0 = Instant::now();
         let chunk = policy.predict_action(&obs, 1, steps, &mut |z: &mut [f32]| noise.fill(z))?;
         std::hint::black_box(&chunk);
         Ok(t0.elapsed().as_secs_f64() * 1e3)
-    };
-    call()?;
-    (0..reps.max(1)).map(|_| call()).collect()
+    })
 }
 
 /// The native policy of a checkpoint for a setting, or why there is none.
@@ -91,10 +89,8 @@ fn native_policy(path: &Path, runtime: Runtime, precision: Precision, s: &Sampli
         }
         Sampling::Default => p.num_inference_steps,
         Sampling::Consistency { steps, scaled_initial_noise } => {
-            // The chains `Policy::apply_sampling` sets, through their TOML form.
-            let sampling = if *steps == 1 { crate::consistency::StudentSamplingConfig::default() } else { crate::consistency::StudentSamplingConfig::three_step() };
-            let table: crate::runtime::consistency::SamplingConfig = toml::Value::try_from(&sampling)?.try_into()?;
-            p.set_student_sampling(&table, *scaled_initial_noise)?;
+            // The chain `Policy::apply_sampling` sets.
+            crate::policy::sampling::set_native_student_sampling(&mut p, &crate::policy::sampling::student_sampling(*steps), *scaled_initial_noise)?;
             *steps
         }
         other => anyhow::bail!("the native runtime has no `{}` sampler", other.name()),

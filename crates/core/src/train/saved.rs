@@ -77,7 +77,7 @@ fn run_config(header: &checkpoint::Header, path: &Path) -> anyhow::Result<RunCon
 /// Fails unless the checkpoint at `path` was written by a run of `cfg` (the check
 /// [`restore`] makes), so that a caller can refuse a resume before it changes anything.
 pub fn check_resumable(path: &Path, cfg: &RunConfig) -> anyhow::Result<()> {
-    let ck = Checkpoint::load(path)?;
+    let ck = Checkpoint::load_metadata(path)?;
     let (saved_cfg, _) = read_header(&ck, path)?;
     ensure_same_run(&saved_cfg, cfg, path)
 }

@@ -78,12 +78,12 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     let timeout = diffpolicy_distributed::process_group::timeout_from_env()?;
     let dp = DataParallel::join(opts.distributed.as_ref(), device, timeout)?;
     // Ranks on one machine share its cores: by default each takes cores / local ranks.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = match (tc.threads, opts.distributed.as_ref()) {
-        (0, Some(env)) if env.world_size > 1 => (std::thread::available_parallelism().map_or(1, |n| n.get()) / env.local_world_size).max(1),
+        (0, Some(env)) if env.world_size > 1 => (cores / env.local_world_size).max(1),
         (t, _) => t,
     };
     if let Some(env) = opts.distributed.as_ref().filter(|e| e.world_size > 1 && threads > 0) {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         if threads * env.local_world_size > cores {
             tracing::warn!("{} local ranks × train.threads={threads} exceed the {cores} cores: OpenMP threads will spin against each other", env.local_world_size);
         }

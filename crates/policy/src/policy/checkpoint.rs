@@ -126,6 +126,32 @@ impl Checkpoint {
         Ok(Self { tensors, metadata })
     }
 
+    /// The metadata of a checkpoint without its tensors: only the file's safetensors header is
+    /// read (8 bytes of length, then the JSON header), so that checking a run's config does not
+    /// load its weights.
+    pub fn load_metadata(path: &Path) -> Result<Self, CheckpointError> {
+        use std::io::Read;
+        let p = path.display().to_string();
+        let io = |source: std::io::Error| CheckpointError::Io { path: p.clone(), source };
+        let corrupt = |message: String| CheckpointError::Corrupt { path: p.clone(), message };
+        let mut f = std::fs::File::open(path).map_err(io)?;
+        let size = f.metadata().map_err(io)?.len();
+        let mut len = [0u8; 8];
+        f.read_exact(&mut len).map_err(|e| corrupt(format!("no safetensors header: {e}")))?;
+        let n = u64::from_le_bytes(len);
+        if n > size.saturating_sub(8) || n > 100 << 20 {
+            return Err(corrupt(format!("a header of {n} bytes in a file of {size}")));
+        }
+        let mut header = vec![0u8; n as usize];
+        f.read_exact(&mut header).map_err(|e| corrupt(format!("the header: {e}")))?;
+        let json: serde_json::Value = serde_json::from_slice(&header).map_err(|e| corrupt(format!("the header is not JSON: {e}")))?;
+        let metadata = match json.get("__metadata__") {
+            Some(m) => serde_json::from_value(m.clone()).map_err(|e| corrupt(format!("`__metadata__`: {e}")))?,
+            None => BTreeMap::new(),
+        };
+        Ok(Self { tensors: BTreeMap::new(), metadata })
+    }
+
     /// Adds every `(name, tensor)` under `prefix.` (shallow clones).
     pub fn insert_group(&mut self, prefix: &str, named: impl IntoIterator<Item = (String, Tensor)>) {
         for (name, t) in named {

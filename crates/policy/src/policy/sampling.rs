@@ -121,7 +121,7 @@ impl Policy {
                 Ok(steps.unwrap_or(configured_steps))
             }
             Sampling::Consistency { steps, scaled_initial_noise: scaled } => {
-                let sampling = if *steps == 1 { StudentSamplingConfig::default() } else { StudentSamplingConfig::three_step() };
+                let sampling = student_sampling(*steps);
                 let kind = self.kind();
                 let p = self
                     .downcast_mut::<ConsistencyPolicy>()
@@ -130,9 +130,7 @@ impl Policy {
                 p.set_initial_noise_scaling(*scaled)?;
                 let mut c = self.cfg.consistency.clone().unwrap_or_default();
                 if let Some(n) = &mut self.native {
-                    // The native engine's own copy of the sampling table, through its TOML form.
-                    let table: diffpolicy_runtime::consistency::SamplingConfig = toml::Value::try_from(&sampling)?.try_into()?;
-                    n.set_student_sampling(&table, *scaled)?;
+                    set_native_student_sampling(n, &sampling, *scaled)?;
                 }
                 c.sampling = sampling;
                 c.karras.scale_initial_noise = *scaled;
@@ -143,6 +141,23 @@ impl Policy {
             Sampling::Default => Ok(configured_steps),
         }
     }
+}
+
+/// The consistency student's sampling for a `cm-N` setting: 1 step, or the reference's 3-step chain.
+pub fn student_sampling(steps: usize) -> StudentSamplingConfig {
+    if steps == 1 {
+        StudentSamplingConfig::default()
+    } else {
+        StudentSamplingConfig::three_step()
+    }
+}
+
+/// Gives a native student the tensor policy's sampling table, through its TOML form (the runtime
+/// has its own copy of the type, having no dependency on this crate).
+pub fn set_native_student_sampling(native: &mut diffpolicy_runtime::NativePolicy, sampling: &StudentSamplingConfig, scaled_initial_noise: bool) -> anyhow::Result<()> {
+    let table: diffpolicy_runtime::consistency::SamplingConfig = toml::Value::try_from(sampling)?.try_into()?;
+    native.set_student_sampling(&table, scaled_initial_noise)?;
+    Ok(())
 }
 
 #[cfg(test)]
