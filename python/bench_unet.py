@@ -181,6 +181,8 @@ def main():
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--cpu-time", action="store_true", help="time the calling thread's CPU time (use with --threads 1)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
+                    help="the network's and inputs' dtype for the inference timings (bfloat16: PyTorch's own bf16 kernels)")
     a = ap.parse_args()
     global CLOCK, SYNC
     if a.cpu_time:
@@ -193,21 +195,25 @@ def main():
     torch.manual_seed(0)
     net = ConditionalUnet1D(2, 40, a.dsed, (256, 512, 1024), 5, 8, True)
     n_params = sum(p.numel() for p in net.parameters())
+    dtype = getattr(torch, a.dtype)
+    if dtype != torch.float32:
+        net = net.to(dtype)
+        a.skip_train = True  # the training step is timed in f32 only
     acp = squaredcos_alphas_cumprod(100)
     out = {"impl": "pytorch-eager", "torch": torch.__version__, "threads": torch.get_num_threads(), "params": n_params,
            "dsed": a.dsed, "horizon": a.horizon, "train_batch": a.train_batch,
-           "clock": "thread_cpu" if a.cpu_time else "wall", "device": str(dev)}
+           "clock": "thread_cpu" if a.cpu_time else "wall", "device": str(dev), "dtype": a.dtype}
 
-    x1 = torch.randn(1, a.horizon, 2)
-    g1 = torch.randn(1, 40)
+    x1 = torch.randn(1, a.horizon, 2, dtype=dtype)
+    g1 = torch.randn(1, 40, dtype=dtype)
     with torch.no_grad():
         record(out, "forward_b1", lambda: net(x1, torch.tensor([50]), g1), a.warmup, a.reps)
 
         def ddim10():
-            x = torch.randn(1, a.horizon, 2)
+            x = torch.randn(1, a.horizon, 2, dtype=dtype)
             for t in range(90, -1, -10):  # diffusers "leading" spacing for 10 of 100 steps
                 eps = net(x, torch.tensor([t]), g1)
-                x = ddim_step(acp, eps, t, x, 100, 10)
+                x = ddim_step(acp, eps, t, x, 100, 10).to(dtype)
             return x
 
         record(out, "ddim10_b1", ddim10, a.warmup, a.reps)

@@ -3,7 +3,8 @@
 #   1. system packages the build needs (C/C++ compiler, fontconfig for plots, libdav1d for AV1
 #      video), via apt when missing;
 #   2. a Python venv with pip's torch==2.15.0 (libtorch for tch), numpy, safetensors and zarr,
-#      and grpcio/protobuf for the Python client, kept outside the clone in
+#      grpcio/protobuf for the Python client and onnxruntime/onnx for the ONNX export's test,
+#      kept outside the clone in
 #      ~/.cache/diffpolicy/venv-torch-2.15.0;
 #   3. the `.libtorch` link that .cargo/config.toml points LIBTORCH at;
 #   4. a release build of the `diffpolicy` binary.
@@ -40,6 +41,12 @@ if [ ! -f "$VENV/.complete-grpc" ]; then
   echo "setup: installing grpcio and protobuf for the Python client"
   "$PY" -m pip install -q "grpcio>=1.86.0" "protobuf>=7.35.1" "grpcio-tools>=1.86.0"
   touch "$VENV/.complete-grpc"
+fi
+# onnxruntime and onnx: the ONNX export's parity test (python/run_onnx.py) and benchmark.
+if [ ! -f "$VENV/.complete-onnx" ]; then
+  echo "setup: installing onnxruntime and onnx for the ONNX export's test"
+  "$PY" -m pip install -q "onnxruntime==1.32.0" "onnx==1.24.0"
+  touch "$VENV/.complete-onnx"
 fi
 TORCH_DIR="$("$PY" -c 'import os, torch; print(os.path.dirname(torch.__file__))')"
 ln -sfn "$TORCH_DIR" "$ROOT/.libtorch"

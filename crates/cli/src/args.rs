@@ -123,9 +123,12 @@ pub(crate) enum Command {
         command: BenchCommand,
     },
     /// Write a checkpoint in another framework's format: `--format lerobot` writes a LeRobot
-    /// diffusion `pretrained_model/` folder (config.json, model.safetensors, processors).
+    /// diffusion `pretrained_model/` folder (config.json, model.safetensors, processors);
+    /// `--format onnx` writes the noise-prediction U-Net as `model.onnx` (opset 17) with
+    /// `policy.json` (windows, normalizer, scheduler) for onnxruntime, TensorRT or tract.
     Export {
-        /// A diffpolicy checkpoint (.safetensors) of a U-Net diffusion policy.
+        /// A diffpolicy checkpoint (.safetensors) of a U-Net diffusion policy (onnx: also BC-MSE
+        /// and the consistency student).
         #[arg(long)]
         checkpoint: PathBuf,
         /// Output format.
@@ -137,6 +140,7 @@ pub(crate) enum Command {
         /// How many trailing observation features are the robot state (observation.state); the
         /// rest become observation.environment_state. Default: 2 for keypoint Push-T, all of them
         /// for an image policy (whose cameras become observation.image / observation.images.NAME).
+        /// LeRobot only.
         #[arg(long)]
         state_dims: Option<usize>,
         /// Export the raw weights even if the run kept EMA weights.
@@ -193,7 +197,8 @@ pub(crate) enum BenchCommand {
         #[arg(long, default_value = "ddpm-100,ddim-16,ddim-8,cm-1,cm-3", value_parser = sampler_list)]
         samplers: SamplerList,
         /// Engines timed side by side: tch (libtorch), native (the libtorch-free runtime),
-        /// native-gemm (its layers on the `gemm` crate, f32); each where it runs the checkpoint.
+        /// native-gemm (its layers on the `gemm` crate, f32), tract (the exported ONNX graph on
+        /// tract, f32); each where it runs the checkpoint.
         #[arg(long, default_value = "tch", value_parser = runtime_list)]
         runtimes: RuntimeList,
         /// Weight precisions of the native runtime: f32, bf16, int8.
@@ -487,6 +492,8 @@ pub(crate) enum PushtCommand {
 pub(crate) enum ExportFormat {
     /// A LeRobot diffusion `pretrained_model/` folder.
     Lerobot,
+    /// The U-Net as ONNX (opset 17) and a JSON sidecar.
+    Onnx,
 }
 
 /// A comma-separated list of inference settings (`--samplers ddpm-100,ddim-16,cm-1`), parsed
@@ -527,12 +534,12 @@ fn precision(s: &str) -> Result<diffpolicy::runtime::Precision, String> {
     diffpolicy::runtime::Precision::parse(s).ok_or_else(|| format!("unknown precision `{s}` (expected f32, bf16 or int8)"))
 }
 
-/// `--runtimes`: engines to compare (`tch,native,native-gemm`).
+/// `--runtimes`: engines to compare (`tch,native,native-gemm,tract`).
 #[derive(Clone, Debug)]
 pub(crate) struct RuntimeList(pub(crate) Vec<diffpolicy::bench::policy::Runtime>);
 
 fn runtime_list(s: &str) -> Result<RuntimeList, String> {
-    comma_list(s, diffpolicy::bench::policy::Runtime::parse, "runtime", "tch, native or native-gemm").map(RuntimeList)
+    comma_list(s, diffpolicy::bench::policy::Runtime::parse, "runtime", "tch, native, native-gemm or tract").map(RuntimeList)
 }
 
 /// A comma-separated list, each name parsed by `parse` (an unknown one is named, with what is expected).

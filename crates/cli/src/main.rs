@@ -108,6 +108,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let cams = if s.cameras.is_empty() { String::new() } else { format!(", cameras {}", s.cameras.join(", ")) };
             println!("wrote {} ({} tensors; observation.state = the last {} observation features{env}{cams})", s.dir.display(), s.tensors, s.state_dims);
         }
+        Command::Export { checkpoint, format: ExportFormat::Onnx, out, state_dims, no_ema } => {
+            anyhow::ensure!(state_dims.is_none(), "--state-dims is for --format lerobot; the ONNX graph takes the whole observation window");
+            let e = diffpolicy::onnx::export(&checkpoint, &out, !no_ema).with_context(|| format!("exporting {} as ONNX", checkpoint.display()))?;
+            let weights = if e.ema { "EMA weights" } else { "weights" };
+            println!(
+                "wrote {} ({} nodes, {} parameters, {weights}, opset {}) and {}",
+                e.model.display(),
+                e.nodes,
+                e.parameters,
+                diffpolicy::onnx::OPSET,
+                e.sidecar.display()
+            );
+        }
         Command::Serve(args) => serve(args)?,
         Command::Predict { checkpoint, input, output, seed, inference_steps, runtime } => {
             let opts = diffpolicy::interop::PredictOptions {
@@ -150,7 +163,8 @@ mod tests {
         parse(&["dataset", "info", "--root", "root"]).unwrap();
         assert!(parse(&["dataset", "info"]).is_err());
         parse(&["config", "--list"]).unwrap();
-        let e = parse(&["export", "--checkpoint", "x", "--out", "o", "--format", "onnx"]).unwrap_err();
+        parse(&["export", "--checkpoint", "x", "--out", "o", "--format", "onnx"]).unwrap();
+        let e = parse(&["export", "--checkpoint", "x", "--out", "o", "--format", "tflite"]).unwrap_err();
         assert!(e.contains("onnx") && e.contains("lerobot"), "an unknown format lists the known ones: {e}");
         // Inference settings are checked when parsed, naming the flag, before any checkpoint loads.
         for bad in [&["eval", "--checkpoint", "x", "--sampler", "ddim-0"][..], &["serve", "--checkpoint", "x", "--sampler", "euler"], &["bench", "policy", "--checkpoint", "x", "--samplers", "ddpm-100,cm-2"], &["compare", "--samplers", "heun,nope"]] {

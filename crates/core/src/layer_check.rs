@@ -5,7 +5,7 @@
 //! | layer | modules | crate |
 //! |---|---|---|
 //! | 0, utilities | `fixtures`, `progress`, `atomic` | `diffpolicy-nn` |
-//! | 1, tensors and networks | `nn`, `diffusion`, `consistency` | `diffpolicy-runtime` (the libtorch-free inference engine, below `nn`, which shares its scheduler maths); `diffpolicy-nn`; `diffpolicy-distributed` (c10d collectives) |
+//! | 1, tensors and networks | `nn`, `diffusion`, `consistency` | `diffpolicy-runtime` (the libtorch-free inference engine, below `nn`, which shares its scheduler maths), then `diffpolicy-onnx` (its networks written as ONNX); `diffpolicy-nn`; `diffpolicy-distributed` (c10d collectives) |
 //! | 2, policies | `data`, `policy` | `diffpolicy-policy` |
 //! | 3, reference formats | `interop` (every file of its crate) | `diffpolicy-interop` |
 //! | 4, training and evaluation | `config`, `train`, `tasks`, `eval`, `jobs`, `bench` | `diffpolicy` |
@@ -40,6 +40,7 @@ const LAYERS: &[(&str, u8)] = &[
 /// The library crates in layer order (folder, package): each may depend only on those before it.
 const CRATES: &[(&str, &str)] = &[
     ("runtime", "diffpolicy-runtime"),
+    ("onnx", "diffpolicy-onnx"),
     ("distributed", "diffpolicy-distributed"),
     ("nn", "diffpolicy-nn"),
     ("policy", "diffpolicy-policy"),

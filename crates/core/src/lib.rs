@@ -32,5 +32,6 @@ pub mod train;
 // The layers below, under the names they have always had here (`diffpolicy::nn`, …).
 pub use diffpolicy_distributed as distributed;
 pub use diffpolicy_interop as interop;
+pub use diffpolicy_onnx as onnx;
 pub use diffpolicy_runtime as runtime;
 pub use diffpolicy_policy::{atomic, consistency, data, diffusion, fixtures, nn, policy, progress, tch, torch_rng_lock};

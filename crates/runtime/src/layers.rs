@@ -42,6 +42,14 @@ pub fn mish(x: f32) -> f32 {
     x * n / (n + 2.0)
 }
 
+/// The activation fused after a norm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    None,
+    Mish,
+    Relu,
+}
+
 /// Mish applied in place.
 pub fn mish_inplace(v: &mut [f32]) {
     v.iter_mut().for_each(|x| *x = mish(*x));
@@ -224,11 +232,12 @@ impl GroupNorm {
         Ok(Self { groups, gamma: ws.take(&format!("{name}.weight"), &[channels])?, beta: ws.take(&format!("{name}.bias"), &[channels])? })
     }
 
-    /// Normalizes in place, then applies Mish when `then_mish` (the fused Conv1dBlock tail).
+    /// Normalizes in place, then applies `act` (Mish: the fused Conv1dBlock tail; ReLU: the
+    /// ResNet's).
     ///
     /// # Shapes
-    /// (C, B, T) in place.
-    pub fn forward_inplace(&self, x: &mut Seq, then_mish: bool) {
+    /// (C, B, T) in place (T = H·W for feature maps).
+    pub fn forward_inplace(&self, x: &mut Seq, act: Activation) {
         let (bn, t) = (x.b, x.t);
         let per = x.c / self.groups;
         for b in 0..bn {
@@ -251,10 +260,10 @@ impl GroupNorm {
                     let a = (rstd as f32) * self.gamma[c];
                     let bb = self.beta[c] - (mean as f32) * a;
                     let row = &mut x.data[i..i + t];
-                    if then_mish {
-                        row.iter_mut().for_each(|v| *v = mish(*v * a + bb));
-                    } else {
-                        row.iter_mut().for_each(|v| *v = *v * a + bb);
+                    match act {
+                        Activation::Mish => row.iter_mut().for_each(|v| *v = mish(*v * a + bb)),
+                        Activation::Relu => row.iter_mut().for_each(|v| *v = (*v * a + bb).max(0.0)),
+                        Activation::None => row.iter_mut().for_each(|v| *v = *v * a + bb),
                     }
                 }
             }

@@ -13,23 +13,31 @@
 //!
 //! | module | what |
 //! |---|---|
+//! | [`checkpoint`] | a training checkpoint read and validated (settings and tensors) |
 //! | [`cpu`] | instruction sets detected at run time, the kernel path taken |
 //! | [`kernels`] | the packed matrix product (f32 / bf16 / int8 weights; AVX2+FMA or portable) |
 //! | [`tensor`] | `Seq`, the (C, B, T) activations |
 //! | [`weights`] | named tensors from safetensors, each taken once and shape-checked |
-//! | [`layers`] | Conv1d, ConvTranspose1d, Linear, GroupNorm, Mish |
+//! | [`layers`] | Conv1d, ConvTranspose1d, Linear, GroupNorm (+ Mish or ReLU) |
 //! | [`unet1d`] | `ConditionalUnet1D` |
+//! | [`conv2d`] | Conv2d, MaxPool, eval-mode BatchNorm over (C, N, H, W) feature maps |
+//! | [`resnet`] | the ResNet-18 backbone (GroupNorm or BatchNorm) |
+//! | [`rgb_encoder`] | crop → ResNet-18 → SpatialSoftmax → Linear; the cameras' condition |
 //! | [`scheduler`] | DDPM and DDIM steps (diffusers' numerics) |
 //! | [`consistency`] | Consistency Policy's student: EDM preconditioning, CTM jumps, 1–3 step sampling |
 //! | [`normalizer`] | diffusion_policy's LinearNormalizer (affine per dimension) |
 //! | [`policy`] | a checkpoint loaded for inference: raw observations in, an action chunk out |
+pub mod checkpoint;
 pub mod consistency;
+pub mod conv2d;
 pub mod cpu;
 pub mod error;
 pub mod kernels;
 pub mod layers;
 pub mod normalizer;
 pub mod policy;
+pub mod resnet;
+pub mod rgb_encoder;
 pub mod scheduler;
 pub mod tensor;
 pub mod unet1d;

@@ -1,37 +1,31 @@
 //! A training checkpoint loaded for inference without libtorch: raw observation windows in, an
 //! action chunk out, as `diffpolicy-policy`'s `DiffusionPolicy::predict_action` computes it.
 //!
-//! The checkpoint is the one safetensors file training writes: the weights (`model.*`, and
-//! `ema.model.*` when the run kept an EMA, which is then the one run), the normalizer
-//! (`normalizer.params_dict.{obs,action}.*`), and in its metadata `format`
-//! (`diffpolicy-checkpoint-v1`), the run `config` (TOML) and the loop `state` (JSON: `obs_dim`,
-//! `action_dim`). From the config the runtime reads `[policy]` (kind, windows, `[policy.unet]`,
-//! `[policy.scheduler]`), `train.use_ema` and `eval.num_inference_steps`.
+//! The checkpoint is read and validated by [`crate::checkpoint`].
 //!
-//! One chunk: nobs = normalize(obs[:, :T_o]); cond = flatten(nobs) (B, T_o·D_o); x_T ~ N(0, I)
+//! One chunk: nobs = normalize(obs[:, :T_o]); cond = flatten(nobs) (B, T_o·D_o), or with cameras
+//! the per-step [state ‖ image features] flattened; x_T ~ N(0, I)
 //! (B, T, D_a); for each timestep, x ← step(U-Net(x, t, cond), t, x) (DDPM or DDIM); the chunk is
 //! unnormalize(x)[:, T_o − 1 : T_o − 1 + T_e]. BC-MSE (`bc_mse`) is one network call on zeros at
 //! t = 0. The noise comes from the caller, in the order the tensor policy draws it (x_T first,
 //! then each step's z), so the two engines can be run on the same draws.
 //!
-//! Runs the `diffusion` and `bc_mse` kinds on the U-Net with low-dimensional observations; the
-//! transformer network, cameras, point clouds, and the other kinds are refused by name.
+//! Runs the `diffusion` and `bc_mse` kinds on the U-Net with low-dimensional observations or
+//! cameras ([`crate::rgb_encoder`]: the features join the state in the condition, computed once
+//! per chunk), and the consistency student; the transformer network, point clouds and the other
+//! kinds are refused by name.
 use std::path::Path;
 
-use serde::Deserialize;
-
+pub use crate::checkpoint::{Checkpoint, Kind, FORMAT};
 use crate::consistency::{ConsistencyConfig, SamplingConfig, Student};
 use crate::error::{Result, RuntimeError};
 use crate::kernels::gemm::{Backend, Exec, Precision};
 use crate::layers::PackOptions;
 use crate::normalizer::FieldNormalizer;
+use crate::rgb_encoder::ImageEncoder;
 use crate::scheduler::{SamplerKind, Scheduler, SchedulerConfig};
 use crate::tensor::Seq;
-use crate::unet1d::{ConditionalUnet1D, UnetConfig};
-use crate::weights::Weights;
-
-/// The `format` metadata value of the checkpoints the runtime reads.
-pub const FORMAT: &str = "diffpolicy-checkpoint-v1";
+use crate::unet1d::ConditionalUnet1D;
 
 /// How to load a policy.
 #[derive(Debug, Clone, Copy)]
@@ -48,39 +42,6 @@ impl Default for LoadOptions {
     fn default() -> Self {
         Self { precision: Precision::F32, backend: Backend::Native, threads: 0, prefer_ema: true }
     }
-}
-
-/// The policy kinds the runtime runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Kind {
-    Diffusion,
-    BcMse,
-    /// Consistency Policy's student ([`crate::consistency`]).
-    Consistency,
-}
-
-/// The `[policy]` fields the runtime reads; the others must be absent (they would change what runs).
-#[derive(Debug, Deserialize)]
-struct PolicyTable {
-    kind: String,
-    horizon: usize,
-    n_obs_steps: usize,
-    n_action_steps: usize,
-    #[serde(default)]
-    network: Option<String>,
-    unet: UnetConfig,
-    #[serde(default)]
-    scheduler: SchedulerConfig,
-    #[serde(default)]
-    consistency: Option<ConsistencyConfig>,
-    #[serde(flatten)]
-    rest: toml::Table,
-}
-
-#[derive(Debug, Deserialize)]
-struct StateFields {
-    obs_dim: usize,
-    action_dim: usize,
 }
 
 /// A sampled chunk, unnormalized, row-major.
@@ -110,6 +71,8 @@ pub struct NativePolicy {
     scheduler: Scheduler,
     /// The consistency student's sampling (that kind only).
     student: Option<Student>,
+    /// The cameras' encoders of a visuomotor policy.
+    image: Option<ImageEncoder>,
     obs_norm: FieldNormalizer,
     action_norm: FieldNormalizer,
     exec: Exec,
@@ -118,85 +81,41 @@ pub struct NativePolicy {
 impl NativePolicy {
     /// Loads a checkpoint written by training.
     pub fn load(path: &Path, opts: &LoadOptions) -> Result<Self> {
-        let p = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|source| RuntimeError::Io { path: p.clone(), source })?;
-        let (ws, meta) = Weights::from_safetensors_where(&bytes, path, |name| !name.starts_with("optim."))?;
-        let fmt = |message: String| RuntimeError::Format { path: p.clone(), message };
-        let get = |key: &str| meta.get(key).ok_or_else(|| fmt(format!("missing metadata key `{key}`")));
-        if get("format")? != FORMAT {
-            return Err(fmt(format!("metadata `format` is `{}`, not `{FORMAT}`", get("format")?)));
-        }
-        let config: toml::Table = toml::from_str(get("config")?).map_err(|e| fmt(format!("metadata `config` is not TOML: {e}")))?;
-        let state: StateFields = serde_json::from_str(get("state")?).map_err(|e| fmt(format!("metadata `state`: {e}")))?;
-        let policy: PolicyTable = config
-            .get("policy")
-            .cloned()
-            .ok_or_else(|| fmt("the stored config has no [policy] table".into()))?
-            .try_into()
-            .map_err(|e: toml::de::Error| fmt(format!("the stored [policy] table: {e}")))?;
-        let flag = |table: &str, key: &str| config.get(table).and_then(|t| t.get(key)).cloned();
-        let use_ema = flag("train", "use_ema").and_then(|v| v.as_bool()).unwrap_or(false);
-        let steps = flag("eval", "num_inference_steps").and_then(|v| v.as_integer()).unwrap_or(0).max(0) as usize;
-        let ema = opts.prefer_ema && use_ema;
-        // The network's weights: `ema.model.*` (the EMA copy) or the live `model.*`.
-        let model = ws.subset(if ema { "ema.model" } else { "model" });
-        let mut s = Self::from_parts(policy, state, model, &ws, opts)?;
-        s.num_inference_steps = steps;
-        s.ema = ema;
-        Ok(s)
+        Self::from_checkpoint(Checkpoint::read(path, opts.prefer_ema)?, opts)
     }
 
-    fn from_parts(policy: PolicyTable, state: StateFields, mut model: Weights, all: &Weights, opts: &LoadOptions) -> Result<Self> {
-        let unsupported = |what: String| Err(RuntimeError::Unsupported(what));
-        let kind = match policy.kind.as_str() {
-            "diffusion" => Kind::Diffusion,
-            "bc_mse" => Kind::BcMse,
-            "consistency" => Kind::Consistency,
-            other => return unsupported(format!("policy.kind = \"{other}\" (it runs `diffusion`, `bc_mse` and `consistency`; use --runtime tch)")),
+    /// Packs a read checkpoint's network for the kernels.
+    pub fn from_checkpoint(ck: Checkpoint, opts: &LoadOptions) -> Result<Self> {
+        let Checkpoint { kind, horizon, n_obs_steps, n_action_steps, obs_dim, action_dim, unet, scheduler, consistency, image, num_inference_steps, ema, mut model, mut obs_encoder, tensors, .. } = ck;
+        let student = match &consistency {
+            Some(c) => Some(Student::new(c)?),
+            None => None,
         };
-        let student = match (kind, &policy.consistency) {
-            (Kind::Consistency, Some(c)) => Some(Student::new(c)?),
-            (Kind::Consistency, None) => return Err(RuntimeError::Config { key: "policy.consistency".into(), message: "a consistency checkpoint without its table".into() }),
-            (_, Some(_)) => return unsupported("a [policy.consistency] table on another kind".into()),
-            (_, None) => None,
-        };
-        if let Some(n) = policy.network.as_deref().filter(|n| *n != "unet") {
-            return unsupported(format!("policy.network = \"{n}\" (it runs the U-Net only; use --runtime tch)"));
-        }
-        if let Some(key) = policy.rest.keys().next() {
-            return unsupported(format!("policy.{key} (cameras, point clouds and other kinds' tables are not implemented; use --runtime tch)"));
-        }
-        let (h, to, te) = (policy.horizon, policy.n_obs_steps, policy.n_action_steps);
-        if to == 0 || te == 0 || to - 1 + te > h {
-            return Err(RuntimeError::Config { key: "policy.n_action_steps".into(), message: format!("windows T={h}, T_o={to}, T_e={te} do not fit") });
-        }
-        let mut unet_cfg = policy.unet.clone();
-        // The data-dependent widths, as the tensor policy fills them in for low-dim observations.
-        unet_cfg.input_dim = state.action_dim;
-        unet_cfg.global_cond_dim = Some(state.obs_dim * to);
-        // The student's U-Net conditions on the stop time too (set by the policy, not stored).
-        unet_cfg.stop_time_cond |= kind == Kind::Consistency;
-        if h % unet_cfg.horizon_factor() != 0 {
-            return Err(RuntimeError::Config { key: "policy.horizon".into(), message: format!("must be divisible by {}", unet_cfg.horizon_factor()) });
-        }
         let pack = PackOptions { precision: opts.precision, keep_plain: opts.backend == Backend::GemmCrate };
-        let unet = ConditionalUnet1D::load(&mut model, &unet_cfg, pack)?;
+        let image = match &image {
+            Some(cfg) => Some(ImageEncoder::load(&mut obs_encoder, cfg, pack)?),
+            None => None,
+        };
+        // Weights under obs_encoder.* that no encoder took (or any, without cameras) are refused.
+        obs_encoder.finish()?;
+        let unet = ConditionalUnet1D::load(&mut model, &unet, pack)?;
         model.finish()?;
         Ok(Self {
             kind,
-            horizon: h,
-            n_obs_steps: to,
-            n_action_steps: te,
-            obs_dim: state.obs_dim,
-            action_dim: state.action_dim,
-            num_inference_steps: 0,
-            ema: false,
+            horizon,
+            n_obs_steps,
+            n_action_steps,
+            obs_dim,
+            action_dim,
+            num_inference_steps,
+            ema,
             precision: opts.precision,
             unet,
-            scheduler: Scheduler::new(&policy.scheduler)?,
+            scheduler: Scheduler::new(&scheduler)?,
             student,
-            obs_norm: FieldNormalizer::load(all, "obs", state.obs_dim)?,
-            action_norm: FieldNormalizer::load(all, "action", state.action_dim)?,
+            image,
+            obs_norm: FieldNormalizer::load(&tensors, "obs", obs_dim)?,
+            action_norm: FieldNormalizer::load(&tensors, "action", action_dim)?,
             exec: Exec::new(opts.threads, opts.backend),
         })
     }
@@ -254,7 +173,7 @@ impl NativePolicy {
     }
 
     /// The student's 1 + len(chain) jumps into `x` ((B, T, D_a) row-major).
-    fn sample_student(&self, x: &mut [f32], b: usize, steps: usize, cond: &[f32], noise: &mut dyn FnMut(&mut [f32])) -> Result<()> {
+    fn sample_student(&self, x: &mut [f32], steps: usize, net: &mut Network<'_>, noise: &mut dyn FnMut(&mut [f32])) -> Result<()> {
         let s = self.student.as_ref().ok_or_else(|| RuntimeError::Unsupported("internal: a consistency kind without its student".into()))?;
         let chain = s.chain_for(steps)?;
         let k = &s.karras;
@@ -263,24 +182,20 @@ impl NativePolicy {
             let m = k.sigma_max as f32;
             x.iter_mut().for_each(|v| *v *= m);
         }
-        let (h, da) = (self.horizon, self.action_dim);
-        let mut net = |xin: &[f32], t: f32, st: f32| -> Result<Vec<f32>> {
-            let seq = Seq::from_btc(xin, b, h, da);
-            Ok(self.unet.forward(&seq, &vec![t; b], Some(&vec![st; b]), cond, &self.exec)?.to_btc())
-        };
+        let mut jump_net = |xin: &[f32], t: f32, st: f32| net(xin, t, Some(st));
         let s_min = k.sigma_min as f32;
-        s.jump(x, k.sigma_max as f32, s_min, &mut net)?;
+        s.jump(x, k.sigma_max as f32, s_min, &mut jump_net)?;
         for &sigma in chain {
             let mut eps = vec![0.0f32; x.len()];
             noise(&mut eps);
             let sg = sigma as f32;
             x.iter_mut().zip(&eps).for_each(|(v, e)| *v += e * sg);
-            s.jump(x, sg, s_min, &mut net)?;
+            s.jump(x, sg, s_min, &mut jump_net)?;
         }
         Ok(())
     }
 
-    /// Samples an action chunk for B raw observation windows.
+    /// Samples an action chunk for B raw observation windows (of a policy without cameras).
     ///
     /// `steps` = 0 takes the run's `eval.num_inference_steps`, else the scheduler's default.
     /// `noise` fills a slice with N(0, 1) draws: x_T (B·T·D_a values) first, then each step's z.
@@ -288,6 +203,46 @@ impl NativePolicy {
     /// # Shapes
     /// obs (B, ≥T_o, D_o) row-major, raw → [`Chunk`].
     pub fn predict_action(&self, obs: &[f32], b: usize, steps: usize, noise: &mut dyn FnMut(&mut [f32])) -> Result<Chunk> {
+        self.predict_action_images(obs, None, b, steps, noise)
+    }
+
+    /// Whether the policy reads camera images.
+    pub fn is_visuomotor(&self) -> bool {
+        self.image.is_some()
+    }
+
+    /// The cameras' configuration of a visuomotor policy.
+    pub fn image_config(&self) -> Option<&crate::rgb_encoder::ImageConfig> {
+        self.image.as_ref().map(|i| i.config())
+    }
+
+    /// [`Self::predict_action`] with camera images, for a visuomotor policy.
+    ///
+    /// # Shapes
+    /// obs (B, ≥T_o, D_s) row-major, raw; images (B, T, N, C, H, W) in [0, 1] with T ≥ T_o, the
+    /// same T as obs → [`Chunk`].
+    pub fn predict_action_images(&self, obs: &[f32], images: Option<&[f32]>, b: usize, steps: usize, noise: &mut dyn FnMut(&mut [f32])) -> Result<Chunk> {
+        let (h, da) = (self.horizon, self.action_dim);
+        let mut net = |x: &[f32], t: f32, s: Option<f32>, cond: &[f32]| -> Result<Vec<f32>> {
+            let seq = Seq::from_btc(x, b, h, da);
+            let stop = s.map(|s| vec![s; b]);
+            Ok(self.unet.forward(&seq, &vec![t; b], stop.as_deref(), cond, &self.exec)?.to_btc())
+        };
+        self.predict_action_with(obs, images, b, steps, noise, &mut net)
+    }
+
+    /// [`Self::predict_action`] with another engine's network (the benchmark's tract row):
+    /// `net(x, t, stop_time, cond)` on normalized (B, T, D_a) chunks, the same t (and stop time)
+    /// for the whole batch.
+    pub fn predict_action_with(
+        &self,
+        obs: &[f32],
+        images: Option<&[f32]>,
+        b: usize,
+        steps: usize,
+        noise: &mut dyn FnMut(&mut [f32]),
+        net: &mut ExternalNetwork<'_>,
+    ) -> Result<Chunk> {
         let (to, d) = (self.n_obs_steps, self.obs_dim);
         if b == 0 || !obs.len().is_multiple_of(b * d) || obs.len() / (b * d) < to {
             return Err(RuntimeError::Input(format!("observations of {} values are not (B={b}, >= T_o={to}, D_o={d})", obs.len())));
@@ -301,6 +256,24 @@ impl NativePolicy {
             cond.extend_from_slice(&obs[bi * t_in * d..(bi * t_in + to) * d]);
         }
         self.obs_norm.normalize(&mut cond);
+        match (&self.image, images) {
+            (Some(enc), Some(img)) => {
+                // The first T_o of the window's T_in frames.
+                let per_step = enc.image_len(1, 1);
+                if img.len() != b * t_in * per_step {
+                    return Err(RuntimeError::Input(format!("images: {} values, expected B={b} x T={t_in} steps x {per_step}", img.len())));
+                }
+                let mut window = Vec::with_capacity(b * to * per_step);
+                for bi in 0..b {
+                    window.extend_from_slice(&img[bi * t_in * per_step..(bi * t_in + to) * per_step]);
+                }
+                cond = enc.condition(&cond, &window, b, to, &self.exec)?;
+            }
+            (Some(_), None) => return Err(RuntimeError::Input("this policy is visuomotor (policy.image): it needs camera images".into())),
+            (None, Some(_)) => return Err(RuntimeError::Input("this policy has no cameras, but images were given".into())),
+            (None, None) => {}
+        }
+        let mut net = |x: &[f32], t: f32, s: Option<f32>| net(x, t, s, &cond);
         let (h, da) = (self.horizon, self.action_dim);
         let mut x = vec![0.0f32; b * h * da];
         match self.kind {
@@ -312,12 +285,12 @@ impl NativePolicy {
                 };
                 noise(&mut x);
                 for t in self.scheduler.timesteps(steps)? {
-                    let out = self.predict_noise(&x, b, t as f32, &cond)?;
+                    let out = net(&x, t as f32, None)?;
                     self.scheduler.step(&out, t, steps, &mut x, noise);
                 }
             }
-            Kind::BcMse => x = self.predict_noise(&x, b, 0.0, &cond)?,
-            Kind::Consistency => self.sample_student(&mut x, b, steps, &cond, noise)?,
+            Kind::BcMse => x = net(&x, 0.0, None)?,
+            Kind::Consistency => self.sample_student(&mut x, steps, &mut net, noise)?,
         }
         self.action_norm.unnormalize(&mut x);
         let start = to - 1;
@@ -328,6 +301,12 @@ impl NativePolicy {
         Ok(Chunk { action, action_pred: x })
     }
 }
+
+/// Another engine's network for [`NativePolicy::predict_action_with`]: `net(x, t, stop_time, cond)`.
+pub type ExternalNetwork<'a> = dyn FnMut(&[f32], f32, Option<f32>, &[f32]) -> Result<Vec<f32>> + 'a;
+
+/// A network call on a normalized chunk, the condition bound: `net(x, t, stop_time)`.
+type Network<'a> = dyn FnMut(&[f32], f32, Option<f32>) -> Result<Vec<f32>> + 'a;
 
 /// Seeded standard-normal draws (Box–Muller on a SplitMix64 stream): the runtime's own noise,
 /// where no caller supplies it. Not libtorch's generator: the same seed gives other draws than tch.

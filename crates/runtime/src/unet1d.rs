@@ -19,7 +19,7 @@ use serde::Deserialize;
 
 use crate::error::{Result, RuntimeError};
 use crate::kernels::gemm::Exec;
-use crate::layers::{mish, mish_inplace, Conv1d, ConvTranspose1d, GroupNorm, Linear, PackOptions};
+use crate::layers::{mish, mish_inplace, Activation, Conv1d, ConvTranspose1d, GroupNorm, Linear, PackOptions};
 use crate::tensor::Seq;
 use crate::weights::Weights;
 
@@ -77,7 +77,8 @@ impl UnetConfig {
         1 << self.down_dims.len().saturating_sub(1)
     }
 
-    fn validate(&self) -> Result<()> {
+    /// Refuses arguments the network cannot be built with, naming the field.
+    pub fn validate(&self) -> Result<()> {
         let bad = |key: &str, message: String| Err(RuntimeError::Config { key: format!("unet.{key}"), message });
         if self.local_cond_dim.is_some() {
             return Err(RuntimeError::Unsupported("per-step local conditioning (unet.local_cond_dim) is not implemented".into()));
@@ -115,7 +116,7 @@ impl ConvBlock {
 
     fn forward(&self, x: &Seq, exec: &Exec) -> Seq {
         let mut y = self.conv.forward(x, exec);
-        self.norm.forward_inplace(&mut y, true);
+        self.norm.forward_inplace(&mut y, Activation::Mish);
         y
     }
 }

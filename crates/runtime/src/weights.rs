@@ -71,6 +71,11 @@ impl Weights {
         Self { tensors, prefix: format!("{}{pre}", self.prefix) }
     }
 
+    /// The number of values of all the tensors in the set.
+    pub fn len_values(&self) -> usize {
+        self.tensors.values().map(|t| t.data.len()).sum()
+    }
+
     /// Whether a tensor of that name exists.
     pub fn contains(&self, name: &str) -> bool {
         self.tensors.contains_key(name)

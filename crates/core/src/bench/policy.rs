@@ -9,7 +9,8 @@
 //!
 //! Each checkpoint runs on every runtime asked for: `tch` (libtorch), `native` (the libtorch-free
 //! runtime's own kernels, in each asked precision) and `native-gemm` (the runtime's layers on the
-//! `gemm` crate's f32 products), so the engines are compared side by side in one run. The native
+//! `gemm` crate's f32 products) and `tract` (the exported ONNX graph on tract, inside the
+//! runtime's sampling loop), so the engines are compared side by side in one run. The native
 //! runtime runs what it supports (see `diffpolicy_runtime::policy`); other checkpoints and
 //! settings get tch rows only.
 use std::path::{Path, PathBuf};
@@ -20,6 +21,8 @@ use serde::{Deserialize, Serialize};
 use crate::diffusion::TorchNoise;
 use crate::policy::{Policy, Sampling};
 use crate::runtime::policy::{GaussianNoise, LoadOptions, NativePolicy};
+use crate::onnx::tract::TractUnet;
+use crate::runtime::checkpoint::Checkpoint;
 use crate::runtime::{Backend, Precision};
 use crate::train::saved;
 
@@ -33,6 +36,8 @@ pub enum Runtime {
     Native,
     /// The libtorch-free runtime's layers on the `gemm` crate (f32 only).
     NativeGemm,
+    /// The exported ONNX graph on tract (f32), inside the runtime's sampling loop.
+    Tract,
 }
 
 impl Runtime {
@@ -42,12 +47,13 @@ impl Runtime {
             Runtime::Tch => "tch",
             Runtime::Native => "native",
             Runtime::NativeGemm => "native-gemm",
+            Runtime::Tract => "tract",
         }
     }
 
-    /// Parses `tch`, `native` or `native-gemm`.
+    /// Parses `tch`, `native`, `native-gemm` or `tract`.
     pub fn parse(s: &str) -> Option<Self> {
-        [Runtime::Tch, Runtime::Native, Runtime::NativeGemm].into_iter().find(|r| r.name() == s)
+        [Runtime::Tch, Runtime::Native, Runtime::NativeGemm, Runtime::Tract].into_iter().find(|r| r.name() == s)
     }
 }
 
@@ -55,24 +61,35 @@ impl Runtime {
 enum Engine {
     Tch(Box<Policy>),
     Native(Box<NativePolicy>),
+    /// The runtime's sampling loop around tract's plan of the exported graph.
+    Tract(Box<NativePolicy>, Box<TractUnet>),
 }
 
 impl Engine {
     fn times_ms(&self, steps: usize, reps: usize) -> anyhow::Result<Vec<f64>> {
         match self {
             Engine::Tch(p) => chunk_times_ms(p, steps, reps),
-            Engine::Native(p) => native_chunk_times_ms(p, steps, reps),
+            Engine::Native(p) => native_chunk_times_ms(p, steps, reps, None),
+            Engine::Tract(p, net) => native_chunk_times_ms(p, steps, reps, Some(net)),
         }
     }
 }
 
-/// As [`chunk_times_ms`] for the native runtime: zero observations, seeded noise.
-fn native_chunk_times_ms(policy: &NativePolicy, steps: usize, reps: usize) -> anyhow::Result<Vec<f64>> {
+/// As [`chunk_times_ms`] for the native runtime (its own network, or tract's): zero
+/// observations, seeded noise.
+fn native_chunk_times_ms(policy: &NativePolicy, steps: usize, reps: usize, tract: Option<&TractUnet>) -> anyhow::Result<Vec<f64>> {
     let obs = vec![0.0f32; policy.n_obs_steps * policy.obs_dim];
     let mut noise = GaussianNoise::new(0);
     after_warm_up(reps, || {
         let t0 = Instant::now();
-        let chunk = policy.predict_action(&obs, 1, steps, &mut |z: &mut [f32]| noise.fill(z))?;
+        let mut fill = |z: &mut [f32]| noise.fill(z);
+        let chunk = match tract {
+            None => policy.predict_action(&obs, 1, steps, &mut fill)?,
+            Some(net) => policy.predict_action_with(&obs, None, 1, steps, &mut fill, &mut |x, t, s, cond| {
+                net.forward(x, &[t], s.as_ref().map(std::slice::from_ref), cond)
+                    .map_err(|e| crate::runtime::RuntimeError::Unsupported(e.to_string()))
+            })?,
+        };
         std::hint::black_box(&chunk);
         Ok(t0.elapsed().as_secs_f64() * 1e3)
     })
@@ -250,7 +267,13 @@ pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
                             None => continue,
                         },
                         _ => match native_policy(path, runtime, precision, &s, opts.threads) {
-                            Ok((p, native_steps)) => (Engine::Native(Box::new(p)), if native_steps == 0 { steps } else { native_steps }),
+                            Ok((p, native_steps)) => {
+                                let engine = match runtime {
+                                    Runtime::Tract => Engine::Tract(Box::new(p), Box::new(TractUnet::new(Checkpoint::read(path, true)?, 1)?)),
+                                    _ => Engine::Native(Box::new(p)),
+                                };
+                                (engine, if native_steps == 0 { steps } else { native_steps })
+                            }
                             Err(e) => {
                                 eprintln!("{} {}: no {} row: {e:#}", short(path), s.name(), runtime.name());
                                 continue;
@@ -281,7 +304,7 @@ pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
         .iter()
         .map(|c| match &c.engine {
             Engine::Tch(p) => split_ms(p, c.steps, opts.reps),
-            Engine::Native(_) => Ok(None),
+            Engine::Native(_) | Engine::Tract(..) => Ok(None),
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     Ok(cases

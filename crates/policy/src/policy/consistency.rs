@@ -274,6 +274,16 @@ impl ConsistencyPolicy {
         Ok(self.compute_losses(obs, action)?.total)
     }
 
+    /// The student's U-Net alone (no gradients), without the EDM preconditioning: the function
+    /// `export --format onnx` writes.
+    ///
+    /// # Shapes
+    /// - `x`: (B, T, Da); `t`, `s`: (B,); `cond`: (B, T_o·Do) → (B, T, Da)
+    pub fn network_forward(&self, x: &Tensor, t: &Tensor, s: &Tensor, cond: &Tensor) -> anyhow::Result<Tensor> {
+        let _guard = tch::no_grad_guard();
+        Ok(self.net.forward_with_stop_time(x, t, s, Some(cond))?)
+    }
+
     /// Samples an action chunk in 1 + len(chain) student evaluations. `num_inference_steps` = 0
     /// uses the configured sampling, 1 forces 1-step inference, and any other value must equal
     /// the configured chain's step count.

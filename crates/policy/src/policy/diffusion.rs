@@ -167,6 +167,16 @@ impl DiffusionPolicy {
         })
     }
 
+    /// The noise-prediction network alone at inference (no dropout, no gradients) on a
+    /// normalized chunk: the function `export --format onnx` writes.
+    ///
+    /// # Shapes
+    /// - `x`: (B, T, Da); `t`: (B,); `cond`: (B, T_o·Do) for the U-Net → (B, T, Da)
+    pub fn network_forward(&self, x: &Tensor, t: &Tensor, cond: &Tensor) -> anyhow::Result<Tensor> {
+        let _guard = tch::no_grad_guard();
+        self.predict(x, t, cond, false)
+    }
+
     /// Whether the policy reads camera images.
     pub fn is_visuomotor(&self) -> bool {
         self.obs_encoder.is_some()

@@ -209,7 +209,7 @@ impl Policy {
     ) -> anyhow::Result<ActionChunk> {
         self.check_images(images)?;
         match &self.native {
-            Some(n) => super::engine::predict_native(n, obs, num_inference_steps, noise),
+            Some(n) => super::engine::predict_native(n, obs, images, num_inference_steps, noise),
             None => self.model.predict_action(obs, images, num_inference_steps, noise),
         }
     }

@@ -1,6 +1,6 @@
 //! Which engine runs a policy's inference: libtorch (tch, every kind) or the libtorch-free
-//! runtime (`diffpolicy_runtime`: diffusion and BC-MSE on the U-Net with low-dimensional
-//! observations, f32 / bf16 / int8 weights).
+//! runtime (`diffpolicy_runtime`: diffusion, BC-MSE and the consistency student on the U-Net,
+//! with low-dimensional observations or cameras, f32 / bf16 / int8 weights).
 //!
 //! [`Policy::select_runtime`] attaches the native engine to a loaded policy; from then on
 //! [`Policy::predict_action`] runs on it, with the noise still drawn from the caller's
@@ -164,10 +164,18 @@ impl Policy {
             .collect();
         let mut replay = ReplayNoise::new(draws.iter().map(|v| Tensor::from_slice(v).reshape([1, h as i64, da as i64])).collect());
         let obs_t = Tensor::from_slice(&obs).reshape([1, to as i64, d as i64]);
-        let want = self.model.predict_action(&obs_t, None, steps, &mut replay)?;
+        // A visuomotor policy's probe frames: a smooth pattern in [0, 1].
+        let images = native.image_config().map(|img| {
+            let [c, hh, ww] = img.encoder.image_shape;
+            let n = img.cameras.len() * c * hh * ww * to;
+            let v: Vec<f32> = (0..n).map(|i| 0.5 + 0.4 * ((i % 97) as f32 / 97.0 * std::f32::consts::TAU).sin()).collect();
+            (v, [1, to as i64, img.cameras.len() as i64, c as i64, hh as i64, ww as i64])
+        });
+        let images_t = images.as_ref().map(|(v, shape)| Tensor::from_slice(v).reshape(shape));
+        let want = self.model.predict_action(&obs_t, images_t.as_ref(), steps, &mut replay)?;
         let want = Vec::<f32>::try_from(&want.action_pred.f_flatten(0, -1)?.f_contiguous()?)?;
         let mut it = draws.iter();
-        let got = native.predict_action(&obs, 1, steps, &mut |z: &mut [f32]| match it.next() {
+        let got = native.predict_action_images(&obs, images.as_ref().map(|(v, _)| v.as_slice()), 1, steps, &mut |z: &mut [f32]| match it.next() {
             Some(v) => z.copy_from_slice(v),
             None => z.fill(0.0),
         })?;
@@ -180,14 +188,23 @@ impl Policy {
 ///
 /// # Shapes
 /// - `obs`: (B, ≥T_o, Do), raw; returns (B, T_e, Da) and (B, T, Da), raw, on the CPU
-pub(crate) fn predict_native(native: &NativePolicy, obs: &Tensor, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
+pub(crate) fn predict_native(native: &NativePolicy, obs: &Tensor, images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
     let size = obs.size();
     anyhow::ensure!(size.len() == 3, "obs must be (B, T_o, Do), got {size:?}");
     let b = size[0] as usize;
-    let flat = Vec::<f32>::try_from(&obs.f_to_device(Device::Cpu)?.f_to_kind(Kind::Float)?.f_flatten(0, -1)?.f_contiguous()?)?;
+    let to_vec = |t: &Tensor| -> anyhow::Result<Vec<f32>> { Ok(Vec::<f32>::try_from(&t.f_to_device(Device::Cpu)?.f_to_kind(Kind::Float)?.f_flatten(0, -1)?.f_contiguous()?)?) };
+    let flat = to_vec(obs)?;
+    // The images' steps must be the observations' (the runtime takes the first T_o of both).
+    let images = match images {
+        Some(img) => {
+            anyhow::ensure!(img.dim() == 6 && img.size()[..2] == size[..2], "images: expected (B, T, N, C, H, W) with obs's (B, T) = {:?}, got {:?}", &size[..2], img.size());
+            Some(to_vec(img)?)
+        }
+        None => None,
+    };
     let shape = [b as i64, native.horizon as i64, native.action_dim as i64];
     let mut failure = None;
-    let chunk = native.predict_action(&flat, b, steps, &mut |z: &mut [f32]| {
+    let chunk = native.predict_action_images(&flat, images.as_deref(), b, steps, &mut |z: &mut [f32]| {
         let drawn = noise.randn(&shape, Kind::Float, Device::Cpu).map_err(anyhow::Error::from).and_then(|t| {
             let v = Vec::<f32>::try_from(&t.f_flatten(0, -1)?.f_contiguous()?)?;
             anyhow::ensure!(v.len() == z.len(), "a noise draw of {} values, expected {}", v.len(), z.len());

@@ -1,0 +1,122 @@
+//! `export --format onnx`: the exported U-Net, run in onnxruntime (the project's venv,
+//! `python/run_onnx.py`, after `onnx.checker`) and in tract, gives tch's network output to 1e-5 relative on
+//! the stored checkpoints of every kind it exports, and on a three-level network without FiLM
+//! scale; the sidecar holds the windows, normalizer and scheduler; what it cannot export is
+//! refused by name.
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use diffpolicy::config::RunConfig;
+use diffpolicy::fixtures::{check_close_f32, tol};
+use diffpolicy::interop::diffusion_policy::python_interpreter;
+use diffpolicy::onnx::tract::TractUnet;
+use diffpolicy::policy::consistency::ConsistencyPolicy;
+use diffpolicy::runtime::checkpoint::Checkpoint;
+use diffpolicy::train::{saved, TrainOptions};
+use tch::{Kind, Tensor};
+
+fn data(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/checkpoints_v1").join(name)
+}
+
+fn values(n: usize, seed: usize, amp: f32) -> Vec<f32> {
+    (0..n).map(|i| (((i * 37 + seed * 101) % 23) as f32 / 11.0 - 1.0) * amp).collect()
+}
+
+/// Runs the graph in onnxruntime on `inputs`, returning its `output`.
+fn run_onnxruntime(model: &Path, inputs: &[(&str, Vec<usize>, Vec<f32>)], dir: &Path) -> Vec<f32> {
+    let tensors: HashMap<String, Tensor> =
+        inputs.iter().map(|(n, shape, v)| (n.to_string(), Tensor::from_slice(v).reshape(shape.iter().map(|&d| d as i64).collect::<Vec<_>>()))).collect();
+    let (inp, out) = (dir.join("inputs.safetensors"), dir.join("outputs.safetensors"));
+    Tensor::write_safetensors(&tensors.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect::<Vec<_>>(), &inp).unwrap();
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../python/run_onnx.py");
+    let res = Command::new(python_interpreter()).arg(&script).arg(model).arg(&inp).arg(&out).output().expect("python runs");
+    assert!(res.status.success(), "{} failed: {}", script.display(), String::from_utf8_lossy(&res.stderr));
+    let outs = Tensor::read_safetensors(&out).unwrap();
+    let (_, y) = outs.into_iter().find(|(n, _)| n == "output").expect("an `output` tensor");
+    Vec::<f32>::try_from(&y.flatten(0, -1)).unwrap()
+}
+
+/// Exports `ckpt`, runs it in onnxruntime and in tch on the same inputs, and compares.
+fn check(label: &str, ckpt: &Path) {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("onnx");
+    let exported = diffpolicy::onnx::export(ckpt, &out, true).unwrap_or_else(|e| panic!("{label}: {e}"));
+    let side: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&exported.sidecar).unwrap()).unwrap();
+    let (policy, cfg, _) = saved::load_policy(ckpt, true).unwrap();
+    assert_eq!(side["ema"].as_bool(), Some(cfg.train.use_ema), "{label}: the EMA weights are the ones exported");
+    let get = |k: &str| side[k].as_u64().unwrap_or_else(|| panic!("{label}: sidecar field {k}")) as usize;
+    let (h, to, d, da) = (get("horizon"), get("n_obs_steps"), get("obs_dim"), get("action_dim"));
+    assert_eq!(side["normalizer"]["obs"]["scale"].as_array().map(|a| a.len()), Some(d), "{label}: the normalizer is in the sidecar");
+    let b = 3usize;
+    let x = values(b * h * da, 1, 1.5);
+    let cond = values(b * to * d, 2, 1.0);
+    let student = policy.downcast_ref::<ConsistencyPolicy>();
+    // DDPM step indices; the student's EDM times and stop times.
+    let t: Vec<f32> = if student.is_some() { vec![0.7, 5.0, 40.0] } else { vec![0.0, 17.0, 99.0] };
+    let s: Vec<f32> = vec![0.002, 0.5, 20.0];
+    let tt = |v: &[f32], shape: &[i64]| Tensor::from_slice(v).reshape(shape);
+    let (xs, cs, ts) = (tt(&x, &[b as i64, h as i64, da as i64]), tt(&cond, &[b as i64, (to * d) as i64]), tt(&t, &[b as i64]));
+    let want = match student {
+        Some(c) => c.network_forward(&xs, &ts, &tt(&s, &[b as i64]), &cs).unwrap(),
+        None => policy.unet().expect("a U-Net policy").network_forward(&xs, &ts.to_kind(Kind::Int64), &cs).unwrap(),
+    };
+    let want = Vec::<f32>::try_from(&want.flatten(0, -1)).unwrap();
+    let mut inputs = vec![("sample", vec![b, h, da], x), ("timestep", vec![b], t), ("global_cond", vec![b, to * d], cond)];
+    if student.is_some() {
+        inputs.push(("stop_time", vec![b], s));
+    }
+    let got = run_onnxruntime(&exported.model, &inputs, dir.path());
+    let dev = check_close_f32(&format!("{label}: onnxruntime vs tch"), &got, &want, tol::FORWARD).unwrap_or_else(|e| panic!("{e}"));
+    println!("{label}: onnxruntime {dev} ({} nodes, {} initializers, {} parameters)", exported.nodes, exported.initializers, exported.parameters);
+    // The same graph on tract.
+    let net = TractUnet::new(Checkpoint::read(ckpt, true).unwrap(), b).unwrap_or_else(|e| panic!("{label}: {e}"));
+    let stop = student.is_some().then(|| inputs[3].2.as_slice());
+    let got = net.forward(&inputs[0].2, &inputs[1].2, stop, &inputs[2].2).unwrap_or_else(|e| panic!("{label}: {e}"));
+    let dev = check_close_f32(&format!("{label}: tract vs tch"), &got, &want, tol::FORWARD).unwrap_or_else(|e| panic!("{e}"));
+    println!("{label}: tract {dev}");
+}
+
+#[test]
+fn exported_unets_match_tch_in_onnxruntime() {
+    for name in ["diffusion", "diffusion_ddim", "bc_mse", "consistency"] {
+        check(name, &data(&format!("{name}.safetensors")));
+    }
+}
+
+#[test]
+fn a_three_level_unet_without_film_scale_matches_tch_in_onnxruntime() {
+    let dir = tempfile::tempdir().unwrap();
+    let zarr = diffpolicy::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
+    let o: Vec<String> = [
+        format!("task.dataset=\"{}\"", zarr.display()),
+        "train.steps=3".into(),
+        "train.batch_size=8".into(),
+        "train.max_train_episodes=2".into(),
+        "train.lr_warmup_steps=1".into(),
+        "train.eval_every=0".into(),
+        "train.threads=1".into(),
+        "policy.unet.down_dims=[8, 16, 32]".into(),
+        "policy.unet.diffusion_step_embed_dim=16".into(),
+        "policy.unet.cond_predict_scale=false".into(),
+    ]
+    .into();
+    let cfg = RunConfig::preset("pusht-dp-cpu").unwrap().with_overrides(&o).unwrap();
+    let ckpt = diffpolicy::jobs::prepare_and_train(&cfg, dir.path(), &TrainOptions { quiet: true, ..Default::default() }).unwrap().checkpoint;
+    check("three levels, no FiLM scale", &ckpt);
+}
+
+#[test]
+fn what_the_exporter_cannot_write_is_refused_by_name() {
+    for (name, what) in [("transformer", "policy.network"), ("edm", "policy.kind"), ("ibc", "policy.kind")] {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("onnx");
+        let err = diffpolicy::onnx::export(&data(&format!("{name}.safetensors")), &out, true).unwrap_err().to_string();
+        assert!(err.contains(what), "{name}: {err}");
+        assert!(!out.exists(), "{name}: nothing is left behind");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let err = diffpolicy::onnx::export(&data("diffusion.safetensors"), dir.path(), true).unwrap_err().to_string();
+    assert!(err.contains("exists already"), "{err}");
+}
