@@ -112,7 +112,8 @@ class ConditionalUnet1D(nn.Module):
         elif t.dim() == 0:
             t = t[None].to(sample.device)
         t = t.expand(sample.shape[0])
-        g = self.diffusion_step_encoder(t)
+        # The embedding's f32 sin/cos feed the first Linear in the network's dtype (bf16 runs).
+        g = self.diffusion_step_encoder[1:](self.diffusion_step_encoder[0](t).to(sample.dtype))
         if global_cond is not None:
             g = torch.cat([g, global_cond], dim=-1)
         x, h = sample, []

@@ -11,7 +11,9 @@
 //! - MaxPool2d(3, 2, 1): the maximum over each 3×3 window, padding ignored (−∞);
 //! - BatchNorm2d in eval mode: y = (x − μ)/√(σ² + ε)·γ + β, ε = 1e-5, as one affine per channel.
 use crate::error::{Result, RuntimeError};
-use crate::kernels::gemm::{Exec, PackedMatrix};
+use rayon::prelude::*;
+
+use crate::kernels::gemm::{Backend, Exec, PackedMatrix, COLUMN_BLOCK};
 use crate::layers::PackOptions;
 use crate::tensor::Seq;
 use crate::weights::Weights;
@@ -81,33 +83,80 @@ impl Conv2d {
             self.w.matmul(&x.seq.data, cols, &mut y.data, exec);
             return Maps { h: ho, w: wo, seq: y };
         }
-        // Unfold: col[(c·k + a)·k + b, (n·H_o + i)·W_o + j] = x[c, n, s·i + a − p, s·j + b − p].
-        let mut col = vec![0.0f32; self.cin * k * k * cols];
-        for c in 0..self.cin {
-            for n in 0..n_img {
-                let src = x.plane(c, n);
+        if cols <= COLUMN_BLOCK || exec.backend != Backend::Native {
+            // Unfold: col[(c·k + a)·k + b, (n·H_o + i)·W_o + j] = x[c, n, s·i + a − p, s·j + b − p].
+            let kk = self.cin * k * k;
+            let mut col = vec![0.0f32; kk * cols];
+            for j in 0..cols {
+                for (r, v) in self.unfold_column(x, j, ho, wo).enumerate() {
+                    col[r * cols + j] = v;
+                }
+            }
+            self.w.matmul(&col, cols, &mut y.data, exec);
+            return Maps { h: ho, w: wo, seq: y };
+        }
+        // The unfolding written straight into the kernels' column blocks ([block][C_in·k·k][NR]),
+        // one block per task: no unfolded copy to repack, and the unfolding runs on every core.
+        let kk = self.cin * k * k;
+        let mut packed = vec![0.0f32; cols.div_ceil(COLUMN_BLOCK) * kk * COLUMN_BLOCK];
+        let (s, p) = (self.stride as isize, self.pad as isize);
+        let fill = |(blk, block): (usize, &mut [f32])| {
+            // Each column's image and top-left input corner.
+            let mut at = [(0usize, 0isize, 0isize); COLUMN_BLOCK];
+            let w = COLUMN_BLOCK.min(cols - blk * COLUMN_BLOCK);
+            for (j, a) in at.iter_mut().enumerate().take(w) {
+                let col = blk * COLUMN_BLOCK + j;
+                let rest = col % (ho * wo);
+                *a = (col / (ho * wo), (rest / wo) as isize * s - p, (rest % wo) as isize * s - p);
+            }
+            let (hh, ww) = (x.h as isize, x.w as isize);
+            for c in 0..self.cin {
+                let planes: [&[f32]; COLUMN_BLOCK] = std::array::from_fn(|j| x.plane(c, at[j].0));
                 for a in 0..k {
                     for b in 0..k {
-                        let row = &mut col[((c * k + a) * k + b) * cols + n * ho * wo..][..ho * wo];
-                        for i in 0..ho {
-                            let yi = (s * i + a) as isize - p as isize;
-                            if yi < 0 || yi as usize >= x.h {
-                                continue;
-                            }
-                            let src_row = &src[yi as usize * x.w..(yi as usize + 1) * x.w];
-                            for j in 0..wo {
-                                let xj = (s * j + b) as isize - p as isize;
-                                if xj >= 0 && (xj as usize) < x.w {
-                                    row[i * wo + j] = src_row[xj as usize];
-                                }
+                        let dst = &mut block[((c * k + a) * k + b) * COLUMN_BLOCK..][..w];
+                        for (j, d) in dst.iter_mut().enumerate() {
+                            let (_, y0, x0) = at[j];
+                            let (yi, xj) = (y0 + a as isize, x0 + b as isize);
+                            if yi >= 0 && yi < hh && xj >= 0 && xj < ww {
+                                *d = planes[j][(yi * ww + xj) as usize];
                             }
                         }
                     }
                 }
             }
+        };
+        if exec.threads() > 1 {
+            exec.install(|| packed.par_chunks_mut(kk * COLUMN_BLOCK).enumerate().for_each(fill));
+        } else {
+            packed.chunks_mut(kk * COLUMN_BLOCK).enumerate().for_each(fill);
         }
-        self.w.matmul(&col, cols, &mut y.data, exec);
+        self.w.matmul_packed_columns(&packed, cols, &mut y.data, exec);
         Maps { h: ho, w: wo, seq: y }
+    }
+}
+
+impl Conv2d {
+    /// Column `col` = (n·H_o + i)·W_o + j of the unfolded input: for each (c, a, b) in order,
+    /// x[c, n, s·i + a − p, s·j + b − p], zero outside the image.
+    fn unfold_column<'a>(&'a self, x: &'a Maps, col: usize, ho: usize, wo: usize) -> impl Iterator<Item = f32> + 'a {
+        let (k, s, p) = (self.k, self.stride, self.pad);
+        let (n, rest) = (col / (ho * wo), col % (ho * wo));
+        let (i, j) = (rest / wo, rest % wo);
+        (0..self.cin).flat_map(move |c| {
+            let plane = x.plane(c, n);
+            (0..k).flat_map(move |a| {
+                let yi = (s * i + a) as isize - p as isize;
+                (0..k).map(move |b| {
+                    let xj = (s * j + b) as isize - p as isize;
+                    if yi >= 0 && (yi as usize) < x.h && xj >= 0 && (xj as usize) < x.w {
+                        plane[yi as usize * x.w + xj as usize]
+                    } else {
+                        0.0
+                    }
+                })
+            })
+        })
     }
 }
 

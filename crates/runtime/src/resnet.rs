@@ -10,7 +10,7 @@
 //!   N(Conv₁ₓ₁,ₛ(x)) (`downsample.{0,1}`);
 //! - the norm N is GroupNorm(C/16, C) (training from scratch, the reference default) or eval-mode
 //!   BatchNorm2d (ImageNet-style weights), under torchvision's names `bn1`, `bn2`, `downsample.1`.
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::conv2d::{max_pool_3x3_s2, BatchNorm2d, Conv2d, Maps};
 use crate::error::Result;
@@ -18,12 +18,15 @@ use crate::kernels::gemm::Exec;
 use crate::layers::{Activation, GroupNorm, PackOptions};
 use crate::weights::Weights;
 
-/// The backbone's norm layer (`policy.image.encoder.norm`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+/// Which normalization layer the backbone uses in place of torchvision's BatchNorm2d
+/// (`policy.image.encoder.norm`; `diffpolicy-nn` re-exports it for training).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum ResNetNorm {
+    /// GroupNorm(C/16, C): the reference default when training from scratch.
     #[default]
     #[serde(rename = "group_norm")]
     GroupNorm,
+    /// BatchNorm2d with frozen running statistics (eval mode), for pretrained ImageNet weights.
     #[serde(rename = "batch_norm")]
     BatchNorm,
 }

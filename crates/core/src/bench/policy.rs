@@ -79,12 +79,17 @@ impl Engine {
 /// observations, seeded noise.
 fn native_chunk_times_ms(policy: &NativePolicy, steps: usize, reps: usize, tract: Option<&TractUnet>) -> anyhow::Result<Vec<f64>> {
     let obs = vec![0.0f32; policy.n_obs_steps * policy.obs_dim];
+    // Gray frames for a visuomotor policy, as the tch rows get (`bench_inputs`).
+    let images = policy.image_config().map(|img| {
+        let [c, h, w] = img.encoder.image_shape;
+        vec![0.5f32; policy.n_obs_steps * img.cameras.len() * c * h * w]
+    });
     let mut noise = GaussianNoise::new(0);
     after_warm_up(reps, || {
         let t0 = Instant::now();
         let mut fill = |z: &mut [f32]| noise.fill(z);
         let chunk = match tract {
-            None => policy.predict_action(&obs, 1, steps, &mut fill)?,
+            None => policy.predict_action_images(&obs, images.as_deref(), 1, steps, &mut fill)?,
             Some(net) => policy.predict_action_with(&obs, None, 1, steps, &mut fill, &mut |x, t, s, cond| {
                 net.forward(x, &[t], s.as_ref().map(std::slice::from_ref), cond)
                     .map_err(|e| crate::runtime::RuntimeError::Unsupported(e.to_string()))
@@ -269,7 +274,13 @@ pub fn run(opts: &LatencyOptions) -> anyhow::Result<Vec<LatencyRow>> {
                         _ => match native_policy(path, runtime, precision, &s, opts.threads) {
                             Ok((p, native_steps)) => {
                                 let engine = match runtime {
-                                    Runtime::Tract => Engine::Tract(Box::new(p), Box::new(TractUnet::new(Checkpoint::read(path, true)?, 1)?)),
+                                    Runtime::Tract => match Checkpoint::read(path, true).map_err(anyhow::Error::from).and_then(|ck| Ok(TractUnet::new(ck, 1)?)) {
+                                        Ok(net) => Engine::Tract(Box::new(p), Box::new(net)),
+                                        Err(e) => {
+                                            eprintln!("{} {}: no tract row: {e:#}", short(path), s.name());
+                                            continue;
+                                        }
+                                    },
                                     _ => Engine::Native(Box::new(p)),
                                 };
                                 (engine, if native_steps == 0 { steps } else { native_steps })

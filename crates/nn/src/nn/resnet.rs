@@ -25,22 +25,12 @@
 use super::layers::{Conv2d, GroupNorm};
 use super::state_dict::StateDictError;
 use super::{check_rank, NnError};
-use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use tch::nn::{Init, Path};
 use tch::{Kind, Tensor};
 
-/// Which normalization layer the backbone uses in place of torchvision's BatchNorm2d.
-#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
-pub enum ResNetNorm {
-    /// GroupNorm(C/16, C): the reference default when training from scratch.
-    #[default]
-    #[serde(rename = "group_norm")]
-    GroupNorm,
-    /// BatchNorm2d with frozen running statistics (eval mode), for pretrained ImageNet weights.
-    #[serde(rename = "batch_norm")]
-    BatchNorm,
-}
+/// Which normalization layer the backbone uses: one definition, shared with the native runtime.
+pub use diffpolicy_runtime::resnet::ResNetNorm;
 
 /// `torch.nn.BatchNorm2d` in eval mode: y = γ·(x − μ_running)/√(σ²_running + ε) + β, ε = 1e-5.
 #[derive(Debug)]

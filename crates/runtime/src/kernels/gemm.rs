@@ -27,6 +27,8 @@ use crate::cpu::KernelPath;
 pub const MR: usize = 16;
 /// The widest block of output columns a micro-kernel call keeps in registers.
 const NR: usize = 6;
+/// The column-block width of packed activations ([`PackedMatrix::matmul_packed_columns`]).
+pub const COLUMN_BLOCK: usize = NR;
 /// The slice of k a panel is swept in when there are several column blocks (16 KB of f32 weights).
 const KC: usize = 256;
 
@@ -112,7 +114,7 @@ impl Exec {
     }
 
     /// Runs `f` on the pool (or here, single-threaded).
-    fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+    pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
         match &self.pool {
             Some(p) => p.install(f),
             None => f(),
@@ -265,11 +267,25 @@ impl PackedMatrix {
             self.matmul_gemm_crate(a, x, n, out, exec);
             return;
         }
-        let work = m * k * n;
         // Several column blocks: X is repacked block by block ([block][k][NR], zero-padded), so
         // that the micro-kernel reads each k's NR values from one place instead of a strided row.
         let packed = (n > NR).then(|| pack_columns(x, k, n));
-        let run_panel = |p: usize, rows: &mut [f32]| self.panel(p, x, packed.as_deref(), n, rows, exec.path);
+        self.run_panels(x, packed.as_deref(), n, out, exec);
+    }
+
+    /// [`Self::matmul`] on X already in column blocks ([`COLUMN_BLOCK`] columns each, laid out
+    /// `[block][k][COLUMN_BLOCK]`, zeros past N), as a convolution's unfolding writes it directly.
+    pub fn matmul_packed_columns(&self, packed: &[f32], n: usize, out: &mut [f32], exec: &Exec) {
+        let (m, k) = (self.m, self.k);
+        assert_eq!(packed.len(), n.div_ceil(NR) * k * NR, "packed activations of {k} x {n}");
+        assert_eq!(out.len(), m * n, "output of {m} x {n}");
+        assert!(exec.backend == Backend::Native && n > NR, "packed columns are for the native kernels and more than one block");
+        self.run_panels(&[], Some(packed), n, out, exec);
+    }
+
+    fn run_panels(&self, x: &[f32], packed: Option<&[f32]>, n: usize, out: &mut [f32], exec: &Exec) {
+        let work = self.m * self.k * n;
+        let run_panel = |p: usize, rows: &mut [f32]| self.panel(p, x, packed, n, rows, exec.path);
         if exec.threads > 1 && work >= PARALLEL_MIN_WORK {
             exec.install(|| out.par_chunks_mut(MR * n).enumerate().for_each(|(p, rows)| run_panel(p, rows)));
         } else {
