@@ -11,11 +11,10 @@ use std::time::{Duration, Instant};
 
 use diffpolicy::policy::checkpoint::Checkpoint;
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("diffpolicy-dp-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A scratch folder for one test, removed when the test ends (pass or fail): the runs in it
+/// weigh ~0.5 GB.
+fn scratch(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("diffpolicy-dp-{name}-")).tempdir().unwrap()
 }
 
 fn diffpolicy() -> Command {
@@ -81,7 +80,8 @@ fn lowdim_sets(steps: usize) -> Vec<String> {
 
 #[test]
 fn two_ranks_step_as_one_process_with_twice_the_batch() {
-    let dir = scratch("equal");
+    let scratch_dir = scratch("equal");
+    let dir = scratch_dir.path();
     let sets = lowdim_sets(30);
     let (two, one_2b, one_b) = (dir.join("2x8"), dir.join("1x16"), dir.join("1x8"));
     run("obstacle-tiny", &sets, 8, Some(2), &two);
@@ -101,7 +101,8 @@ fn two_ranks_step_as_one_process_with_twice_the_batch() {
 fn an_image_policy_with_crop_and_colour_jitter_steps_as_one_process() {
     let zarr = diffpolicy::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
     assert!(zarr.is_dir(), "{} is missing", zarr.display());
-    let dir = scratch("image");
+    let scratch_dir = scratch("image");
+    let dir = scratch_dir.path();
     let sets: Vec<String> = [
         format!("task.dataset=\"{}\"", zarr.display()),
         "train.steps=3".into(),
@@ -185,7 +186,8 @@ fn interrupt(args: &[String], out: &Path, signal: &str, timeout_s: u64, limit: D
 
 #[test]
 fn a_killed_or_stopped_rank_stops_the_other_and_resume_is_exact() {
-    let dir = scratch("kill");
+    let scratch_dir = scratch("kill");
+    let dir = scratch_dir.path();
     let mut sets = lowdim_sets(400);
     sets.push("train.checkpoint_every=40".into());
     sets.push("train.batch_size=8".into());

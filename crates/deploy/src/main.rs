@@ -2,7 +2,8 @@
 //! (diffpolicy-runtime only). Commands:
 //!
 //! - `predict`: action chunks for the observation windows of a safetensors file, as the main
-//!   CLI's `predict` (input `obs` (B, T_o, D_o) raw, optional `noise` x_T (B, T, D_a); output
+//!   CLI's `predict` (input `obs` (B, T_o, D_o) raw, for a visuomotor policy `images`
+//!   (B, T_o, N, C, H, W) in [0, 1], optional `noise` x_T (B, T, D_a); output
 //!   `actions` (B, T_e, D_a) and `action_pred` (B, T, D_a), raw);
 //! - `info`: what the checkpoint is, whether the runtime runs it, the CPU and kernel path;
 //! - `bench`: batch-1 chunk latency, and the time from process start to the first action.
@@ -50,7 +51,8 @@ enum Command {
     Predict {
         #[command(flatten)]
         load: Load,
-        /// Input safetensors: `obs` (B, T_o, D_o), raw; optional `noise` (B, T, D_a).
+        /// Input safetensors: `obs` (B, T_o, D_o), raw; `images` (B, T_o, N, C, H, W) in [0, 1]
+        /// for a policy with cameras; optional `noise` (B, T, D_a).
         #[arg(long)]
         input: PathBuf,
         /// Output safetensors: `actions` (B, T_e, D_a) and `action_pred` (B, T, D_a).
@@ -133,9 +135,20 @@ fn main() -> anyhow::Result<()> {
                 }
                 None => None,
             };
+            let images = match (input_tensor(&ws, "images"), policy.image_config()) {
+                (Some((s, v)), Some(img)) => {
+                    let [c, h, w] = img.encoder.image_shape;
+                    let want = [b, shape[1], img.cameras.len(), c, h, w];
+                    anyhow::ensure!(s == want, "{}: `images` has shape {s:?}, expected {want:?} (cameras {:?}, values in [0, 1])", input.display(), img.cameras);
+                    Some(v)
+                }
+                (None, Some(img)) => anyhow::bail!("{}: this policy has cameras {:?}: give `images` (B, T_o, N, C, H, W) in [0, 1]", input.display(), img.cameras),
+                (Some(_), None) => anyhow::bail!("{}: `images` given, but this policy has no cameras", input.display()),
+                (None, None) => None,
+            };
             let mut first = first.into_iter();
             let mut g = GaussianNoise::new(seed);
-            let chunk = policy.predict_action(&obs, b, steps, &mut |z: &mut [f32]| match first.next() {
+            let chunk = policy.predict_action_images(&obs, images.as_deref(), b, steps, &mut |z: &mut [f32]| match first.next() {
                 Some(v) => z.copy_from_slice(&v),
                 None => g.fill(z),
             })?;
@@ -152,14 +165,22 @@ fn main() -> anyhow::Result<()> {
             let p = load(&l)?;
             println!("checkpoint  {}", l.checkpoint.display());
             println!("policy      {:?} on the U-Net (T={}, T_o={}, T_e={}), obs {} -> action {}", p.kind, p.horizon, p.n_obs_steps, p.n_action_steps, p.obs_dim, p.action_dim);
+            if let Some(img) = p.image_config() {
+                println!("cameras     {:?}, {:?} frames (C, H, W), ResNet-18 {:?}", img.cameras, img.encoder.image_shape, img.encoder.norm);
+            }
             println!("weights     {} ({}), {} steps by default", if p.ema { "EMA" } else { "live" }, p.precision.name(), p.num_inference_steps);
             println!("cpu         {}", CpuFeatures::detect().describe());
         }
         Command::Bench { load: l, steps, reps } => {
             let policy = load(&l)?;
             let obs = vec![0.0f32; policy.n_obs_steps * policy.obs_dim];
+            // Gray frames for a visuomotor policy.
+            let images = policy.image_config().map(|img| {
+                let [c, h, w] = img.encoder.image_shape;
+                vec![0.5f32; policy.n_obs_steps * img.cameras.len() * c * h * w]
+            });
             let mut g = GaussianNoise::new(0);
-            let mut call = || policy.predict_action(&obs, 1, steps, &mut |z: &mut [f32]| g.fill(z));
+            let mut call = || policy.predict_action_images(&obs, images.as_deref(), 1, steps, &mut |z: &mut [f32]| g.fill(z));
             call()?;
             let first_action_ms = t_start.elapsed().as_secs_f64() * 1e3;
             let mut ms = Vec::with_capacity(reps);
