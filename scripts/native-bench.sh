@@ -33,7 +33,7 @@ run() { "$B" bench policy --runtimes ${RUNTIMES:-tch,native,native-gemm,tract} -
 run --checkpoint "$OUT/pusht-dp-cpu/checkpoints/latest.safetensors" --samplers ddim-10 --json "$OUT/dp-cpu.json"
 run --checkpoint "$OUT/pusht-cp-cpu/checkpoints/latest.safetensors" --samplers cm-1,cm-3 --json "$OUT/cp-cpu.json"
 run --checkpoint "$OUT/pusht-dp/checkpoints/latest.safetensors" --samplers ddim-1 --reps 7 --json "$OUT/dp.json"
-# (tract runs exported graphs, and camera encoders are not exported yet.)
+# (the tract row plans the graph with a global_cond input; a camera policy's graph takes frames.)
 RUNTIMES=tch,native,native-gemm run --checkpoint "$OUT/pusht-image-cpu/checkpoints/latest.safetensors" --samplers ddim-10 --reps 5 --json "$OUT/image-cpu.json"
 # onnxruntime on the exported graphs (its own process), and PyTorch eager bf16 vs f32 on the
 # paper-sized U-Net (python/bench_unet.py's re-implementation, random weights).

@@ -2,48 +2,14 @@
 //! BatchNorm, shared or per-camera encoders, either condition order) against tch: whole chunks of
 //! visuomotor policies on the same images and noise, to the sampler tolerance in f32 and within
 //! stated bounds in bf16 and int8.
-use std::path::Path;
+mod common;
 
 use diffpolicy::config::RunConfig;
-use diffpolicy::data::normalizer::LinearNormalizer;
 use diffpolicy::diffusion::ReplayNoise;
 use diffpolicy::fixtures::{check_close_f32, tol};
-use diffpolicy::policy::checkpoint::Checkpoint;
-use diffpolicy::policy::Policy;
 use diffpolicy::runtime::policy::{GaussianNoise, LoadOptions, NativePolicy};
 use diffpolicy::runtime::{Backend, Precision};
 use tch::{Device, Kind, Tensor};
-
-/// A visuomotor policy of `cfg` with seeded fresh weights (and, for BatchNorm, non-trivial
-/// running statistics), written as a checkpoint the runtime reads.
-fn policy_and_checkpoint(cfg: &RunConfig, obs_dim: usize, path: &Path) -> Policy {
-    let (obs, act): (Vec<f32>, Vec<f32>) = ((0..100 * obs_dim).map(|i| (i * 37 % 101) as f32).collect(), (0..200).map(|i| (i * 13 % 51) as f32 * 3.0).collect());
-    let normalizer = LinearNormalizer::fit_fields(&[("obs", &obs, obs_dim), ("action", &act, 2)]).unwrap();
-    let _rng = diffpolicy::torch_rng_lock();
-    tch::manual_seed(4);
-    let mut policy = Policy::new(&cfg.policy, obs_dim, 2, normalizer, Device::Cpu).unwrap();
-    tch::no_grad(|| {
-        for (name, mut t) in policy.vs_mut().variables() {
-            if name.ends_with("running_var") {
-                let _ = t.copy_(&(t.rand_like() + 0.5));
-            } else if name.ends_with("running_mean") {
-                let _ = t.copy_(&(t.randn_like() * 0.1));
-            } else if t.kind() == Kind::Float && (name.ends_with(".bias") || name.contains("bn") || name.contains("downsample.1")) {
-                // GroupNorm's γ = 1, β = 0 and zero biases would hide a swapped affine.
-                let _ = t.copy_(&(&t + t.randn_like() * 0.1));
-            }
-        }
-    });
-    let mut ck = Checkpoint::default();
-    // The variables are named `model.*` already, as training saves them.
-    ck.tensors.extend(policy.vs().variables());
-    ck.tensors.extend(policy.normalizer().to_named_tensors());
-    ck.metadata.insert("format".into(), diffpolicy::runtime::checkpoint::FORMAT.into());
-    ck.metadata.insert("config".into(), cfg.to_toml().unwrap());
-    ck.metadata.insert("state".into(), format!("{{\"obs_dim\": {obs_dim}, \"action_dim\": 2}}"));
-    ck.save(path).unwrap();
-    policy
-}
 
 fn check(label: &str, overrides: &[&str], obs_dim: usize, cameras: usize) {
     let mut o: Vec<String> = vec!["policy.unet.down_dims=[16, 32]".into(), "policy.unet.diffusion_step_embed_dim=16".into(), "policy.scheduler.sampler=\"ddim\"".into()];
@@ -51,7 +17,7 @@ fn check(label: &str, overrides: &[&str], obs_dim: usize, cameras: usize) {
     let cfg = RunConfig::preset("pusht-image-cpu").unwrap().with_overrides(&o).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("ck.safetensors");
-    let policy = policy_and_checkpoint(&cfg, obs_dim, &path);
+    let policy = common::visuomotor_checkpoint(&cfg, obs_dim, &path);
     let [c, h, w] = cfg.policy.image.as_ref().unwrap().encoder.image_shape.map(|v| v as usize);
     let (b, to, steps) = (2usize, cfg.policy.n_obs_steps, 3usize);
     let (hz, da) = (cfg.policy.horizon, 2usize);

@@ -1,8 +1,10 @@
 //! `export --format onnx`: the exported U-Net, run in onnxruntime (the project's venv,
 //! `python/run_onnx.py`, after `onnx.checker`) and in tract, gives tch's network output to 1e-5 relative on
 //! the stored checkpoints of every kind it exports, and on a three-level network without FiLM
-//! scale; the sidecar holds the windows, normalizer and scheduler; what it cannot export is
-//! refused by name.
+//! scale, and for visuomotor policies with their image encoders in the graph; the sidecar holds
+//! the windows, normalizer and scheduler; what it cannot export is refused by name.
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -119,4 +121,55 @@ fn what_the_exporter_cannot_write_is_refused_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let err = diffpolicy::onnx::export(&data("diffusion.safetensors"), dir.path(), true).unwrap_err().to_string();
     assert!(err.contains("exists already"), "{err}");
+}
+
+/// A visuomotor policy's graph (its image encoder in front of the U-Net) against tch: the
+/// condition from `state` and `images`, then the network, on the same inputs.
+fn check_visuomotor(label: &str, overrides: &[&str], state_dim: usize, cameras: usize) {
+    let mut o: Vec<String> = vec!["policy.unet.down_dims=[16, 32]".into(), "policy.unet.diffusion_step_embed_dim=16".into()];
+    o.extend(overrides.iter().map(|s| s.to_string()));
+    let cfg = RunConfig::preset("pusht-image-cpu").unwrap().with_overrides(&o).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ck.safetensors");
+    let policy = common::visuomotor_checkpoint(&cfg, state_dim, &ckpt);
+    // The checkpoint holds the live weights only (no EMA copy).
+    let exported = diffpolicy::onnx::export(&ckpt, &dir.path().join("onnx"), false).unwrap_or_else(|e| panic!("{label}: {e}"));
+    let side: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&exported.sidecar).unwrap()).unwrap();
+    let names: Vec<&str> = side["inputs"].as_array().unwrap().iter().map(|p| p["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["sample", "timestep", "state", "images"], "{label}: the sidecar lists the graph's inputs");
+    let [c, h, w] = cfg.policy.image.as_ref().unwrap().encoder.image_shape.map(|v| v as usize);
+    let (b, to, hz, da) = (2usize, cfg.policy.n_obs_steps, cfg.policy.horizon, 2usize);
+    let x = values(b * hz * da, 1, 1.5);
+    let t = vec![3.0f32, 71.0];
+    let state = values(b * to * state_dim, 2, 1.0);
+    let images: Vec<f32> = values(b * to * cameras * c * h * w, 3, 0.5).into_iter().map(|v| v + 0.5).collect();
+    let tt = |v: &[f32], shape: &[usize]| Tensor::from_slice(v).reshape(shape.iter().map(|&d| d as i64).collect::<Vec<_>>());
+    let unet = policy.unet().expect("a U-Net policy");
+    let cond = unet.global_condition(&tt(&state, &[b, to, state_dim]), Some(&tt(&images, &[b, to, cameras, c, h, w]))).unwrap();
+    let want = unet.network_forward(&tt(&x, &[b, hz, da]), &tt(&t, &[b]).to_kind(Kind::Int64), &cond).unwrap();
+    let want = Vec::<f32>::try_from(&want.flatten(0, -1)).unwrap();
+    let inputs = vec![("sample", vec![b, hz, da], x), ("timestep", vec![b], t), ("state", vec![b, to, state_dim], state), ("images", vec![b, to, cameras, c, h, w], images)];
+    let got = run_onnxruntime(&exported.model, &inputs, dir.path());
+    let dev = check_close_f32(&format!("{label}: onnxruntime vs tch"), &got, &want, tol::FORWARD).unwrap_or_else(|e| panic!("{e}"));
+    println!("{label}: onnxruntime {dev} ({} nodes, {} parameters)", exported.nodes, exported.parameters);
+}
+
+#[test]
+fn visuomotor_policies_export_with_their_image_encoders_and_match_tch_in_onnxruntime() {
+    check_visuomotor("one camera, GroupNorm", &[], 2, 1);
+    check_visuomotor(
+        "two cameras, BatchNorm, own encoders, images first",
+        &[
+            "task.name=\"lerobot\"",
+            "policy.image.cameras=[\"front\", \"wrist\"]",
+            "policy.image.separate_encoder_per_camera=true",
+            "policy.image.images_first=true",
+            "policy.image.encoder.norm=\"batch_norm\"",
+            "policy.image.encoder.image_shape=[3, 72, 64]",
+            "policy.image.encoder.crop_shape=[63, 57]",
+            "policy.image.encoder.spatial_softmax_num_keypoints=8",
+        ],
+        4,
+        2,
+    );
 }

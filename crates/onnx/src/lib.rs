@@ -4,13 +4,14 @@
 //! [`export`] reads a training checkpoint (the runtime's [`Checkpoint`]: the EMA weights when the
 //! run kept them) and writes two files into a new folder:
 //! - `model.onnx`: the `ConditionalUnet1D` ([`unet1d`]), opset 17, the reference's parameter names
-//!   as initializer names, the batch and horizon as free dimensions;
+//!   as initializer names, the batch and horizon as free dimensions; for a visuomotor policy with
+//!   its image encoder in front ([`rgb_encoder`]), taking the frames and the state;
 //! - `policy.json` ([`sidecar`]): what the graph does not hold — the windows (T_o, T, T_e), the
 //!   normalizer's affine maps, the scheduler (its config, ᾱ_t and the default timesteps) or the
 //!   consistency student's settings, and the run's `[policy]` table — so that a user can
 //!   write the sampling loop around the graph.
 //!
-//! What it cannot write (the transformer, cameras, point clouds, other kinds) is refused by name,
+//! What it cannot write (the transformer, point clouds, other kinds) is refused by name,
 //! as the runtime refuses it; every weight of the network must land in the graph.
 use std::path::{Path, PathBuf};
 
@@ -19,6 +20,7 @@ use prost::Message;
 use diffpolicy_runtime::checkpoint::Checkpoint;
 
 pub mod graph;
+pub mod rgb_encoder;
 pub mod sidecar;
 pub mod tract;
 pub mod unet1d;
@@ -60,7 +62,7 @@ pub struct Exported {
     /// Graph nodes and initializers.
     pub nodes: usize,
     pub initializers: usize,
-    /// The network's parameters.
+    /// The network's parameters (with the image encoders').
     pub parameters: usize,
     pub ema: bool,
 }
@@ -68,13 +70,16 @@ pub struct Exported {
 /// The ONNX model of a checkpoint's network, and its checkpoint (the weights left are the
 /// normalizer's and whatever the network did not take).
 pub fn model_proto(ck: &mut Checkpoint) -> Result<proto::ModelProto> {
-    if ck.image.is_some() {
-        return Err(diffpolicy_runtime::RuntimeError::Unsupported("camera encoders (policy.image) are not exported to ONNX yet; the U-Net alone would not be the policy".into()).into());
-    }
     let mut g = graph::Graph::default();
-    unet1d::build(&mut g, &mut ck.model, &ck.unet)?;
+    let image = ck.image.clone();
+    let condition = match &image {
+        Some(cfg) => unet1d::Condition::Images { cfg, weights: &mut ck.obs_encoder, state_dim: ck.obs_dim, n_obs_steps: ck.n_obs_steps },
+        None => unet1d::Condition::Input,
+    };
+    unet1d::build(&mut g, &mut ck.model, &ck.unet, condition)?;
     // Every network weight must be in the graph: a tensor left over is a layer it does not write.
     std::mem::take(&mut ck.model).finish()?;
+    std::mem::take(&mut ck.obs_encoder).finish()?;
     Ok(proto::ModelProto {
         ir_version: Some(IR_VERSION),
         opset_import: vec![proto::OperatorSetIdProto { domain: Some(String::new()), version: Some(OPSET) }],
@@ -93,7 +98,7 @@ pub fn export(checkpoint: &Path, out: &Path, prefer_ema: bool) -> Result<Exporte
         return Err(ExportError::Exists(out.to_path_buf()));
     }
     let mut ck = Checkpoint::read(checkpoint, prefer_ema)?;
-    let parameters = ck.model.len_values();
+    let parameters = ck.model.len_values() + ck.obs_encoder.len_values();
     let model = model_proto(&mut ck)?;
     let side = sidecar::Sidecar::new(&ck, checkpoint)?;
     let graph = model.graph.as_ref();

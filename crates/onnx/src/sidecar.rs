@@ -2,7 +2,9 @@
 //! that the graph does not hold.
 //!
 //! One chunk with the exported network (the loop `diffpolicy predict` runs):
-//! 1. cond = flatten(obs[:, :T_o] · scale_obs + offset_obs), shape (B, T_o·D_o);
+//! 1. cond = flatten(obs[:, :T_o] · scale_obs + offset_obs), shape (B, T_o·D_o); a visuomotor
+//!    graph takes the normalized state window as `state` and the frames as `images` instead, and
+//!    builds the condition itself;
 //! 2. diffusion: x ~ N(0, I) of (B, T, D_a); for t in `timesteps`: x ← step(model(x, t, cond), t, x)
 //!    with DDPM or DDIM on `alphas_cumprod` (diffusers' `DDPMScheduler` / `DDIMScheduler` built
 //!    from `scheduler` give the same steps); BC-MSE: x = model(0, 0, cond); the consistency student:
@@ -88,11 +90,20 @@ impl Sidecar {
     pub fn new(ck: &Checkpoint, source: &Path) -> Result<Self> {
         let port = |name, shape: &[&str], meaning| Port { name, shape: shape.iter().map(|s| s.to_string()).collect(), meaning };
         let (da, g) = (ck.action_dim.to_string(), (ck.n_obs_steps * ck.obs_dim).to_string());
+        #[allow(clippy::vec_init_then_push)]
         let mut inputs = vec![
             port("sample", &["batch", "horizon", &da], "the noisy action chunk x_t, normalized (zeros for BC-MSE)"),
             port("timestep", &["batch"], "the diffusion step t as f32 (the student: its EDM time)"),
-            port("global_cond", &["batch", &g], "the normalized observation window, flattened: (B, T_o * D_o)"),
         ];
+        match &ck.image {
+            None => inputs.push(port("global_cond", &["batch", &g], "the normalized observation window, flattened: (B, T_o * D_o)")),
+            Some(img) => {
+                let [c, h, w] = img.encoder.image_shape.map(|v| v.to_string());
+                let (to, ds, n) = (ck.n_obs_steps.to_string(), ck.obs_dim.to_string(), img.cameras.len().to_string());
+                inputs.push(port("state", &["batch", &to, &ds], "the normalized state window (B, T_o, D_s)"));
+                inputs.push(port("images", &["batch", &to, &n, &c, &h, &w], "the cameras' frames in [0, 1], cameras in `policy.image.cameras` order"));
+            }
+        }
         if ck.unet.stop_time_cond {
             inputs.push(port("stop_time", &["batch"], "the student's stop time"));
         }

@@ -26,6 +26,9 @@ fn tract_err(e: impl std::fmt::Display) -> ExportError {
 impl TractUnet {
     /// Exports the checkpoint's network in memory and plans it in tract for batch `b`.
     pub fn new(mut ck: Checkpoint, b: usize) -> Result<Self> {
+        if ck.image.is_some() {
+            return Err(ExportError::Tract("the benchmark plans the U-Net with a `global_cond` input; a camera policy's graph takes frames".into()));
+        }
         let (horizon, action_dim, cond_dim, stop_time) = (ck.horizon, ck.action_dim, ck.unet.global_cond_dim.unwrap_or(0), ck.unet.stop_time_cond);
         let bytes = crate::model_proto(&mut ck)?.encode_to_vec();
         let mut model = tract_onnx::onnx().model_for_read(&mut bytes.as_slice()).map_err(tract_err)?;

@@ -7,6 +7,7 @@
 //! `global_cond` (B, T_o·D_o) — the normalized observation window, flattened —, and for the
 //! consistency student `stop_time` (B,); `output` (B, T, D_a) is the predicted noise (or sample).
 //! B and T are free dimensions (T a multiple of 2^(levels − 1)).
+use diffpolicy_runtime::rgb_encoder::ImageConfig;
 use diffpolicy_runtime::unet1d::UnetConfig;
 use diffpolicy_runtime::weights::Weights;
 
@@ -126,13 +127,25 @@ impl Builder<'_> {
     }
 }
 
+/// Where the U-Net's global condition comes from.
+pub enum Condition<'a> {
+    /// A graph input `global_cond` (B, T_o·D_o): the normalized observation window, flattened.
+    Input,
+    /// The cameras' encoders ([`crate::rgb_encoder`]) on `state` and `images` inputs, with the
+    /// encoders' weights (`obs_encoder.*`, without the prefix), the state width and T_o.
+    Images { cfg: &'a ImageConfig, weights: &'a mut Weights, state_dim: usize, n_obs_steps: usize },
+}
+
 /// Writes the U-Net into `g`, taking its weights from `ws` (reference names, no prefix).
-pub fn build(g: &mut Graph, ws: &mut Weights, cfg: &UnetConfig) -> Result<()> {
+pub fn build(g: &mut Graph, ws: &mut Weights, cfg: &UnetConfig, condition: Condition<'_>) -> Result<()> {
     cfg.validate()?;
     let (da, gdim) = (cfg.input_dim, cfg.global_cond_dim.unwrap_or(0));
     let sample = g.input("sample", &[Dim::Named("batch"), Dim::Named("horizon"), Dim::Fixed(da)]);
     let timestep = g.input("timestep", &[Dim::Named("batch")]);
-    let global = (gdim > 0).then(|| g.input("global_cond", &[Dim::Named("batch"), Dim::Fixed(gdim)]));
+    let global = match condition {
+        Condition::Input => (gdim > 0).then(|| g.input("global_cond", &[Dim::Named("batch"), Dim::Fixed(gdim)])),
+        Condition::Images { cfg: img, weights, state_dim, n_obs_steps } => Some(crate::rgb_encoder::condition(g, weights, img, state_dim, n_obs_steps)?),
+    };
     let stop = cfg.stop_time_cond.then(|| g.input("stop_time", &[Dim::Named("batch")]));
     let mut b = Builder { g, ws, cfg, freqs: None };
 

@@ -68,3 +68,34 @@ pub fn weights_from_sources(data: &std::path::Path, base: &std::collections::BTr
         })
         .collect()
 }
+
+/// A visuomotor policy of `cfg` with seeded fresh weights (and, for BatchNorm, non-trivial
+/// running statistics), written as a checkpoint the runtime reads.
+pub fn visuomotor_checkpoint(cfg: &RunConfig, obs_dim: usize, path: &std::path::Path) -> diffpolicy::policy::Policy {
+    let (obs, act): (Vec<f32>, Vec<f32>) = ((0..100 * obs_dim).map(|i| (i * 37 % 101) as f32).collect(), (0..200).map(|i| (i * 13 % 51) as f32 * 3.0).collect());
+    let normalizer = diffpolicy::data::normalizer::LinearNormalizer::fit_fields(&[("obs", &obs, obs_dim), ("action", &act, 2)]).unwrap();
+    let _rng = diffpolicy::torch_rng_lock();
+    tch::manual_seed(4);
+    let mut policy = diffpolicy::policy::Policy::new(&cfg.policy, obs_dim, 2, normalizer, tch::Device::Cpu).unwrap();
+    tch::no_grad(|| {
+        for (name, mut t) in policy.vs_mut().variables() {
+            if name.ends_with("running_var") {
+                let _ = t.copy_(&(t.rand_like() + 0.5));
+            } else if name.ends_with("running_mean") {
+                let _ = t.copy_(&(t.randn_like() * 0.1));
+            } else if t.kind() == tch::Kind::Float && (name.ends_with(".bias") || name.contains("bn") || name.contains("downsample.1")) {
+                // GroupNorm's γ = 1, β = 0 and zero biases would hide a swapped affine.
+                let _ = t.copy_(&(&t + t.randn_like() * 0.1));
+            }
+        }
+    });
+    let mut ck = Checkpoint::default();
+    // The variables are named `model.*` already, as training saves them.
+    ck.tensors.extend(policy.vs().variables());
+    ck.tensors.extend(policy.normalizer().to_named_tensors());
+    ck.metadata.insert("format".into(), diffpolicy::runtime::checkpoint::FORMAT.into());
+    ck.metadata.insert("config".into(), cfg.to_toml().unwrap());
+    ck.metadata.insert("state".into(), format!("{{\"obs_dim\": {obs_dim}, \"action_dim\": 2}}"));
+    ck.save(path).unwrap();
+    policy
+}

@@ -177,6 +177,17 @@ impl DiffusionPolicy {
         self.predict(x, t, cond, false)
     }
 
+    /// The network's global condition at inference (no augmentation, no gradients): for a
+    /// visuomotor policy the state and the cameras' features per step, flattened; what the
+    /// exported ONNX graph of such a policy computes from its `state` and `images` inputs.
+    ///
+    /// # Shapes
+    /// - `nobs`: (B, ≥T_o, Do), normalized; `images`: (B, ≥T_o, N, C, H, W) in [0, 1] → (B, G)
+    pub fn global_condition(&self, nobs: &Tensor, images: Option<&Tensor>) -> anyhow::Result<Tensor> {
+        let _guard = tch::no_grad_guard();
+        self.condition(nobs, images, false)
+    }
+
     /// Whether the policy reads camera images.
     pub fn is_visuomotor(&self) -> bool {
         self.obs_encoder.is_some()
