@@ -174,11 +174,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench { load: l, steps, reps } => {
             let policy = load(&l)?;
             let obs = vec![0.0f32; policy.n_obs_steps * policy.obs_dim];
-            // Gray frames for a visuomotor policy.
-            let images = policy.image_config().map(|img| {
-                let [c, h, w] = img.encoder.image_shape;
-                vec![0.5f32; policy.n_obs_steps * img.cameras.len() * c * h * w]
-            });
+            let images = policy.gray_frames();
             let mut g = GaussianNoise::new(0);
             let mut call = || policy.predict_action_images(&obs, images.as_deref(), 1, steps, &mut |z: &mut [f32]| g.fill(z));
             call()?;

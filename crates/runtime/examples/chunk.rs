@@ -12,11 +12,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let calls: usize = args.get(5).map_or(Ok(50), |s| s.parse())?;
     let policy = NativePolicy::load(path.as_ref(), &LoadOptions { precision, backend: Backend::Native, threads, prefer_ema: true })?;
     let obs = vec![0.0f32; policy.n_obs_steps * policy.obs_dim];
-    // Gray frames for a visuomotor policy.
-    let images = policy.image_config().map(|img| {
-        let [c, h, w] = img.encoder.image_shape;
-        vec![0.5f32; policy.n_obs_steps * img.cameras.len() * c * h * w]
-    });
+    let images = policy.gray_frames();
     let mut noise = GaussianNoise::new(0);
     let mut times = Vec::with_capacity(calls);
     for _ in 0..calls {

@@ -211,6 +211,12 @@ impl NativePolicy {
         self.image.is_some()
     }
 
+    /// One batch-1 window of uniform gray frames (0.5) for a visuomotor policy, None without
+    /// cameras: the fixed input of the benchmarks.
+    pub fn gray_frames(&self) -> Option<Vec<f32>> {
+        self.image.as_ref().map(|i| vec![0.5f32; i.image_len(1, self.n_obs_steps)])
+    }
+
     /// The cameras' configuration of a visuomotor policy.
     pub fn image_config(&self) -> Option<&crate::rgb_encoder::ImageConfig> {
         self.image.as_ref().map(|i| i.config())

@@ -79,11 +79,7 @@ impl Engine {
 /// observations, seeded noise.
 fn native_chunk_times_ms(policy: &NativePolicy, steps: usize, reps: usize, tract: Option<&TractUnet>) -> anyhow::Result<Vec<f64>> {
     let obs = vec![0.0f32; policy.n_obs_steps * policy.obs_dim];
-    // Gray frames for a visuomotor policy, as the tch rows get (`bench_inputs`).
-    let images = policy.image_config().map(|img| {
-        let [c, h, w] = img.encoder.image_shape;
-        vec![0.5f32; policy.n_obs_steps * img.cameras.len() * c * h * w]
-    });
+    let images = policy.gray_frames();
     let mut noise = GaussianNoise::new(0);
     after_warm_up(reps, || {
         let t0 = Instant::now();
