@@ -6,7 +6,9 @@ mod libtorch_rpath;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     libtorch_rpath::main();
-    let proto_dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../proto");
+    // The manifest folder when the script runs (cargo sets it), not when it was compiled: a build
+    // cache shared between clones in other folders may reuse this script's binary.
+    let proto_dir = std::path::PathBuf::from(std::env::var("CARGO_MANIFEST_DIR")?).join("../../proto");
     let file = proto_dir.join("diffpolicy/v1/policy.proto");
     println!("cargo:rerun-if-changed={}", file.display());
     let fds = protox::compile([&file], [&proto_dir])?;
