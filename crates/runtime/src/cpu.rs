@@ -24,6 +24,12 @@ pub struct CpuFeatures {
 /// The kernel path the matrix products take on this CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum KernelPath {
+    /// [`KernelPath::Avx512`], and bf16 weights multiplied natively: the activations rounded to
+    /// bf16 and each pair of k summed by `vdpbf16ps` (AVX-512 BF16), as bf16 hardware does.
+    Avx512Bf16,
+    /// 512-bit FMA micro-kernels (AVX-512F): one register holds a panel's 16 rows; bf16 and int8
+    /// weights are widened to f32 in registers.
+    Avx512,
     /// 256-bit FMA micro-kernels (x86-64 with AVX2 and FMA); bf16 and int8 weights are widened
     /// to f32 in registers.
     Avx2Fma,
@@ -35,9 +41,19 @@ impl KernelPath {
     /// The path's name, as printed beside figures.
     pub fn name(self) -> &'static str {
         match self {
+            KernelPath::Avx512Bf16 => "avx512+bf16",
+            KernelPath::Avx512 => "avx512",
             KernelPath::Avx2Fma => "avx2+fma",
             KernelPath::Portable => "portable",
         }
+    }
+
+    /// Every path, fastest first.
+    pub const ALL: [KernelPath; 4] = [KernelPath::Avx512Bf16, KernelPath::Avx512, KernelPath::Avx2Fma, KernelPath::Portable];
+
+    /// Parses a path's [`name`](Self::name).
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == s)
     }
 }
 
@@ -67,13 +83,30 @@ impl CpuFeatures {
         }
     }
 
-    /// The fastest kernel path this CPU supports.
-    pub fn best_path(&self) -> KernelPath {
-        if self.avx2 && self.fma {
-            KernelPath::Avx2Fma
-        } else {
-            KernelPath::Portable
+    /// Whether this CPU can take `path`.
+    pub fn supports(&self, path: KernelPath) -> bool {
+        match path {
+            KernelPath::Avx512Bf16 => self.avx512f && self.avx512bf16,
+            KernelPath::Avx512 => self.avx512f,
+            KernelPath::Avx2Fma => self.avx2 && self.fma,
+            KernelPath::Portable => true,
         }
+    }
+
+    /// The paths this CPU can take, fastest first.
+    pub fn paths(&self) -> Vec<KernelPath> {
+        KernelPath::ALL.into_iter().filter(|p| self.supports(*p)).collect()
+    }
+
+    /// The fastest kernel path this CPU supports (the environment variable
+    /// `DIFFPOLICY_KERNEL_PATH`, a path's name, picks a slower one for comparisons).
+    pub fn best_path(&self) -> KernelPath {
+        if let Some(p) = std::env::var("DIFFPOLICY_KERNEL_PATH").ok().as_deref().and_then(KernelPath::parse) {
+            if self.supports(p) {
+                return p;
+            }
+        }
+        self.paths()[0]
     }
 
     /// One line for reports: the model, the features present, the path taken.

@@ -17,8 +17,14 @@
 //! columns) in 12 AVX registers, and for each k loads the panel's 16 values once and broadcasts
 //! NR values of X's row k: 2·NR fused multiply-adds per 2 loads.
 //!
+//! bf16 weights are stored in pairs of k ([`Store::Bf16`]): 32-bit lanes holding W[r][2q] in the
+//! low and W[r][2q + 1] in the high half, which widen to f32 with one shift or one mask, and which
+//! are the operand layout of AVX-512 BF16's `vdpbf16ps` on the [`KernelPath::Avx512Bf16`] path.
+//!
 //! The sums run over k in order, in f32 with fused multiply-adds (libtorch's f32 kernels block
-//! and reorder theirs), so the results agree with libtorch to rounding, about 1e-6 relative.
+//! and reorder theirs), so the results agree with libtorch to rounding, about 1e-6 relative. The
+//! one exception is bf16 on the `avx512+bf16` path: there the activations are rounded to bf16 as
+//! well and each pair of k is summed by the hardware's dot product, as PyTorch's own bf16 does.
 use rayon::prelude::*;
 
 use crate::cpu::KernelPath;
@@ -99,12 +105,12 @@ impl Exec {
         Self { path: crate::cpu::CpuFeatures::detect().best_path(), backend, threads, pool }
     }
 
-    /// The same executor forced onto `path` (tests compare the paths).
+    /// The same executor forced onto `path` (tests and benchmarks compare the paths); a path this
+    /// CPU lacks leaves the executor on its own.
     pub fn with_path(mut self, path: KernelPath) -> Self {
-        if path == KernelPath::Avx2Fma && crate::cpu::CpuFeatures::detect().best_path() != KernelPath::Avx2Fma {
-            return self;
+        if crate::cpu::CpuFeatures::detect().supports(path) {
+            self.path = path;
         }
-        self.path = path;
         self
     }
 
@@ -122,11 +128,35 @@ impl Exec {
     }
 }
 
+/// The packed weights. F32 and Int8: `[panel][k][MR]`. Bf16: `[panel][⌈k/2⌉][MR][2]`, the two
+/// k of a pair side by side (zero past K).
 #[derive(Debug, Clone)]
 enum Store {
     F32(Vec<f32>),
     Bf16(Vec<u16>),
     Int8 { q: Vec<i8>, scale: Vec<f32> },
+}
+
+impl Store {
+    /// The element offset of panel p's k-row k0 (k0 even for bf16: the slices start at multiples
+    /// of [`KC`]).
+    fn offset(&self, p: usize, k: usize, k0: usize) -> usize {
+        match self {
+            Store::Bf16(_) => (p * k.div_ceil(2) + k0 / 2) * MR * 2,
+            _ => (p * k + k0) * MR,
+        }
+    }
+}
+
+/// Where a panel reads X from.
+#[derive(Clone, Copy)]
+enum XSource<'a> {
+    /// X itself, row-major K × N.
+    Plain(&'a [f32]),
+    /// Column blocks `[block][k][NR]`.
+    Blocks(&'a [f32]),
+    /// Column blocks of bf16 pairs `[block][⌈k/2⌉][NR]` (the `vdpbf16ps` path).
+    Bf16Pairs(&'a [u32]),
 }
 
 /// A weight matrix packed for the micro-kernels, with an optional bias per row.
@@ -184,11 +214,14 @@ impl PackedMatrix {
                 Store::F32(v)
             }
             Precision::Bf16 => {
-                let mut v = Vec::with_capacity(panels * k * MR);
+                let kp = k.div_ceil(2);
+                let mut v = Vec::with_capacity(panels * kp * MR * 2);
                 for p in 0..panels {
-                    for kk in 0..k {
+                    for q in 0..kp {
                         for r in 0..MR {
-                            v.push(f32_to_bf16(at(p, kk, r)));
+                            for kk in [2 * q, 2 * q + 1] {
+                                v.push(if kk < k { f32_to_bf16(at(p, kk, r)) } else { 0 });
+                            }
                         }
                     }
                 }
@@ -244,7 +277,7 @@ impl PackedMatrix {
                 let i = (p * self.k + kk) * MR + r;
                 out[row * self.k + kk] = match &self.store {
                     Store::F32(v) => v[i],
-                    Store::Bf16(v) => bf16_to_f32(v[i]),
+                    Store::Bf16(v) => bf16_to_f32(v[(p * self.k.div_ceil(2) + kk / 2) * MR * 2 + r * 2 + kk % 2]),
                     Store::Int8 { q, scale } => q[i] as f32 * scale[row],
                 };
             }
@@ -267,10 +300,21 @@ impl PackedMatrix {
             self.matmul_gemm_crate(a, x, n, out, exec);
             return;
         }
+        if self.native_bf16(exec) {
+            let pairs = bf16_pairs(k, n, |kk, j| x[kk * n + j]);
+            return self.run_panels(XSource::Bf16Pairs(&pairs), n, out, exec);
+        }
         // Several column blocks: X is repacked block by block ([block][k][NR], zero-padded), so
         // that the micro-kernel reads each k's NR values from one place instead of a strided row.
-        let packed = (n > NR).then(|| pack_columns(x, k, n));
-        self.run_panels(x, packed.as_deref(), n, out, exec);
+        match (n > NR).then(|| pack_columns(x, k, n)) {
+            Some(packed) => self.run_panels(XSource::Blocks(&packed), n, out, exec),
+            None => self.run_panels(XSource::Plain(x), n, out, exec),
+        }
+    }
+
+    /// Whether this product multiplies in bf16 (bf16 weights on the `avx512+bf16` path).
+    fn native_bf16(&self, exec: &Exec) -> bool {
+        exec.path == KernelPath::Avx512Bf16 && matches!(self.store, Store::Bf16(_))
     }
 
     /// [`Self::matmul`] on X already in column blocks ([`COLUMN_BLOCK`] columns each, laid out
@@ -280,12 +324,16 @@ impl PackedMatrix {
         assert_eq!(packed.len(), n.div_ceil(NR) * k * NR, "packed activations of {k} x {n}");
         assert_eq!(out.len(), m * n, "output of {m} x {n}");
         assert!(exec.backend == Backend::Native && n > NR, "packed columns are for the native kernels and more than one block");
-        self.run_panels(&[], Some(packed), n, out, exec);
+        if self.native_bf16(exec) {
+            let pairs = bf16_pairs(k, n, |kk, j| packed[((j / NR) * k + kk) * NR + j % NR]);
+            return self.run_panels(XSource::Bf16Pairs(&pairs), n, out, exec);
+        }
+        self.run_panels(XSource::Blocks(packed), n, out, exec);
     }
 
-    fn run_panels(&self, x: &[f32], packed: Option<&[f32]>, n: usize, out: &mut [f32], exec: &Exec) {
+    fn run_panels(&self, x: XSource<'_>, n: usize, out: &mut [f32], exec: &Exec) {
         let work = self.m * self.k * n;
-        let run_panel = |p: usize, rows: &mut [f32]| self.panel(p, x, packed, n, rows, exec.path);
+        let run_panel = |p: usize, rows: &mut [f32]| self.panel(p, x, n, rows, exec.path);
         if exec.threads > 1 && work >= PARALLEL_MIN_WORK {
             exec.install(|| out.par_chunks_mut(MR * n).enumerate().for_each(|(p, rows)| run_panel(p, rows)));
         } else {
@@ -315,7 +363,7 @@ impl PackedMatrix {
     /// With more columns than one block holds, k runs in slices of [`KC`] so that the panel's
     /// slice (KC·16 weights) stays in L1 while every column block uses it; the slices' sums are
     /// added into `rows`, and the scale and bias applied once at the end.
-    fn panel(&self, p: usize, x: &[f32], packed: Option<&[f32]>, n: usize, rows: &mut [f32], path: KernelPath) {
+    fn panel(&self, p: usize, x: XSource<'_>, n: usize, rows: &mut [f32], path: KernelPath) {
         let k = self.k;
         let valid = rows.len() / n;
         let kc = if n > NR { KC } else { k.max(1) };
@@ -327,26 +375,46 @@ impl PackedMatrix {
             while n0 < n {
                 let nr = (n - n0).min(NR);
                 let mut acc = [[0.0f32; MR]; NR];
+                let start = self.store.offset(p, k, k0);
                 // X's rows k0.. for these columns: in the packed block (stride NR) or in X itself.
-                let (xs, ldx) = match packed {
-                    Some(pk) => (&pk[(n0 / NR) * k * NR + k0 * NR..], NR),
-                    None => (&x[k0 * n + n0..], n),
+                let (xs, ldx) = match x {
+                    XSource::Blocks(pk) => (&pk[(n0 / NR) * k * NR + k0 * NR..], NR),
+                    XSource::Plain(x) => (&x[k0 * n + n0..], n),
+                    XSource::Bf16Pairs(pairs) => {
+                        let from = ((n0 / NR) * k.div_ceil(2) + k0 / 2) * NR;
+                        #[cfg(target_arch = "x86_64")]
+                        if let Store::Bf16(v) = &self.store {
+                            // SAFETY: pairs are built only on the avx512+bf16 path, which is taken
+                            // only where AVX-512F and AVX-512 BF16 were detected (`Exec`); the
+                            // panel holds ⌈kl/2⌉ pair-rows from `start`, the pairs ⌈kl/2⌉·NR values
+                            // from `from`.
+                            unsafe { avx512::dot_bf16(&v[start..], kl.div_ceil(2), &pairs[from..], nr, &mut acc) };
+                        }
+                        #[cfg(not(target_arch = "x86_64"))]
+                        let _ = (pairs, from);
+                        add_block(n, n0, nr, valid, rows, &acc);
+                        n0 += nr;
+                        continue;
+                    }
                 };
                 match path {
                     #[cfg(target_arch = "x86_64")]
+                    KernelPath::Avx512 | KernelPath::Avx512Bf16 => {
+                        // SAFETY: these paths are taken only where AVX-512F was detected (`Exec`);
+                        // the store holds the panel's kl k-rows from `start`, and X's kl rows from
+                        // `xs` have ≥ nr values each.
+                        unsafe { avx512::block(&self.store, start, kl, xs, ldx, nr, &mut acc) }
+                    }
+                    #[cfg(target_arch = "x86_64")]
                     KernelPath::Avx2Fma => {
-                        // SAFETY: this path is chosen only where AVX2 and FMA were detected
-                        // (`Exec::new`, `Exec::with_path`); the panel holds k·MR values from p·k·MR
-                        // on (k0 + kl ≤ k), and X's rows k0.. have n ≥ n0 + nr values.
-                        unsafe { avx2::block(&self.store, p * k + k0, kl, xs, ldx, nr, &mut acc) }
+                        // SAFETY: this path is taken only where AVX2 and FMA were detected
+                        // (`Exec::new`, `Exec::with_path`); the store holds the panel's kl k-rows
+                        // from `start`, and X's kl rows from `xs` have ≥ nr values each.
+                        unsafe { avx2::block(&self.store, start, kl, xs, ldx, nr, &mut acc) }
                     }
-                    _ => portable_block(&self.store, p * k + k0, kl, xs, ldx, nr, &mut acc),
+                    _ => portable_block(&self.store, start, kl, xs, ldx, nr, &mut acc),
                 }
-                for r in 0..valid {
-                    for j in 0..nr {
-                        rows[r * n + n0 + j] += acc[j][r];
-                    }
-                }
+                add_block(n, n0, nr, valid, rows, &acc);
                 n0 += nr;
             }
             k0 += kl;
@@ -366,6 +434,16 @@ impl PackedMatrix {
     }
 }
 
+/// rows[r][n0 + j] += acc[j][r] for a panel's valid rows.
+#[inline]
+fn add_block(n: usize, n0: usize, nr: usize, valid: usize, rows: &mut [f32], acc: &[[f32; MR]; NR]) {
+    for r in 0..valid {
+        for j in 0..nr {
+            rows[r * n + n0 + j] += acc[j][r];
+        }
+    }
+}
+
 /// X (K × N, row-major) as column blocks of NR: block b holds, for each k, X[k][b·NR .. b·NR + NR]
 /// (zeros past N).
 fn pack_columns(x: &[f32], k: usize, n: usize) -> Vec<f32> {
@@ -380,15 +458,34 @@ fn pack_columns(x: &[f32], k: usize, n: usize) -> Vec<f32> {
     out
 }
 
-/// The micro-kernel in plain Rust: acc[j][r] = Σ_{kk < k} W[start + kk][r] · X[kk][j], with
-/// W the packed values (`start` counts k-rows of 16 values from the store's beginning).
-fn portable_block(store: &Store, start: usize, k: usize, x: &[f32], ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
-    let base = start * MR;
+/// X (K × N, given by `x(k, j)`) as column blocks of NR bf16 pairs: block b holds, for each pair
+/// q, the 32-bit values bf16(X[2q][j]) | bf16(X[2q + 1][j]) << 16 of its columns (zeros past K
+/// and N): the activations of the `vdpbf16ps` kernel.
+fn bf16_pairs(k: usize, n: usize, x: impl Fn(usize, usize) -> f32) -> Vec<u32> {
+    let (blocks, kp) = (n.div_ceil(NR), k.div_ceil(2));
+    let mut out = vec![0u32; blocks * kp * NR];
+    for j in 0..n {
+        let (b, c) = (j / NR, j % NR);
+        for q in 0..kp {
+            let lo = f32_to_bf16(x(2 * q, j)) as u32;
+            let hi = if 2 * q + 1 < k { f32_to_bf16(x(2 * q + 1, j)) as u32 } else { 0 };
+            out[(b * kp + q) * NR + c] = lo | (hi << 16);
+        }
+    }
+    out
+}
+
+/// The micro-kernel in plain Rust: acc[j][r] = Σ_{kk < k} W[kk][r] · X[kk][j], with W the packed
+/// values from element `base` of the store.
+fn portable_block(store: &Store, base: usize, k: usize, x: &[f32], ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
     for kk in 0..k {
         let mut w = [0.0f32; MR];
         match store {
             Store::F32(v) => w.copy_from_slice(&v[base + kk * MR..base + (kk + 1) * MR]),
-            Store::Bf16(v) => w.iter_mut().zip(&v[base + kk * MR..base + (kk + 1) * MR]).for_each(|(d, s)| *d = bf16_to_f32(*s)),
+            Store::Bf16(v) => {
+                let pair = base + (kk / 2) * MR * 2 + kk % 2;
+                w.iter_mut().enumerate().for_each(|(r, d)| *d = bf16_to_f32(v[pair + 2 * r]));
+            }
             Store::Int8 { q, .. } => w.iter_mut().zip(&q[base + kk * MR..base + (kk + 1) * MR]).for_each(|(d, s)| *d = *s as f32),
         }
         let xr = &x[kk * ldx..kk * ldx + nr];
@@ -406,48 +503,13 @@ mod avx2 {
     use super::{Store, MR, NR};
     use std::arch::x86_64::*;
 
-    /// Loads the 16 weights of one k as two f32 vectors.
-    trait Load {
-        type Elem;
-        unsafe fn load(ptr: *const Self::Elem) -> (__m256, __m256);
-    }
-    struct F32;
-    struct Bf16;
-    struct I8;
-    impl Load for F32 {
-        type Elem = f32;
-        #[inline(always)]
-        unsafe fn load(ptr: *const f32) -> (__m256, __m256) {
-            (_mm256_loadu_ps(ptr), _mm256_loadu_ps(ptr.add(8)))
-        }
-    }
-    impl Load for Bf16 {
-        type Elem = u16;
-        #[inline(always)]
-        unsafe fn load(ptr: *const u16) -> (__m256, __m256) {
-            // 16 bf16 → 2 × 8 f32: zero-extend to 32 bits, shift into the high half.
-            let lo = _mm256_cvtepu16_epi32(_mm_loadu_si128(ptr as *const __m128i));
-            let hi = _mm256_cvtepu16_epi32(_mm_loadu_si128(ptr.add(8) as *const __m128i));
-            (_mm256_castsi256_ps(_mm256_slli_epi32(lo, 16)), _mm256_castsi256_ps(_mm256_slli_epi32(hi, 16)))
-        }
-    }
-    impl Load for I8 {
-        type Elem = i8;
-        #[inline(always)]
-        unsafe fn load(ptr: *const i8) -> (__m256, __m256) {
-            let v = _mm_loadu_si128(ptr as *const __m128i);
-            let lo = _mm256_cvtepi8_epi32(v);
-            let hi = _mm256_cvtepi8_epi32(_mm_srli_si128(v, 8));
-            (_mm256_cvtepi32_ps(lo), _mm256_cvtepi32_ps(hi))
-        }
-    }
-
+    /// One k at a time: `load(kk)` gives the 16 weights of k-row kk as two f32 vectors.
     #[inline(always)]
-    unsafe fn kernel<L: Load, const N: usize>(w: *const L::Elem, k: usize, x: *const f32, ldx: usize, acc: &mut [[f32; MR]; NR]) {
+    unsafe fn kernel<const N: usize>(load: impl Fn(usize) -> (__m256, __m256), k: usize, x: *const f32, ldx: usize, acc: &mut [[f32; MR]; NR]) {
         let mut a0 = [_mm256_setzero_ps(); N];
         let mut a1 = [_mm256_setzero_ps(); N];
         for kk in 0..k {
-            let (w0, w1) = L::load(w.add(kk * MR));
+            let (w0, w1) = load(kk);
             let xp = x.add(kk * ldx);
             for j in 0..N {
                 let xb = _mm256_broadcast_ss(&*xp.add(j));
@@ -461,32 +523,162 @@ mod avx2 {
         }
     }
 
+    #[inline(always)]
+    unsafe fn kernel_f32<const N: usize>(w: *const f32, k: usize, x: *const f32, ldx: usize, acc: &mut [[f32; MR]; NR]) {
+        kernel::<N>(|kk| (_mm256_loadu_ps(w.add(kk * MR)), _mm256_loadu_ps(w.add(kk * MR + 8))), k, x, ldx, acc)
+    }
+
+    #[inline(always)]
+    unsafe fn kernel_i8<const N: usize>(w: *const i8, k: usize, x: *const f32, ldx: usize, acc: &mut [[f32; MR]; NR]) {
+        let load = |kk: usize| {
+            let v = _mm_loadu_si128(w.add(kk * MR) as *const __m128i);
+            (_mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(v)), _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_srli_si128(v, 8))))
+        };
+        kernel::<N>(load, k, x, ldx, acc)
+    }
+
+    /// bf16 pairs ([`Store::Bf16`]): per pair of k, rows 0–7 and 8–15 as two vectors of 32-bit
+    /// lanes; W[r][2q] = lane << 16, W[r][2q + 1] = lane & 0xffff0000.
+    #[inline(always)]
+    unsafe fn kernel_bf16<const N: usize>(w: *const u16, k: usize, x: *const f32, ldx: usize, acc: &mut [[f32; MR]; NR]) {
+        let high = _mm256_set1_epi32(0xffff_0000u32 as i32);
+        let load = |kk: usize| {
+            let lanes = w.add((kk / 2) * MR * 2) as *const __m256i;
+            let (l0, l1) = (_mm256_loadu_si256(lanes), _mm256_loadu_si256(lanes.add(1)));
+            if kk.is_multiple_of(2) {
+                (_mm256_castsi256_ps(_mm256_slli_epi32(l0, 16)), _mm256_castsi256_ps(_mm256_slli_epi32(l1, 16)))
+            } else {
+                (_mm256_castsi256_ps(_mm256_and_si256(l0, high)), _mm256_castsi256_ps(_mm256_and_si256(l1, high)))
+            }
+        };
+        kernel::<N>(load, k, x, ldx, acc)
+    }
+
+    macro_rules! by_width {
+        ($nr:expr, $f:ident, $($arg:expr),*) => {
+            match $nr {
+                6 => $f::<6>($($arg),*),
+                5 => $f::<5>($($arg),*),
+                4 => $f::<4>($($arg),*),
+                3 => $f::<3>($($arg),*),
+                2 => $f::<2>($($arg),*),
+                _ => $f::<1>($($arg),*),
+            }
+        };
+    }
+    pub(super) use by_width;
+
+    /// acc[j][r] = Σ_{kk < k} W[kk][r] · X[kk][j] for j < nr, W the packed k-rows from element
+    /// `base` of the store.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; `store` holds the k packed k-rows from `base`; `x` has k rows of
+    /// stride `ldx` with at least `nr` ≤ NR values each.
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn typed<L: Load>(w: *const L::Elem, k: usize, x: *const f32, ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
-        match nr {
-            6 => kernel::<L, 6>(w, k, x, ldx, acc),
-            5 => kernel::<L, 5>(w, k, x, ldx, acc),
-            4 => kernel::<L, 4>(w, k, x, ldx, acc),
-            3 => kernel::<L, 3>(w, k, x, ldx, acc),
-            2 => kernel::<L, 2>(w, k, x, ldx, acc),
-            _ => kernel::<L, 1>(w, k, x, ldx, acc),
+    pub(super) unsafe fn block(store: &Store, base: usize, k: usize, x: &[f32], ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
+        let xp = x.as_ptr();
+        match store {
+            Store::F32(v) => by_width!(nr, kernel_f32, v.as_ptr().add(base), k, xp, ldx, acc),
+            Store::Bf16(v) => by_width!(nr, kernel_bf16, v.as_ptr().add(base), k, xp, ldx, acc),
+            Store::Int8 { q, .. } => by_width!(nr, kernel_i8, q.as_ptr().add(base), k, xp, ldx, acc),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::needless_range_loop)] // register arrays indexed in lockstep
+mod avx512 {
+    //! The AVX-512 micro-kernels: a panel's 16 rows in one 512-bit register, NR accumulators.
+    use super::avx2::by_width;
+    use super::{Store, MR, NR};
+    use std::arch::x86_64::*;
+
+    #[inline(always)]
+    unsafe fn finish<const N: usize>(a: &[__m512; N], acc: &mut [[f32; MR]; NR]) {
+        for j in 0..N {
+            _mm512_storeu_ps(acc[j].as_mut_ptr(), a[j]);
         }
     }
 
-    /// acc[j][r] = Σ_{kk < k} W[start + kk][r] · X[kk][j] for j < nr, W the packed k-rows of 16.
+    /// One k at a time: `load` gives the 16 weights of k-row kk as f32.
+    #[inline(always)]
+    unsafe fn kernel<const N: usize>(load: impl Fn(usize) -> __m512, k: usize, x: *const f32, ldx: usize, acc: &mut [[f32; MR]; NR]) {
+        let mut a = [_mm512_setzero_ps(); N];
+        for kk in 0..k {
+            let w = load(kk);
+            let xp = x.add(kk * ldx);
+            for j in 0..N {
+                a[j] = _mm512_fmadd_ps(w, _mm512_set1_ps(*xp.add(j)), a[j]);
+            }
+        }
+        finish(&a, acc);
+    }
+
+    #[inline(always)]
+    unsafe fn kernel_f32<const N: usize>(w: *const f32, k: usize, x: *const f32, ldx: usize, acc: &mut [[f32; MR]; NR]) {
+        kernel::<N>(|kk| _mm512_loadu_ps(w.add(kk * MR)), k, x, ldx, acc)
+    }
+
+    #[inline(always)]
+    unsafe fn kernel_i8<const N: usize>(w: *const i8, k: usize, x: *const f32, ldx: usize, acc: &mut [[f32; MR]; NR]) {
+        kernel::<N>(|kk| _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(w.add(kk * MR) as *const __m128i))), k, x, ldx, acc)
+    }
+
+    /// bf16 pairs widened: W[r][2q] = lane << 16, W[r][2q + 1] = lane & 0xffff0000.
+    #[inline(always)]
+    unsafe fn kernel_bf16<const N: usize>(w: *const u16, k: usize, x: *const f32, ldx: usize, acc: &mut [[f32; MR]; NR]) {
+        let high = _mm512_set1_epi32(0xffff_0000u32 as i32);
+        kernel::<N>(
+            |kk| {
+                let lanes = _mm512_loadu_si512(w.add((kk / 2) * MR * 2) as *const __m512i);
+                _mm512_castsi512_ps(if kk.is_multiple_of(2) { _mm512_slli_epi32(lanes, 16) } else { _mm512_and_si512(lanes, high) })
+            },
+            k,
+            x,
+            ldx,
+            acc,
+        )
+    }
+
+    /// acc[j][r] = Σ_{kk < k} W[kk][r] · X[kk][j] for j < nr (weights widened to f32).
     ///
     /// # Safety
-    /// The CPU has AVX2 and FMA; `store` holds (start + k)·MR values; `x` has k rows of stride
-    /// `ldx` with at least `nr` ≤ NR values each.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn block(store: &Store, start: usize, k: usize, x: &[f32], ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
-        let base = start * MR;
+    /// The CPU has AVX-512F; `store` holds the k packed k-rows from `base`; `x` has k rows of
+    /// stride `ldx` with at least `nr` ≤ NR values each.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn block(store: &Store, base: usize, k: usize, x: &[f32], ldx: usize, nr: usize, acc: &mut [[f32; MR]; NR]) {
         let xp = x.as_ptr();
         match store {
-            Store::F32(v) => typed::<F32>(v.as_ptr().add(base), k, xp, ldx, nr, acc),
-            Store::Bf16(v) => typed::<Bf16>(v.as_ptr().add(base), k, xp, ldx, nr, acc),
-            Store::Int8 { q, .. } => typed::<I8>(q.as_ptr().add(base), k, xp, ldx, nr, acc),
+            Store::F32(v) => by_width!(nr, kernel_f32, v.as_ptr().add(base), k, xp, ldx, acc),
+            Store::Bf16(v) => by_width!(nr, kernel_bf16, v.as_ptr().add(base), k, xp, ldx, acc),
+            Store::Int8 { q, .. } => by_width!(nr, kernel_i8, q.as_ptr().add(base), k, xp, ldx, acc),
         }
+    }
+
+    #[inline(always)]
+    unsafe fn kernel_dot<const N: usize>(w: *const u16, pairs: usize, x: *const u32, acc: &mut [[f32; MR]; NR]) {
+        let mut a = [_mm512_setzero_ps(); N];
+        for q in 0..pairs {
+            // 16 rows × 2 k of bf16 against each column's broadcast pair of bf16 activations.
+            let wv: __m512bh = std::mem::transmute(_mm512_loadu_si512(w.add(q * MR * 2) as *const __m512i));
+            let xp = x.add(q * NR);
+            for j in 0..N {
+                let xv: __m512bh = std::mem::transmute(_mm512_set1_epi32(*xp.add(j) as i32));
+                a[j] = _mm512_dpbf16_ps(a[j], wv, xv);
+            }
+        }
+        finish(&a, acc);
+    }
+
+    /// acc[j][r] = Σ_q W[q][r]·X[q][j] over pairs of k with bf16 products (`vdpbf16ps`), W the
+    /// store's bf16 pairs from the slice's start, X the activations' bf16 pairs (stride NR).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F and AVX-512 BF16; `w` holds `pairs`·MR·2 values, `x` `pairs`·NR.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn dot_bf16(w: &[u16], pairs: usize, x: &[u32], nr: usize, acc: &mut [[f32; MR]; NR]) {
+        debug_assert!(w.len() >= pairs * MR * 2 && x.len() >= pairs * NR);
+        by_width!(nr, kernel_dot, w.as_ptr(), pairs, x.as_ptr(), acc)
     }
 }
 
@@ -515,23 +707,34 @@ mod tests {
     fn every_path_backend_and_precision_computes_the_product() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         // Shapes with panel and column tails, single- and multi-threaded sizes.
-        for &(m, k, n) in &[(1, 1, 1), (17, 5, 7), (40, 33, 13), (256, 640, 16), (64, 256, 4)] {
+        for &(m, k, n) in &[(1, 1, 1), (17, 5, 7), (40, 33, 13), (256, 640, 16), (64, 256, 4), (48, 517, 9)] {
             let a: Vec<f32> = (0..m * k).map(|_| rng.gen_range(-1.0..1.0)).collect();
             let x: Vec<f32> = (0..k * n).map(|_| rng.gen_range(-1.0..1.0)).collect();
             let bias: Vec<f32> = (0..m).map(|_| rng.gen_range(-1.0..1.0)).collect();
             let want = naive(&a, &x, &bias, m, k, n);
+            // The activations as the bf16 dot products see them.
+            let xr: Vec<f32> = x.iter().map(|v| bf16_to_f32(f32_to_bf16(*v))).collect();
             for threads in [1, 2] {
-                for path in [KernelPath::Portable, KernelPath::Avx2Fma] {
+                for path in crate::cpu::CpuFeatures::detect().paths() {
                     let exec = Exec::new(threads, Backend::Native).with_path(path);
+                    assert_eq!(exec.path, path);
                     for (prec, tol) in [(Precision::F32, 1e-5), (Precision::Bf16, 1e-2), (Precision::Int8, 2e-2)] {
                         let packed = PackedMatrix::pack(&a, m, k, Some(&bias), prec, false);
                         let mut out = vec![f32::NAN; m * n];
                         packed.matmul(&x, n, &mut out, &exec);
                         let e = max_rel(&out, &want);
                         assert!(e < tol, "{m}x{k}x{n} {prec:?} {path:?} threads {threads}: rel error {e}");
-                        // Against the dequantized weights the only error is the f32 sums'.
-                        let deq = naive(&packed.dequantized(), &x, &bias, m, k, n);
+                        // Against the dequantized weights (and, multiplying in bf16, the rounded
+                        // activations) the only error is the f32 sums'.
+                        let native_bf16 = prec == Precision::Bf16 && path == KernelPath::Avx512Bf16;
+                        let deq = naive(&packed.dequantized(), if native_bf16 { &xr } else { &x }, &bias, m, k, n);
                         assert!(max_rel(&out, &deq) < 1e-5, "{m}x{k}x{n} {prec:?} {path:?} against its own weights");
+                        // The column-block entry point (as a convolution's unfolding calls it).
+                        if n > NR {
+                            let mut out2 = vec![f32::NAN; m * n];
+                            packed.matmul_packed_columns(&pack_columns(&x, k, n), n, &mut out2, &exec);
+                            assert_eq!(out, out2, "{m}x{k}x{n} {prec:?} {path:?}: packed columns");
+                        }
                     }
                 }
                 let exec = Exec::new(threads, Backend::GemmCrate);
