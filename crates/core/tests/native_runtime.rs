@@ -3,32 +3,20 @@
 //! stated bounds in bf16 and int8; the kinds and networks it does not run are refused by name.
 use std::path::PathBuf;
 
-use diffpolicy::diffusion::ReplayNoise;
 use diffpolicy::fixtures::{check_close_f32, tol};
-use diffpolicy::runtime::policy::{GaussianNoise, LoadOptions, NativePolicy};
+use diffpolicy::runtime::policy::{LoadOptions, NativePolicy};
 use diffpolicy::runtime::{Backend, Precision};
 use diffpolicy::train::saved;
-use tch::Tensor;
+
+mod common;
 
 fn data(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/checkpoints_v1").join(name)
 }
 
-/// `count` draws of `len` standard-normal values.
-fn draws(count: usize, len: usize, seed: u64) -> Vec<Vec<f32>> {
-    let mut g = GaussianNoise::new(seed);
-    (0..count)
-        .map(|_| {
-            let mut v = vec![0.0f32; len];
-            g.fill(&mut v);
-            v
-        })
-        .collect()
-}
-
 #[test]
 fn native_chunks_match_tch_on_the_same_noise() {
-    for (name, steps) in [("diffusion", 0), ("diffusion", 7), ("diffusion_ddim", 0), ("bc_mse", 0), ("consistency", 0), ("consistency", 1)] {
+    for (name, steps) in [("diffusion", 0), ("diffusion", 7), ("diffusion_ddim", 0), ("bc_mse", 0), ("consistency", 0), ("consistency", 1), ("transformer", 0), ("transformer", 5)] {
         let ckpt = data(&format!("{name}.safetensors"));
         let (policy, cfg, _) = saved::load_policy(&ckpt, true).unwrap_or_else(|e| panic!("{name}: {e:#}"));
         let native = NativePolicy::load(&ckpt, &LoadOptions::default()).unwrap_or_else(|e| panic!("{name}: {e}"));
@@ -37,13 +25,9 @@ fn native_chunks_match_tch_on_the_same_noise() {
         let (d, da) = (native.obs_dim, native.action_dim);
         let obs: Vec<f32> = (0..b * to * d).map(|i| ((i * 37 % 11) as f32 / 5.0 - 1.0) * 0.7).collect();
         // x_T and at most one z per training timestep.
-        let noise = draws(native.scheduler().config().num_train_timesteps + 1, b * h * da, 11);
+        let noise = common::chunk_draws(native.scheduler().config().num_train_timesteps + 1, b * h * da, 11);
         let steps_used = if steps == 0 { cfg.eval.num_inference_steps } else { steps };
-
-        let mut replay = ReplayNoise::new(noise.iter().map(|v| Tensor::from_slice(v).reshape([b as i64, h as i64, da as i64])).collect());
-        let obs_t = Tensor::from_slice(&obs).reshape([b as i64, to as i64, d as i64]);
-        let want = policy.predict_action(&obs_t, None, steps_used, &mut replay).expect("tch chunk");
-        let want_pred = Vec::<f32>::try_from(&want.action_pred.flatten(0, -1).contiguous()).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let (want_pred, tch_left) = common::policy_chunk(&policy, &obs, b, steps_used, &noise);
 
         for precision in [Precision::F32, Precision::Bf16, Precision::Int8] {
             for backend in [Backend::Native, Backend::GemmCrate] {
@@ -51,22 +35,18 @@ fn native_chunks_match_tch_on_the_same_noise() {
                     continue;
                 }
                 let native = NativePolicy::load(&ckpt, &LoadOptions { precision, backend, threads: 2, prefer_ema: true }).unwrap();
-                let mut it = noise.iter();
-                let got = native
-                    .predict_action(&obs, b, steps_used, &mut |z: &mut [f32]| z.copy_from_slice(it.next().expect("enough draws")))
-                    .unwrap_or_else(|e| panic!("{name}: {e}"));
+                let (got, native_left) = common::native_chunk(&native, &obs, b, steps_used, &noise);
                 // The same draws were consumed: x_T, then one z per stochastic step.
-                assert_eq!(it.len(), replay.remaining(), "{name}: native and tch drew the same number of times");
+                assert_eq!(native_left, tch_left, "{name}: native and tch drew the same number of times");
                 let bound = match precision {
                     Precision::F32 => tol::SAMPLER,
                     // Reported, with what they do to closed-loop scores, in docs/PERFORMANCE.md.
                     Precision::Bf16 => 5e-2,
                     Precision::Int8 => 1e-1,
                 };
-                let dev = check_close_f32(&format!("{name} steps {steps} {precision:?} {backend:?}"), &got.action_pred, &want_pred, bound)
+                let dev = check_close_f32(&format!("{name} steps {steps} {precision:?} {backend:?}"), &got, &want_pred, bound)
                     .unwrap_or_else(|e| panic!("{e}"));
                 println!("{name} steps {steps_used} {precision:?} {backend:?}: {dev}");
-                assert_eq!(got.action.len(), b * native.n_action_steps * da);
             }
         }
     }
@@ -74,7 +54,7 @@ fn native_chunks_match_tch_on_the_same_noise() {
 
 #[test]
 fn what_the_runtime_does_not_run_is_refused_by_name() {
-    for (name, what) in [("transformer", "policy.network"), ("edm", "policy.kind"), ("ibc", "policy.kind"), ("lstm_gmm", "policy.kind")] {
+    for (name, what) in [("edm", "policy.kind"), ("ibc", "policy.kind"), ("lstm_gmm", "policy.kind")] {
         let err = NativePolicy::load(&data(&format!("{name}.safetensors")), &LoadOptions::default()).unwrap_err().to_string();
         assert!(err.contains(what) && err.contains("--runtime tch"), "{name}: {err}");
     }
@@ -101,13 +81,17 @@ fn a_policy_runs_on_the_engine_selected_and_evaluates_the_same_on_both() {
         assert!(policy.select_runtime(&ckpt, &sel).unwrap_err().to_string().contains("--runtime native"));
     }
     // auto falls back to tch, saying why; native is refused, naming what is missing.
+    let eckpt = data("edm.safetensors");
+    let (mut edm, _, _) = saved::load_policy(&eckpt, true).unwrap();
+    let info = edm.select_runtime(&eckpt, &RuntimeSelection::default()).unwrap();
+    assert_eq!(info.runtime, "tch");
+    assert!(info.reason.contains("policy.kind"), "{info}");
+    let native_only = RuntimeSelection { runtime: Runtime::Native, ..Default::default() };
+    assert!(format!("{:#}", edm.select_runtime(&eckpt, &native_only).unwrap_err()).contains("policy.kind"));
+    // The transformer runs natively too (auto, after its probe).
     let tckpt = data("transformer.safetensors");
     let (mut transformer, _, _) = saved::load_policy(&tckpt, true).unwrap();
-    let info = transformer.select_runtime(&tckpt, &RuntimeSelection::default()).unwrap();
-    assert_eq!(info.runtime, "tch");
-    assert!(info.reason.contains("policy.network"), "{info}");
-    let native_only = RuntimeSelection { runtime: Runtime::Native, ..Default::default() };
-    assert!(format!("{:#}", transformer.select_runtime(&tckpt, &native_only).unwrap_err()).contains("policy.network"));
+    assert_eq!(transformer.select_runtime(&tckpt, &RuntimeSelection::default()).unwrap().runtime, "native");
 
     // The same seeded closed-loop evaluation on both engines: the same noise, the same episodes.
     cfg.eval.episodes = 6;
@@ -138,7 +122,7 @@ fn a_policy_runs_on_the_engine_selected_and_evaluates_the_same_on_both() {
 fn the_consistency_student_samples_the_same_on_both_engines_in_every_setting() {
     use diffpolicy::policy::{Runtime, RuntimeSelection, Sampling};
     let ckpt = data("consistency.safetensors");
-    let (b, to) = (2i64, 2i64);
+    let (b, to) = (2usize, 2usize);
     for name in ["cm-1", "cm-3", "cms-1", "cms-3"] {
         let s = Sampling::parse(name).unwrap();
         let mut chunks = Vec::new();
@@ -146,12 +130,10 @@ fn the_consistency_student_samples_the_same_on_both_engines_in_every_setting() {
             let (mut policy, _, _) = saved::load_policy(&ckpt, true).unwrap();
             policy.select_runtime(&ckpt, &RuntimeSelection { runtime, ..Default::default() }).unwrap();
             let steps = policy.apply_sampling(&s, 0).unwrap();
-            let (h, da, d) = (policy.cfg.horizon as i64, policy.action_dim as i64, policy.obs_dim as i64);
-            let obs = Tensor::from_slice(&(0..b * to * d).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>()).reshape([b, to, d]);
-            let mut replay = ReplayNoise::new(draws(4, (b * h * da) as usize, 5).into_iter().map(|v| Tensor::from_slice(&v).reshape([b, h, da])).collect());
-            let chunk = policy.predict_action(&obs, None, steps, &mut replay).unwrap_or_else(|e| panic!("{name} {runtime:?}: {e:#}"));
+            let (h, da, d) = (policy.cfg.horizon, policy.action_dim, policy.obs_dim);
+            let obs: Vec<f32> = (0..b * to * d).map(|i| (i as f32 * 0.37).sin()).collect();
+            chunks.push(common::policy_chunk(&policy, &obs, b, steps, &common::chunk_draws(4, b * h * da, 5)));
             assert_eq!(policy.engine().0, runtime.name());
-            chunks.push((Vec::<f32>::try_from(&chunk.action_pred.flatten(0, -1).contiguous()).unwrap(), replay.consumed()));
         }
         assert_eq!(chunks[0].1, chunks[1].1, "{name}: the same number of draws");
         let dev = check_close_f32(name, &chunks[1].0, &chunks[0].0, tol::SAMPLER).unwrap_or_else(|e| panic!("{e}"));

@@ -7,6 +7,8 @@ use diffpolicy::config::RunConfig;
 use diffpolicy::eval::{evaluate_task, EvalOptions, TaskReport};
 use diffpolicy::tasks::pusht::point_cloud_episodes;
 use diffpolicy::policy::checkpoint::Checkpoint;
+use diffpolicy::runtime::policy::{LoadOptions, NativePolicy};
+use diffpolicy::runtime::Precision;
 use diffpolicy::train::saved;
 use diffpolicy_pusht::point_cloud::{attach_point_clouds, point_cloud, PointCloudConfig};
 use diffpolicy_replay_buffer::{Column, Field, ReplayBuffer, ReplayBufferWriter, WriterOptions};
@@ -71,8 +73,23 @@ fn dp3_trains_on_attached_point_clouds_resumes_exactly_and_evaluates_from_a_move
         assert!(ca.tensors.contains_key(k), "{k} missing");
     }
 
-    // The protocol on point clouds, from the training camera and from a moved one.
+    // The libtorch-free runtime runs DP3 (PointNet + U-Net, DDIM) to the sampler tolerance.
     let (policy, cfg2, _) = saved::load_policy(&full.checkpoint, true).unwrap();
+    for precision in [Precision::F32, Precision::Bf16] {
+        let native = NativePolicy::load(&full.checkpoint, &LoadOptions { precision, threads: 1, ..Default::default() }).unwrap();
+        let b = 2;
+        let obs = &data.obs[..b * cfg2.policy.n_obs_steps * d];
+        let draws = common::chunk_draws(cfg2.policy.scheduler.num_train_timesteps + 1, b * cfg2.policy.horizon * 2, 3);
+        let steps = cfg2.eval.num_inference_steps;
+        let (want, want_left) = common::policy_chunk(&policy, obs, b, steps, &draws);
+        let (got, got_left) = common::native_chunk(&native, obs, b, steps, &draws);
+        assert_eq!(want_left, got_left);
+        let bound = if precision == Precision::F32 { diffpolicy::fixtures::tol::SAMPLER } else { 5e-2 };
+        let dev = diffpolicy::fixtures::check_close_f32(&format!("DP3 native {precision:?}"), &got, &want, bound).unwrap_or_else(|e| panic!("{e}"));
+        println!("DP3 native {precision:?}: {dev}");
+    }
+
+    // The protocol on point clouds, from the training camera and from a moved one.
     let mut scores = Vec::new();
     for yaw in [None, Some(40.0)] {
         let mut c = cfg2.clone();

@@ -41,6 +41,8 @@ pub const IR_VERSION: i64 = 8;
 pub enum ExportError {
     #[error(transparent)]
     Checkpoint(#[from] diffpolicy_runtime::RuntimeError),
+    #[error("the ONNX export cannot write this checkpoint: {0}")]
+    Unsupported(String),
     #[error("{0} exists already: choose a new folder")]
     Exists(PathBuf),
     #[error("cannot write {path}")]
@@ -70,6 +72,13 @@ pub struct Exported {
 /// The ONNX model of a checkpoint's network, and its checkpoint (the weights left are the
 /// normalizer's and whatever the network did not take).
 pub fn model_proto(ck: &mut Checkpoint) -> Result<proto::ModelProto> {
+    let refuse = |what: &str| Err(ExportError::Unsupported(format!("{what} (it writes the U-Net and the image encoder only; the native runtime and tch run it)")));
+    if ck.transformer.is_some() {
+        return refuse("policy.network = \"transformer\"");
+    }
+    if ck.point_cloud.is_some() {
+        return refuse("policy.point_cloud (DP3's encoder)");
+    }
     let mut g = graph::Graph::default();
     let image = ck.image.clone();
     let condition = match &image {

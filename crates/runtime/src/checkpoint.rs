@@ -6,18 +6,21 @@
 //! `ema.model.*` when the run kept an EMA, which is then the one run), the normalizer
 //! (`normalizer.params_dict.{obs,action}.*`), and in its metadata `format`
 //! (`diffpolicy-checkpoint-v1`), the run `config` (TOML) and the loop `state` (JSON: `obs_dim`,
-//! `action_dim`). From the config it reads `[policy]` (kind, windows, `[policy.unet]`,
-//! `[policy.scheduler]`, `[policy.consistency]`), `train.use_ema` and `eval.num_inference_steps`;
-//! `[policy.image]` (the cameras of a visuomotor policy); any other `[policy]` field (point clouds,
-//! another kind's table) is refused by name.
+//! `action_dim`). From the config it reads `[policy]` (kind, windows, `network`, `[policy.unet]`
+//! or `[policy.transformer]`, `[policy.scheduler]`, `[policy.consistency]`), `train.use_ema` and
+//! `eval.num_inference_steps`; `[policy.image]` (the cameras of a visuomotor policy) and
+//! `[policy.point_cloud]` (DP3's point clouds); any other `[policy]` field (another kind's table)
+//! is refused by name.
 use std::path::Path;
 
 use serde::Deserialize;
 
 use crate::consistency::ConsistencyConfig;
 use crate::error::{Result, RuntimeError};
+use crate::point_cloud::PointCloudConfig;
 use crate::rgb_encoder::ImageConfig;
 use crate::scheduler::SchedulerConfig;
+use crate::transformer::TransformerConfig;
 use crate::unet1d::UnetConfig;
 use crate::weights::Weights;
 
@@ -59,7 +62,11 @@ struct PolicyTable {
     #[serde(default)]
     consistency: Option<ConsistencyConfig>,
     #[serde(default)]
+    transformer: Option<TransformerConfig>,
+    #[serde(default)]
     image: Option<ImageConfig>,
+    #[serde(default)]
+    point_cloud: Option<PointCloudConfig>,
     #[serde(flatten)]
     rest: toml::Table,
 }
@@ -80,20 +87,27 @@ pub struct Checkpoint {
     pub obs_dim: usize,
     pub action_dim: usize,
     /// The U-Net's arguments with the data-dependent widths filled in (`input_dim` = D_a,
-    /// `global_cond_dim` = T_o·D_o, `stop_time_cond` for the consistency student).
+    /// `global_cond_dim` = T_o·D_o, `stop_time_cond` for the consistency student). The network
+    /// run unless [`Self::transformer`] is set (the stored config always holds a U-Net table).
     pub unet: UnetConfig,
+    /// The transformer of `policy.network = "transformer"`, its widths filled in (tokens of D_a,
+    /// T_o observation tokens of D_o): the network run instead of the U-Net.
+    pub transformer: Option<TransformerConfig>,
     pub scheduler: SchedulerConfig,
     /// The consistency student's table (that kind only).
     pub consistency: Option<ConsistencyConfig>,
     /// The cameras of a visuomotor policy (`[policy.image]`); `obs_dim` is then the state's width.
     pub image: Option<ImageConfig>,
+    /// DP3's point clouds (`[policy.point_cloud]`); `obs_dim` is then D_s + N·C.
+    pub point_cloud: Option<PointCloudConfig>,
     /// `eval.num_inference_steps` of the run (0: the scheduler's own default).
     pub num_inference_steps: usize,
     /// Whether [`Self::model`] holds the EMA weights.
     pub ema: bool,
     /// The network's weights, named as the reference names them (no prefix).
     pub model: Weights,
-    /// The image encoders' weights (`obs_encoder.*`, or `ema.obs_encoder.*`), without the prefix.
+    /// The observation encoders' weights (cameras or point clouds: `obs_encoder.*`, or
+    /// `ema.obs_encoder.*`), without the prefix.
     pub obs_encoder: Weights,
     /// Every tensor of the file but the optimizer's (the normalizer's are read from here).
     pub tensors: Weights,
@@ -146,17 +160,29 @@ impl Checkpoint {
             (Kind::Diffusion | Kind::BcMse, Some(_)) => return unsupported("a [policy.consistency] table on another kind".into()),
             _ => {}
         }
-        if let Some(n) = policy.network.as_deref().filter(|n| *n != "unet") {
-            return unsupported(format!("policy.network = \"{n}\" (it runs the U-Net only; use --runtime tch)"));
-        }
+        let transformer = match policy.network.as_deref() {
+            None | Some("unet") => false,
+            Some("transformer") => true,
+            Some(n) => return unsupported(format!("policy.network = \"{n}\" (it runs `unet` and `transformer`; use --runtime tch)")),
+        };
         if let Some(key) = policy.rest.keys().next() {
-            return unsupported(format!("policy.{key} (point clouds and other kinds' tables are not implemented; use --runtime tch)"));
+            return unsupported(format!("policy.{key} (another kind's table; use --runtime tch)"));
         }
+        let simple_kind = kind == Kind::Diffusion || kind == Kind::BcMse;
         if let Some(img) = &policy.image {
             img.validate()?;
-            if kind != Kind::Diffusion && kind != Kind::BcMse {
-                return unsupported(format!("cameras on the {} kind", kind.name()));
+            if !simple_kind || transformer {
+                return unsupported(format!("cameras on the {} kind with policy.network = {}", kind.name(), if transformer { "transformer" } else { "unet" }));
             }
+        }
+        if let Some(pc) = &policy.point_cloud {
+            pc.validate()?;
+            if !simple_kind || transformer || policy.image.is_some() {
+                return unsupported("point clouds (policy.point_cloud) with another kind, the transformer or cameras".into());
+            }
+        }
+        if transformer && !simple_kind {
+            return unsupported(format!("policy.network = \"transformer\" on the {} kind", kind.name()));
         }
         let (h, to, te) = (policy.horizon, policy.n_obs_steps, policy.n_action_steps);
         if to == 0 || te == 0 || to - 1 + te > h {
@@ -166,10 +192,27 @@ impl Checkpoint {
         // The data-dependent widths, as the tensor policy fills them in for low-dim observations.
         unet.input_dim = state.action_dim;
         let image_features = policy.image.as_ref().map_or(0, |i| i.feature_dim());
-        unet.global_cond_dim = Some((state.obs_dim + image_features) * to);
+        let step_features = match &policy.point_cloud {
+            Some(pc) => {
+                pc.state_dim(state.obs_dim)?;
+                pc.feature_dim()
+            }
+            None => state.obs_dim + image_features,
+        };
+        unet.global_cond_dim = Some(step_features * to);
+        // The transformer's tokens, as the tensor policy fills them in.
+        let transformer = match (transformer, policy.transformer) {
+            (false, _) => None,
+            (true, t) => {
+                let mut t = t.ok_or_else(|| RuntimeError::Config { key: "policy.transformer".into(), message: "network = \"transformer\" without its table".into() })?;
+                (t.input_dim, t.output_dim, t.horizon, t.n_obs_steps, t.cond_dim) = (state.action_dim, state.action_dim, h, Some(to), state.obs_dim);
+                t.validate()?;
+                Some(t)
+            }
+        };
         // The student's U-Net conditions on the stop time too (set by the policy, not stored).
         unet.stop_time_cond |= kind == Kind::Consistency;
-        if h % unet.horizon_factor() != 0 {
+        if transformer.is_none() && h % unet.horizon_factor() != 0 {
             return Err(RuntimeError::Config { key: "policy.horizon".into(), message: format!("must be divisible by {}", unet.horizon_factor()) });
         }
         Ok(Self {
@@ -180,9 +223,11 @@ impl Checkpoint {
             obs_dim: state.obs_dim,
             action_dim: state.action_dim,
             unet,
+            transformer,
             scheduler: policy.scheduler,
             consistency: policy.consistency,
             image: policy.image,
+            point_cloud: policy.point_cloud,
             num_inference_steps,
             ema,
             model,

@@ -11,6 +11,12 @@
 //!   channels and time, y = (x − μ)/√(σ² + ε)·γ + β with the biased variance and ε = 1e-5.
 //! - Mish (Misra 2019): x·tanh(softplus(x)) = x·n/(n + 2) with n = eˣ(eˣ + 2), one exponential;
 //!   x itself above 20, where tanh(softplus(x)) rounds to 1 in f32 (PyTorch's softplus threshold).
+//! - LayerNorm(d) (Ba et al. 2016): per token, over its d features, y = (x − μ)/√(σ² + ε)·γ + β,
+//!   biased variance, ε = 1e-5; on a [`Seq`] the features are the channels and each (b, t) a token.
+//! - GELU (Hendrycks & Gimpel 2016), the exact form PyTorch's `gelu("none")` computes:
+//!   x·½(1 + erf(x/√2)).
+//! - The sinusoidal step embedding of Diffusion Policy (`SinusoidalPosEmb`): for width d, h = d/2,
+//!   fᵢ = exp(−i·ln(10⁴)/(h − 1)) and emb(k) = [sin(k·fᵢ) ‖ cos(k·fᵢ)], sin first, in f32.
 use crate::error::Result;
 use crate::kernels::gemm::{Exec, PackedMatrix, Precision};
 use crate::tensor::Seq;
@@ -48,6 +54,49 @@ pub enum Activation {
     None,
     Mish,
     Relu,
+}
+
+/// GELU(x) = x·½(1 + erf(x/√2)), erf in f64 (`libm`: std has no erf).
+#[inline]
+pub fn gelu(x: f32) -> f32 {
+    let x = x as f64;
+    (0.5 * x * (1.0 + libm::erf(x * std::f64::consts::FRAC_1_SQRT_2))) as f32
+}
+
+/// Diffusion Policy's `SinusoidalPosEmb` of width d: the frequencies, computed as PyTorch does
+/// (exp(arange(h)·−scale) in f32).
+#[derive(Debug, Clone)]
+pub struct SinusoidalPosEmb {
+    freqs: Vec<f32>,
+}
+
+impl SinusoidalPosEmb {
+    /// For an even width `dim` ≥ 4 (the callers' configs check it).
+    pub fn new(dim: usize) -> Self {
+        let half = dim / 2;
+        let scale = (10000f64).ln() / (half.max(2) - 1) as f64;
+        Self { freqs: (0..half).map(|i| (i as f32 * (-scale) as f32).exp()).collect() }
+    }
+
+    /// The width d.
+    pub fn dim(&self) -> usize {
+        2 * self.freqs.len()
+    }
+
+    /// # Shapes
+    /// steps (B,) → (B, d) row-major.
+    pub fn forward(&self, steps: &[f32]) -> Vec<f32> {
+        let (d, h) = (self.dim(), self.freqs.len());
+        let mut emb = vec![0.0f32; steps.len() * d];
+        for (b, &k) in steps.iter().enumerate() {
+            for (i, f) in self.freqs.iter().enumerate() {
+                let arg = k * f;
+                emb[b * d + i] = arg.sin();
+                emb[b * d + h + i] = arg.cos();
+            }
+        }
+        emb
+    }
 }
 
 /// Mish applied in place.
@@ -184,6 +233,12 @@ impl Linear {
         Ok(Self { w: PackedMatrix::pack(&w, cout, cin, Some(&b), opt.precision, opt.keep_plain) })
     }
 
+    /// From a weight (out × in, row-major) and a bias already taken: a slice of a packed
+    /// parameter such as attention's `in_proj_weight`.
+    pub fn from_parts(w: &[f32], bias: &[f32], cin: usize, cout: usize, opt: PackOptions) -> Self {
+        Self { w: PackedMatrix::pack(w, cout, cin, Some(bias), opt.precision, opt.keep_plain) }
+    }
+
     /// Output features.
     pub fn out_features(&self) -> usize {
         self.w.rows()
@@ -206,6 +261,65 @@ impl Linear {
         for o in 0..cout {
             for bi in 0..b {
                 y[bi * cout + o] = yt[o * b + bi];
+            }
+        }
+        y
+    }
+
+    /// The same layer on every token of a sequence (the features are the channels).
+    ///
+    /// # Shapes
+    /// (in, B, T) → (out, B, T).
+    pub fn forward_seq(&self, x: &Seq, exec: &Exec) -> Seq {
+        debug_assert_eq!(x.c, self.w.cols());
+        let mut y = Seq::zeros(self.w.rows(), x.b, x.t);
+        self.w.matmul(&x.data, x.b * x.t, &mut y.data, exec);
+        y
+    }
+}
+
+/// `LayerNorm` with PyTorch's affine parameters `weight` (γ) and `bias` (β), ε = 1e-5.
+#[derive(Debug)]
+pub struct LayerNorm {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
+impl LayerNorm {
+    /// Loads `{name}.weight` and `{name}.bias` of a LayerNorm over `features`.
+    pub fn load(ws: &mut Weights, name: &str, features: usize) -> Result<Self> {
+        Ok(Self { gamma: ws.take(&format!("{name}.weight"), &[features])?, beta: ws.take(&format!("{name}.bias"), &[features])? })
+    }
+
+    /// Normalizes each token over its features (the channels), then applies `act`.
+    ///
+    /// # Shapes
+    /// (d, B, T) → (d, B, T).
+    pub fn forward(&self, x: &Seq, act: Activation) -> Seq {
+        let (d, n) = (x.c, x.b * x.t);
+        debug_assert_eq!(d, self.gamma.len());
+        // Per token, mean and biased variance in f64, two passes over the channel-major rows.
+        let mut mean = vec![0.0f64; n];
+        for row in x.data.chunks_exact(n) {
+            mean.iter_mut().zip(row).for_each(|(m, &v)| *m += v as f64);
+        }
+        mean.iter_mut().for_each(|m| *m /= d as f64);
+        let mut var = vec![0.0f64; n];
+        for row in x.data.chunks_exact(n) {
+            var.iter_mut().zip(row).zip(&mean).for_each(|((s, &v), m)| *s += (v as f64 - m).powi(2));
+        }
+        let rstd: Vec<f32> = var.iter().map(|s| (1.0 / (s / d as f64 + 1e-5).sqrt()) as f32).collect();
+        let mean: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
+        let mut y = Seq::zeros(d, x.b, x.t);
+        for (c, (out, row)) in y.data.chunks_exact_mut(n).zip(x.data.chunks_exact(n)).enumerate() {
+            let (g, b) = (self.gamma[c], self.beta[c]);
+            for ((o, &v), (m, r)) in out.iter_mut().zip(row).zip(mean.iter().zip(&rstd)) {
+                let z = (v - m) * r * g + b;
+                *o = match act {
+                    Activation::Relu => z.max(0.0),
+                    Activation::Mish => mish(z),
+                    Activation::None => z,
+                };
             }
         }
         y
@@ -274,6 +388,30 @@ impl GroupNorm {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn gelu_and_layer_norm_match_their_definitions() {
+        // GELU at a few points against erf's known values: erf(1/√2) = 0.682689492…
+        assert!((gelu(1.0) - 0.841_344_75).abs() < 1e-6);
+        assert!((gelu(-1.0) + 0.158_655_25).abs() < 1e-6);
+        assert_eq!(gelu(0.0), 0.0);
+        // LayerNorm over 3 features of 2 tokens.
+        let mut ws = Weights::default();
+        ws.insert("ln.weight", vec![3], vec![1.0, 2.0, 0.5]);
+        ws.insert("ln.bias", vec![3], vec![0.0, 1.0, -1.0]);
+        let ln = LayerNorm::load(&mut ws, "ln", 3).unwrap();
+        // Tokens (1, 2, 3) and (−1, 0, 4), channel-major.
+        let x = Seq { c: 3, b: 1, t: 2, data: vec![1.0, -1.0, 2.0, 0.0, 3.0, 4.0] };
+        let y = ln.forward(&x, Activation::None);
+        for (tok, vals) in [(0usize, [1.0f64, 2.0, 3.0]), (1, [-1.0, 0.0, 4.0])] {
+            let m = vals.iter().sum::<f64>() / 3.0;
+            let v = vals.iter().map(|a| (a - m).powi(2)).sum::<f64>() / 3.0;
+            for (c, (g, b)) in [(1.0, 0.0), (2.0, 1.0), (0.5, -1.0)].iter().enumerate() {
+                let want = (vals[c] - m) / (v + 1e-5).sqrt() * g + b;
+                assert!((y.data[c * 2 + tok] as f64 - want).abs() < 1e-5, "token {tok} channel {c}");
+            }
+        }
+    }
 
     #[test]
     fn mish_matches_its_definition() {

@@ -2,7 +2,8 @@
 //!
 //! It loads the checkpoints that training writes (one safetensors file with the run config in its
 //! metadata) and runs the inference path of the diffusion policies: the normalizer, the
-//! `ConditionalUnet1D` with FiLM, the DDPM / DDIM samplers with diffusers' numerics and the
+//! `ConditionalUnet1D` with FiLM or the `TransformerForDiffusion`, the ResNet-18 image encoder or
+//! DP3's point-cloud encoder, the DDPM / DDIM samplers with diffusers' numerics and the
 //! Consistency Policy student's 1–3 jumps, on
 //! hand-written CPU kernels with f32, bf16 or int8 weights ([`kernels::gemm`]). What it cannot
 //! run (another kind, another network, a layer it does not implement) it refuses by name.
@@ -15,11 +16,13 @@
 //! |---|---|
 //! | [`checkpoint`] | a training checkpoint read and validated (settings and tensors) |
 //! | [`cpu`] | instruction sets detected at run time, the kernel path taken |
-//! | [`kernels`] | the packed matrix product (f32 / bf16 / int8 weights; AVX2+FMA or portable) |
+//! | [`kernels`] | the packed matrix product (f32 / bf16 / int8 weights; AVX-512 BF16, AVX-512, AVX2+FMA or portable) |
 //! | [`tensor`] | `Seq`, the (C, B, T) activations |
 //! | [`weights`] | named tensors from safetensors, each taken once and shape-checked |
-//! | [`layers`] | Conv1d, ConvTranspose1d, Linear, GroupNorm (+ Mish or ReLU) |
+//! | [`layers`] | Conv1d, ConvTranspose1d, Linear, GroupNorm, LayerNorm (+ Mish or ReLU), GELU, the step embedding |
 //! | [`unet1d`] | `ConditionalUnet1D` |
+//! | [`transformer`] | `TransformerForDiffusion` (DP-T): pre-norm encoder/decoder layers, masked attention |
+//! | [`point_cloud`] | DP3's PointNet + state MLP over point-cloud observations |
 //! | [`conv2d`] | Conv2d, MaxPool, eval-mode BatchNorm over (C, N, H, W) feature maps |
 //! | [`resnet`] | the ResNet-18 backbone (GroupNorm or BatchNorm) |
 //! | [`rgb_encoder`] | crop → ResNet-18 → SpatialSoftmax → Linear; the cameras' condition |
@@ -35,11 +38,13 @@ pub mod error;
 pub mod kernels;
 pub mod layers;
 pub mod normalizer;
+pub mod point_cloud;
 pub mod policy;
 pub mod resnet;
 pub mod rgb_encoder;
 pub mod scheduler;
 pub mod tensor;
+pub mod transformer;
 pub mod unet1d;
 pub mod weights;
 

@@ -10,10 +10,12 @@
 //! t = 0. The noise comes from the caller, in the order the tensor policy draws it (x_T first,
 //! then each step's z), so the two engines can be run on the same draws.
 //!
-//! Runs the `diffusion` and `bc_mse` kinds on the U-Net with low-dimensional observations or
+//! Runs the `diffusion` and `bc_mse` kinds on the U-Net with low-dimensional observations,
 //! cameras ([`crate::rgb_encoder`]: the features join the state in the condition, computed once
-//! per chunk), and the consistency student; the transformer network, point clouds and the other
-//! kinds are refused by name.
+//! per chunk) or DP3's point clouds ([`crate::point_cloud`]: the per-step features are the
+//! condition), or on the transformer ([`crate::transformer`]: the T_o normalized observations are
+//! its condition tokens), and the consistency student on the U-Net; the other kinds (EDM, IBC,
+//! LSTM-GMM) are refused by name.
 use std::path::Path;
 
 pub use crate::checkpoint::{Checkpoint, Kind, FORMAT};
@@ -22,10 +24,44 @@ use crate::error::{Result, RuntimeError};
 use crate::kernels::gemm::{Backend, Exec, Precision};
 use crate::layers::PackOptions;
 use crate::normalizer::FieldNormalizer;
+use crate::point_cloud::PointCloudEncoder;
 use crate::rgb_encoder::ImageEncoder;
 use crate::scheduler::{SamplerKind, Scheduler, SchedulerConfig};
 use crate::tensor::Seq;
+use crate::transformer::TransformerForDiffusion;
 use crate::unet1d::ConditionalUnet1D;
+
+/// The noise-prediction network of a policy.
+#[derive(Debug)]
+pub enum NoiseNetwork {
+    Unet(Box<ConditionalUnet1D>),
+    Transformer(Box<TransformerForDiffusion>),
+}
+
+impl NoiseNetwork {
+    /// One call.
+    ///
+    /// # Shapes
+    /// - `sample`: (D_a, B, T); `timesteps`, `stop_times`: (B,);
+    /// - `cond`: (B, G) row-major: the U-Net's global condition, or the transformer's T_o
+    ///   observation tokens (B, T_o, D_o) flattened;
+    /// - returns (D_a, B, T).
+    pub fn forward(&self, sample: &Seq, timesteps: &[f32], stop_times: Option<&[f32]>, cond: &[f32], exec: &Exec) -> Result<Seq> {
+        match self {
+            Self::Unet(u) => u.forward(sample, timesteps, stop_times, cond, exec),
+            Self::Transformer(t) if stop_times.is_none() => t.forward(sample, timesteps, cond, exec),
+            Self::Transformer(_) => Err(RuntimeError::Input("the transformer has no stop-time conditioning".into())),
+        }
+    }
+
+    /// The U-Net, if that is the network.
+    pub fn unet(&self) -> Option<&ConditionalUnet1D> {
+        match self {
+            Self::Unet(u) => Some(u),
+            Self::Transformer(_) => None,
+        }
+    }
+}
 
 /// How to load a policy.
 #[derive(Debug, Clone, Copy)]
@@ -53,7 +89,7 @@ pub struct Chunk {
     pub action_pred: Vec<f32>,
 }
 
-/// A diffusion (or BC-MSE) policy on the U-Net, ready to predict.
+/// A diffusion, BC-MSE or consistency policy, ready to predict.
 #[derive(Debug)]
 pub struct NativePolicy {
     pub kind: Kind,
@@ -67,12 +103,14 @@ pub struct NativePolicy {
     /// Whether the EMA weights were loaded.
     pub ema: bool,
     pub precision: Precision,
-    unet: ConditionalUnet1D,
+    net: NoiseNetwork,
     scheduler: Scheduler,
     /// The consistency student's sampling (that kind only).
     student: Option<Student>,
     /// The cameras' encoders of a visuomotor policy.
     image: Option<ImageEncoder>,
+    /// DP3's encoder of a point-cloud policy.
+    points: Option<PointCloudEncoder>,
     obs_norm: FieldNormalizer,
     action_norm: FieldNormalizer,
     exec: Exec,
@@ -86,7 +124,9 @@ impl NativePolicy {
 
     /// Packs a read checkpoint's network for the kernels.
     pub fn from_checkpoint(ck: Checkpoint, opts: &LoadOptions) -> Result<Self> {
-        let Checkpoint { kind, horizon, n_obs_steps, n_action_steps, obs_dim, action_dim, unet, scheduler, consistency, image, num_inference_steps, ema, mut model, mut obs_encoder, tensors, .. } = ck;
+        let Checkpoint {
+            kind, horizon, n_obs_steps, n_action_steps, obs_dim, action_dim, unet, transformer, scheduler, consistency, image, point_cloud, num_inference_steps, ema, mut model, mut obs_encoder, tensors, ..
+        } = ck;
         let student = match &consistency {
             Some(c) => Some(Student::new(c)?),
             None => None,
@@ -96,9 +136,16 @@ impl NativePolicy {
             Some(cfg) => Some(ImageEncoder::load(&mut obs_encoder, cfg, pack)?),
             None => None,
         };
-        // Weights under obs_encoder.* that no encoder took (or any, without cameras) are refused.
+        let points = match &point_cloud {
+            Some(cfg) => Some(PointCloudEncoder::load(&mut obs_encoder, cfg, obs_dim, pack)?),
+            None => None,
+        };
+        // Weights under obs_encoder.* that no encoder took (or any, without one) are refused.
         obs_encoder.finish()?;
-        let unet = ConditionalUnet1D::load(&mut model, &unet, pack)?;
+        let net = match &transformer {
+            Some(cfg) => NoiseNetwork::Transformer(Box::new(TransformerForDiffusion::load(&mut model, cfg, pack)?)),
+            None => NoiseNetwork::Unet(Box::new(ConditionalUnet1D::load(&mut model, &unet, pack)?)),
+        };
         model.finish()?;
         Ok(Self {
             kind,
@@ -110,10 +157,11 @@ impl NativePolicy {
             num_inference_steps,
             ema,
             precision: opts.precision,
-            unet,
+            net,
             scheduler: Scheduler::new(&scheduler)?,
             student,
             image,
+            points,
             obs_norm: FieldNormalizer::load(&tensors, "obs", obs_dim)?,
             action_norm: FieldNormalizer::load(&tensors, "action", action_dim)?,
             exec: Exec::new(opts.threads, opts.backend),
@@ -152,9 +200,9 @@ impl NativePolicy {
         &self.scheduler
     }
 
-    /// The network.
-    pub fn unet(&self) -> &ConditionalUnet1D {
-        &self.unet
+    /// The noise-prediction network.
+    pub fn network(&self) -> &NoiseNetwork {
+        &self.net
     }
 
     /// The executor (kernel path, threads).
@@ -168,7 +216,7 @@ impl NativePolicy {
     /// x (B, T, D_a) row-major, cond (B, T_o·D_o) → (B, T, D_a).
     pub fn predict_noise(&self, x: &[f32], b: usize, t: f32, cond: &[f32]) -> Result<Vec<f32>> {
         let seq = Seq::from_btc(x, b, self.horizon, self.action_dim);
-        let out = self.unet.forward(&seq, &vec![t; b], None, cond, &self.exec)?;
+        let out = self.net.forward(&seq, &vec![t; b], None, cond, &self.exec)?;
         Ok(out.to_btc())
     }
 
@@ -232,7 +280,7 @@ impl NativePolicy {
         let mut net = |x: &[f32], t: f32, s: Option<f32>, cond: &[f32]| -> Result<Vec<f32>> {
             let seq = Seq::from_btc(x, b, h, da);
             let stop = s.map(|s| vec![s; b]);
-            Ok(self.unet.forward(&seq, &vec![t; b], stop.as_deref(), cond, &self.exec)?.to_btc())
+            Ok(self.net.forward(&seq, &vec![t; b], stop.as_deref(), cond, &self.exec)?.to_btc())
         };
         self.predict_action_with(obs, images, b, steps, noise, &mut net)
     }
@@ -278,6 +326,9 @@ impl NativePolicy {
             (Some(_), None) => return Err(RuntimeError::Input("this policy is visuomotor (policy.image): it needs camera images".into())),
             (None, Some(_)) => return Err(RuntimeError::Input("this policy has no cameras, but images were given".into())),
             (None, None) => {}
+        }
+        if let Some(pc) = &self.points {
+            cond = pc.condition(&cond, b, to, &self.exec)?;
         }
         let mut net = |x: &[f32], t: f32, s: Option<f32>| net(x, t, s, &cond);
         let (h, da) = (self.horizon, self.action_dim);

@@ -19,7 +19,7 @@ use serde::Deserialize;
 
 use crate::error::{Result, RuntimeError};
 use crate::kernels::gemm::Exec;
-use crate::layers::{mish, mish_inplace, Activation, Conv1d, ConvTranspose1d, GroupNorm, Linear, PackOptions};
+use crate::layers::{mish, mish_inplace, Activation, Conv1d, ConvTranspose1d, GroupNorm, Linear, PackOptions, SinusoidalPosEmb};
 use crate::tensor::Seq;
 use crate::weights::Weights;
 
@@ -184,7 +184,7 @@ struct UpLevel {
 #[derive(Debug)]
 pub struct ConditionalUnet1D {
     cfg: UnetConfig,
-    freqs: Vec<f32>,
+    step_emb: SinusoidalPosEmb,
     step_fc1: Linear,
     step_fc2: Linear,
     down: Vec<DownLevel>,
@@ -200,10 +200,7 @@ impl ConditionalUnet1D {
         cfg.validate()?;
         let d = cfg.diffusion_step_embed_dim;
         let cond_dim = cfg.cond_dim();
-        let half = d / 2;
-        let scale = (10000f64).ln() / (half - 1) as f64;
-        // PyTorch: exp(arange(h) · −scale) in f32.
-        let freqs = (0..half).map(|i| (i as f32 * (-scale) as f32).exp()).collect();
+        let step_emb = SinusoidalPosEmb::new(d);
         let step_fc1 = Linear::load(ws, "diffusion_step_encoder.1", d, 4 * d, opt)?;
         let step_fc2 = Linear::load(ws, "diffusion_step_encoder.3", 4 * d, d, opt)?;
 
@@ -233,7 +230,7 @@ impl ConditionalUnet1D {
         // As in the reference, final_conv keeps Conv1dBlock's default of 8 groups.
         let final_block = ConvBlock::load(ws, "final_conv.0", d0, d0, cfg.kernel_size, 8, opt)?;
         let final_proj = Conv1d::load(ws, "final_conv.1", d0, cfg.input_dim, 1, 1, 0, opt)?;
-        Ok(Self { cfg: cfg.clone(), freqs, step_fc1, step_fc2, down, mid, up, final_block, final_proj })
+        Ok(Self { cfg: cfg.clone(), step_emb, step_fc1, step_fc2, down, mid, up, final_block, final_proj })
     }
 
     /// The configuration.
@@ -243,15 +240,7 @@ impl ConditionalUnet1D {
 
     /// MLP(SinEmb(k)) for each of the B timesteps: (B, d) row-major.
     fn encode_steps(&self, steps: &[f32], exec: &Exec) -> Vec<f32> {
-        let (d, h) = (self.cfg.diffusion_step_embed_dim, self.freqs.len());
-        let mut emb = vec![0.0f32; steps.len() * d];
-        for (b, &k) in steps.iter().enumerate() {
-            for (i, f) in self.freqs.iter().enumerate() {
-                let arg = k * f;
-                emb[b * d + i] = arg.sin();
-                emb[b * d + h + i] = arg.cos();
-            }
-        }
+        let emb = self.step_emb.forward(steps);
         let mut hid = self.step_fc1.forward(&emb, steps.len(), exec);
         mish_inplace(&mut hid);
         self.step_fc2.forward(&hid, steps.len(), exec)

@@ -71,6 +71,15 @@ impl Weights {
         Self { tensors, prefix: format!("{}{pre}", self.prefix) }
     }
 
+    /// Adds (or replaces) the tensor `name`: checkpoints built in memory, and tests.
+    ///
+    /// # Panics
+    /// If `data` does not hold the shape's number of values.
+    pub fn insert(&mut self, name: &str, shape: Vec<usize>, data: Vec<f32>) {
+        assert_eq!(shape.iter().product::<usize>(), data.len(), "tensor `{name}`: {} values for shape {shape:?}", data.len());
+        self.tensors.insert(name.to_string(), Tensor { shape, data });
+    }
+
     /// The number of values of all the tensors in the set.
     pub fn len_values(&self) -> usize {
         self.tensors.values().map(|t| t.data.len()).sum()

@@ -2,29 +2,14 @@
 //! (`unet1d_small.{json,safetensors}`: diffusion_policy's ConditionalUnet1D, weights perturbed
 //! away from their init), on every kernel path and backend, and with bf16 / int8 weights to
 //! their looser bounds. The config is read from the fixture's JSON.
-use std::path::PathBuf;
+mod common;
 
-use diffpolicy_runtime::cpu::{CpuFeatures, KernelPath};
+use common::{fixture, kernel_paths, rel};
 use diffpolicy_runtime::layers::PackOptions;
 use diffpolicy_runtime::tensor::Seq;
 use diffpolicy_runtime::unet1d::{ConditionalUnet1D, UnetConfig};
 use diffpolicy_runtime::weights::Weights;
 use diffpolicy_runtime::{Backend, Exec, Precision};
-
-/// `$DIFFPOLICY_FIXTURES`, else `../shared/fixtures` beside the workspace; missing is a failure.
-fn fixture(name: &str) -> PathBuf {
-    let dir = std::env::var_os("DIFFPOLICY_FIXTURES")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"));
-    let p = dir.join(name);
-    assert!(p.exists(), "fixture {} is missing (set DIFFPOLICY_FIXTURES)", p.display());
-    p
-}
-
-fn rel(got: &[f32], want: &[f32]) -> f64 {
-    let scale = want.iter().fold(0.0f64, |a, v| a.max(v.abs() as f64));
-    got.iter().zip(want).fold(0.0f64, |a, (g, w)| a.max((g - w).abs() as f64)) / scale
-}
 
 #[test]
 fn unet_matches_the_reference_fixture_on_every_path_and_precision() {
@@ -37,11 +22,7 @@ fn unet_matches_the_reference_fixture_on_every_path_and_precision() {
     let ((ss, sample), (_, ts), (_, gc), (_, want)) = (io("sample"), io("timestep"), io("global_cond"), io("output"));
     let (b, t, da) = (ss[0], ss[1], ss[2]);
     let x = Seq::from_btc(&sample, b, t, da);
-    println!("{}", CpuFeatures::detect().describe());
-    let mut paths = vec![KernelPath::Portable];
-    if CpuFeatures::detect().best_path() == KernelPath::Avx2Fma {
-        paths.push(KernelPath::Avx2Fma);
-    }
+    let paths = kernel_paths();
     for (precision, tol) in [(Precision::F32, 1e-5), (Precision::Bf16, 3e-2), (Precision::Int8, 3e-2)] {
         for backend in [Backend::Native, Backend::GemmCrate] {
             if backend == Backend::GemmCrate && precision != Precision::F32 {

@@ -99,3 +99,35 @@ pub fn visuomotor_checkpoint(cfg: &RunConfig, obs_dim: usize, path: &std::path::
     ck.save(path).unwrap();
     policy
 }
+
+/// `count` draws of `len` standard-normal values (the runtime's seeded stream): the noise both
+/// engines replay in the parity tests (x_T first, then one z per stochastic step).
+pub fn chunk_draws(count: usize, len: usize, seed: u64) -> Vec<Vec<f32>> {
+    let mut g = diffpolicy::runtime::policy::GaussianNoise::new(seed);
+    (0..count)
+        .map(|_| {
+            let mut v = vec![0.0f32; len];
+            g.fill(&mut v);
+            v
+        })
+        .collect()
+}
+
+/// The tensor policy's chunk (on the engine it has selected, tch unless told) for raw windows
+/// `obs` (B, T_o, D_o) with `draws` replayed: its `action_pred` (B, T, D_a) flattened, and the
+/// draws it left.
+pub fn policy_chunk(policy: &diffpolicy::policy::Policy, obs: &[f32], b: usize, steps: usize, draws: &[Vec<f32>]) -> (Vec<f32>, usize) {
+    let (h, da, to) = (policy.cfg.horizon as i64, policy.action_dim as i64, policy.cfg.n_obs_steps as i64);
+    let mut replay = diffpolicy::diffusion::ReplayNoise::new(draws.iter().map(|v| tch::Tensor::from_slice(v).reshape([b as i64, h, da])).collect());
+    let obs_t = tch::Tensor::from_slice(obs).reshape([b as i64, to, -1]);
+    let want = policy.predict_action(&obs_t, None, steps, &mut replay).expect("tch chunk");
+    (Vec::<f32>::try_from(&want.action_pred.flatten(0, -1).contiguous()).unwrap(), replay.remaining())
+}
+
+/// The native policy's chunk on the same draws: `action_pred` flattened, and the draws it left.
+pub fn native_chunk(native: &diffpolicy::runtime::NativePolicy, obs: &[f32], b: usize, steps: usize, draws: &[Vec<f32>]) -> (Vec<f32>, usize) {
+    let mut it = draws.iter();
+    let got = native.predict_action(obs, b, steps, &mut |z: &mut [f32]| z.copy_from_slice(it.next().expect("enough draws"))).expect("native chunk");
+    assert_eq!(got.action.len(), b * native.n_action_steps * native.action_dim);
+    (got.action_pred, it.len())
+}
