@@ -509,8 +509,9 @@ fn sampler_list(s: &str) -> Result<SamplerList, String> {
 /// `--runtime` and `--precision`: the engine that runs a diffpolicy checkpoint's inference.
 #[derive(clap::Args, Clone, Debug)]
 pub(crate) struct RuntimeArgs {
-    /// tch (libtorch), native (the libtorch-free runtime: diffusion and BC-MSE on the U-Net,
-    /// low-dim observations) or auto (native where it runs the checkpoint and matches tch on a
+    /// tch (libtorch), native (the libtorch-free runtime: diffusion and BC-MSE on the U-Net or
+    /// the transformer, the consistency student; state, cameras or point clouds; our checkpoints
+    /// and diffusion_policy's) or auto (native where it runs the checkpoint and matches tch on a
     /// probe chunk, else tch).
     #[arg(long, default_value = "auto", value_parser = runtime_kind)]
     pub(crate) runtime: diffpolicy::policy::Runtime,

@@ -276,6 +276,41 @@ impl DpLowdimPolicy {
         self.vs.device()
     }
 
+    /// The same network, weights and normalizer as one of our diffusion policies (the U-Net's
+    /// names are the reference's in both), so that it can run on our engines; `None` where ours
+    /// would execute other steps (`oa_step_convention = false`: the first action is step T_o,
+    /// ours T_o − 1).
+    pub fn to_policy(&self) -> Result<Option<crate::policy::Policy>, InteropError> {
+        use crate::policy::config::{NoiseNetKind, PolicyConfig, PolicyKind};
+        let c = &self.config;
+        if !c.oa_step_convention {
+            return Ok(None);
+        }
+        let cfg = PolicyConfig {
+            kind: PolicyKind::Diffusion,
+            horizon: c.horizon as usize,
+            n_obs_steps: c.n_obs_steps as usize,
+            n_action_steps: c.n_action_steps as usize,
+            network: NoiseNetKind::Unet,
+            unet: c.unet.clone(),
+            transformer: None,
+            scheduler: c.scheduler.clone(),
+            lstm_gmm: None,
+            ibc: None,
+            edm: None,
+            consistency: None,
+            image: None,
+            point_cloud: None,
+        };
+        let unsupported = |e: anyhow::Error| InteropError::Unsupported { path: PathBuf::from("config.json"), field: "policy".into(), reason: format!("{e:#}") };
+        let mut policy =
+            crate::policy::Policy::new(&cfg, c.obs_dim as usize, c.action_dim as usize, self.normalizer.clone(), self.device()).map_err(unsupported)?;
+        let weights: BTreeMap<String, Tensor> = self.vs.variables().into_iter().collect();
+        load_into(policy.vs_mut(), &weights, "").map_err(|source| InteropError::Weights { path: PathBuf::from("model.safetensors"), source })?;
+        policy.vs_mut().freeze();
+        Ok(Some(policy))
+    }
+
     /// The unnormalized action chunk, as `predict_action(...)["action"]`.
     ///
     /// # Shapes

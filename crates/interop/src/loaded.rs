@@ -110,16 +110,38 @@ impl LoadedPolicy {
     }
 
     /// [`LoadedPolicy::load`] on the engine `runtime` selects ([`Policy::select_runtime`]): our
-    /// own checkpoints can run on the libtorch-free runtime; the reference formats run on tch
-    /// (`auto` takes tch for them, `native` is refused).
+    /// own checkpoints, and diffusion_policy's (low-dim with `oa_step_convention`, and hybrid
+    /// image), which map onto our policies, can run on the libtorch-free runtime; a LeRobot
+    /// checkpoint runs on tch (`auto` takes tch for it, `native` is refused).
     pub fn load_on(path: &Path, device: Device, num_inference_steps: Option<usize>, runtime: &RuntimeSelection) -> Result<Self, InteropError> {
         let format = CheckpointFormat::detect(path)?;
         let bad = |e: anyhow::Error| InteropError::Format { path: path.to_path_buf(), msg: format!("{e:#}") };
         let mut loaded = Self::load_format(path, format, device, num_inference_steps)?;
-        if let Inner::Diffpolicy(p) = &mut loaded.inner {
-            loaded.engine = p.select_runtime(path, runtime).map_err(bad)?.to_string();
-        } else if runtime.runtime == Runtime::Native {
-            return Err(bad(anyhow::anyhow!("the native runtime runs diffpolicy checkpoints; a {} runs on --runtime tch", format.describe())));
+        let tch_only = |why: String| -> Result<(), InteropError> {
+            match runtime.runtime {
+                Runtime::Native => Err(bad(anyhow::anyhow!("{why}; it runs on --runtime tch"))),
+                _ => Ok(()),
+            }
+        };
+        if runtime.runtime == Runtime::Tch && !matches!(loaded.inner, Inner::Diffpolicy(_)) {
+            return Ok(loaded);
+        }
+        match &mut loaded.inner {
+            Inner::Diffpolicy(p) => loaded.engine = p.select_runtime(path, runtime).map_err(bad)?.to_string(),
+            Inner::DpHybrid(h) => loaded.engine = select_mapped(&mut h.policy, runtime).map_err(bad)?,
+            Inner::DpLowdim(d) => match d.to_policy()? {
+                Some(mut p) => {
+                    let engine = select_mapped(&mut p, runtime).map_err(bad)?;
+                    if p.engine().0 == "native" {
+                        // Ours runs the same network, normalizer and windows (the first action at
+                        // T_o − 1, as `oa_step_convention`), now on the native engine.
+                        loaded.inner = Inner::Diffpolicy(Box::new(p));
+                    }
+                    loaded.engine = engine;
+                }
+                None => tch_only(format!("a {} with oa_step_convention = false (the first action at step T_o) has no native policy", format.describe()))?,
+            },
+            Inner::LeRobot(_) => tch_only(format!("the native runtime does not run a {} (its image normalization and encoder differ from ours)", format.describe()))?,
         }
         Ok(loaded)
     }
@@ -269,6 +291,25 @@ impl LoadedPolicy {
 
 /// How a policy on libtorch is described.
 const TCH_ENGINE: &str = "tch runtime, f32 weights";
+
+/// Selects the engine of a reference checkpoint mapped onto one of our policies: the mapped
+/// policy is written as one of our checkpoints in a temporary folder (removed on return; the
+/// native engine keeps no file open) and the engine loaded from there, with `auto`'s parity probe.
+fn select_mapped(policy: &mut Policy, runtime: &RuntimeSelection) -> anyhow::Result<String> {
+    use crate::policy::checkpoint::{Checkpoint, FORMAT};
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("mapped.safetensors");
+    let mut ck = Checkpoint::default();
+    ck.tensors.extend(policy.vs().variables());
+    ck.tensors.extend(policy.normalizer().to_named_tensors());
+    let mut config = toml::Table::new();
+    config.insert("policy".into(), toml::Value::try_from(&policy.cfg)?);
+    ck.metadata.insert("format".into(), FORMAT.into());
+    ck.metadata.insert("config".into(), toml::to_string(&config)?);
+    ck.metadata.insert("state".into(), serde_json::json!({"obs_dim": policy.obs_dim, "action_dim": policy.action_dim}).to_string());
+    ck.save(&path)?;
+    Ok(policy.select_runtime(&path, runtime)?.to_string())
+}
 
 /// A converted diffusion_policy checkpoint, low-dim or hybrid image (by its cfg's `_target_`).
 fn dp_converted(dir: &Path, format: CheckpointFormat, device: Device, num_inference_steps: Option<usize>) -> Result<LoadedPolicy, InteropError> {

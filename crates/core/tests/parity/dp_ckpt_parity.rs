@@ -24,6 +24,17 @@ fn reproduces_diffusion_policy_actions() {
     assert_eq!(CheckpointFormat::detect(&ckpt).unwrap(), CheckpointFormat::DiffusionPolicyCkpt);
     let (again, _) = predict_tensors(&ckpt, &io, &PredictOptions::default()).unwrap();
     assert_eq!((&again - &got).abs().max().double_value(&[]), 0.0);
+
+    // On the libtorch-free runtime (the policy mapped onto ours): the reference's actions again,
+    // and `auto` takes it after its probe.
+    use diffpolicy::policy::{Runtime, RuntimeSelection};
+    for runtime in [Runtime::Native, Runtime::Auto] {
+        let opts = PredictOptions { runtime: RuntimeSelection { runtime, ..Default::default() }, ..Default::default() };
+        let (native, _) = predict_tensors(&ckpt, &io, &opts).unwrap();
+        check_close(&format!("dp_lowdim_ckpt on {runtime:?}: action vs expected.action"), &native, &io["expected.action"], tol::SAMPLER).unwrap();
+        let loaded = diffpolicy::interop::LoadedPolicy::load_on(&ckpt, Device::Cpu, None, &opts.runtime).unwrap();
+        assert!(loaded.engine().starts_with("native"), "{runtime:?}: {}", loaded.engine());
+    }
 }
 
 /// A hybrid-image policy's encoder keys (robomimic's VisualCore, with its duplicated `nets.*`
@@ -136,6 +147,13 @@ fn reproduces_hybrid(variant: &str) {
     ]);
     let other = policy.predict(&moved, &mut ReplayNoise::new(vec![io["noise"].shallow_clone()])).unwrap().action;
     assert!((&other - expected).abs().max().double_value(&[]) > 1e-2);
+
+    // The same policy on the libtorch-free runtime (mapped onto ours, its image encoder native).
+    let native_only = diffpolicy::policy::RuntimeSelection { runtime: diffpolicy::policy::Runtime::Native, ..Default::default() };
+    let native = LoadedPolicy::load_on(dir.path(), Device::Cpu, None, &native_only).unwrap();
+    assert!(native.engine().starts_with("native"), "{}", native.engine());
+    let got = native.predict(&inputs, &mut ReplayNoise::new(vec![io["noise"].shallow_clone()])).unwrap().action;
+    check_close(&format!("dp_hybrid ({variant}) native: action vs expected.action"), &got, expected, tol::SAMPLER).unwrap();
 }
 
 /// What the hybrid loader cannot reproduce is refused, naming the cfg field or weight.
