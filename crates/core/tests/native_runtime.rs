@@ -103,12 +103,13 @@ fn a_policy_runs_on_the_engine_selected_and_evaluates_the_same_on_both() {
         let r = diffpolicy::jobs::evaluate_checkpoint(&policy, &ckpt, &dir.path().join(runtime.name()), &cfg, true).unwrap();
         let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join(runtime.name()).join("eval.json")).unwrap()).unwrap();
         assert_eq!(json["runtime"], runtime.name(), "eval.json says which engine ran");
+        assert!(json["cpu"].as_str().is_some_and(|c| c.contains("kernel path")), "and on which CPU: {}", json["cpu"]);
         reports.push((r.summary(), json));
     }
     println!("tch: {}\nnative: {}", reports[0].0, reports[1].0);
     let strip = |v: &serde_json::Value| {
         let mut v = v.clone();
-        for k in ["wall_s", "policy_s", "runtime"] {
+        for k in ["wall_s", "policy_s", "runtime", "cpu"] {
             v[k] = serde_json::Value::Null;
         }
         v["plots"] = serde_json::Value::Null;

@@ -138,6 +138,10 @@ pub struct RunInfo {
     pub runtime: String,
     #[serde(default = "f32_name")]
     pub precision: String,
+    /// The CPU model, its instruction sets and the native kernel path this process takes
+    /// (`CpuFeatures::describe`): the machine beside the figures.
+    #[serde(default)]
+    pub cpu: String,
 }
 
 fn tch_name() -> String {
@@ -163,6 +167,7 @@ impl RunInfo {
             policy_s: runner.policy_s,
             runtime: policy.engine().0.into(),
             precision: policy.engine().1.name().into(),
+            cpu: crate::runtime::cpu::CpuFeatures::detect().describe(),
         })
     }
 
