@@ -155,12 +155,16 @@ impl Attention {
     /// `mask_cols` (the stored mask's width, of which the first S columns are used) → (d, B, T).
     fn forward(&self, x: &Seq, memory: Option<&Seq>, mask: Option<(&[f32], usize)>, exec: &Exec) -> Seq {
         let d = self.d;
-        let (q, q0, kv, k0, v0) = match (memory, &self.kv) {
-            (Some(m), Some(kv)) => (self.q_or_qkv.forward_seq(x, exec), 0, kv.forward_seq(m, exec), 0, d),
-            _ => {
-                let qkv = self.q_or_qkv.forward_seq(x, exec);
-                (qkv.clone(), 0, qkv, d, 2 * d)
-            }
+        // Self-attention reads Q, K and V from one projection (channels 0, d, 2d of it).
+        let projected = self.q_or_qkv.forward_seq(x, exec);
+        let cross = match (memory, &self.kv) {
+            (Some(m), Some(kv)) => Some(kv.forward_seq(m, exec)),
+            _ => None,
+        };
+        let (q, q0) = (&projected, 0);
+        let (kv, k0, v0) = match &cross {
+            Some(kv) => (kv, 0, d),
+            None => (&projected, d, 2 * d),
         };
         let (b, t, s) = (x.b, x.t, kv.t);
         let dh = d / self.heads;
