@@ -32,7 +32,7 @@ equals, `"delta"` for the tensors stored in `delta.safetensors` (the normalizer,
 SpatialSoftmax buffers, the mask generator's dummy, and with BatchNorm its parameters and
 statistics, random), or `"delta:KEY"` for a duplicate of a stored one. Two folders:
 `group_norm/` (`obs_encoder_group_norm: true`, as the published configs) and `batch_norm/`. `config.json` is the cfg as
-`python/convert_dp_ckpt.py` writes it. `io.safetensors`: `raw.agent_pos` (B, To, 2), `raw_u8.image`
+`diffpolicy_interop::dp_ckpt::convert_ckpt` writes it. `io.safetensors`: `raw.agent_pos` (B, To, 2), `raw_u8.image`
 (B, To, 3, 96, 96) uint8 (the float input is value / 255), `noise` x_T (B, 16, 2),
 `expected.action` (B, 8, 2) and `expected.encoder_features` (B·To, 66).
 """

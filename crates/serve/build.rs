@@ -12,6 +12,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let file = proto_dir.join("diffpolicy/v1/policy.proto");
     println!("cargo:rerun-if-changed={}", file.display());
     let fds = protox::compile([&file], [&proto_dir])?;
-    tonic_prost_build::configure().btree_map(".").compile_fds(fds)?;
+    // Decode errors of requests are INVALID_ARGUMENT (src/codec.rs), not tonic's INTERNAL.
+    tonic_prost_build::configure().btree_map(".").codec_path("crate::codec::ArgumentCodec").compile_fds(fds)?;
     Ok(())
 }

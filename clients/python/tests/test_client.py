@@ -117,6 +117,19 @@ class ClientTest(unittest.TestCase):
             self.assertIn("observation.state", e.exception.details)
             self.assertEqual(c.act(self.obs()).shape, (2,))
 
+    def test_bytes_that_are_not_protobuf_are_invalid_argument(self):
+        # A raw call with a truncated varint field: the client's fault, not the server's.
+        channel = grpc.insecure_channel(self.addr)
+        reset = channel.unary_unary("/diffpolicy.v1.PolicyService/Reset", request_serializer=None, response_deserializer=None)
+        with self.assertRaises(grpc.RpcError) as e:
+            reset(b"\x0a\xff\xff\xff", timeout=30)
+        self.assertEqual(e.exception.code(), grpc.StatusCode.INVALID_ARGUMENT)
+        self.assertIn("protobuf", e.exception.details())
+        channel.close()
+        with Client(self.addr) as c:
+            c.reset()
+            self.assertEqual(c.act(self.obs()).shape, (2,))
+
 
 class ShutdownTest(unittest.TestCase):
     def test_sigterm_stops_the_server_cleanly(self):

@@ -16,6 +16,9 @@ pub(crate) fn load_for_eval(checkpoint: &Path, ema: bool, sampler: Option<Sampli
 }
 
 pub(crate) fn inspect(path: &Path, list: bool) -> anyhow::Result<()> {
+    if path.extension().is_some_and(|e| e == "ckpt") {
+        return inspect_ckpt(path, list);
+    }
     let ck = Checkpoint::load(path)?;
     let (cfg, state) = saved::read_header(&ck, path)?;
     let model: i64 = ck.tensors.iter().filter(|(k, _)| diffpolicy::policy::checkpoint::is_policy_weight(k)).map(|(_, t)| t.numel() as i64).sum();
@@ -31,6 +34,25 @@ pub(crate) fn inspect(path: &Path, list: bool) -> anyhow::Result<()> {
         }
     }
     println!("\n# resolved config\n{}", cfg.to_toml()?);
+    Ok(())
+}
+
+/// `inspect` of a diffusion_policy `.ckpt`, read by the restricted unpickler (nothing in the file
+/// runs): the policy, the state dict taken, its tensors, the training step.
+fn inspect_ckpt(path: &Path, list: bool) -> anyhow::Result<()> {
+    let ck = diffpolicy_torch_ckpt::TorchCheckpoint::open(path)?;
+    let p = diffpolicy::interop::dp_ckpt::read_payload(ck.root(), &path.display().to_string()).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let get = |ptr: &str| p.cfg.pointer(ptr).map_or("?".to_string(), |v| v.to_string());
+    let numel: usize = p.tensors.iter().map(|(_, t)| t.shape.iter().product::<usize>()).sum();
+    println!("checkpoint  {} (diffusion_policy workspace .ckpt, read without running code)", path.display());
+    println!("policy      {}  (horizon {}, n_obs_steps {}, n_action_steps {})", get("/policy/_target_"), get("/policy/horizon"), get("/policy/n_obs_steps"), get("/policy/n_action_steps"));
+    println!("weights     state_dicts.{}: {} tensors, {numel} values", p.state_dict, p.tensors.len());
+    println!("step        global_step {}, epoch {}", get("/_converted/global_step"), get("/_converted/epoch"));
+    if list {
+        for (k, t) in &p.tensors {
+            println!("  {k:70} {:?} {:?}", t.shape, t.storage.dtype);
+        }
+    }
     Ok(())
 }
 

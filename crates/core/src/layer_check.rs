@@ -5,7 +5,7 @@
 //! | layer | modules | crate |
 //! |---|---|---|
 //! | 0, utilities | `fixtures`, `progress`, `atomic` | `diffpolicy-nn` |
-//! | 1, tensors and networks | `nn`, `diffusion`, `consistency` | `diffpolicy-runtime` (the libtorch-free inference engine, below `nn`, which shares its scheduler maths), then `diffpolicy-onnx` (its networks written as ONNX); `diffpolicy-nn`; `diffpolicy-distributed` (c10d collectives) |
+//! | 1, tensors and networks | `nn`, `diffusion`, `consistency` | `diffpolicy-torch-ckpt` (PyTorch checkpoints read by a restricted unpickler), `diffpolicy-runtime` (the libtorch-free inference engine, below `nn`, which shares its scheduler maths), then `diffpolicy-onnx` (its networks written as ONNX); `diffpolicy-nn`; `diffpolicy-distributed` (c10d collectives) |
 //! | 2, policies | `data`, `policy` | `diffpolicy-policy` |
 //! | 3, reference formats | `interop` (every file of its crate) | `diffpolicy-interop` |
 //! | 4, training and evaluation | `config`, `train`, `tasks`, `eval`, `jobs`, `bench` | `diffpolicy` |
@@ -39,6 +39,7 @@ const LAYERS: &[(&str, u8)] = &[
 
 /// The library crates in layer order (folder, package): each may depend only on those before it.
 const CRATES: &[(&str, &str)] = &[
+    ("torch-ckpt", "diffpolicy-torch-ckpt"),
     ("runtime", "diffpolicy-runtime"),
     ("onnx", "diffpolicy-onnx"),
     ("distributed", "diffpolicy-distributed"),
@@ -49,6 +50,7 @@ const CRATES: &[(&str, &str)] = &[
     ("serve", "diffpolicy-serve"),
     ("cli", "diffpolicy-cli"),
     ("deploy", "diffpolicy-deploy"),
+    ("fuzz", "diffpolicy-fuzz"),
 ];
 
 /// Backward module edges allowed (from → to): none.

@@ -2,10 +2,10 @@
 //! policy (`DiffusionUnetLowdimPolicy` with `obs_as_global_cond`), run with the reference's
 //! numerics on our [`ConditionalUnet1D`].
 //!
-//! A `.ckpt` is a dill pickle (cfg as an OmegaConf tree, `state_dicts`, `pickles`); it is read by
-//! `python/convert_dp_ckpt.py` with the torch of the project's venv (embedded in this crate and
-//! run by [`convert_ckpt`]), which writes `model.safetensors` (the `ema_model` state dict when
-//! `cfg.training.use_ema`, else `model`) and `config.json` (the cfg as plain JSON).
+//! A `.ckpt` is a dill pickle (cfg as an OmegaConf tree, `state_dicts`, `pickles`); it is read
+//! without running any of it by [`convert_ckpt`] (`dp_ckpt.rs`, on a restricted unpickler),
+//! which writes `model.safetensors` (the `ema_model` state dict when `cfg.training.use_ema`,
+//! else `model`) and `config.json` (the cfg as plain JSON).
 //!
 //! Prediction, as `DiffusionUnetLowdimPolicy.predict_action`:
 //! 1. ô = obs[:, :To]·scale_obs + offset_obs (`normalizer.params_dict.obs.*`);
@@ -27,14 +27,12 @@ use crate::data::normalizer::LinearNormalizer;
 use crate::diffusion::{FromDiffusers, NoiseSource, SamplerKind, Scheduler, SchedulerConfig};
 use crate::nn::{load_into, read_safetensors, ConditionalUnet1D, ConditionalUnet1DConfig};
 
-/// The converter, embedded so that an installed binary can run it anywhere.
-pub const CONVERTER_SCRIPT: &str = include_str!("../../../python/convert_dp_ckpt.py");
-
 /// The input key of the low-dim policy.
 pub const OBS_KEY: &str = "obs";
 
-/// The Python interpreter for the converter: `$DIFFPOLICY_PYTHON`, else the project's venv
-/// (`~/.cache/diffpolicy/venv-torch-2.15.0/bin/python`) when it exists, else `python3`.
+/// The Python interpreter of the project's Python tools (the client, the ONNX check):
+/// `$DIFFPOLICY_PYTHON`, else the project's venv (`~/.cache/diffpolicy/venv-torch-2.15.0/bin/python`)
+/// when it exists, else `python3`. Reading a `.ckpt` needs no Python.
 pub fn python_interpreter() -> PathBuf {
     if let Some(p) = std::env::var_os("DIFFPOLICY_PYTHON") {
         return PathBuf::from(p);
@@ -46,39 +44,7 @@ pub fn python_interpreter() -> PathBuf {
     }
 }
 
-/// Converts `ckpt` into `out_dir/{model.safetensors, config.json}` with the embedded converter.
-pub fn convert_ckpt(ckpt: &Path, out_dir: &Path) -> Result<(), InteropError> {
-    let io = |op: &'static str, path: &Path| {
-        let path = path.to_path_buf();
-        move |source| InteropError::Io(crate::atomic::FileError { op, path, source })
-    };
-    std::fs::create_dir_all(out_dir).map_err(io("create", out_dir))?;
-    let script = out_dir.join("convert_dp_ckpt.py");
-    std::fs::write(&script, CONVERTER_SCRIPT).map_err(io("write", &script))?;
-    let python = python_interpreter();
-    let out = std::process::Command::new(&python).arg(&script).arg(ckpt).arg(out_dir).output().map_err(io("run the converter with", &python))?;
-    if !out.status.success() {
-        return Err(InteropError::Format {
-            path: ckpt.to_path_buf(),
-            msg: format!(
-                "the converter ({} python/convert_dp_ckpt.py; set DIFFPOLICY_PYTHON to a Python with torch and safetensors) failed ({}): {}",
-                python.display(),
-                out.status,
-                String::from_utf8_lossy(&out.stderr).trim()
-            ),
-        });
-    }
-    Ok(())
-}
-
-/// Converts `ckpt` into a fresh temporary folder, runs `load` on it, and removes the folder.
-pub fn with_converted<T>(ckpt: &Path, load: impl FnOnce(&Path) -> Result<T, InteropError>) -> Result<T, InteropError> {
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
-    let dir = std::env::temp_dir().join(format!("diffpolicy-dp-ckpt-{}-{nanos}", std::process::id()));
-    let result = convert_ckpt(ckpt, &dir).and_then(|()| load(&dir));
-    let _ = std::fs::remove_dir_all(&dir);
-    result
-}
+pub use super::dp_ckpt::{convert_ckpt, with_converted};
 
 /// What the low-dim policy's cfg fixes.
 #[derive(Debug, Clone)]
@@ -277,15 +243,13 @@ impl DpLowdimPolicy {
     }
 
     /// The same network, weights and normalizer as one of our diffusion policies (the U-Net's
-    /// names are the reference's in both), so that it can run on our engines; `None` where ours
-    /// would execute other steps (`oa_step_convention = false`: the first action is step T_o,
-    /// ours T_o − 1).
-    pub fn to_policy(&self) -> Result<Option<crate::policy::Policy>, InteropError> {
+    /// names are the reference's in both), so that it can run on our engines. Ours executes the
+    /// steps from T_o − 1; with `oa_step_convention = false` the reference executes them from
+    /// T_o ([`DpLowdimConfig::first_action_step`]), which the caller takes from the whole
+    /// predicted sequence.
+    pub fn to_policy(&self) -> Result<crate::policy::Policy, InteropError> {
         use crate::policy::config::{NoiseNetKind, PolicyConfig, PolicyKind};
         let c = &self.config;
-        if !c.oa_step_convention {
-            return Ok(None);
-        }
         let cfg = PolicyConfig {
             kind: PolicyKind::Diffusion,
             horizon: c.horizon as usize,
@@ -308,7 +272,7 @@ impl DpLowdimPolicy {
         let weights: BTreeMap<String, Tensor> = self.vs.variables().into_iter().collect();
         load_into(policy.vs_mut(), &weights, "").map_err(|source| InteropError::Weights { path: PathBuf::from("model.safetensors"), source })?;
         policy.vs_mut().freeze();
-        Ok(Some(policy))
+        Ok(policy)
     }
 
     /// The unnormalized action chunk, as `predict_action(...)["action"]`.

@@ -8,8 +8,8 @@
 //!   model.safetensors, the normalizer processors; also the older layout with the statistics
 //!   inside model.safetensors) on our [`ConditionalUnet1D`](crate::nn::ConditionalUnet1D) and
 //!   [`RgbEncoder`](crate::nn::RgbEncoder);
-//! - [`diffusion_policy`]: diffusion_policy's workspace `.ckpt` (low-dim U-Net policy), read
-//!   through a small converter that uses the venv's torch;
+//! - [`diffusion_policy`]: diffusion_policy's workspace `.ckpt` (low-dim U-Net policy), read by
+//!   [`dp_ckpt`] on a restricted unpickler that runs no code (`diffpolicy-torch-ckpt`);
 //! - [`dp_hybrid`]: its hybrid image policy (robomimic's image encoder), on our visuomotor
 //!   policy;
 //! - [`predict`]: `diffpolicy predict`, one offline action chunk per recorded observation window,
@@ -19,6 +19,7 @@ use std::path::PathBuf;
 pub use diffpolicy_policy::{atomic, consistency, data, diffusion, fixtures, nn, policy, progress, tch, torch_rng_lock};
 
 pub mod diffusion_policy;
+pub mod dp_ckpt;
 pub mod dp_hybrid;
 pub mod json_fields;
 pub mod lerobot;

@@ -110,38 +110,31 @@ impl LoadedPolicy {
     }
 
     /// [`LoadedPolicy::load`] on the engine `runtime` selects ([`Policy::select_runtime`]): our
-    /// own checkpoints, and diffusion_policy's (low-dim with `oa_step_convention`, and hybrid
-    /// image), which map onto our policies, can run on the libtorch-free runtime; a LeRobot
-    /// checkpoint runs on tch (`auto` takes tch for it, `native` is refused).
+    /// own checkpoints, diffusion_policy's (low-dim and hybrid image), which map onto our
+    /// policies, and LeRobot's (written as one of ours, `lerobot/native.rs`) can all run on the
+    /// libtorch-free runtime.
     pub fn load_on(path: &Path, device: Device, num_inference_steps: Option<usize>, runtime: &RuntimeSelection) -> Result<Self, InteropError> {
         let format = CheckpointFormat::detect(path)?;
         let bad = |e: anyhow::Error| InteropError::Format { path: path.to_path_buf(), msg: format!("{e:#}") };
         let mut loaded = Self::load_format(path, format, device, num_inference_steps)?;
-        let tch_only = |why: String| -> Result<(), InteropError> {
-            match runtime.runtime {
-                Runtime::Native => Err(bad(anyhow::anyhow!("{why}; it runs on --runtime tch"))),
-                _ => Ok(()),
-            }
-        };
         if runtime.runtime == Runtime::Tch && !matches!(loaded.inner, Inner::Diffpolicy(_)) {
             return Ok(loaded);
         }
         match &mut loaded.inner {
             Inner::Diffpolicy(p) => loaded.engine = p.select_runtime(path, runtime).map_err(bad)?.to_string(),
             Inner::DpHybrid(h) => loaded.engine = select_mapped(&mut h.policy, runtime).map_err(bad)?,
-            Inner::DpLowdim(d) => match d.to_policy()? {
-                Some(mut p) => {
-                    let engine = select_mapped(&mut p, runtime).map_err(bad)?;
-                    if p.engine().0 == "native" {
-                        // Ours runs the same network, normalizer and windows (the first action at
-                        // T_o − 1, as `oa_step_convention`), now on the native engine.
-                        loaded.inner = Inner::Diffpolicy(Box::new(p));
-                    }
-                    loaded.engine = engine;
+            Inner::DpLowdim(d) => {
+                let mut p = d.to_policy()?;
+                let engine = select_mapped(&mut p, runtime).map_err(bad)?;
+                if p.engine().0 == "native" {
+                    // Ours runs the same network, normalizer and observation window, now on the
+                    // native engine; the executed steps are taken from the predicted sequence at
+                    // the spec's first action step (`oa_step_convention`).
+                    loaded.inner = Inner::Diffpolicy(Box::new(p));
                 }
-                None => tch_only(format!("a {} with oa_step_convention = false (the first action at step T_o) has no native policy", format.describe()))?,
-            },
-            Inner::LeRobot(_) => tch_only(format!("the native runtime does not run a {} (its image normalization and encoder differ from ours)", format.describe()))?,
+                loaded.engine = engine;
+            }
+            Inner::LeRobot(p) => loaded.engine = p.select_runtime(runtime).map_err(bad)?.to_string(),
         }
         Ok(loaded)
     }
@@ -258,6 +251,9 @@ impl LoadedPolicy {
                 });
             }
         }
+        for f in &self.spec.features {
+            check_input(f, &inputs[&f.key])?;
+        }
         let steps = Some(self.spec.num_inference_steps);
         let obs = || inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input { key: OBS_KEY.into(), msg: "missing from the input".into() });
         let seq = match &self.inner {
@@ -280,12 +276,55 @@ impl LoadedPolicy {
             .iter()
             .filter(|f| f.dtype == FeatureDtype::Image)
             .filter_map(|f| inputs.get(&f.key))
-            .map(|t| t.f_to_kind(Kind::Float).and_then(|t| t.f_to_device(p.device())))
+            .map(|t| float_images(t).and_then(|t| t.f_to_device(p.device())))
             .collect::<Result<_, _>>()?;
         let images = if cams.is_empty() { None } else { Some(Tensor::f_stack(&cams, 2)?) };
         let chunk = tch::no_grad(|| p.predict_action(&o, images.as_ref(), self.spec.num_inference_steps, noise))
             .map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
-        Ok(Prediction { action: chunk.action, action_pred: chunk.action_pred })
+        // Ours executes from T_o − 1; a mapped reference policy may start at T_o.
+        let action = if self.spec.first_action_step + 1 == self.spec.n_obs_steps {
+            chunk.action
+        } else {
+            chunk.action_pred.f_narrow(1, self.spec.first_action_step as i64, self.spec.n_action_steps as i64)?
+        };
+        Ok(Prediction { action, action_pred: chunk.action_pred })
+    }
+}
+
+/// Checks one input window before any engine sees it, as the server checks its requests: the
+/// shape (B ≥ 1, steps, the feature's shape), a float tensor (uint8 for images), finite values,
+/// and float images within [0, 1].
+fn check_input(f: &FeatureSpec, t: &Tensor) -> Result<(), InteropError> {
+    let bad = |msg: String| Err(InteropError::Input { key: f.key.clone(), msg });
+    let size = t.size();
+    if size.len() != 2 + f.shape.len() || size[2..] != f.shape[..] {
+        return bad(format!("expected (B, steps, {}), got {size:?}", dims(&f.shape)));
+    }
+    if size[0] == 0 {
+        return bad("a batch of 0 windows".into());
+    }
+    match (t.kind(), f.dtype) {
+        (Kind::Uint8, FeatureDtype::Image) => return Ok(()),
+        (k, _) if !t.is_floating_point() => return bad(format!("expected a float tensor{}, got {k:?}", if f.dtype == FeatureDtype::Image { " (or uint8)" } else { "" })),
+        _ => {}
+    }
+    if !bool::try_from(t.f_isfinite()?.f_all()?)? {
+        return bad("holds NaN or an infinity (values must be finite)".into());
+    }
+    if f.dtype == FeatureDtype::Image {
+        let (lo, hi) = (t.f_min()?.f_double_value(&[])?, t.f_max()?.f_double_value(&[])?);
+        if lo < 0.0 || hi > 1.0 {
+            return bad(format!("float images must lie in [0, 1], these span [{lo}, {hi}] (pass uint8 for 0-255 pixels)"));
+        }
+    }
+    Ok(())
+}
+
+/// Images as float in [0, 1]: uint8 pixels divided by 255.
+fn float_images(t: &Tensor) -> Result<Tensor, tch::TchError> {
+    match t.kind() {
+        Kind::Uint8 => t.f_to_kind(Kind::Float)?.f_div_scalar(255.0),
+        _ => t.f_to_kind(Kind::Float),
     }
 }
 
@@ -302,8 +341,12 @@ fn select_mapped(policy: &mut Policy, runtime: &RuntimeSelection) -> anyhow::Res
     let mut ck = Checkpoint::default();
     ck.tensors.extend(policy.vs().variables());
     ck.tensors.extend(policy.normalizer().to_named_tensors());
+    let mut cfg = policy.cfg.clone();
+    if let Some(img) = cfg.image.as_mut() {
+        img.encoder = img.encoder.with_explicit_crop();
+    }
     let mut config = toml::Table::new();
-    config.insert("policy".into(), toml::Value::try_from(&policy.cfg)?);
+    config.insert("policy".into(), toml::Value::try_from(&cfg)?);
     ck.metadata.insert("format".into(), FORMAT.into());
     ck.metadata.insert("config".into(), toml::to_string(&config)?);
     ck.metadata.insert("state".into(), serde_json::json!({"obs_dim": policy.obs_dim, "action_dim": policy.action_dim}).to_string());

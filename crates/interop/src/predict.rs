@@ -75,7 +75,7 @@ pub enum CheckpointFormat {
     LeRobot,
     /// A diffusion_policy workspace `.ckpt` (converted on the fly).
     DiffusionPolicyCkpt,
-    /// A folder written by `python/convert_dp_ckpt.py`.
+    /// A converted folder (`model.safetensors` + `config.json`, as `dp_ckpt::convert_ckpt` writes).
     DiffusionPolicyConverted,
     /// One of our own training checkpoints (`checkpoints/latest.safetensors`), any policy kind.
     Diffpolicy,
@@ -128,6 +128,11 @@ pub fn predict_tensors(
     let policy = LoadedPolicy::load_on(checkpoint, opts.device, opts.num_inference_steps, &opts.runtime)?;
     let obs: BTreeMap<String, Tensor> =
         inputs.iter().filter(|(k, _)| k.as_str() != NOISE_KEY).map(|(k, t)| (k.clone(), t.shallow_clone())).collect();
+    if let Some(n) = inputs.get(NOISE_KEY) {
+        if !n.is_floating_point() || !bool::try_from(n.f_isfinite()?.f_all()?)? {
+            return Err(InteropError::Input { key: NOISE_KEY.into(), msg: "must be a float tensor of finite values".into() });
+        }
+    }
     let _rng = crate::torch_rng_lock();
     tch::manual_seed(opts.seed as i64);
     let mut source = FirstDraw { first: inputs.get(NOISE_KEY).map(Tensor::shallow_clone), rest: &mut TorchNoise };
@@ -144,9 +149,9 @@ pub fn predict_file(checkpoint: &Path, input: &Path, output: &Path, opts: &Predi
 }
 
 /// The given initial noise x_T for the first draw (when there is one), then `rest`.
-struct FirstDraw<'a> {
-    first: Option<Tensor>,
-    rest: &'a mut TorchNoise,
+pub(crate) struct FirstDraw<'a> {
+    pub(crate) first: Option<Tensor>,
+    pub(crate) rest: &'a mut dyn crate::diffusion::NoiseSource,
 }
 
 impl crate::diffusion::NoiseSource for FirstDraw<'_> {

@@ -57,7 +57,12 @@ pub fn parse_offsets(text: &str, fps: f64, tolerance_s: f64) -> std::result::Res
         if let Some((a, b)) = item.split_once("..") {
             let (a, b) = (a.trim().parse::<i64>(), b.trim().parse::<i64>());
             match (a, b) {
-                (Ok(a), Ok(b)) if a < b => out.extend(a..b),
+                (Ok(a), Ok(b)) if a < b => {
+                    if (b as i128 - a as i128) + out.len() as i128 > MAX_OFFSETS as i128 {
+                        return Err(format!("`{item}`: more than {MAX_OFFSETS} offsets in one window"));
+                    }
+                    out.extend(a..b)
+                }
                 _ => return Err(format!("`{item}`: expected a range of frames a..b with a < b")),
             }
         } else if let Some(sec) = item.strip_suffix('s') {
@@ -71,8 +76,15 @@ pub fn parse_offsets(text: &str, fps: f64, tolerance_s: f64) -> std::result::Res
     if out.is_empty() {
         return Err("no offsets given".into());
     }
+    if out.len() > MAX_OFFSETS {
+        return Err(format!("{} offsets: at most {MAX_OFFSETS} in one window", out.len()));
+    }
     Ok(out)
 }
+
+/// The most offsets one window may hold: far beyond any policy's window (16–32 frames), and a
+/// bound on what one item costs to load (`0..99999999` would ask for 10⁸ frames per item).
+pub const MAX_OFFSETS: usize = 4096;
 
 #[cfg(test)]
 mod tests {
@@ -98,6 +110,9 @@ mod tests {
         assert_eq!(parse_offsets("0..4", 10.0, 1e-4).unwrap(), [0, 1, 2, 3]);
         assert_eq!(parse_offsets("-0.1s,0s", 10.0, 1e-4).unwrap(), [-1, 0]);
         assert!(parse_offsets("4..1", 10.0, 1e-4).is_err());
+        let e = parse_offsets("0..99999999", 10.0, 1e-4).unwrap_err();
+        assert!(e.contains("more than 4096"), "{e}");
+        assert_eq!(parse_offsets("0..4096", 10.0, 1e-4).unwrap().len(), 4096);
         assert!(parse_offsets("x", 10.0, 1e-4).is_err());
         assert!(parse_offsets("0.05s", 10.0, 1e-4).is_err());
     }

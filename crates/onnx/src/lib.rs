@@ -79,6 +79,9 @@ pub fn model_proto(ck: &mut Checkpoint) -> Result<proto::ModelProto> {
     if ck.point_cloud.is_some() {
         return refuse("policy.point_cloud (DP3's encoder)");
     }
+    if let Some(cam) = ck.image.iter().flat_map(|i| i.cameras.iter()).find(|c| ck.tensors.contains(&format!("normalizer.params_dict.{c}.scale"))) {
+        return refuse(&format!("camera `{cam}`'s own per-channel normalizer (the graph maps images by 2x - 1)"));
+    }
     let mut g = graph::Graph::default();
     let image = ck.image.clone();
     let condition = match &image {

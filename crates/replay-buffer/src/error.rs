@@ -73,6 +73,17 @@ pub enum ReplayBufferError {
         /// What is out of range.
         message: String,
     },
+    /// A chunk file the requested rows need is not in the store (zarr would read it as the fill
+    /// value: the data would be silently incomplete).
+    #[error("{path}: `{key}`: chunk `{key}/{chunk}` is missing from the store (zarr would read it as zeros; the store is incomplete)")]
+    MissingChunk {
+        /// The store.
+        path: PathBuf,
+        /// The array key.
+        key: String,
+        /// The chunk's key in the array folder (`0.0`).
+        chunk: String,
+    },
     /// The zarrs library reported an error.
     #[error("{path}: `{key}`: zarr: {message}")]
     Zarr {

@@ -25,6 +25,8 @@ pub struct ArrayInfo {
     pub dtype: Dtype,
     /// The compressor document (`null` for none), as stored.
     pub compressor: Value,
+    /// `dimension_separator`: `.` (zarr v2's default, `0.0`) or `/` (`0/0`).
+    pub separator: char,
 }
 
 impl ArrayInfo {
@@ -36,6 +38,23 @@ impl ArrayInfo {
     /// Number of rows (the first dimension; 1 for a 0-D array).
     pub fn rows(&self) -> usize {
         self.shape.first().copied().unwrap_or(1) as usize
+    }
+
+    /// The chunk keys (`3.0`, relative to the array's folder) that hold rows `rows`, all the
+    /// other dimensions whole.
+    pub fn chunk_keys(&self, rows: std::ops::Range<u64>) -> Vec<String> {
+        if rows.is_empty() || self.chunks.contains(&0) {
+            return Vec::new();
+        }
+        // Per dimension, the chunk indices covered.
+        let mut ranges: Vec<std::ops::Range<u64>> = vec![rows.start / self.chunks[0]..(rows.end - 1) / self.chunks[0] + 1];
+        ranges.extend(self.shape.iter().zip(&self.chunks).skip(1).map(|(&d, &c)| 0..d.div_ceil(c).max(1)));
+        let sep = self.separator;
+        let mut keys: Vec<String> = ranges[0].clone().map(|j| j.to_string()).collect();
+        for r in &ranges[1..] {
+            keys = keys.iter().flat_map(|k| r.clone().map(move |j| format!("{k}{sep}{j}"))).collect();
+        }
+        keys
     }
 }
 
@@ -144,12 +163,18 @@ pub(crate) fn read_zarray(store: &Path, key: &str) -> Result<ArrayInfo> {
             return Err(bad(format!("filters are not supported: {f}")));
         }
     }
+    let separator = match v.get("dimension_separator").and_then(Value::as_str) {
+        None | Some(".") => '.',
+        Some("/") => '/',
+        Some(other) => return Err(bad(format!("dimension_separator {other:?} is neither \".\" nor \"/\""))),
+    };
     Ok(ArrayInfo {
         key: key.to_string(),
         shape,
         chunks,
         dtype,
         compressor: v.get("compressor").cloned().unwrap_or(Value::Null),
+        separator,
     })
 }
 

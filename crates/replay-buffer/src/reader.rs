@@ -60,6 +60,14 @@ pub(crate) fn read_array<T: BufferElement>(
     if rows.is_empty() {
         return Ok(Vec::new());
     }
+    // zarr reads a chunk file that is not there as the fill value: a deleted or lost chunk
+    // would become zeros (a normalizer fitted on min = max = 0) without a word. Every chunk the
+    // rows need must be on disk (our writer and diffusion_policy's write them all).
+    for chunk in info.chunk_keys(rows.clone()) {
+        if !path.join(&info.key).join(&chunk).is_file() {
+            return Err(ReplayBufferError::MissingChunk { path: path.to_path_buf(), key: info.key.clone(), chunk });
+        }
+    }
     let array = Array::open(store.clone(), &format!("/{}", info.key))
         .map_err(|e| zarr_err(path, &info.key, e))?;
     let ranges: Vec<Range<u64>> = std::iter::once(rows)

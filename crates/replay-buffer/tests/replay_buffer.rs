@@ -377,3 +377,33 @@ fn error_inconsistent_episodes() {
     let rb = ReplayBuffer::open(path).unwrap();
     assert_eq!(rb.episode_ends(), &[3, 6]);
 }
+
+/// A chunk file deleted from a copy of the shared store is an error naming it, not zeros (zarr
+/// reads a missing chunk as the fill value); the arrays whose chunks are all there still read.
+#[test]
+fn error_missing_chunk_is_not_read_as_zeros() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("copy.zarr");
+    let src = Path::new(&shared()).to_path_buf();
+    let mut stack = vec![src.clone()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let e = e.unwrap().path();
+            let to = p.join(e.strip_prefix(&src).unwrap());
+            if e.is_dir() {
+                std::fs::create_dir_all(&to).unwrap();
+                stack.push(e);
+            } else {
+                std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+                std::fs::copy(&e, &to).unwrap();
+            }
+        }
+    }
+    std::fs::remove_file(p.join("data/action/0.0")).unwrap();
+    let rb = ReplayBuffer::open(&p).unwrap();
+    let e = rb.read::<f32>("action").unwrap_err();
+    assert!(matches!(&e, ReplayBufferError::MissingChunk { key, chunk, .. } if key == "data/action" && chunk == "0.0"), "{e}");
+    assert!(e.to_string().contains("copy.zarr") && e.to_string().contains("data/action/0.0"), "{e}");
+    assert!(rb.read_rows::<f32>("action", 0..3).is_err(), "a row range inside the missing chunk");
+    assert_eq!(rb.read::<f32>("state").unwrap().len(), rb.n_steps() * 5);
+}

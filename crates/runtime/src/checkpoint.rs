@@ -119,9 +119,14 @@ impl Checkpoint {
     /// Reads and validates a checkpoint written by training; `prefer_ema` takes the EMA weights
     /// when the run kept them.
     pub fn read(path: &Path, prefer_ema: bool) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|source| RuntimeError::Io { path: path.display().to_string(), source })?;
+        Self::from_bytes(&bytes, path, prefer_ema)
+    }
+
+    /// [`Self::read`] on the file's bytes (`path` names it in errors).
+    pub fn from_bytes(bytes: &[u8], path: &Path, prefer_ema: bool) -> Result<Self> {
         let p = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|source| RuntimeError::Io { path: p.clone(), source })?;
-        let (tensors, meta) = Weights::from_safetensors_where(&bytes, path, |name| !name.starts_with("optim."))?;
+        let (tensors, meta) = Weights::from_safetensors_where(bytes, path, |name| !name.starts_with("optim."))?;
         let fmt = |message: String| RuntimeError::Format { path: p.clone(), message };
         let get = |key: &str| meta.get(key).ok_or_else(|| fmt(format!("missing metadata key `{key}`")));
         if get("format")? != FORMAT {

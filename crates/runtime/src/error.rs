@@ -11,6 +11,8 @@ pub enum RuntimeError {
     MissingTensor(String),
     #[error("weights: tensor `{name}` has shape {got:?}, expected {expected:?}")]
     Shape { name: String, expected: Vec<usize>, got: Vec<usize> },
+    #[error("weights: tensor `{name}` holds {value}: the checkpoint is damaged or diverged in training")]
+    NonFinite { name: String, value: f32 },
     #[error("the native runtime cannot run this checkpoint: {0}")]
     Unsupported(String),
     #[error("invalid config value for `{key}`: {message}")]

@@ -1,7 +1,8 @@
 //! diffusion_policy's `LinearNormalizer` at inference: per field and dimension d,
 //! normalize(x) = x·scale_d + offset_d and unnormalize(y) = (y − offset_d) / scale_d, read from a
 //! checkpoint's `normalizer.params_dict.<field>.{scale, offset}` (1-D f32 of the field's width;
-//! the fitted statistics beside them are not needed to run).
+//! the fitted statistics beside them are not needed to run). A camera's field, when present, is
+//! per channel ((C,), [`FieldNormalizer::load_channels`]).
 use crate::error::{Result, RuntimeError};
 use crate::weights::Weights;
 
@@ -28,6 +29,20 @@ impl FieldNormalizer {
             return Err(RuntimeError::Config { key: format!("normalizer.params_dict.{name}.scale"), message: format!("dimension {d} has scale {}", scale[d]) });
         }
         Ok(Self { scale, offset })
+    }
+
+    /// A camera's per-channel map `normalizer.params_dict.<camera>.{scale, offset}`, each (C,),
+    /// or None when the checkpoint has neither (the policy's fixed image range, 2x − 1).
+    ///
+    /// # Errors
+    /// Only one of the two, another shape, or a zero or non-finite scale.
+    pub fn load_channels(ws: &Weights, camera: &str, channels: usize) -> Result<Option<Self>> {
+        let key = |k: &str| format!("normalizer.params_dict.{camera}.{k}");
+        match (ws.contains(&key("scale")), ws.contains(&key("offset"))) {
+            (false, false) => Ok(None),
+            (true, true) => Self::load(ws, camera, channels).map(Some),
+            (has_scale, _) => Err(RuntimeError::MissingTensor(key(if has_scale { "offset" } else { "scale" }))),
+        }
     }
 
     /// x·scale + offset over the last dimension, in place.

@@ -133,7 +133,11 @@ impl NativePolicy {
         };
         let pack = PackOptions { precision: opts.precision, keep_plain: opts.backend == Backend::GemmCrate };
         let image = match &image {
-            Some(cfg) => Some(ImageEncoder::load(&mut obs_encoder, cfg, pack)?),
+            Some(cfg) => {
+                let mut enc = ImageEncoder::load(&mut obs_encoder, cfg, pack)?;
+                enc.load_normalizers(&tensors)?;
+                Some(enc)
+            }
             None => None,
         };
         let points = match &point_cloud {

@@ -9,8 +9,11 @@
 //!   Σ_p a_k[p]·pos_grid[p] with the stored `pool.pos_grid` (H'·W', 2) → [x₀, y₀, x₁, y₁, …];
 //! - `out`: Linear(2K, 2K), then ReLU.
 //!
-//! For images x ∈ [0, 1] of shape (B, T_o, N, C, H, W), the encoder sees 2x − 1 (the policy's
-//! image normalizer), all B·T_o·N frames in one call (or camera i's frames through encoder i with
+//! For images x ∈ [0, 1] of shape (B, T_o, N, C, H, W), the encoder sees 2x − 1 (our policies'
+//! fixed image range normalizer), or x·scale_c + offset_c per channel c where the checkpoint
+//! holds a camera field `normalizer.params_dict.<camera>.{scale, offset}` of shape (C,) (LeRobot's
+//! MEAN_STD (x − mean)/(std + eps) and MIN_MAX image modes are both of that form), all B·T_o·N
+//! frames in one call (or camera i's frames through encoder i with
 //! `separate_encoder_per_camera`), and each step's condition is `[state ‖ features]`, or
 //! `[features ‖ state]` with `images_first`, flattened over the steps.
 use serde::Deserialize;
@@ -19,6 +22,7 @@ use crate::conv2d::{Conv2d, Maps};
 use crate::error::{Result, RuntimeError};
 use crate::kernels::gemm::Exec;
 use crate::layers::{Linear, PackOptions};
+use crate::normalizer::FieldNormalizer;
 use crate::resnet::{ResNet18, ResNetNorm};
 use crate::weights::Weights;
 
@@ -172,6 +176,8 @@ fn centre_offset(size: usize, crop: usize) -> usize {
 pub struct ImageEncoder {
     cfg: ImageConfig,
     encoders: Vec<RgbEncoder>,
+    /// Each camera's per-channel normalizer, or None for 2x − 1.
+    norms: Vec<Option<FieldNormalizer>>,
 }
 
 impl ImageEncoder {
@@ -185,7 +191,20 @@ impl ImageEncoder {
         } else {
             vec![RgbEncoder::load(ws, root, &cfg.encoder, opt)?]
         };
-        Ok(Self { cfg: cfg.clone(), encoders })
+        Ok(Self { cfg: cfg.clone(), encoders, norms: vec![None; cfg.cameras.len()] })
+    }
+
+    /// Reads the cameras' per-channel normalizers where the checkpoint's `tensors` hold them
+    /// ([`FieldNormalizer::load_channels`]); the others keep 2x − 1.
+    pub fn load_normalizers(&mut self, tensors: &Weights) -> Result<()> {
+        let c = self.cfg.encoder.image_shape[0];
+        self.norms = self.cfg.cameras.iter().map(|cam| FieldNormalizer::load_channels(tensors, cam, c)).collect::<Result<_>>()?;
+        Ok(())
+    }
+
+    /// Whether some camera has its own normalizer (not 2x − 1).
+    pub fn has_camera_normalizers(&self) -> bool {
+        self.norms.iter().any(Option::is_some)
     }
 
     pub fn config(&self) -> &ImageConfig {
@@ -198,20 +217,23 @@ impl ImageEncoder {
         b * t * self.cfg.cameras.len() * c * h * w
     }
 
-    /// Crops the centre, maps [0, 1] to [−1, 1] and lays out frames `frames` (indices into the
-    /// (B·T·N) frames) as (C, n, h, w).
+    /// Crops the centre, normalizes (2x − 1, or the camera's per-channel map) and lays out frames
+    /// `frames` (indices into the (B·T·N) frames) as (C, n, h, w).
     fn prepare(&self, images: &[f32], frames: &[usize]) -> Maps {
         let [c, h, w] = self.cfg.encoder.image_shape;
         let (ch, cw) = self.cfg.encoder.crop_shape.map_or((h, w), |[a, b]| (a, b));
         let (top, left) = (centre_offset(h, ch), centre_offset(w, cw));
+        let n = self.cfg.cameras.len();
         let mut m = Maps { h: ch, w: cw, seq: crate::tensor::Seq::zeros(c, frames.len(), ch * cw) };
         for (ni, &f) in frames.iter().enumerate() {
+            let norm = self.norms.get(f % n).and_then(Option::as_ref);
             for ci in 0..c {
+                let (scale, offset) = norm.map_or((2.0, -1.0), |nm| (nm.scale[ci], nm.offset[ci]));
                 let src = &images[(f * c + ci) * h * w..][..h * w];
                 let dst = &mut m.seq.data[(ci * frames.len() + ni) * ch * cw..][..ch * cw];
                 for i in 0..ch {
                     let row = &src[(top + i) * w + left..][..cw];
-                    dst[i * cw..(i + 1) * cw].iter_mut().zip(row).for_each(|(d, s)| *d = 2.0 * s - 1.0);
+                    dst[i * cw..(i + 1) * cw].iter_mut().zip(row).for_each(|(d, s)| *d = s * scale + offset);
                 }
             }
         }

@@ -1,6 +1,7 @@
 //! Named f32 weights read from a safetensors file, taken one by one by the layers that use them.
 //!
-//! Every tensor a network takes is checked for its shape, and [`Weights::finish`] refuses the
+//! Every tensor a network takes is checked for its shape and its values (no NaN; no infinity
+//! outside an attention mask), and [`Weights::finish`] refuses the
 //! tensors nobody took: a checkpoint with a layer the runtime does not implement is refused with
 //! that layer's name, never run without it.
 use std::collections::BTreeMap;
@@ -97,6 +98,11 @@ impl Weights {
         if t.shape != shape {
             return Err(RuntimeError::Shape { name: full, expected: shape.to_vec(), got: t.shape.clone() });
         }
+        // NaN anywhere, or ±∞ outside an attention mask (−∞ there on purpose), would make every
+        // action NaN without a word.
+        if let Some(v) = t.data.iter().find(|v| v.is_nan() || (v.is_infinite() && !name.ends_with("mask"))) {
+            return Err(RuntimeError::NonFinite { name: full, value: *v });
+        }
         Ok(self.tensors.remove(name).map(|t| t.data).unwrap_or_default())
     }
 
@@ -123,5 +129,23 @@ impl Weights {
             shown.join(", "),
             if left.len() > 5 { ", …" } else { "" }
         )))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nan_and_infinite_weights_are_refused_by_name() {
+        let mut ws = Weights::default();
+        ws.insert("conv.weight", vec![2], vec![1.0, f32::NAN]);
+        ws.insert("conv.bias", vec![1], vec![f32::INFINITY]);
+        ws.insert("mask", vec![2], vec![0.0, f32::NEG_INFINITY]);
+        let e = ws.take("conv.weight", &[2]).unwrap_err().to_string();
+        assert!(e.contains("conv.weight") && e.contains("NaN"), "{e}");
+        assert!(ws.take("conv.bias", &[1]).unwrap_err().to_string().contains("inf"));
+        // An attention mask holds -inf on purpose.
+        assert_eq!(ws.take("mask", &[2]).unwrap()[1], f32::NEG_INFINITY);
     }
 }

@@ -173,7 +173,13 @@ impl Worker {
                 continue;
             }
             let t0 = Instant::now();
-            let result = predict_batch(policy, &batch, self.max_batch);
+            // A panic inside the call (a bug, not bad input: inputs are checked before) fails
+            // this batch's requests only; the model thread goes on serving.
+            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| predict_batch(policy, &batch, self.max_batch)))
+                .unwrap_or_else(|p| {
+                    let msg = p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
+                    Err(anyhow::anyhow!("internal panic: {msg}"))
+                });
             let compute_us = t0.elapsed().as_micros() as u64;
             let n = batch.len();
             match result {

@@ -17,6 +17,7 @@
 //! actions from step `first_action_step` are executed before the next prediction.
 pub mod batcher;
 pub mod bench;
+pub mod codec;
 
 pub mod config;
 pub mod convert;

@@ -93,6 +93,10 @@ impl Server {
     }
 }
 
+/// The longest session name `Reset` accepts, in bytes: names are keys, not payloads (300
+/// names of 3 MiB each once raised the server's memory by 0.9 GB).
+pub const MAX_SESSION_NAME: usize = 256;
+
 #[tonic::async_trait]
 impl PolicyService for Server {
     async fn info(&self, _req: Request<InfoRequest>) -> Result<Response<InfoResponse>, Status> {
@@ -104,18 +108,32 @@ impl PolicyService for Server {
         if id.is_empty() {
             return Err(Status::invalid_argument("session: empty; name the session"));
         }
+        if id.len() > MAX_SESSION_NAME {
+            return Err(Status::invalid_argument(format!("session: a name of {} bytes; at most {MAX_SESSION_NAME}", id.len())));
+        }
         let fresh = self.new_session();
         let mut sessions = self.sessions.lock().map_err(|_| Status::internal("session table poisoned"))?;
         if !sessions.contains_key(&id) && sessions.len() >= self.cfg.max_sessions {
-            // Make room from sessions nobody has used for a while (and nobody holds now).
+            // Make room: first every session idle for --session-idle, else the least recently
+            // used one nobody holds now. A flood of made-up sessions thus pushes out only other
+            // unused sessions, and a new client can always start one (its session may be the
+            // next to go under the same flood: it gets `unknown session` and resets again).
             let idle = self.cfg.session_idle;
             sessions.retain(|_, s| s.try_lock().map_or(true, |s| s.last_used.elapsed() < idle));
             if sessions.len() >= self.cfg.max_sessions {
-                return Err(Status::resource_exhausted(format!(
-                    "session: {} sessions are open (--max-sessions) and none has been idle for {} s",
-                    self.cfg.max_sessions,
-                    idle.as_secs()
-                )));
+                let lru = sessions.iter().filter_map(|(k, s)| s.try_lock().ok().map(|s| (s.last_used, k.clone()))).min();
+                match lru {
+                    Some((_, k)) => {
+                        sessions.remove(&k);
+                        tracing::info!("session \"{k}\" evicted (least recently used) for \"{id}\": --max-sessions {} reached", self.cfg.max_sessions);
+                    }
+                    None => {
+                        return Err(Status::resource_exhausted(format!(
+                            "session: all {} sessions (--max-sessions) are in a call right now",
+                            self.cfg.max_sessions
+                        )))
+                    }
+                }
             }
         }
         sessions.insert(id, Arc::new(tokio::sync::Mutex::new(fresh)));

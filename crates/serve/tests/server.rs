@@ -301,9 +301,17 @@ async fn a_full_queue_is_an_explicit_error_and_sessions_are_bounded() {
     for s in ["a", "b"] {
         c.reset(ResetRequest { session: s.into() }).await.unwrap();
     }
-    let e = c.reset(ResetRequest { session: "c".into() }).await.unwrap_err();
-    assert_eq!(e.code(), Code::ResourceExhausted);
-    assert!(e.message().contains("--max-sessions"), "{}", e.message());
+    // At --max-sessions a new session pushes out the least recently used one ("a"), so a flood
+    // of made-up sessions cannot lock new clients out; the evicted one must reset again.
+    c.reset(ResetRequest { session: "c".into() }).await.unwrap();
+    let good = observation(&io, 0, 0);
+    let e = c.act(ActRequest { session: "a".into(), observation: Some(good.clone()), seed: None }).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound, "{}", e.message());
+    c.act(ActRequest { session: "b".into(), observation: Some(good), seed: None }).await.unwrap();
+    // Names are bounded.
+    let e = c.reset(ResetRequest { session: "x".repeat(257) }).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("at most 256"), "{}", e.message());
     // Resetting an open session is always allowed, and the server still predicts.
     c.reset(ResetRequest { session: "a".into() }).await.unwrap();
     let req = PredictChunkRequest { window: vec![observation(&io, 0, 0), observation(&io, 0, 1)], seed: None, noise: None };

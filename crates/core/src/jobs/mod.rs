@@ -23,9 +23,12 @@ pub fn prepare_and_train(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) -
     }
     let data = crate::tasks::episodes_for(cfg)?;
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    // In a data-parallel run rank 0 writes the run's files.
-    if opts.distributed.as_ref().is_none_or(|e| e.rank == 0) {
-        std::fs::write(run_dir.join("config.toml"), cfg.to_toml()?).with_context(|| format!("cannot write {}", run_dir.display()))?;
+    // In a data-parallel run rank 0 writes the run's files, holding the folder's lock (a second
+    // trainer on the same --out is refused before it touches config.toml).
+    let main = opts.distributed.as_ref().is_none_or(|e| e.rank == 0);
+    let _lock = if main { Some(crate::train::run_lock::RunLock::acquire(run_dir)?) } else { None };
+    if main {
+        crate::atomic::write_atomic(&run_dir.join("config.toml"), cfg.to_toml()?.as_bytes())?;
     }
     train(cfg, &data, run_dir, opts)
 }

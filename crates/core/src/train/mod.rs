@@ -2,6 +2,7 @@
 pub mod data_parallel;
 pub mod metrics;
 pub mod plot;
+pub mod run_lock;
 pub mod saved;
 pub mod trainer;
 

@@ -93,6 +93,8 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     }
     let quiet = opts.quiet || !dp.is_main();
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
+    // One trainer per folder (rank 0 holds it for a data-parallel run).
+    let _lock = if dp.is_main() { Some(super::run_lock::RunLock::acquire(run_dir)?) } else { None };
     let ckpt_path = saved::latest_path(run_dir);
 
     // Data: normalizer over all episodes (as diffusion_policy) or the dataset's own statistics,

@@ -1,5 +1,5 @@
 //! diffusion_policy checkpoint parity: `dp_lowdim_ckpt/checkpoints/latest.ckpt` (converted by
-//! `python/convert_dp_ckpt.py` with the venv's torch) with the raw `obs` and `noise` of
+//! `interop::dp_ckpt`, the restricted unpickler, no Python) with the raw `obs` and `noise` of
 //! `io.safetensors` reproduces the EMA policy's `expected.action` to 1e-5 of the actions' scale
 //! (`fixtures::tol`: relative, so that it holds on every CPU kind).
 use diffpolicy::diffusion::TorchNoise;
@@ -34,6 +34,36 @@ fn reproduces_diffusion_policy_actions() {
         check_close(&format!("dp_lowdim_ckpt on {runtime:?}: action vs expected.action"), &native, &io["expected.action"], tol::SAMPLER).unwrap();
         let loaded = diffpolicy::interop::LoadedPolicy::load_on(&ckpt, Device::Cpu, None, &opts.runtime).unwrap();
         assert!(loaded.engine().starts_with("native"), "{runtime:?}: {}", loaded.engine());
+    }
+}
+
+/// `oa_step_convention = false`: the reference executes the chunk from step T_o, not T_o − 1.
+/// The fixture's cfg flipped, the same predicted sequence gives the chunk one step later, on tch
+/// and on the native runtime (the policy mapped onto ours).
+#[test]
+fn oa_step_convention_false_executes_from_t_o() {
+    use diffpolicy::diffusion::ReplayNoise;
+    use diffpolicy::interop::LoadedPolicy;
+    use diffpolicy::policy::{Runtime, RuntimeSelection};
+    let ckpt = fixture("dp_lowdim_ckpt/checkpoints/latest.ckpt").expect("the diffusion_policy fixture is required");
+    let io = read_safetensors(fixture("dp_lowdim_ckpt/io.safetensors").unwrap()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    diffpolicy::interop::diffusion_policy::convert_ckpt(&ckpt, dir.path()).unwrap();
+    let cfg_path = dir.path().join("config.json");
+    let mut cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
+    assert_eq!(cfg["policy"]["oa_step_convention"], true, "the fixture executes from T_o - 1");
+    cfg["policy"]["oa_step_convention"] = false.into();
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let (to, ta) = (cfg["policy"]["n_obs_steps"].as_i64().unwrap(), cfg["policy"]["n_action_steps"].as_i64().unwrap());
+    let want = io["expected.action_pred"].narrow(1, to, ta);
+    let inputs = std::collections::BTreeMap::from([("obs".to_string(), io["obs"].shallow_clone())]);
+    for runtime in [Runtime::Tch, Runtime::Native] {
+        let loaded = LoadedPolicy::load_on(dir.path(), Device::Cpu, None, &RuntimeSelection { runtime, ..Default::default() }).unwrap();
+        assert!(loaded.engine().starts_with(runtime.name()), "{runtime:?}: {}", loaded.engine());
+        assert_eq!(loaded.spec().first_action_step, to as usize);
+        let got = loaded.predict(&inputs, &mut ReplayNoise::new(vec![io["noise"].shallow_clone()])).unwrap();
+        check_close(&format!("oa_step_convention false on {runtime:?}: action vs action_pred[To:To+Ta]"), &got.action, &want, tol::SAMPLER).unwrap();
+        check_close(&format!("oa_step_convention false on {runtime:?}: action_pred"), &got.action_pred, &io["expected.action_pred"], tol::SAMPLER).unwrap();
     }
 }
 

@@ -10,6 +10,7 @@ use diffpolicy::diffusion::TorchNoise;
 use diffpolicy::fixtures::{check_close, fixture, tol};
 use diffpolicy::interop::{InteropError, LeRobotDiffusion};
 use diffpolicy::nn::{read_safetensors, save_safetensors_atomic};
+use diffpolicy::policy::{Runtime, RuntimeSelection};
 use tch::{Device, Tensor};
 
 use crate::common;
@@ -32,8 +33,17 @@ fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 fn predict(dir: &Path) -> Result<Tensor, InteropError> {
+    predict_on(dir, Runtime::Tch)
+}
+
+/// The fixture's actions for the checkpoint in `dir`, on the engine `runtime` selects (checked
+/// to be the one asked for, `auto` the native one).
+fn predict_on(dir: &Path, runtime: Runtime) -> Result<Tensor, InteropError> {
     let (obs, noise, _) = io();
-    let policy = LeRobotDiffusion::load(dir, Device::Cpu)?;
+    let mut policy = LeRobotDiffusion::load(dir, Device::Cpu)?;
+    let info = policy.select_runtime(&RuntimeSelection { runtime, ..Default::default() }).unwrap();
+    let want = if runtime == Runtime::Tch { "tch" } else { "native" };
+    assert_eq!(policy.engine(), want, "{runtime:?}: {info}");
     policy.predict(&obs, Some(&noise), None, &mut TorchNoise)
 }
 
@@ -49,6 +59,24 @@ fn reproduces_lerobot_actions() {
     let policy = LeRobotDiffusion::load(&model_dir(), Device::Cpu).unwrap();
     let other = policy.predict(&obs, Some(&noise.flip([1])), None, &mut TorchNoise).unwrap();
     assert!(max_abs(&other, expected) > 1e-2, "actions should depend on the noise");
+}
+
+/// On the libtorch-free runtime (the checkpoint written as one of ours, its MEAN_STD image and
+/// MIN_MAX state/action statistics as affine maps): lerobot's actions again, asked for and as
+/// `auto`'s choice after its probe. Not vacuous: the camera's own normalizer is in the written
+/// checkpoint (the runtime's default 2x − 1 would give other actions).
+#[test]
+fn native_runtime_reproduces_lerobot_actions() {
+    let (_, _, io) = io();
+    for runtime in [Runtime::Native, Runtime::Auto] {
+        let got = predict_on(&model_dir(), runtime).unwrap();
+        check_close(&format!("lerobot_diffusion_small on {runtime:?}: actions vs expected.actions"), &got, &io["expected.actions"], tol::SAMPLER).unwrap();
+    }
+    let policy = LeRobotDiffusion::load(&model_dir(), Device::Cpu).unwrap();
+    let ck = policy.native_checkpoint().unwrap();
+    let scale = &ck.tensors["normalizer.params_dict.observation.image.scale"];
+    assert_eq!(scale.size(), [3]);
+    assert!((scale - 2.0).abs().max().double_value(&[]) > 0.1, "MEAN_STD is not the default range map");
 }
 
 #[test]
@@ -111,6 +139,8 @@ fn older_layout_with_buffers_in_model_file() {
     write_weights(tmp.path(), &weights);
     let (_, _, io) = io();
     check_close("older layout: actions vs expected.actions", &predict(tmp.path()).unwrap(), &io["expected.actions"], tol::SAMPLER).unwrap();
+    // Its eps rule (+ 1e-8 when normalizing) on the native runtime too.
+    check_close("older layout, native: actions vs expected.actions", &predict_on(tmp.path(), Runtime::Native).unwrap(), &io["expected.actions"], tol::SAMPLER).unwrap();
 }
 
 #[test]
@@ -144,6 +174,51 @@ fn missing_weight_is_named_in_lerobot_terms() {
     assert!(matches!(err, InteropError::Weights { .. }), "{msg}");
     assert!(msg.contains("missing key: diffusion.unet.down_modules.1.0.conv1.block.0.weight"), "{msg}");
     assert!(msg.contains("missing key: diffusion.rgb_encoder.pool.nets.bias"), "{msg}");
+}
+
+/// A NaN weight is refused at load, naming it (LeRobot's name), on both engines; it would make
+/// every action NaN without a word.
+#[test]
+fn a_nan_weight_is_refused_at_load() {
+    let tmp = copy_dir(&model_dir());
+    let mut weights = read_safetensors(tmp.path().join("model.safetensors")).unwrap();
+    let key = "diffusion.unet.final_conv.1.weight";
+    let w = weights.get_mut(key).unwrap_or_else(|| panic!("{key} is in the fixture"));
+    let _ = w.get(0).get(0).fill_(f64::NAN);
+    write_weights(tmp.path(), &weights);
+    let msg = LeRobotDiffusion::load(tmp.path(), Device::Cpu).unwrap_err();
+    let msg = format!("{msg}: {}", std::error::Error::source(&msg).map(|s| s.to_string()).unwrap_or_default());
+    assert!(msg.contains("final_conv.1.weight") && msg.contains("NaN"), "{msg}");
+}
+
+/// Bad values in the input windows are refused before any engine runs, naming the input: NaN
+/// in the state, a float image outside [0, 1], an empty batch; and NaN in `predict`'s noise.
+#[test]
+fn bad_input_values_are_refused_by_name() {
+    use diffpolicy::interop::{predict_tensors, LoadedPolicy, PredictOptions};
+    let (obs, noise, _) = io();
+    let loaded = LoadedPolicy::load(&model_dir(), Device::Cpu, None).unwrap();
+    let with = |key: &str, t: Tensor| -> BTreeMap<String, Tensor> {
+        let mut m: BTreeMap<String, Tensor> = obs.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect();
+        m.insert(key.into(), t);
+        m
+    };
+    let state = &obs["observation.state"];
+    let nan_state = state.copy();
+    let _ = nan_state.get(0).get(0).get(0).fill_(f64::NAN);
+    let cases = [
+        ("observation.state", with("observation.state", nan_state), "finite"),
+        ("observation.image", with("observation.image", &obs["observation.image"] * 2.0 + 0.5), "[0, 1]"),
+        ("observation.state", with("observation.state", state.narrow(0, 0, 0)), "batch of 0"),
+    ];
+    for (key, inputs, what) in cases {
+        let e = loaded.predict(&inputs, &mut TorchNoise).unwrap_err().to_string();
+        assert!(e.contains(key) && e.contains(what), "{key}: {e}");
+    }
+    let io_nan = with("noise", noise.copy());
+    let _ = io_nan["noise"].get(0).get(0).get(0).fill_(f64::NAN);
+    let e = predict_tensors(&model_dir(), &io_nan, &PredictOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("noise") && e.contains("finite"), "{e}");
 }
 
 #[test]
@@ -230,6 +305,13 @@ fn two_camera_checkpoints_reproduce_lerobot() {
         assert_eq!(policy.config.separate_rgb_encoder_per_camera, variant == "separate");
         let got = policy.predict(&inputs, Some(&io["noise"]), None, &mut TorchNoise).unwrap();
         check_close(&format!("two cameras ({variant}): actions vs lerobot's"), &got, &io["expected.actions"], tol::SAMPLER).unwrap();
+
+        // The native runtime (per-camera normalizers, one encoder or one per camera) through
+        // `predict`'s loader.
+        let native = LoadedPolicy::load_on(dir.path(), Device::Cpu, None, &RuntimeSelection { runtime: Runtime::Native, ..Default::default() }).unwrap();
+        assert!(native.engine().starts_with("native"), "{variant}: {}", native.engine());
+        let got = native.predict(&inputs, &mut diffpolicy::diffusion::ReplayNoise::new(vec![io["noise"].shallow_clone()])).unwrap().action;
+        check_close(&format!("two cameras ({variant}), native: actions vs lerobot's"), &got, &io["expected.actions"], tol::SAMPLER).unwrap();
 
         // Through `predict`'s loader too, and with the cameras swapped the actions move.
         let loaded = LoadedPolicy::load(dir.path(), Device::Cpu, None).unwrap();

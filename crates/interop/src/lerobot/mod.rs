@@ -36,6 +36,7 @@
 mod config;
 mod keys;
 mod model;
+mod native;
 mod normalizer;
 
 pub use config::*;

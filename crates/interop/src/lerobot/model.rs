@@ -9,6 +9,7 @@ use tch::{Device, Kind, Tensor};
 use crate::{sample_chunk, InteropError};
 use crate::diffusion::{NoiseSource, Scheduler};
 use crate::nn::{load_into, read_safetensors, ConditionalUnet1D, RgbEncoder, StateDictError};
+use diffpolicy_runtime::policy::NativePolicy;
 
 use super::*;
 
@@ -24,6 +25,8 @@ pub struct LeRobotDiffusion {
     normalizer: LeRobotNormalizer,
     unnormalizer: LeRobotNormalizer,
     rename_map: BTreeMap<String, String>,
+    /// The libtorch-free engine, once [`Self::select_runtime`] attached it (see `native.rs`).
+    pub(super) native: Option<Box<NativePolicy>>,
 }
 
 /// The statistics buffers of the older layout, taken out of the weights: `(module, key) → tensor`
@@ -138,7 +141,7 @@ impl LeRobotDiffusion {
             )
         };
         let scheduler = Scheduler::new(&config.scheduler)?;
-        Ok(Self { config, vs, unet, rgb_encoders, scheduler, normalizer, unnormalizer, rename_map })
+        Ok(Self { config, vs, unet, rgb_encoders, scheduler, normalizer, unnormalizer, rename_map, native: None })
     }
 
     /// The variables (LeRobot's encoder names, our U-Net names under `diffusion.unet.`).
@@ -162,6 +165,21 @@ impl LeRobotDiffusion {
     /// # Shapes
     /// each `observation.*`: (B, To, *feature shape) → the same, float32 on the policy's device.
     pub fn normalize_inputs(&self, obs: &BTreeMap<String, Tensor>) -> Result<BTreeMap<String, Tensor>, InteropError> {
+        self.checked_inputs(obs)?
+            .into_iter()
+            .map(|(k, x)| {
+                let n = self.normalizer.normalize(&k, &x.f_to_device(self.device())?)?;
+                Ok((k, n))
+            })
+            .collect()
+    }
+
+    /// The raw input windows renamed by the preprocessor's rename map, each checked against its
+    /// feature's shape and made float32 (uint8 images scaled to [0, 1]).
+    ///
+    /// # Shapes
+    /// each `observation.*`: (B, To, *feature shape) → the same, float32.
+    pub(super) fn checked_inputs(&self, obs: &BTreeMap<String, Tensor>) -> Result<BTreeMap<String, Tensor>, InteropError> {
         let renamed: BTreeMap<&str, &Tensor> = obs.iter().map(|(k, t)| (self.rename_map.get(k).map_or(k.as_str(), String::as_str), t)).collect();
         let mut batch = None;
         let mut out = BTreeMap::new();
@@ -180,7 +198,7 @@ impl LeRobotDiffusion {
                 _ if t.is_floating_point() => t.f_to_kind(Kind::Float)?,
                 k => return Err(bad(format!("expected a floating tensor (or uint8 images), got {k:?}"))),
             };
-            out.insert(feat.key.clone(), self.normalizer.normalize(&feat.key, &x.f_to_device(self.device())?)?);
+            out.insert(feat.key.clone(), x);
         }
         Ok(out)
     }
@@ -260,10 +278,14 @@ impl LeRobotDiffusion {
         num_inference_steps: Option<usize>,
         step_noise: &mut dyn NoiseSource,
     ) -> Result<Tensor, InteropError> {
+        let steps = num_inference_steps.unwrap_or(self.config.num_inference_steps());
+        if let Some(native) = &self.native {
+            return self.predict_native(native, obs, noise, steps, step_noise);
+        }
         tch::no_grad(|| {
             let normalized = self.normalize_inputs(obs)?;
             let cond = self.global_cond(&normalized)?;
-            let x0 = self.sample_normalized(&cond, noise, num_inference_steps.unwrap_or(self.config.num_inference_steps()), step_noise)?;
+            let x0 = self.sample_normalized(&cond, noise, steps, step_noise)?;
             self.unnormalizer.unnormalize(ACTION_KEY, &x0)
         })
     }

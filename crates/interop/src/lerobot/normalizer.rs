@@ -117,6 +117,37 @@ impl LeRobotNormalizer {
         })
     }
 
+    /// The normalization of feature `key` as the per-element affine map x̂ = x·scale + offset it
+    /// is, for engines that take that form (the native runtime); None for IDENTITY. MIN_MAX:
+    /// scale = 2/d, offset = −min·scale − 1 (d as [`Self::normalize`] takes it); MEAN_STD:
+    /// scale = 1/(std + eps), offset = −mean·scale. Computed in f64, returned as f32 with the
+    /// statistics' shape. Its inverse differs from [`Self::unnormalize`] by the eps terms only
+    /// (LeRobot unnormalizes without eps where d ≠ 0: a relative 1e-8 of the range).
+    pub fn affine(&self, key: &str) -> Result<Option<(Tensor, Tensor)>, InteropError> {
+        let f = self.get(key)?;
+        let cpu = Device::Cpu;
+        let f64_of = |t: Tensor| t.f_to_kind(Kind::Double);
+        let (scale, offset) = match f.mode {
+            NormMode::Identity => return Ok(None),
+            NormMode::MinMax => {
+                let (min, d) = self.min_max_denominator(f, cpu, true)?;
+                let scale = f64_of(d)?.f_reciprocal()?.f_mul_scalar(2.0)?;
+                let offset = f64_of(min)?.f_mul(&scale)?.f_neg()?.f_sub_scalar(1.0)?;
+                (scale, offset)
+            }
+            NormMode::MeanStd => {
+                let eps = match self.rule {
+                    EpsRule::Processor(e) => e,
+                    EpsRule::Legacy => 1e-8,
+                };
+                let scale = f64_of(Self::stat(f, "std", cpu)?)?.f_add_scalar(eps)?.f_reciprocal()?;
+                let offset = f64_of(Self::stat(f, "mean", cpu)?)?.f_mul(&scale)?.f_neg()?;
+                (scale, offset)
+            }
+        };
+        Ok(Some((scale.f_to_kind(Kind::Float)?, offset.f_to_kind(Kind::Float)?)))
+    }
+
     /// The inverse map, for the policy's outputs.
     ///
     /// # Shapes

@@ -50,6 +50,14 @@ impl Default for RgbEncoderConfig {
 }
 
 impl RgbEncoderConfig {
+    /// The same encoder with "no crop" stated as a crop to the whole image: TOML has no null, so
+    /// a `crop_shape` of None would be left out of a written config and read back as the default
+    /// 84×84. Used wherever a config built in memory (a reference checkpoint's) is written out.
+    pub fn with_explicit_crop(&self) -> Self {
+        let [_, h, w] = self.image_shape;
+        Self { crop_shape: Some(self.crop_shape.unwrap_or([h, w])), ..self.clone() }
+    }
+
     /// The output feature width 2K.
     pub fn feature_dim(&self) -> i64 {
         2 * self.spatial_softmax_num_keypoints

@@ -36,9 +36,33 @@ pub enum StateDictError {
         /// `(key, expected shape, shape in the source)`, sorted by key.
         shape_mismatches: Vec<(String, Vec<i64>, Vec<i64>)>,
     },
+    /// A weight holds NaN, or an infinity outside an attention mask: it would turn every
+    /// action into NaN without a word.
+    #[error("weight `{key}` holds {what}: the checkpoint is damaged or diverged in training")]
+    NonFinite {
+        /// The variable.
+        key: String,
+        /// `NaN` or `an infinity`.
+        what: &'static str,
+    },
     /// An error from libtorch while copying or converting.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
+}
+
+/// Refuses NaN in any floating tensor, and ±∞ outside the buffers that hold it on purpose
+/// (attention masks, `*mask`, filled with −∞).
+fn check_finite(key: &str, t: &Tensor) -> Result<(), StateDictError> {
+    if !t.is_floating_point() {
+        return Ok(());
+    }
+    if bool::try_from(t.f_isnan()?.f_any()?)? {
+        return Err(StateDictError::NonFinite { key: key.to_string(), what: "NaN" });
+    }
+    if !key.ends_with("mask") && bool::try_from(t.f_isinf()?.f_any()?)? {
+        return Err(StateDictError::NonFinite { key: key.to_string(), what: "an infinity" });
+    }
+    Ok(())
 }
 
 fn mismatch_message(prefix: &str, missing: &[String], unexpected: &[String], shapes: &[(String, Vec<i64>, Vec<i64>)]) -> String {
@@ -90,7 +114,8 @@ pub struct LoadReport {
 /// Keys that do not start with `prefix` are ignored (listed in the report), e.g. the `io.*`
 /// tensors of a fixture beside its `model.*` weights. Every variable must be present with the same
 /// shape, and every prefixed key must name a variable; otherwise nothing is written and a single
-/// [`StateDictError::Mismatch`] lists all problems. Values are converted to each variable's dtype
+/// [`StateDictError::Mismatch`] lists all problems. A weight holding NaN (or an infinity outside
+/// an attention mask) is refused ([`StateDictError::NonFinite`]). Values are converted to each variable's dtype
 /// and device (as PyTorch's `copy_`).
 pub fn load_into(vs: &mut VarStore, tensors: &BTreeMap<String, Tensor>, prefix: &str) -> Result<LoadReport, StateDictError> {
     let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
@@ -112,6 +137,9 @@ pub fn load_into(vs: &mut VarStore, tensors: &BTreeMap<String, Tensor>, prefix: 
         .collect();
     if !missing.is_empty() || !unexpected.is_empty() || !shape_mismatches.is_empty() {
         return Err(StateDictError::Mismatch { prefix: prefix.to_string(), missing, unexpected, shape_mismatches });
+    }
+    for (k, t) in &src {
+        check_finite(&format!("{prefix}{k}"), t)?;
     }
     tch::no_grad(|| -> Result<(), StateDictError> {
         for (k, v) in &vars {

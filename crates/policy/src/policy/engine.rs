@@ -100,31 +100,9 @@ impl Policy {
     /// precision with `tch` or `auto`.
     pub fn select_runtime(&mut self, path: &Path, sel: &RuntimeSelection) -> anyhow::Result<EngineInfo> {
         self.native = None;
-        let tch = |reason: String| EngineInfo { runtime: "tch", precision: Precision::F32, reason };
-        match sel.runtime {
-            Runtime::Tch => {
-                anyhow::ensure!(sel.precision == Precision::F32, "--precision {} needs --runtime native (tch runs f32 weights)", sel.precision.name());
-                Ok(tch("asked for".into()))
-            }
-            Runtime::Native => {
-                self.native = Some(Box::new(self.load_native(path, sel)?));
-                Ok(EngineInfo { runtime: "native", precision: sel.precision, reason: "asked for".into() })
-            }
-            Runtime::Auto => {
-                anyhow::ensure!(sel.precision == Precision::F32, "--precision {} needs --runtime native (auto picks f32 only)", sel.precision.name());
-                let native = match self.load_native(path, sel) {
-                    Ok(n) => n,
-                    Err(e) => return Ok(tch(format!("{e:#}"))),
-                };
-                let dev = self.probe(&native)?;
-                if dev <= AUTO_PARITY {
-                    self.native = Some(Box::new(native));
-                    Ok(EngineInfo { runtime: "native", precision: Precision::F32, reason: format!("auto: matches tch to {dev:.1e} on a probe chunk") })
-                } else {
-                    Ok(tch(format!("auto: the native chunk differs from tch's by {dev:.1e} relative (> {AUTO_PARITY:.0e})")))
-                }
-            }
-        }
+        let (native, info) = choose_engine(sel, || self.load_native(path, sel), |n| self.probe(n))?;
+        self.native = native.map(Box::new);
+        Ok(info)
     }
 
     /// The engine [`Self::predict_action`] runs on.
@@ -149,26 +127,18 @@ impl Policy {
         Ok(n)
     }
 
-    /// max |native − tch| / max |tch| of one chunk (4 denoising steps) on a probe window.
+    /// max |native − tch| / max |tch| of one chunk ([`PROBE_STEPS`] denoising steps) on a probe
+    /// window.
     fn probe(&self, native: &NativePolicy) -> anyhow::Result<f64> {
         let (to, d, h, da) = (self.cfg.n_obs_steps, self.obs_dim, self.cfg.horizon, self.action_dim);
-        let obs: Vec<f32> = (0..to * d).map(|i| ((i * 7 % 13) as f32 / 6.0 - 1.0) * 0.5).collect();
-        let steps = 4.min(self.cfg.scheduler.num_train_timesteps);
-        let mut g = GaussianNoise::new(0);
-        let draws: Vec<Vec<f32>> = (0..=steps)
-            .map(|_| {
-                let mut v = vec![0.0f32; h * da];
-                g.fill(&mut v);
-                v
-            })
-            .collect();
+        let obs = probe_values(to * d);
+        let steps = PROBE_STEPS.min(self.cfg.scheduler.num_train_timesteps);
+        let draws = probe_draws(steps, h * da);
         let mut replay = ReplayNoise::new(draws.iter().map(|v| Tensor::from_slice(v).reshape([1, h as i64, da as i64])).collect());
         let obs_t = Tensor::from_slice(&obs).reshape([1, to as i64, d as i64]);
-        // A visuomotor policy's probe frames: a smooth pattern in [0, 1].
         let images = native.image_config().map(|img| {
             let [c, hh, ww] = img.encoder.image_shape;
-            let n = img.cameras.len() * c * hh * ww * to;
-            let v: Vec<f32> = (0..n).map(|i| 0.5 + 0.4 * ((i % 97) as f32 / 97.0 * std::f32::consts::TAU).sin()).collect();
+            let v = probe_frames(img.cameras.len() * c * hh * ww * to);
             (v, [1, to as i64, img.cameras.len() as i64, c as i64, hh as i64, ww as i64])
         });
         let images_t = images.as_ref().map(|(v, shape)| Tensor::from_slice(v).reshape(shape));
@@ -179,16 +149,81 @@ impl Policy {
             Some(v) => z.copy_from_slice(v),
             None => z.fill(0.0),
         })?;
-        let scale = want.iter().fold(0.0f64, |a, v| a.max(v.abs() as f64)).max(1e-12);
-        Ok(got.action_pred.iter().zip(&want).fold(0.0f64, |a, (g, w)| a.max((g - w).abs() as f64)) / scale)
+        Ok(relative_deviation(&got.action_pred, &want))
     }
+}
+
+/// The engine `sel` asks for, given how to load the native one and how to measure its probe
+/// chunk against tch's (max |native − tch| / max |tch|): the native policy to run (None: tch),
+/// and why. Every policy type that can run natively selects its engine through this one rule.
+///
+/// # Errors
+/// `native` where `load` fails (naming what the runtime lacks), or a non-f32 precision with
+/// `tch` or `auto`.
+pub fn choose_engine(
+    sel: &RuntimeSelection,
+    load: impl FnOnce() -> anyhow::Result<NativePolicy>,
+    probe: impl FnOnce(&NativePolicy) -> anyhow::Result<f64>,
+) -> anyhow::Result<(Option<NativePolicy>, EngineInfo)> {
+    let tch = |reason: String| EngineInfo { runtime: "tch", precision: Precision::F32, reason };
+    match sel.runtime {
+        Runtime::Tch => {
+            anyhow::ensure!(sel.precision == Precision::F32, "--precision {} needs --runtime native (tch runs f32 weights)", sel.precision.name());
+            Ok((None, tch("asked for".into())))
+        }
+        Runtime::Native => Ok((Some(load()?), EngineInfo { runtime: "native", precision: sel.precision, reason: "asked for".into() })),
+        Runtime::Auto => {
+            anyhow::ensure!(sel.precision == Precision::F32, "--precision {} needs --runtime native (auto picks f32 only)", sel.precision.name());
+            let native = match load() {
+                Ok(n) => n,
+                Err(e) => return Ok((None, tch(format!("{e:#}")))),
+            };
+            let dev = probe(&native)?;
+            if dev <= AUTO_PARITY {
+                Ok((Some(native), EngineInfo { runtime: "native", precision: Precision::F32, reason: format!("auto: matches tch to {dev:.1e} on a probe chunk") }))
+            } else {
+                Ok((None, tch(format!("auto: the native chunk differs from tch's by {dev:.1e} relative (> {AUTO_PARITY:.0e})"))))
+            }
+        }
+    }
+}
+
+/// The denoising steps of `auto`'s probe chunk.
+pub const PROBE_STEPS: usize = 4;
+
+/// The probe's observation values: a fixed pattern in [−0.5, 0.5].
+pub fn probe_values(n: usize) -> Vec<f32> {
+    (0..n).map(|i| ((i * 7 % 13) as f32 / 6.0 - 1.0) * 0.5).collect()
+}
+
+/// The probe's camera frames: a smooth pattern in [0.1, 0.9].
+pub fn probe_frames(n: usize) -> Vec<f32> {
+    (0..n).map(|i| 0.5 + 0.4 * ((i % 97) as f32 / 97.0 * std::f32::consts::TAU).sin()).collect()
+}
+
+/// The probe's noise: x_T and each step's z, `len` values each, from a fixed seed.
+pub fn probe_draws(steps: usize, len: usize) -> Vec<Vec<f32>> {
+    let mut g = GaussianNoise::new(0);
+    (0..=steps)
+        .map(|_| {
+            let mut v = vec![0.0f32; len];
+            g.fill(&mut v);
+            v
+        })
+        .collect()
+}
+
+/// max |got − want| / max |want|.
+pub fn relative_deviation(got: &[f32], want: &[f32]) -> f64 {
+    let scale = want.iter().fold(0.0f64, |a, v| a.max(v.abs() as f64)).max(1e-12);
+    got.iter().zip(want).fold(0.0f64, |a, (g, w)| a.max((g - w).abs() as f64)) / scale
 }
 
 /// A chunk on the native engine, with the noise drawn from `noise` in the tensor policy's shapes.
 ///
 /// # Shapes
 /// - `obs`: (B, ≥T_o, Do), raw; returns (B, T_e, Da) and (B, T, Da), raw, on the CPU
-pub(crate) fn predict_native(native: &NativePolicy, obs: &Tensor, images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
+pub fn predict_native(native: &NativePolicy, obs: &Tensor, images: Option<&Tensor>, steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
     let size = obs.size();
     anyhow::ensure!(size.len() == 3, "obs must be (B, T_o, Do), got {size:?}");
     let b = size[0] as usize;
