@@ -64,7 +64,11 @@ impl VideoFile {
     pub fn open(path: &Path) -> Result<Self> {
         let fmt = |msg: String| DatasetError::Format { path: path.to_path_buf(), msg };
         let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })?;
-        let mp4 = re_mp4::Mp4::read_bytes(&bytes).map_err(|e| fmt(format!("not a readable MP4 file: {e}")))?;
+        check_boxes(&bytes, 0, bytes.len(), 0).map_err(|e| fmt(format!("not a well-formed MP4 file: {e}")))?;
+        // re_mp4 panics on some malformed files (an overflowing subtraction, found by the
+        // fuzzer): a panic on user data becomes this file's error.
+        let parsed = std::panic::catch_unwind(|| re_mp4::Mp4::read_bytes(&bytes)).map_err(|_| fmt("not a readable MP4 file: the demuxer failed on it".into()))?;
+        let mp4 = parsed.map_err(|e| fmt(format!("not a readable MP4 file: {e}")))?;
         let track = mp4
             .tracks()
             .values()
@@ -373,4 +377,68 @@ fn planes_to_rgb(y: &[u8], u: &[u8], v: &[u8], ys: usize, cs: usize, w: usize, h
         }
     }
     rgb
+}
+
+/// The ISO-BMFF box tree's sizes, checked before the demuxer sees the file: every box at least
+/// its header, every child inside its parent (container boxes walked down to `stbl`). `re_mp4`
+/// loops forever on some files that break this (found by `diffpolicy-fuzz lerobot-dataset`:
+/// `crates/fuzz/findings/re_mp4-hang.mp4`, a `moov` child reaching 170 MB past its parent).
+fn check_boxes(b: &[u8], start: usize, end: usize, depth: usize) -> std::result::Result<(), String> {
+    const CONTAINERS: &[&[u8; 4]] = &[b"moov", b"trak", b"mdia", b"minf", b"stbl", b"edts", b"dinf", b"mvex", b"moof", b"traf"];
+    if depth > 16 {
+        return Err("boxes nested deeper than 16".into());
+    }
+    let mut off = start;
+    while off < end {
+        if end - off < 8 {
+            return Err(format!("{} stray bytes at offset {off}", end - off));
+        }
+        let size32 = u32::from_be_bytes([b[off], b[off + 1], b[off + 2], b[off + 3]]) as u64;
+        let kind: [u8; 4] = [b[off + 4], b[off + 5], b[off + 6], b[off + 7]];
+        let (size, header) = match size32 {
+            0 => ((end - off) as u64, 8u64),
+            1 if end - off >= 16 => (u64::from_be_bytes(b[off + 8..off + 16].try_into().unwrap_or([0; 8])), 16),
+            1 => return Err(format!("a truncated 64-bit box size at offset {off}")),
+            n => (n, 8),
+        };
+        if size < header || size > (end - off) as u64 {
+            return Err(format!("box {:?} at offset {off} claims {size} bytes, {} are left in its parent", String::from_utf8_lossy(&kind), end - off));
+        }
+        let size = size as usize;
+        if CONTAINERS.contains(&&kind) {
+            check_boxes(b, off + header as usize, off + size, depth + 1)?;
+        }
+        off += size;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod box_tests {
+    use super::*;
+
+    /// The file on which `re_mp4` looped forever (found by the fuzzer) is refused at once.
+    #[test]
+    fn the_fuzzer_found_hang_is_refused() {
+        let p = std::path::PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string())).join("../fuzz/findings/re_mp4-hang.mp4");
+        let t0 = std::time::Instant::now();
+        let e = VideoFile::open(&p).err().expect("refused");
+        assert!(e.to_string().contains("not a well-formed MP4") && e.to_string().contains("re_mp4-hang.mp4"), "{e}");
+        assert!(t0.elapsed() < std::time::Duration::from_secs(5));
+    }
+
+    #[test]
+    fn box_sizes_are_checked() {
+        let mut ok = Vec::new();
+        ok.extend_from_slice(&16u32.to_be_bytes());
+        ok.extend_from_slice(b"moov");
+        ok.extend_from_slice(&8u32.to_be_bytes());
+        ok.extend_from_slice(b"mvhd");
+        assert!(check_boxes(&ok, 0, ok.len(), 0).is_ok());
+        let mut bad = ok.clone();
+        bad[8..12].copy_from_slice(&9u32.to_be_bytes()); // a child past its parent
+        assert!(check_boxes(&bad, 0, bad.len(), 0).unwrap_err().contains("claims 9 bytes"));
+        bad[8..12].copy_from_slice(&4u32.to_be_bytes()); // smaller than its header
+        assert!(check_boxes(&bad, 0, bad.len(), 0).is_err());
+    }
 }

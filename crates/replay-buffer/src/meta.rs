@@ -40,23 +40,44 @@ impl ArrayInfo {
         self.shape.first().copied().unwrap_or(1) as usize
     }
 
-    /// The chunk keys (`3.0`, relative to the array's folder) that hold rows `rows`, all the
-    /// other dimensions whole.
-    pub fn chunk_keys(&self, rows: std::ops::Range<u64>) -> Vec<String> {
+    /// The first chunk (its key, `3.0`, relative to the array's folder) holding rows `rows`, all
+    /// the other dimensions whole, for which `exists` is false; None when all are there. The
+    /// chunk grid is walked lazily: a shape declaring billions of chunks costs one lookup before
+    /// the first missing one.
+    pub fn first_missing_chunk(&self, rows: std::ops::Range<u64>, exists: impl Fn(&str) -> bool) -> Option<String> {
         if rows.is_empty() || self.chunks.contains(&0) {
-            return Vec::new();
+            return None;
         }
         // Per dimension, the chunk indices covered.
         let mut ranges: Vec<std::ops::Range<u64>> = vec![rows.start / self.chunks[0]..(rows.end - 1) / self.chunks[0] + 1];
         ranges.extend(self.shape.iter().zip(&self.chunks).skip(1).map(|(&d, &c)| 0..d.div_ceil(c).max(1)));
-        let sep = self.separator;
-        let mut keys: Vec<String> = ranges[0].clone().map(|j| j.to_string()).collect();
-        for r in &ranges[1..] {
-            keys = keys.iter().flat_map(|k| r.clone().map(move |j| format!("{k}{sep}{j}"))).collect();
+        let mut idx: Vec<u64> = ranges.iter().map(|r| r.start).collect();
+        loop {
+            let key = idx.iter().map(u64::to_string).collect::<Vec<_>>().join(&self.separator.to_string());
+            if !exists(&key) {
+                return Some(key);
+            }
+            // The next index, last dimension fastest.
+            let mut d = idx.len();
+            loop {
+                if d == 0 {
+                    return None;
+                }
+                d -= 1;
+                idx[d] += 1;
+                if idx[d] < ranges[d].end {
+                    break;
+                }
+                idx[d] = ranges[d].start;
+            }
         }
-        keys
     }
 }
+
+/// The largest chunk, uncompressed, that is read (bytes): diffusion_policy's chunks are about
+/// 2 MB and zarr's defaults tens of MB; a compressed chunk declaring more would be a
+/// decompression bomb sized by the metadata.
+pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
 
 /// The compressor diffusion_policy uses on disk: `Blosc(cname='zstd', clevel=5,
 /// shuffle=BITSHUFFLE)`, as its JSON document.
@@ -162,6 +183,18 @@ pub(crate) fn read_zarray(store: &Path, key: &str) -> Result<ArrayInfo> {
         if !(f.is_null() || f.as_array().is_some_and(|a| a.is_empty())) {
             return Err(bad(format!("filters are not supported: {f}")));
         }
+    }
+    // Every size the reader will compute, checked here so that none overflows later and no
+    // chunk is larger than MAX_CHUNK_BYTES.
+    if let Some(i) = chunks.iter().position(|&c| c == 0) {
+        return Err(bad(format!("chunks[{i}] is 0")));
+    }
+    if shape.iter().try_fold(1u64, |a, &d| a.checked_mul(d)).and_then(|n| n.checked_mul(8)).is_none() {
+        return Err(bad(format!("shape {shape:?} has more elements than can be addressed")));
+    }
+    let chunk_bytes = chunks.iter().try_fold(dtype.size() as u64, |a, &c| a.checked_mul(c));
+    if chunk_bytes.is_none_or(|b| b > MAX_CHUNK_BYTES) {
+        return Err(bad(format!("chunks {chunks:?} of {dtype_str} exceed {} MiB per chunk", MAX_CHUNK_BYTES >> 20)));
     }
     let separator = match v.get("dimension_separator").and_then(Value::as_str) {
         None | Some(".") => '.',

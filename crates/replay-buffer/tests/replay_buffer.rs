@@ -407,3 +407,22 @@ fn error_missing_chunk_is_not_read_as_zeros() {
     assert!(rb.read_rows::<f32>("action", 0..3).is_err(), "a row range inside the missing chunk");
     assert_eq!(rb.read::<f32>("state").unwrap().len(), rb.n_steps() * 5);
 }
+
+/// Sizes in `.zarray` that would overflow or allocate without bound (found by `diffpolicy-fuzz
+/// zarr`: `crates/fuzz/findings/zarr-chunks-overflow.zarray`) are refused when the store opens.
+#[test]
+fn error_chunk_sizes_that_overflow_or_exceed_the_cap() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("m.zarr");
+    small_store(&p);
+    let zarray = p.join("data/state/.zarray");
+    let good = std::fs::read_to_string(&zarray).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&good).unwrap();
+    for (chunks, what) in [("[10, 9223372036854775807]", "MiB per chunk"), ("[0, 2]", "chunks[0] is 0"), ("[10, 40000000]", "MiB per chunk")] {
+        let mut bad = v.clone();
+        bad["chunks"] = serde_json::from_str(chunks).unwrap();
+        std::fs::write(&zarray, bad.to_string()).unwrap();
+        let e = ReplayBuffer::open(&p).and_then(|rb| rb.read::<f32>("state")).unwrap_err().to_string();
+        assert!(e.contains("data/state") && e.contains(what), "{chunks}: {e}");
+    }
+}
