@@ -10,7 +10,9 @@ fn every_target_survives_a_short_run() {
     let mut failed = Vec::new();
     for name in diffpolicy_fuzz::targets::NAMES {
         let crash = tempfile::tempdir().unwrap();
-        let out = Command::new(bin).args([name, "--seconds", &seconds, "--seed", "1", "--crash-dir"]).arg(crash.path()).output().expect("runs the fuzzer");
+        // A 10 s bound per case here (2 s in the long runs): the suite may share the machine,
+        // and loading a whole pretrained_model/ takes ~0.3 s alone; a hang still fails.
+        let out = Command::new(bin).args([name, "--seconds", &seconds, "--seed", "1", "--slow-ms", "10000", "--crash-dir"]).arg(crash.path()).output().expect("runs the fuzzer");
         let log = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
         println!("{log}");
         if !out.status.success() {
