@@ -64,26 +64,25 @@ pub(crate) fn read_array<T: BufferElement>(
     // would become zeros (a normalizer fitted on min = max = 0) without a word. Every chunk the
     // rows need must be on disk (our writer and diffusion_policy's write them all).
     let dir = path.join(&info.key);
-    if let Some(chunk) = info.first_missing_chunk(rows.clone(), |k| dir.join(k).is_file()) {
-        return Err(ReplayBufferError::MissingChunk { path: path.to_path_buf(), key: info.key.clone(), chunk });
-    }
     // A Blosc chunk's header states its uncompressed size, which the decoder allocates: it must
     // be the chunk's own size (zarr stores edge chunks whole), or a 100-byte file could claim
-    // gigabytes (found by `diffpolicy-fuzz zarr`).
-    if info.compressor.get("id").and_then(serde_json::Value::as_str) == Some("blosc") {
-        let want = info.chunks.iter().product::<u64>() * info.dtype.size() as u64;
-        let bad = info.first_missing_chunk(rows.clone(), |k| {
-            let mut head = [0u8; 16];
-            let ok = std::fs::File::open(dir.join(k)).and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head)).is_ok();
-            ok && u32::from_le_bytes([head[4], head[5], head[6], head[7]]) as u64 == want
-        });
-        if let Some(chunk) = bad {
-            return Err(ReplayBufferError::Shape {
-                path: path.to_path_buf(),
-                key: info.key.clone(),
-                message: format!("chunk `{}/{chunk}`: its Blosc header does not state the chunk's {want} uncompressed bytes (or the file is shorter than a header)", info.key),
-            });
+    // gigabytes (found by `diffpolicy-fuzz zarr`). One walk over the chunks checks both.
+    let blosc = info.compressor.get("id").and_then(serde_json::Value::as_str) == Some("blosc");
+    let want = info.chunks.iter().product::<u64>() * info.dtype.size() as u64;
+    let header_ok = |k: &str| {
+        let mut head = [0u8; 16];
+        let read = std::fs::File::open(dir.join(k)).and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head)).is_ok();
+        read && u32::from_le_bytes([head[4], head[5], head[6], head[7]]) as u64 == want
+    };
+    if let Some(chunk) = info.first_missing_chunk(rows.clone(), |k| dir.join(k).is_file() && (!blosc || header_ok(k))) {
+        if !dir.join(&chunk).is_file() {
+            return Err(ReplayBufferError::MissingChunk { path: path.to_path_buf(), key: info.key.clone(), chunk });
         }
+        return Err(ReplayBufferError::Shape {
+            path: path.to_path_buf(),
+            key: info.key.clone(),
+            message: format!("chunk `{}/{chunk}`: its Blosc header does not state the chunk's {want} uncompressed bytes (or the file is shorter than a header)", info.key),
+        });
     }
     let array = Array::open(store.clone(), &format!("/{}", info.key))
         .map_err(|e| zarr_err(path, &info.key, e))?;
