@@ -2,7 +2,8 @@
 //! `python/run_onnx.py`, after `onnx.checker`) and in tract, gives tch's network output to 1e-5 relative on
 //! the stored checkpoints of every kind it exports, and on a three-level network without FiLM
 //! scale, and for visuomotor policies with their image encoders in the graph; the sidecar holds
-//! the windows, normalizer and scheduler; what it cannot export is refused by name.
+//! the windows, normalizer and scheduler; the transformer (its condition tokens, encoder MLP or
+//! layers, causal masks) likewise in onnxruntime; what it cannot export is refused by name.
 mod common;
 
 use std::collections::HashMap;
@@ -87,11 +88,10 @@ fn exported_unets_match_tch_in_onnxruntime() {
     }
 }
 
-#[test]
-fn a_three_level_unet_without_film_scale_matches_tch_in_onnxruntime() {
-    let dir = tempfile::tempdir().unwrap();
+/// A checkpoint of `preset` with `net`'s network, trained for 3 steps on two Push-T episodes.
+fn tiny_checkpoint(dir: &Path, preset: &str, net: &[&str]) -> PathBuf {
     let zarr = diffpolicy::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
-    let o: Vec<String> = [
+    let mut o: Vec<String> = vec![
         format!("task.dataset=\"{}\"", zarr.display()),
         "train.steps=3".into(),
         "train.batch_size=8".into(),
@@ -99,19 +99,22 @@ fn a_three_level_unet_without_film_scale_matches_tch_in_onnxruntime() {
         "train.lr_warmup_steps=1".into(),
         "train.eval_every=0".into(),
         "train.threads=1".into(),
-        "policy.unet.down_dims=[8, 16, 32]".into(),
-        "policy.unet.diffusion_step_embed_dim=16".into(),
-        "policy.unet.cond_predict_scale=false".into(),
-    ]
-    .into();
-    let cfg = RunConfig::preset("pusht-dp-cpu").unwrap().with_overrides(&o).unwrap();
-    let ckpt = diffpolicy::jobs::prepare_and_train(&cfg, dir.path(), &TrainOptions { quiet: true, ..Default::default() }).unwrap().checkpoint;
-    check("three levels, no FiLM scale", &ckpt);
+    ];
+    o.extend(net.iter().map(|s| s.to_string()));
+    let cfg = RunConfig::preset(preset).unwrap().with_overrides(&o).unwrap();
+    diffpolicy::jobs::prepare_and_train(&cfg, dir, &TrainOptions { quiet: true, ..Default::default() }).unwrap().checkpoint
+}
+
+#[test]
+fn a_three_level_unet_without_film_scale_matches_tch_in_onnxruntime() {
+    let dir = tempfile::tempdir().unwrap();
+    let net = ["policy.unet.down_dims=[8, 16, 32]", "policy.unet.diffusion_step_embed_dim=16", "policy.unet.cond_predict_scale=false"];
+    check("three levels, no FiLM scale", &tiny_checkpoint(dir.path(), "pusht-dp-cpu", &net));
 }
 
 #[test]
 fn what_the_exporter_cannot_write_is_refused_by_name() {
-    for (name, what) in [("transformer", "policy.network"), ("edm", "policy.kind"), ("ibc", "policy.kind")] {
+    for (name, what) in [("edm", "policy.kind"), ("ibc", "policy.kind")] {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("onnx");
         let err = diffpolicy::onnx::export(&data(&format!("{name}.safetensors")), &out, true).unwrap_err().to_string();
@@ -172,4 +175,39 @@ fn visuomotor_policies_export_with_their_image_encoders_and_match_tch_in_onnxrun
         4,
         2,
     );
+}
+
+/// Exports a transformer checkpoint and compares onnxruntime's output with tch's network on the
+/// same inputs: the graph takes the observation window unflattened, one token per step.
+fn check_transformer(label: &str, ckpt: &Path) {
+    let dir = tempfile::tempdir().unwrap();
+    let exported = diffpolicy::onnx::export(ckpt, &dir.path().join("onnx"), true).unwrap_or_else(|e| panic!("{label}: {e}"));
+    let side: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&exported.sidecar).unwrap()).unwrap();
+    assert_eq!(side["network"].as_str(), Some("transformer_for_diffusion"), "{label}");
+    let names: Vec<&str> = side["inputs"].as_array().unwrap().iter().map(|p| p["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["sample", "timestep", "cond"], "{label}: the sidecar lists the graph's inputs");
+    let get = |k: &str| side[k].as_u64().unwrap_or_else(|| panic!("{label}: sidecar field {k}")) as usize;
+    let (h, to, d, da) = (get("horizon"), get("n_obs_steps"), get("obs_dim"), get("action_dim"));
+    let (policy, _, _) = saved::load_policy(ckpt, true).unwrap();
+    let b = 3usize;
+    let x = values(b * h * da, 1, 1.5);
+    let cond = values(b * to * d, 2, 1.0);
+    let t = vec![0.0f32, 17.0, 99.0];
+    let tt = |v: &[f32], shape: &[usize]| Tensor::from_slice(v).reshape(shape.iter().map(|&d| d as i64).collect::<Vec<_>>());
+    let net = policy.unet().expect("a diffusion policy");
+    let want = net.network_forward(&tt(&x, &[b, h, da]), &tt(&t, &[b]).to_kind(Kind::Int64), &tt(&cond, &[b, to, d])).unwrap();
+    let want = Vec::<f32>::try_from(&want.flatten(0, -1)).unwrap();
+    let inputs = vec![("sample", vec![b, h, da], x), ("timestep", vec![b], t), ("cond", vec![b, to, d], cond)];
+    let got = run_onnxruntime(&exported.model, &inputs, dir.path());
+    let dev = check_close_f32(&format!("{label}: onnxruntime vs tch"), &got, &want, tol::FORWARD).unwrap_or_else(|e| panic!("{e}"));
+    println!("{label}: onnxruntime {dev} ({} nodes, {} initializers, {} parameters)", exported.nodes, exported.initializers, exported.parameters);
+}
+
+#[test]
+fn exported_transformers_match_tch_in_onnxruntime() {
+    check_transformer("transformer (stored: causal, encoder MLP)", &data("transformer.safetensors"));
+    // Two decoder layers over a two-layer condition encoder, without the causal masks.
+    let dir = tempfile::tempdir().unwrap();
+    let net = ["policy.transformer={n_layer = 2, n_head = 4, n_emb = 16, p_drop_emb = 0.0, p_drop_attn = 0.0, causal_attn = false, time_as_cond = true, obs_as_cond = true, n_cond_layers = 2}"];
+    check_transformer("transformer (trained: not causal, encoder layers)", &tiny_checkpoint(dir.path(), "pusht-dpt-cpu", &net));
 }

@@ -9,7 +9,14 @@
 //!   β = 0, ε) → Reshape (B, C, T) → Mul γ → Add β`, which is the same normalization (each group
 //!   of each item over its channels and time, biased variance) without opset 18's
 //!   `GroupNormalization`, whose per-group scale changed meaning in opset 21;
-//! - Linear(x) = x Wᵀ + b as `Gemm` with `transB = 1` and PyTorch's (out, in) weight.
+//! - Linear(x) = x Wᵀ + b as `Gemm` with `transB = 1` and PyTorch's (out, in) weight, or for
+//!   tokens (B, T, in) as `MatMul(x, Transpose(W)) → Add b`;
+//! - LayerNorm over the last axis as `ReduceMean → Sub → Mul → ReduceMean → Add ε → Sqrt → Div →
+//!   Mul γ → Add β` (opset 17's `LayerNormalization` is newer than tract's and older TensorRTs'
+//!   readers), the biased variance as PyTorch;
+//! - the exact GELU, 0.5·x·(1 + erf(x/√2)), with `Erf`;
+//! - Diffusion Policy's `SinusoidalPosEmb`: [sin(t·fᵢ) ‖ cos(t·fᵢ)] with fᵢ = exp(−i·ln(10⁴)/(h − 1)),
+//!   h = d/2, the frequencies computed in f32 as PyTorch does.
 use crate::proto::{
     attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto, AttributeProto, GraphProto, NodeProto,
     TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
@@ -160,6 +167,57 @@ impl Graph {
     /// x Wᵀ + b for x (B, in) and PyTorch's `weight` (out, in), `bias` (out,).
     pub fn linear(&mut self, x: &str, weight: &str, bias: &str, hint: &str) -> String {
         self.op("Gemm", &[x, weight, bias], vec![Attr::Int("transB", 1)], hint)
+    }
+
+    /// x Wᵀ + b over the last axis of x (…, in), for PyTorch's `weight` (out, in) and `bias` (out,).
+    pub fn linear_tokens(&mut self, x: &str, weight: &str, bias: &str, hint: &str) -> String {
+        let wt = self.op("Transpose", &[weight], vec![Attr::Ints("perm", vec![1, 0])], &format!("{hint}/weight_t"));
+        let y = self.op("MatMul", &[x, &wt], vec![], &format!("{hint}/matmul"));
+        self.op("Add", &[&y, bias], vec![], hint)
+    }
+
+    /// LayerNorm over the last axis, ε = 1e-5, affine `gamma`/`beta` (C,).
+    pub fn layer_norm(&mut self, x: &str, gamma: &str, beta: &str, hint: &str) -> String {
+        let mean = |g: &mut Self, v: &str, h: &str| g.op("ReduceMean", &[v], vec![Attr::Ints("axes", vec![-1]), Attr::Int("keepdims", 1)], h);
+        let mu = mean(self, x, &format!("{hint}/mean"));
+        let centred = self.op("Sub", &[x, &mu], vec![], &format!("{hint}/centre"));
+        let sq = self.op("Mul", &[&centred, &centred], vec![], &format!("{hint}/square"));
+        let var = mean(self, &sq, &format!("{hint}/var"));
+        let eps = self.weight(&format!("{hint}/epsilon"), &[], &[1e-5]);
+        let ve = self.op("Add", &[&var, &eps], vec![], &format!("{hint}/var_eps"));
+        let sd = self.op("Sqrt", &[&ve], vec![], &format!("{hint}/std"));
+        let n = self.op("Div", &[&centred, &sd], vec![], &format!("{hint}/normalize"));
+        let scaled = self.op("Mul", &[&n, gamma], vec![], &format!("{hint}/gamma"));
+        self.op("Add", &[&scaled, beta], vec![], &format!("{hint}/beta"))
+    }
+
+    /// The exact (erf) GELU.
+    pub fn gelu(&mut self, x: &str, hint: &str) -> String {
+        let inv_sqrt2 = self.weight(&format!("{hint}/inv_sqrt2"), &[], &[std::f32::consts::FRAC_1_SQRT_2]);
+        let one = self.weight(&format!("{hint}/one"), &[], &[1.0]);
+        let half = self.weight(&format!("{hint}/half"), &[], &[0.5]);
+        let s = self.op("Mul", &[x, &inv_sqrt2], vec![], &format!("{hint}/scaled"));
+        let e = self.op("Erf", &[&s], vec![], &format!("{hint}/erf"));
+        let e1 = self.op("Add", &[&e, &one], vec![], &format!("{hint}/erf1"));
+        let xh = self.op("Mul", &[x, &half], vec![], &format!("{hint}/half_x"));
+        self.op("Mul", &[&xh, &e1], vec![], &format!("{hint}/gelu"))
+    }
+
+    /// `SinusoidalPosEmb` of width `dim` on t (B,) → (B, dim); the frequencies are written once
+    /// per graph and width under `freqs_name`.
+    pub fn sinusoidal_embedding(&mut self, t: &str, dim: usize, freqs_name: &str, hint: &str) -> String {
+        let half = dim / 2;
+        if !self.initializers.iter().any(|i| i.name.as_deref() == Some(freqs_name)) {
+            let scale = (10000f64).ln() / (half.max(2) - 1) as f64;
+            let freqs: Vec<f32> = (0..half).map(|i| (i as f32 * (-scale) as f32).exp()).collect();
+            self.weight(freqs_name, &[1, half], &freqs);
+        }
+        let axis1 = self.ints("axis1", &[1]);
+        let t1 = self.op("Unsqueeze", &[t, &axis1], vec![], &format!("{hint}/t"));
+        let arg = self.op("Mul", &[&t1, freqs_name], vec![], &format!("{hint}/arg"));
+        let s = self.op("Sin", &[&arg], vec![], &format!("{hint}/sin"));
+        let c = self.op("Cos", &[&arg], vec![], &format!("{hint}/cos"));
+        self.op("Concat", &[&s, &c], vec![Attr::Int("axis", 1)], &format!("{hint}/emb"))
     }
 
     /// GroupNorm with `groups` groups over (B, C, T), ε = 1e-5, affine `gamma`/`beta` given as

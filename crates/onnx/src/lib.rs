@@ -5,13 +5,14 @@
 //! run kept them) and writes two files into a new folder:
 //! - `model.onnx`: the `ConditionalUnet1D` ([`unet1d`]), opset 17, the reference's parameter names
 //!   as initializer names, the batch and horizon as free dimensions; for a visuomotor policy with
-//!   its image encoder in front ([`rgb_encoder`]), taking the frames and the state;
+//!   its image encoder in front ([`rgb_encoder`]), taking the frames and the state; or the
+//!   `TransformerForDiffusion` ([`transformer`], free batch);
 //! - `policy.json` ([`sidecar`]): what the graph does not hold — the windows (T_o, T, T_e), the
 //!   normalizer's affine maps, the scheduler (its config, ᾱ_t and the default timesteps) or the
 //!   consistency student's settings, and the run's `[policy]` table — so that a user can
 //!   write the sampling loop around the graph.
 //!
-//! What it cannot write (the transformer, point clouds, other kinds) is refused by name,
+//! What it cannot write (point clouds, the EDM teacher, IBC, LSTM-GMM) is refused by name,
 //! as the runtime refuses it; every weight of the network must land in the graph.
 use std::path::{Path, PathBuf};
 
@@ -23,6 +24,7 @@ pub mod graph;
 pub mod rgb_encoder;
 pub mod sidecar;
 pub mod tract;
+pub mod transformer;
 pub mod unet1d;
 
 /// ONNX's protobuf types (`proto/onnx.proto`).
@@ -72,10 +74,7 @@ pub struct Exported {
 /// The ONNX model of a checkpoint's network, and its checkpoint (the weights left are the
 /// normalizer's and whatever the network did not take).
 pub fn model_proto(ck: &mut Checkpoint) -> Result<proto::ModelProto> {
-    let refuse = |what: &str| Err(ExportError::Unsupported(format!("{what} (it writes the U-Net and the image encoder only; the native runtime and tch run it)")));
-    if ck.transformer.is_some() {
-        return refuse("policy.network = \"transformer\"");
-    }
+    let refuse = |what: &str| Err(ExportError::Unsupported(format!("{what} (it writes the U-Net, the transformer and the image encoder; the native runtime and tch run it)")));
     if ck.point_cloud.is_some() {
         return refuse("policy.point_cloud (DP3's encoder)");
     }
@@ -83,6 +82,11 @@ pub fn model_proto(ck: &mut Checkpoint) -> Result<proto::ModelProto> {
         return refuse(&format!("camera `{cam}`'s own per-channel normalizer (the graph maps images by 2x - 1)"));
     }
     let mut g = graph::Graph::default();
+    if let Some(cfg) = ck.transformer.clone() {
+        transformer::build(&mut g, &mut ck.model, &cfg)?;
+        std::mem::take(&mut ck.model).finish()?;
+        return Ok(model(g, "transformer_for_diffusion", &format!("TransformerForDiffusion of a diffpolicy `{}` checkpoint; see policy.json", ck.kind.name())));
+    }
     let image = ck.image.clone();
     let condition = match &image {
         Some(cfg) => unet1d::Condition::Images { cfg, weights: &mut ck.obs_encoder, state_dim: ck.obs_dim, n_obs_steps: ck.n_obs_steps },
@@ -92,15 +96,20 @@ pub fn model_proto(ck: &mut Checkpoint) -> Result<proto::ModelProto> {
     // Every network weight must be in the graph: a tensor left over is a layer it does not write.
     std::mem::take(&mut ck.model).finish()?;
     std::mem::take(&mut ck.obs_encoder).finish()?;
-    Ok(proto::ModelProto {
+    Ok(model(g, "conditional_unet1d", &format!("ConditionalUnet1D of a diffpolicy `{}` checkpoint; see policy.json", ck.kind.name())))
+}
+
+/// The model around a finished graph.
+fn model(g: graph::Graph, name: &str, doc: &str) -> proto::ModelProto {
+    proto::ModelProto {
         ir_version: Some(IR_VERSION),
         opset_import: vec![proto::OperatorSetIdProto { domain: Some(String::new()), version: Some(OPSET) }],
         producer_name: Some("diffpolicy".into()),
         producer_version: Some(env!("CARGO_PKG_VERSION").into()),
-        doc_string: Some(format!("ConditionalUnet1D of a diffpolicy `{}` checkpoint; see policy.json", ck.kind.name())),
-        graph: Some(g.finish("conditional_unet1d")),
+        doc_string: Some(doc.into()),
+        graph: Some(g.finish(name)),
         ..Default::default()
-    })
+    }
 }
 
 /// Writes `out/model.onnx` and `out/policy.json` for the checkpoint at `checkpoint`; `out` must

@@ -2,9 +2,9 @@
 //! that the graph does not hold.
 //!
 //! One chunk with the exported network (the loop `diffpolicy predict` runs):
-//! 1. cond = flatten(obs[:, :T_o] · scale_obs + offset_obs), shape (B, T_o·D_o); a visuomotor
-//!    graph takes the normalized state window as `state` and the frames as `images` instead, and
-//!    builds the condition itself;
+//! 1. cond = flatten(obs[:, :T_o] · scale_obs + offset_obs), shape (B, T_o·D_o); the transformer
+//!    takes it unflattened as `cond` (B, T_o, D_o); a visuomotor graph takes the normalized state
+//!    window as `state` and the frames as `images` instead, and builds the condition itself;
 //! 2. diffusion: x ~ N(0, I) of (B, T, D_a); for t in `timesteps`: x ← step(model(x, t, cond), t, x)
 //!    with DDPM or DDIM on `alphas_cumprod` (diffusers' `DDPMScheduler` / `DDIMScheduler` built
 //!    from `scheduler` give the same steps); BC-MSE: x = model(0, 0, cond); the consistency student:
@@ -96,6 +96,11 @@ impl Sidecar {
             port("timestep", &["batch"], "the diffusion step t as f32 (the student: its EDM time)"),
         ];
         match &ck.image {
+            None if ck.transformer.is_some() => {
+                let (to, d) = (ck.n_obs_steps.to_string(), ck.obs_dim.to_string());
+                inputs[0].shape[1] = ck.horizon.to_string();
+                inputs.push(port("cond", &["batch", &to, &d], "the normalized observation window (B, T_o, D_o), one condition token per step"));
+            }
             None => inputs.push(port("global_cond", &["batch", &g], "the normalized observation window, flattened: (B, T_o * D_o)")),
             Some(img) => {
                 let [c, h, w] = img.encoder.image_shape.map(|v| v.to_string());
@@ -107,7 +112,8 @@ impl Sidecar {
         if ck.unet.stop_time_cond {
             inputs.push(port("stop_time", &["batch"], "the student's stop time"));
         }
-        let outputs = vec![port("output", &["batch", "horizon", &da], "the predicted noise, or the clean chunk for prediction_type = sample")];
+        let horizon = if ck.transformer.is_some() { ck.horizon.to_string() } else { "horizon".into() };
+        let outputs = vec![port("output", &["batch", &horizon, &da], "the predicted noise, or the clean chunk for prediction_type = sample")];
         let scheduler = match ck.kind {
             Kind::Consistency => None,
             Kind::Diffusion | Kind::BcMse => {
@@ -120,7 +126,7 @@ impl Sidecar {
             format: FORMAT,
             model: "model.onnx",
             opset: crate::OPSET,
-            network: "conditional_unet1d",
+            network: if ck.transformer.is_some() { "transformer_for_diffusion" } else { "conditional_unet1d" },
             kind: ck.kind.name(),
             source: source.display().to_string(),
             ema: ck.ema,

@@ -26,6 +26,9 @@ fn tract_err(e: impl std::fmt::Display) -> ExportError {
 impl TractUnet {
     /// Exports the checkpoint's network in memory and plans it in tract for batch `b`.
     pub fn new(mut ck: Checkpoint, b: usize) -> Result<Self> {
+        if ck.transformer.is_some() {
+            return Err(ExportError::Tract("the benchmark plans the U-Net; the transformer's graph is tested in onnxruntime".into()));
+        }
         if ck.image.is_some() {
             return Err(ExportError::Tract("the benchmark plans the U-Net with a `global_cond` input; a camera policy's graph takes frames".into()));
         }

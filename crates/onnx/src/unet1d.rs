@@ -19,8 +19,6 @@ struct Builder<'a> {
     g: &'a mut Graph,
     ws: &'a mut Weights,
     cfg: &'a UnetConfig,
-    /// The sinusoidal embedding's frequencies, once written.
-    freqs: Option<String>,
 }
 
 impl Builder<'_> {
@@ -95,24 +93,7 @@ impl Builder<'_> {
     /// MLP(SinEmb(t)) for t (B,): `diffusion_step_encoder.{1,3}`, shared by t and the stop time.
     fn step_embedding(&mut self, t: &str, hint: &str) -> Result<String> {
         let d = self.cfg.diffusion_step_embed_dim;
-        let half = d / 2;
-        let scale = (10000f64).ln() / (half - 1) as f64;
-        // PyTorch: exp(arange(h) · −scale) in f32, as the runtime computes it.
-        let f = match &self.freqs {
-            Some(f) => f.clone(),
-            None => {
-                let freqs: Vec<f32> = (0..half).map(|i| (i as f32 * (-scale) as f32).exp()).collect();
-                let f = self.g.weight("diffusion_step_encoder.0.freqs", &[1, half], &freqs);
-                self.freqs = Some(f.clone());
-                f
-            }
-        };
-        let axis1 = self.g.ints("axis1", &[1]);
-        let t1 = self.g.op("Unsqueeze", &[t, &axis1], vec![], &format!("{hint}/t"));
-        let arg = self.g.op("Mul", &[&t1, &f], vec![], &format!("{hint}/arg"));
-        let s = self.g.op("Sin", &[&arg], vec![], &format!("{hint}/sin"));
-        let c = self.g.op("Cos", &[&arg], vec![], &format!("{hint}/cos"));
-        let emb = self.g.op("Concat", &[&s, &c], vec![Attr::Int("axis", 1)], &format!("{hint}/emb"));
+        let emb = self.g.sinusoidal_embedding(t, d, "diffusion_step_encoder.0.freqs", hint);
         // The weights are shared: take them on the first call, refer to them on the second.
         let (w1, b1, w2, b2) = ("diffusion_step_encoder.1.weight", "diffusion_step_encoder.1.bias", "diffusion_step_encoder.3.weight", "diffusion_step_encoder.3.bias");
         if self.ws.contains(w1) {
@@ -147,7 +128,7 @@ pub fn build(g: &mut Graph, ws: &mut Weights, cfg: &UnetConfig, condition: Condi
         Condition::Images { cfg: img, weights, state_dim, n_obs_steps } => Some(crate::rgb_encoder::condition(g, weights, img, state_dim, n_obs_steps)?),
     };
     let stop = cfg.stop_time_cond.then(|| g.input("stop_time", &[Dim::Named("batch")]));
-    let mut b = Builder { g, ws, cfg, freqs: None };
+    let mut b = Builder { g, ws, cfg };
 
     let mut parts = vec![b.step_embedding(&timestep, "timestep_embedding")?];
     if let Some(s) = &stop {
