@@ -11,4 +11,4 @@ source scripts/env.sh
 # The cached build, as .ci/run uses it (keyed by the compiler and torch versions).
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$DIFFPOLICY_CACHE/target-rustc-$(rustc --version | awk '{print $2}')-torch-$TORCH_VERSION}"
 [ -f "$VENV/.complete" ] && export LIBTORCH="$("$PY" -c 'import os, torch; print(os.path.dirname(torch.__file__))')"
-DIFFPOLICY_KILLS=${1:-20} cargo test -p diffpolicy-cli --test reliability killed_anywhere -- --nocapture
+DIFFPOLICY_KILLS=${1:-20} cargo test --workspace --test reliability killed_anywhere -- --nocapture

@@ -7,15 +7,27 @@
 #      kept outside the clone in
 #      ~/.cache/diffpolicy/venv-torch-2.15.0;
 #   3. the `.libtorch` link that .cargo/config.toml points LIBTORCH at;
-#   4. a release build of the `diffpolicy` binary.
-# Options: --no-build skips step 4.
+#   4. a release build of the `diffpolicy` binary;
+#   5. with --robomimic, the robomimic simulator venv (robosuite 1.5.2 on mujoco 3.3.7,
+#      scripts/setup-robomimic.sh).
+# Options: --no-build skips step 4; --robomimic adds step 5 (the test command always does it).
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$ROOT"
+BUILD=1; ROBOMIMIC=0
+for arg in "$@"; do
+  case "$arg" in
+    --no-build) BUILD=0 ;;
+    --robomimic) ROBOMIMIC=1 ;;
+    *) echo "setup: unknown option $arg (--no-build, --robomimic)" >&2; exit 2 ;;
+  esac
+done
 
 need_apt=()
 command -v c++ >/dev/null || need_apt+=(g++)
 command -v pkg-config >/dev/null || need_apt+=(pkg-config)
+command -v openssl >/dev/null || need_apt+=(openssl)   # the server's TLS test makes its certificate
+[ -e /usr/include/hdf5/serial/hdf5.h ] || need_apt+=(libhdf5-dev)   # robomimic's hdf5 datasets
 [ -e /usr/include/fontconfig/fontconfig.h ] || need_apt+=(libfontconfig1-dev)
 [ -e /usr/include/freetype2/ft2build.h ] || need_apt+=(libfreetype-dev)
 fc-list 2>/dev/null | grep -qi dejavu || need_apt+=(fonts-dejavu-core)
@@ -51,7 +63,10 @@ fi
 TORCH_DIR="$("$PY" -c 'import os, torch; print(os.path.dirname(torch.__file__))')"
 ln -sfn "$TORCH_DIR" "$ROOT/.libtorch"
 
-if [ "${1:-}" != "--no-build" ]; then
+if [ "$ROBOMIMIC" = 1 ]; then
+  "$ROOT/scripts/setup-robomimic.sh"
+fi
+if [ "$BUILD" = 1 ]; then
   echo "setup: building diffpolicy (release)"
   cargo build --release -p diffpolicy-cli
 fi

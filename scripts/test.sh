@@ -3,5 +3,5 @@
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$ROOT"
-"$ROOT/scripts/setup.sh" --no-build
+"$ROOT/scripts/setup.sh" --no-build --robomimic
 cargo test --workspace "$@"

@@ -1,6 +1,7 @@
 """`Client`: sessions, actions and chunks from a diffpolicy server, with numpy in and out."""
 from __future__ import annotations
 
+import os
 import uuid
 from typing import Mapping, Optional, Sequence
 
@@ -42,6 +43,26 @@ def _array(t: pb.Tensor) -> np.ndarray:
     return np.frombuffer(t.data, dtype=kinds[t.dtype]).reshape(tuple(t.shape)).copy()
 
 
+class _BearerToken(grpc.UnaryUnaryClientInterceptor):
+    """Adds `authorization: Bearer <token>` to every call (plain-TCP channels)."""
+
+    def __init__(self, token: str):
+        self._metadata = (("authorization", f"Bearer {token}"),)
+
+    def intercept_unary_unary(self, continuation, details, request):
+        metadata = tuple(details.metadata or ()) + self._metadata
+        details = details._replace(metadata=metadata) if hasattr(details, "_replace") else _Details(details, metadata)
+        return continuation(details, request)
+
+
+class _Details(grpc.ClientCallDetails):
+    def __init__(self, base, metadata):
+        self.method, self.timeout, self.metadata = base.method, base.timeout, metadata
+        self.credentials = base.credentials
+        self.wait_for_ready = getattr(base, "wait_for_ready", None)
+        self.compression = getattr(base, "compression", None)
+
+
 class Client:
     """One connection to a policy server, and one session on it.
 
@@ -51,13 +72,31 @@ class Client:
     """
 
     def __init__(self, addr: str = "127.0.0.1:50051", session: Optional[str] = None,
-                 timeout: Optional[float] = 30.0, max_message_bytes: int = 64 << 20):
+                 timeout: Optional[float] = 30.0, max_message_bytes: int = 64 << 20,
+                 token: Optional[str] = None, tls_root_cert: Optional[bytes] = None,
+                 tls: bool = False, tls_server_name: Optional[str] = None):
+        """`token`: the bearer token of a server started with --auth-token-file (or set
+        DIFFPOLICY_TOKEN). `tls=True` (implied by `tls_root_cert`) connects over TLS, checking the
+        server's certificate against `tls_root_cert` (PEM bytes; default: the system's roots);
+        `tls_server_name` overrides the name checked (e.g. when connecting by IP address)."""
         self.addr = addr
         self.session = session or uuid.uuid4().hex
         self.timeout = timeout
         opts = [("grpc.max_send_message_length", max_message_bytes),
                 ("grpc.max_receive_message_length", max_message_bytes)]
-        self._channel = grpc.insecure_channel(addr, options=opts)
+        if tls_server_name:
+            opts.append(("grpc.ssl_target_name_override", tls_server_name))
+        token = token or os.environ.get("DIFFPOLICY_TOKEN")
+        if tls or tls_root_cert is not None:
+            creds = grpc.ssl_channel_credentials(root_certificates=tls_root_cert)
+            if token:
+                creds = grpc.composite_channel_credentials(creds, grpc.access_token_call_credentials(token))
+            self._channel = grpc.secure_channel(addr, creds, options=opts)
+        else:
+            self._channel = grpc.insecure_channel(addr, options=opts)
+            if token:
+                # grpc refuses call credentials on an insecure channel: send the header itself.
+                self._channel = grpc.intercept_channel(self._channel, _BearerToken(token))
         self._stub = pb_grpc.PolicyServiceStub(self._channel)
         self._info: Optional[dict] = None
 

@@ -131,6 +131,75 @@ class ClientTest(unittest.TestCase):
             self.assertEqual(c.act(self.obs()).shape, (2,))
 
 
+class AuthTest(unittest.TestCase):
+    """--auth-token-file and --tls-cert/--tls-key: only clients with a token get in, over TLS,
+    and each client has its own share of --max-sessions."""
+
+    @classmethod
+    def setUpClass(cls):
+        import tempfile
+        cls.dir = tempfile.TemporaryDirectory()
+        d = Path(cls.dir.name)
+        cls.cert, key = d / "cert.pem", d / "key.pem"
+        subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+                        "-keyout", str(key), "-out", str(cls.cert), "-days", "2", "-subj", "/CN=localhost",
+                        "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"], check=True, capture_output=True)
+        cls.tokens = {"arm": "arm-" + "a" * 28, "cart": "cart-" + "c" * 27}
+        tokens = d / "tokens"
+        tokens.write_text("# clients\n" + "".join(f"{n} {t}\n" for n, t in cls.tokens.items()))
+        tokens.chmod(0o600)
+        cls.proc, cls.addr = start_server("--auth-token-file", str(tokens), "--tls-cert", str(cls.cert),
+                                          "--tls-key", str(key), "--max-sessions", "4")
+        cls.root = cls.cert.read_bytes()
+        from safetensors.numpy import load_file
+        cls.io = load_file(str(IO))
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.proc.terminate()
+        cls.proc.wait(timeout=30)
+        cls.dir.cleanup()
+
+    def client(self, token=None, **kw):
+        return Client(self.addr, token=token, tls_root_cert=self.root, tls_server_name="localhost", **kw)
+
+    def obs(self):
+        return {"observation.state": self.io["raw.observation.state"][0, 1],
+                "observation.image": self.io["raw.observation.image"][0, 1]}
+
+    def test_a_token_over_tls_gets_actions(self):
+        with self.client(self.tokens["arm"]) as c:
+            self.assertEqual(c.info()["n_obs_steps"], 2)
+            c.reset()
+            self.assertEqual(c.act(self.obs()).shape, (2,))
+
+    def test_no_token_or_a_wrong_one_is_unauthenticated(self):
+        for token in [None, "x" * 32, self.tokens["arm"] + "x"]:
+            with self.client(token) as c:
+                with self.assertRaises(PolicyError) as e:
+                    c.info()
+                self.assertEqual(e.exception.code, grpc.StatusCode.UNAUTHENTICATED, token)
+
+    def test_plain_tcp_does_not_reach_a_tls_server(self):
+        with Client(self.addr, token=self.tokens["arm"], timeout=5) as c:
+            with self.assertRaises(PolicyError) as e:
+                c.info()
+            self.assertEqual(e.exception.code, grpc.StatusCode.UNAVAILABLE)
+
+    def test_one_clients_session_flood_leaves_the_others_sessions_alone(self):
+        with self.client(self.tokens["cart"], session="cart-0") as cart, self.client(self.tokens["arm"]) as arm:
+            cart.reset()
+            cart.act(self.obs())
+            for i in range(20):  # --max-sessions 4: two each; the flood evicts only arm's own
+                arm.reset(f"flood-{i}")
+            self.assertEqual(cart.act(self.obs()).shape, (2,))
+            # The names are the client's own: arm cannot touch cart's session.
+            arm.session = "cart-0"
+            with self.assertRaises(PolicyError) as e:
+                arm.act(self.obs())
+            self.assertEqual(e.exception.code, grpc.StatusCode.NOT_FOUND)
+
+
 class ShutdownTest(unittest.TestCase):
     def test_sigterm_stops_the_server_cleanly(self):
         proc, addr = start_server()

@@ -172,10 +172,16 @@ pub(crate) enum Command {
     /// Serve a policy over gRPC (proto/diffpolicy/v1/policy.proto): sessions with receding-horizon
     /// queues, batched network calls, optional temporal ensembling. Stops cleanly on SIGINT/SIGTERM.
     Serve(ServeArgs),
-    /// LeRobot datasets (v3.0): print what one holds, write the windowed items LeRobotDataset returns, convert to and from zarr, time the loader.
+    /// Datasets: LeRobot (v3.0, v2.1) and robomimic hdf5: print what one holds, write the windowed items LeRobotDataset returns, convert to and from zarr, time the loader.
     Dataset {
         #[command(subcommand)]
         command: DatasetCommand,
+    },
+    /// The robomimic tasks (Lift, Can, Square, Transport) in robosuite: scripted experts, demonstration
+    /// files in robomimic's hdf5 layout, replay checks (Python, in the venv of scripts/setup-robomimic.sh).
+    Robomimic {
+        #[command(subcommand)]
+        command: RobomimicCommand,
     },
     /// The Push-T environment: replay recorded actions, render episode videos, generate expert demos.
     Pusht {
@@ -267,6 +273,13 @@ pub(crate) enum BenchCommand {
         /// Longest batch wait of the server, in milliseconds.
         #[arg(long, default_value_t = 2.0)]
         batch_wait_ms: f64,
+        /// Soak: this fraction of the load's requests is bad on purpose (NaN, wrong shape, missing
+        /// feature, unknown session), counted by status apart from the good ones (0.01 for 1 %).
+        #[arg(long, default_value_t = 0.0)]
+        bad_fraction: f64,
+        /// Soak: tasks opening connections that vanish mid-call and half-open TCP connections.
+        #[arg(long, default_value_t = 0)]
+        abusers: usize,
         #[command(flatten)]
         runtime: RuntimeArgs,
         /// Write the report as JSON here.
@@ -304,9 +317,10 @@ pub(crate) enum BenchCommand {
 
 #[derive(Subcommand)]
 pub(crate) enum DatasetCommand {
-    /// Episodes, frames, fps, features and stats of a LeRobot dataset.
+    /// Episodes, frames, fps, features and stats of a LeRobot dataset, or the demos, keys, shapes
+    /// and masks of a robomimic `.hdf5` file.
     Info {
-        /// The dataset root (the folder with meta/info.json), as --root or positionally.
+        /// The dataset root (the folder with meta/info.json) or a robomimic .hdf5 file, as --root or positionally.
         #[arg(value_name = "ROOT", required_unless_present = "root", conflicts_with = "root")]
         path: Option<PathBuf>,
         #[arg(long, hide = true)]
@@ -332,13 +346,18 @@ pub(crate) enum DatasetCommand {
         #[arg(long)]
         skip_video: bool,
     },
-    /// Converts a diffusion_policy zarr replay buffer to a LeRobot v3.0 dataset (AV1 video), or a
-    /// LeRobot dataset back to a replay buffer; the direction follows the input. Keys map by rule
-    /// (`img` ⇄ `observation.image`, `K` ⇄ `observation.K`, `action` ⇄ `action`).
+    /// Converts a diffusion_policy zarr replay buffer to a LeRobot v3.0 dataset (AV1 video), a
+    /// LeRobot dataset back to a replay buffer, or a robomimic `.hdf5` file to a replay buffer; the
+    /// direction follows the input. Keys map by rule (`img` ⇄ `observation.image`, `K` ⇄
+    /// `observation.K`, `action` ⇄ `action`; robomimic: `obs/K` → `data/K`, `actions` →
+    /// `data/action`, `actions_abs` → `data/action_abs`, `states` → `data/states`).
     Convert {
-        /// A replay buffer (`.zarr` folder) or a LeRobot dataset root.
+        /// A replay buffer (`.zarr` folder), a LeRobot dataset root or a robomimic `.hdf5` file.
         #[arg(long)]
         input: PathBuf,
+        /// robomimic: convert only the demos of `mask/<FILTER>` (e.g. `train`).
+        #[arg(long)]
+        filter: Option<String>,
         #[arg(long)]
         output: PathBuf,
         /// Frames per second of the LeRobot dataset (a replay buffer records none).
@@ -602,6 +621,60 @@ impl ConfigArgs {
     }
 }
 
+/// `diffpolicy robomimic`: the Python side of the robomimic tasks, run in the robosuite venv.
+#[derive(Subcommand, Debug)]
+pub(crate) enum RobomimicCommand {
+    /// Run a scripted expert on seeds `--seed …` and print its success rate and episode lengths.
+    Expert {
+        #[arg(long)]
+        task: diffpolicy_robomimic::Task,
+        /// `ph` (proficient: one strategy) or `mh` (mixed strategies, speeds and corrections).
+        #[arg(long, default_value = "ph")]
+        style: String,
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Record the expert's demonstrations (successful ones) in robomimic's hdf5 layout.
+    Demos {
+        #[arg(long)]
+        task: diffpolicy_robomimic::Task,
+        #[arg(long, default_value = "ph")]
+        style: String,
+        /// Seeds tried (`--seed`, `--seed + 1`, …); only successes are written.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// Also record the task's cameras at 84×84.
+        #[arg(long)]
+        images: bool,
+    },
+    /// The bridge's throughput: env steps/s over `--episodes` episodes of small random delta
+    /// actions with each worker count in `--workers`, side by side.
+    Bench {
+        #[arg(long, default_value = "can")]
+        task: diffpolicy_robomimic::Task,
+        /// Worker counts to compare, e.g. `1,2`.
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        workers: Vec<usize>,
+        #[arg(long, default_value_t = 8)]
+        episodes: usize,
+        /// Control steps per episode (after a 10-step warm-up).
+        #[arg(long, default_value_t = 100)]
+        steps: usize,
+    },
+    /// Replay a demo's stored actions from its stored first state and report the deviation.
+    Replay {
+        file: PathBuf,
+        #[arg(long, default_value = "demo_0")]
+        demo: String,
+    },
+}
+
 /// `diffpolicy serve`'s flags (defaults: [`diffpolicy_serve::ServeConfig::default`]).
 #[derive(clap::Args, Debug)]
 pub(crate) struct ServeArgs {
@@ -644,4 +717,14 @@ pub(crate) struct ServeArgs {
     pub(crate) threads: Option<Threads>,
     #[command(flatten)]
     pub(crate) runtime: RuntimeArgs,
+    /// Clients and their bearer tokens, one `NAME TOKEN` per line: every call must then send
+    /// `authorization: Bearer TOKEN`, and each client gets its own share of --max-sessions.
+    #[arg(long)]
+    pub(crate) auth_token_file: Option<PathBuf>,
+    /// TLS certificate chain (PEM); with --tls-key.
+    #[arg(long, requires = "tls_key")]
+    pub(crate) tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM); with --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub(crate) tls_key: Option<PathBuf>,
 }

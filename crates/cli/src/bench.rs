@@ -23,8 +23,9 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
                 write_json(&path, &rows)?;
             }
         }
-        BenchCommand::Serve { checkpoint, sampler, steps, threads, requests, clients, duration, batch_wait_ms, runtime, json } => {
+        BenchCommand::Serve { checkpoint, sampler, steps, threads, requests, clients, duration, batch_wait_ms, bad_fraction, abusers, runtime, json } => {
             anyhow::ensure!(duration.is_finite() && duration > 0.0 && batch_wait_ms.is_finite() && batch_wait_ms >= 0.0, "--duration must be a positive number and --batch-wait-ms a non-negative one");
+            anyhow::ensure!((0.0..=1.0).contains(&bad_fraction), "--bad-fraction {bad_fraction}: must be in [0, 1]");
             let opts = diffpolicy_serve::bench::BenchOptions {
                 server: diffpolicy_serve::ServeConfig {
                     checkpoint,
@@ -39,6 +40,8 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
                 warmup: 20,
                 clients,
                 duration: std::time::Duration::from_secs_f64(duration),
+                bad_fraction,
+                abusers,
             };
             let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
             let report = rt.block_on(diffpolicy_serve::bench::run(&opts))?;

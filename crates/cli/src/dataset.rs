@@ -1,4 +1,5 @@
-//! `diffpolicy dataset`: LeRobot datasets (info, items, conversion, the loader benchmark).
+//! `diffpolicy dataset`: LeRobot datasets (info, items, conversion, the loader benchmark) and
+//! robomimic hdf5 files (info, conversion); `diffpolicy robomimic`: the simulator side's tools.
 use super::*;
 
 pub(crate) fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
@@ -6,6 +7,10 @@ pub(crate) fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
     match command {
         DatasetCommand::Info { path, root } => {
             let path = path.or(root).context("dataset info: give the dataset root")?;
+            if is_hdf5(&path) {
+                print!("{}", diffpolicy_robomimic::RobomimicFile::open(&path)?.info()?);
+                return Ok(());
+            }
             let ds = lr::LeRobotDataset::open(&path)?;
             let i = &ds.info;
             println!("{}: LeRobot {} dataset, {} episodes, {} frames at {} fps", path.display(), i.codebase_version, ds.episodes.len(), ds.len(), i.fps);
@@ -44,9 +49,19 @@ pub(crate) fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
             lr::write_items(&items, &output)?;
             println!("wrote {} windows of {} frames to {}", items.len(), req.indices.len(), output.display());
         }
-        DatasetCommand::Convert { input, output, fps, task, quantizer, speed, threads, overwrite } => {
+        DatasetCommand::Convert { input, output, filter, fps, task, quantizer, speed, threads, overwrite } => {
             let t0 = std::time::Instant::now();
-            if input.join("meta").join("info.json").is_file() {
+            anyhow::ensure!(filter.is_none() || is_hdf5(&input), "--filter selects the demos of a robomimic .hdf5 file's mask");
+            if is_hdf5(&input) {
+                let pb = Progress::new(0, "convert", "demos", false);
+                let out = diffpolicy_robomimic::convert::hdf5_to_zarr(&input, &output, filter.as_deref(), overwrite, &mut |done, total| {
+                    pb.set_length(total as u64);
+                    pb.set_position(done as u64);
+                });
+                pb.finish();
+                let out = out?;
+                println!("wrote replay buffer {} ({} episodes, {} steps; data/{}) in {:.1} s", out.output.display(), out.episodes, out.steps, out.keys.join(", data/"), t0.elapsed().as_secs_f64());
+            } else if input.join("meta").join("info.json").is_file() {
                 let out = lr::convert::lerobot_to_zarr(&input, &output, overwrite)?;
                 println!("wrote replay buffer {} in {:.1} s", out.display(), t0.elapsed().as_secs_f64());
             } else if input.join(".zgroup").is_file() {
@@ -83,6 +98,85 @@ pub(crate) fn dataset(command: DatasetCommand) -> anyhow::Result<()> {
                 write_json(&path, &serde_json::json!({"samples_per_s": rate, "samples": samples, "seconds": secs, "batch_size": batch_size, "workers": workers, "frame_cache": frame_cache}))?;
             }
         }
+    }
+    Ok(())
+}
+
+/// A robomimic file, by its extension (`.hdf5`, `.h5`).
+fn is_hdf5(path: &Path) -> bool {
+    path.is_file() && matches!(path.extension().and_then(|e| e.to_str()), Some("hdf5" | "h5"))
+}
+
+/// `diffpolicy robomimic …`: the Python tools of `python/robomimic_sim`, in the robosuite venv.
+pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
+    let venv = diffpolicy::eval::robomimic::venv()?;
+    let mut args: Vec<String> = Vec::new();
+    match command {
+        RobomimicCommand::Bench { task, workers, episodes, steps } => return bench_bridge(&venv, task, &workers, episodes, steps),
+        RobomimicCommand::Expert { task, style, episodes, seed } => {
+            args.extend(["-m", "robomimic_sim.experts", "--task", task.name(), "--style", style.as_str()].map(String::from));
+            args.extend(["--episodes".into(), episodes.to_string(), "--seed".into(), seed.to_string()]);
+        }
+        RobomimicCommand::Demos { task, style, episodes, seed, out, images } => {
+            args.extend(["-m", "robomimic_sim.demos", "--task", task.name(), "--style", style.as_str()].map(String::from));
+            args.extend(["--episodes".into(), episodes.to_string(), "--seed".into(), seed.to_string(), "--out".into()]);
+            args.push(std::path::absolute(&out)?.display().to_string());
+            if images {
+                args.push("--images".into());
+            }
+        }
+        RobomimicCommand::Replay { file, demo } => {
+            args.extend(["-m".into(), "robomimic_sim.replay".into(), std::path::absolute(&file)?.display().to_string(), "--demo".into(), demo]);
+        }
+    }
+    let dir = diffpolicy::eval::robomimic::python_dir();
+    let status = std::process::Command::new(venv.join("bin/python"))
+        .args(&args)
+        .current_dir(&dir)
+        .status()
+        .with_context(|| format!("cannot run {} in {}", venv.join("bin/python").display(), dir.display()))?;
+    anyhow::ensure!(status.success(), "robomimic_sim ({}) failed: {status}", args[1]);
+    Ok(())
+}
+
+/// `robomimic bench`: env steps/s of the bridge with each worker count (one batched `step` per
+/// control step over all episodes, small seeded random delta actions, no policy).
+fn bench_bridge(venv: &Path, task: diffpolicy_robomimic::Task, workers: &[usize], episodes: usize, steps: usize) -> anyhow::Result<()> {
+    use diffpolicy_robomimic::bridge::{Bridge, BridgeConfig, InitRequest, Timeouts, WorkerCommand};
+    anyhow::ensure!(episodes > 0 && steps > 0 && workers.iter().all(|&w| w > 0), "--episodes, --steps and every --workers count must be at least 1");
+    println!("CPU: {}", diffpolicy::runtime::cpu::CpuFeatures::detect().describe());
+    println!("\n| task | workers | episodes | env steps/s | vs 1 worker |\n|---|---:|---:|---:|---:|");
+    let mut base = None;
+    for &w in workers {
+        let w = w.min(episodes);
+        let command = WorkerCommand::robomimic_sim(venv, &diffpolicy::eval::robomimic::python_dir()).env("OMP_NUM_THREADS", "1").env("NUMBA_NUM_THREADS", "1");
+        let mut bridge = Bridge::spawn(BridgeConfig { command, workers: w, slots_per_worker: episodes.div_ceil(w), timeouts: Timeouts::default() })?;
+        let mut init = InitRequest::new(task.name(), false);
+        init.video_camera = None;
+        bridge.init(&init)?;
+        bridge.reset(&(0..episodes).map(|i| (i, 100_000 + i as u64)).collect::<Vec<_>>())?.into_result()?;
+        let da = task.env_action_dim();
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut draw = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 0.4 - 0.2
+        };
+        let mut run = |n: usize, bridge: &mut Bridge| -> anyhow::Result<()> {
+            for _ in 0..n {
+                let acts: Vec<Vec<f64>> = (0..episodes).map(|_| (0..da).map(|_| draw()).collect()).collect();
+                bridge.step(&acts.iter().enumerate().map(|(i, a)| (i, a.as_slice())).collect::<Vec<_>>())?.into_result()?;
+            }
+            Ok(())
+        };
+        run(10, &mut bridge)?;
+        let t0 = std::time::Instant::now();
+        run(steps, &mut bridge)?;
+        let rate = (steps * episodes) as f64 / t0.elapsed().as_secs_f64();
+        bridge.close()?;
+        let b = *base.get_or_insert(rate);
+        println!("| {task} | {w} | {episodes} | {rate:.1} | {:.2}x |", rate / b);
     }
     Ok(())
 }

@@ -99,6 +99,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Config { config, list: false } => print!("{}", config.resolve()?.to_toml()?),
         Command::Pusht { command } => pusht(command)?,
         Command::Dataset { command } => dataset(command)?,
+        Command::Robomimic { command } => dataset::robomimic(command)?,
         Command::Export { checkpoint, format: ExportFormat::Lerobot, out, state_dims, no_ema } => {
             let (policy, cfg, _) = saved::load_policy(&checkpoint, !no_ema)?;
             let opts = diffpolicy::interop::ExportOptions { state_dims };

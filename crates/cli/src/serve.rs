@@ -19,6 +19,8 @@ pub(crate) fn serve(a: ServeArgs) -> anyhow::Result<()> {
         seed: a.seed,
         threads: a.threads.map(|n| n.get()),
         runtime: a.runtime.selection(a.threads.map_or(0, |n| n.get())),
+        auth_token_file: a.auth_token_file,
+        tls: a.tls_cert.zip(a.tls_key).map(|(cert, key)| diffpolicy_serve::TlsFiles { cert, key }),
         ..Default::default()
     };
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;

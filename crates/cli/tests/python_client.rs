@@ -16,5 +16,5 @@ fn python_client_tests_pass_against_a_real_server() {
     let log = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     println!("{log}");
     assert!(out.status.success(), "the Python client tests failed:\n{log}");
-    assert!(log.contains("Ran 8 tests"), "expected the eight client tests to run:\n{log}");
+    assert!(log.contains("Ran 12 tests"), "expected the twelve client tests to run (four of them TLS and tokens):\n{log}");
 }

@@ -108,18 +108,32 @@ fn killed_anywhere_then_resumed_equals_the_uninterrupted_run() {
     let mut landed = 0;
     for k in 0..kills {
         let mut child = train(&killed, &sets(steps), true).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
-        // Somewhere in the run: from the start (libtorch loading, the config write) to near the
-        // end of what is left.
-        let left = startup + per_step * (steps - step_of(&killed)) as u32 * 9 / 10;
-        let at = Duration::from_millis(100 + next(&mut rng) % (left.as_millis() as u64).max(200));
-        std::thread::sleep(at);
+        // Somewhere in the run: every fourth kill in start-up (libtorch loading, the lock, the
+        // config write), the others once the run's own checkpoints reach a random step of what
+        // is left, plus a random fraction of a step (checkpoints are written every step, so
+        // these land inside writes too). Progress is watched rather than predicted from a
+        // timing, which a loaded machine makes wrong.
+        let at = if next(&mut rng) % 4 == 0 {
+            let at = Duration::from_millis(100 + next(&mut rng) % 500);
+            std::thread::sleep(at);
+            format!("{at:?} after the start")
+        } else {
+            let from = step_of(&killed);
+            let target = from + 1 + (next(&mut rng) as usize) % ((steps - from) * 9 / 10).max(1);
+            while step_of(&killed) < target && child.try_wait().unwrap().is_none() {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            let extra = Duration::from_micros(next(&mut rng) % (per_step.as_micros() as u64).max(1));
+            std::thread::sleep(extra);
+            format!("step {target} + {extra:?}")
+        };
         let finished = child.try_wait().unwrap().is_some();
         let _ = child.kill();
         let _ = child.wait();
         if !finished {
             landed += 1;
         }
-        println!("kill {k} at {at:?}: checkpoint at step {} of {steps}{}", step_of(&killed), if finished { " (the run had ended)" } else { "" });
+        println!("kill {k} at {at}: checkpoint at step {} of {steps}{}", step_of(&killed), if finished { " (the run had ended)" } else { "" });
     }
     let out = train(&killed, &sets(steps), true).output().unwrap();
     assert!(out.status.success(), "the final resume: {}", log(&out));

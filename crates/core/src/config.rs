@@ -69,6 +69,55 @@ pub struct TaskConfig {
     /// `demo_seed + frame` for the data.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub point_cloud: Option<diffpolicy_pusht::point_cloud::PointCloudConfig>,
+    /// `robomimic`: the task, its observation and action layout, and the simulator workers.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robomimic: Option<RobomimicConfig>,
+}
+
+/// `[task.robomimic]`: a robomimic task trained from a robomimic hdf5 file (or its zarr
+/// conversion) and evaluated in robosuite through the simulator bridge.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RobomimicConfig {
+    /// `lift`, `can`, `square` or `transport`.
+    pub task: diffpolicy_robomimic::Task,
+    /// diffusion_policy's absolute actions (position, 6-D rotation, gripper per arm, from the
+    /// recorded controller goals `actions_abs`) and absolute control at evaluation; `false`:
+    /// robomimic's delta actions.
+    #[serde(default = "yes")]
+    pub abs_action: bool,
+    /// The low-dim observation keys, concatenated in this order (default: diffusion_policy's
+    /// `object`, `robot0_eef_pos`, `robot0_eef_quat`, `robot0_gripper_qpos`, and robot1's).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub obs_keys: Vec<String>,
+    /// Simulator worker processes at evaluation (each steps its share of the episodes).
+    #[serde(default = "two")]
+    pub workers: usize,
+    /// The frame of absolute goals: `base` (robosuite 1.5, our generated data) or `world`
+    /// (robomimic's released `*_abs.hdf5`, made with robosuite 1.2).
+    #[serde(default = "base_frame")]
+    pub abs_frame: String,
+}
+
+fn yes() -> bool {
+    true
+}
+fn two() -> usize {
+    2
+}
+fn base_frame() -> String {
+    "base".into()
+}
+
+impl RobomimicConfig {
+    /// The observation keys in use.
+    pub fn keys(&self) -> Vec<String> {
+        if self.obs_keys.is_empty() {
+            self.task.lowdim_keys()
+        } else {
+            self.obs_keys.clone()
+        }
+    }
 }
 
 /// Which task a run trains on (`task.name`), as TOML spells it.
@@ -85,6 +134,8 @@ pub enum TaskName {
     PushtPointCloud,
     /// A LeRobot v3.0 (or v2.1) dataset; no simulator to evaluate in.
     Lerobot,
+    /// A robomimic task (`[task.robomimic]`) from a robomimic hdf5 file, evaluated in robosuite.
+    Robomimic,
 }
 
 impl TaskName {
@@ -96,6 +147,7 @@ impl TaskName {
             Self::PushtImage => "pusht_image",
             Self::PushtPointCloud => "pusht_point_cloud",
             Self::Lerobot => "lerobot",
+            Self::Robomimic => "robomimic",
         }
     }
 
@@ -229,6 +281,7 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("pusht-dp3-cpu", include_str!("../../../configs/pusht-dp3-cpu.toml")),
     ("lerobot-lowdim-tiny", include_str!("../../../configs/lerobot-lowdim-tiny.toml")),
     ("lerobot-image-tiny", include_str!("../../../configs/lerobot-image-tiny.toml")),
+    ("robomimic-lowdim-cpu", include_str!("../../../configs/robomimic-lowdim-cpu.toml")),
 ];
 
 impl RunConfig {
@@ -315,7 +368,11 @@ impl RunConfig {
             return invalid("train.val_ratio", "must be in [0, 1)".into());
         }
         if self.task.dataset.is_empty() && self.task.name != TaskName::Obstacle {
-            let what = if self.task.name == TaskName::Lerobot { "a LeRobot dataset root" } else { "a zarr replay buffer path" };
+            let what = match self.task.name {
+                TaskName::Lerobot => "a LeRobot dataset root",
+                TaskName::Robomimic => "a robomimic hdf5 file",
+                _ => "a zarr replay buffer path",
+            };
             return invalid("task.dataset", format!("{} needs {what}", self.task.name));
         }
         match self.task.name {
@@ -341,6 +398,17 @@ impl RunConfig {
                 return invalid("train.eval_every", "a LeRobot dataset comes with no simulator to evaluate in: set it to 0 (serve the checkpoint to your robot or simulator)".into())
             }
             TaskName::Lerobot => {}
+            TaskName::Robomimic => match &self.task.robomimic {
+                None => return invalid("task.robomimic", "task `robomimic` needs [task.robomimic] with `task` (lift, can, square or transport)".into()),
+                Some(r) if r.workers == 0 => return invalid("task.robomimic.workers", "must be at least 1".into()),
+                Some(r) if r.abs_frame != "base" && r.abs_frame != "world" => {
+                    return invalid("task.robomimic.abs_frame", format!("`base` or `world`, got `{}`", r.abs_frame))
+                }
+                Some(_) if self.policy.image.is_some() || self.policy.point_cloud.is_some() => {
+                    return invalid("policy.image", "the robomimic task trains low-dim policies so far (cameras: a later step)".into())
+                }
+                Some(_) => {}
+            },
         }
         Ok(())
     }

@@ -147,6 +147,18 @@ impl LeRobotDataset {
             if c.rows() != n {
                 return Err(DatasetError::Field { path: data.clone(), field: k.clone(), msg: format!("{} rows, but `index` has {n}", c.rows()) });
             }
+            // info.json's shape must describe the values the data files hold, or every window of
+            // the feature would be cut wrongly.
+            if let Some(f) = self.info.features.get(k).filter(|f| !f.is_video()) {
+                let declared: usize = f.shape.iter().product();
+                if declared != c.width {
+                    return Err(DatasetError::Field {
+                        path: self.root.join("meta/info.json"),
+                        field: format!("features.{k}.shape"),
+                        msg: format!("{:?} ({declared} values per frame), but the data files hold {} per frame", f.shape, c.width),
+                    });
+                }
+            }
         }
         if n != self.info.total_frames {
             return Err(DatasetError::Format {

@@ -161,6 +161,16 @@ fn bad_data_fails_naming_the_file_and_field() {
     assert!(matches!(&e, DatasetError::MissingFeature { feature, .. } if feature == "observation.velocity"), "{e}");
     assert!(e.to_string().contains("file-000.parquet"), "{e}");
 
+    // info.json declaring shape [3] for 2-d data is refused at open, naming the field.
+    let t = copy();
+    let info = t.path().join("meta/info.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+    v["features"]["observation.state"]["shape"] = serde_json::json!([3]);
+    std::fs::write(&info, serde_json::to_string(&v).unwrap()).unwrap();
+    let e = LeRobotDataset::open(t.path()).unwrap_err();
+    assert!(matches!(&e, DatasetError::Field { field, .. } if field == "features.observation.state.shape"), "{e}");
+    assert!(e.to_string().contains("meta/info.json") && e.to_string().contains("2 per frame"), "{e}");
+
     // A missing video file, and an index out of range.
     let t = copy();
     std::fs::remove_file(t.path().join("videos/observation.image/chunk-000/file-000.mp4")).unwrap();

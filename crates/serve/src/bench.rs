@@ -9,6 +9,12 @@
 //! - **Load:** N clients, each a closed loop (one request in flight) on its own session, for a
 //!   fixed time; throughput, latency percentiles, the batch sizes achieved by the calls that
 //!   predicted, errors, and the process's resident memory before and after.
+//! - **Soak** (the load with abuse mixed in): a fraction of each client's requests is made bad
+//!   on purpose (NaN values, a wrong shape, a missing feature, an unknown session), each
+//!   expected to be refused with INVALID_ARGUMENT or NOT_FOUND and counted by status apart from
+//!   the good requests, which must all succeed; and `abusers` extra tasks keep opening
+//!   connections that vanish mid-call (a 1 ms deadline, then the channel is dropped) and
+//!   half-open TCP connections that send half an HTTP/2 preface and then nothing.
 //!
 //! Observations are synthetic, of the served policy's shapes: vectors from a seeded normal
 //! draw, images as random uint8 HWC frames (the raw wire form).
@@ -38,6 +44,10 @@ pub struct BenchOptions {
     pub clients: usize,
     /// How long the load test runs.
     pub duration: Duration,
+    /// The fraction of the load's requests made bad on purpose (0: none).
+    pub bad_fraction: f64,
+    /// Tasks of vanishing and half-open connections during the load (0: none).
+    pub abusers: usize,
 }
 
 /// Percentiles of a latency sample, in milliseconds.
@@ -78,8 +88,19 @@ pub struct LoadReport {
     pub seconds: f64,
     pub requests: usize,
     pub errors: usize,
-    /// The first error, if any.
+    /// The first error of a good request, if any.
     pub first_error: Option<String>,
+    /// Good requests that failed, by status code (empty when the server held).
+    pub errors_by_code: BTreeMap<String, usize>,
+    /// Bad requests sent on purpose, by what they were.
+    pub bad_sent: BTreeMap<String, usize>,
+    /// Their answers, by status code (OK would be a bad request accepted).
+    pub bad_by_code: BTreeMap<String, usize>,
+    /// Calls abandoned mid-way (1 ms deadline, channel dropped) and half-open connections held.
+    pub vanished_calls: usize,
+    pub half_open_connections: usize,
+    /// Whether the server still answered `Info` after the load.
+    pub alive_after: bool,
     pub requests_per_s: f64,
     pub latency_ms: Percentiles,
     /// Latency of the calls that predicted a chunk.
@@ -137,7 +158,13 @@ pub async fn run(opts: &BenchOptions) -> anyhow::Result<BenchReport> {
     let mut overhead = Vec::new();
     overhead.push(overhead_chunk(&mut client, &info, &obs, opts).await?);
     overhead.push(overhead_act(&mut client, &info, &obs, opts).await?);
-    let load = if opts.clients > 0 { Some(load(&url, &obs, opts).await?) } else { None };
+    let load = if opts.clients > 0 {
+        let mut l = load(&url, &obs, opts).await?;
+        l.alive_after = client.info(InfoRequest {}).await.is_ok();
+        Some(l)
+    } else {
+        None
+    };
 
     let _ = stop.send(());
     server.await??;
@@ -244,6 +271,83 @@ struct ClientLog {
     batches: Vec<u32>,
     errors: usize,
     first_error: Option<String>,
+    errors_by_code: BTreeMap<String, usize>,
+    bad_sent: BTreeMap<String, usize>,
+    bad_by_code: BTreeMap<String, usize>,
+}
+
+fn count(m: &mut BTreeMap<String, usize>, k: &str) {
+    *m.entry(k.to_string()).or_insert(0) += 1;
+}
+
+fn merge(into: &mut BTreeMap<String, usize>, from: BTreeMap<String, usize>) {
+    for (k, n) in from {
+        *into.entry(k).or_insert(0) += n;
+    }
+}
+
+/// The `k`-th kind of bad request (in turn): a copy of `good` broken one way, and its name.
+fn bad_request(good: &ActRequest, k: usize) -> (&'static str, ActRequest) {
+    fn first_vector(r: &mut ActRequest) -> Option<&mut crate::proto::Tensor> {
+        r.observation.as_mut()?.features.values_mut().find_map(|v| match &mut v.kind {
+            Some(value::Kind::Tensor(t)) => Some(t),
+            _ => None,
+        })
+    }
+    let mut r = good.clone();
+    let what = match k % 4 {
+        0 => {
+            if let Some(t) = first_vector(&mut r).filter(|t| t.data.len() >= 4) {
+                t.data[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+            }
+            "NaN value"
+        }
+        1 => {
+            if let Some(t) = first_vector(&mut r) {
+                t.shape.push(2);
+            }
+            "wrong shape"
+        }
+        2 => {
+            if let Some(o) = r.observation.as_mut() {
+                if let Some(key) = o.features.keys().next().cloned() {
+                    o.features.remove(&key);
+                }
+            }
+            "missing feature"
+        }
+        _ => {
+            r.session = "no-such-session".into();
+            "unknown session"
+        }
+    };
+    (what, r)
+}
+
+/// Connections that vanish mid-call and half-open ones, until `deadline`: (vanished, half-open).
+async fn abuse(url: String, addr: SocketAddr, obs: Observation, deadline: Instant) -> (usize, usize) {
+    use tokio::io::AsyncWriteExt;
+    let (mut vanished, mut opened, mut held) = (0, 0, Vec::new());
+    while Instant::now() < deadline {
+        if let Ok(mut c) = connect(&url).await {
+            let req = ActRequest { session: "abuser".into(), observation: Some(obs.clone()), seed: None };
+            let _ = c.reset(ResetRequest { session: "abuser".into() }).await;
+            // Gone before the answer: the call is cancelled and the channel dropped.
+            let _ = tokio::time::timeout(Duration::from_millis(1), c.act(req)).await;
+            vanished += 1;
+        }
+        // Half an HTTP/2 preface, then silence; at most 64 held open at a time.
+        if let Ok(mut s) = tokio::net::TcpStream::connect(addr).await {
+            let _ = s.write_all(b"PRI * HTTP/2.0\r\n").await;
+            opened += 1;
+            held.push(s);
+            if held.len() > 64 {
+                held.remove(0);
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    (vanished, opened)
 }
 
 async fn load(url: &str, obs: &Observation, opts: &BenchOptions) -> anyhow::Result<LoadReport> {
@@ -260,12 +364,27 @@ async fn load(url: &str, obs: &Observation, opts: &BenchOptions) -> anyhow::Resu
     let t0 = Instant::now();
     let deadline = t0 + opts.duration;
     let mut tasks = Vec::new();
-    for (mut c, session) in clients {
+    let abusers: Vec<_> = (0..opts.abusers).map(|_| tokio::spawn(abuse(url.to_string(), addr_of(url), obs.clone(), deadline))).collect();
+    for (i, (mut c, session)) in clients.into_iter().enumerate() {
         let obs = obs.clone();
+        let bad_fraction = opts.bad_fraction;
         tasks.push(tokio::spawn(async move {
             let mut log = ClientLog::default();
+            let mut rng = ChaCha8Rng::seed_from_u64(1000 + i as u64);
+            let mut bad_kind = i;
             while Instant::now() < deadline {
                 let req = ActRequest { session: session.clone(), observation: Some(obs.clone()), seed: None };
+                if bad_fraction > 0.0 && rng.gen_bool(bad_fraction.min(1.0)) {
+                    let (what, bad) = bad_request(&req, bad_kind);
+                    bad_kind += 1;
+                    count(&mut log.bad_sent, what);
+                    let code = match c.act(bad).await {
+                        Ok(_) => "OK".to_string(),
+                        Err(e) => format!("{:?}", e.code()),
+                    };
+                    count(&mut log.bad_by_code, &code);
+                    continue;
+                }
                 let t = Instant::now();
                 match c.act(req).await {
                     Ok(r) => {
@@ -279,6 +398,7 @@ async fn load(url: &str, obs: &Observation, opts: &BenchOptions) -> anyhow::Resu
                     }
                     Err(e) => {
                         log.errors += 1;
+                        count(&mut log.errors_by_code, &format!("{:?}", e.code()));
                         log.first_error.get_or_insert_with(|| format!("{}: {}", e.code(), e.message()));
                     }
                 }
@@ -305,6 +425,15 @@ async fn load(url: &str, obs: &Observation, opts: &BenchOptions) -> anyhow::Resu
         if all.first_error.is_none() {
             all.first_error = log.first_error;
         }
+        merge(&mut all.errors_by_code, log.errors_by_code);
+        merge(&mut all.bad_sent, log.bad_sent);
+        merge(&mut all.bad_by_code, log.bad_by_code);
+    }
+    let (mut vanished_calls, mut half_open_connections) = (0, 0);
+    for a in abusers {
+        let (v, h) = a.await?;
+        vanished_calls += v;
+        half_open_connections += h;
     }
     let seconds = t0.elapsed().as_secs_f64();
     let rss_timeline = rss_timeline.await?;
@@ -319,6 +448,12 @@ async fn load(url: &str, obs: &Observation, opts: &BenchOptions) -> anyhow::Resu
         requests: all.latency.len(),
         errors: all.errors,
         first_error: all.first_error,
+        errors_by_code: all.errors_by_code,
+        bad_sent: all.bad_sent,
+        bad_by_code: all.bad_by_code,
+        vanished_calls,
+        half_open_connections,
+        alive_after: false,
         requests_per_s: all.latency.len() as f64 / seconds,
         latency_ms: Percentiles::of(&all.latency),
         predicted_latency_ms: Percentiles::of(&all.predicted),
@@ -329,6 +464,11 @@ async fn load(url: &str, obs: &Observation, opts: &BenchOptions) -> anyhow::Resu
         rss_end_mib: rss_mib(),
         rss_timeline_mib: rss_timeline,
     })
+}
+
+/// The socket address of an `http://host:port` URL (the server's, bound by this process).
+fn addr_of(url: &str) -> SocketAddr {
+    url.trim_start_matches("http://").parse().unwrap_or_else(|_| SocketAddr::from(([127, 0, 0, 1], 0)))
 }
 
 /// This process's resident memory (Linux; NaN elsewhere).
@@ -382,6 +522,18 @@ pub fn table(r: &BenchReport) -> String {
         );
         if let Some(e) = &l.first_error {
             s += &format!("first error: {e}\n");
+        }
+        let list = |m: &BTreeMap<String, usize>| if m.is_empty() { "none".to_string() } else { m.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(", ") };
+        if !l.bad_sent.is_empty() || l.vanished_calls > 0 {
+            s += &format!(
+                "good requests failed: {}; bad requests sent: {}; their answers: {}; calls vanished mid-way: {}; half-open connections: {}; server alive after: {}\n",
+                list(&l.errors_by_code),
+                list(&l.bad_sent),
+                list(&l.bad_by_code),
+                l.vanished_calls,
+                l.half_open_connections,
+                l.alive_after
+            );
         }
     }
     s

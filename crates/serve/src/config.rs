@@ -38,6 +38,17 @@ pub struct ServeConfig {
     pub threads: Option<usize>,
     /// The engine of diffpolicy checkpoints (default: tch).
     pub runtime: diffpolicy_policy::policy::RuntimeSelection,
+    /// Clients and their bearer tokens ([`crate::auth`]); none: no authentication.
+    pub auth_token_file: Option<PathBuf>,
+    /// TLS (PEM certificate chain and private key); none: plain TCP.
+    pub tls: Option<TlsFiles>,
+}
+
+/// The server's TLS identity.
+#[derive(Debug, Clone)]
+pub struct TlsFiles {
+    pub cert: PathBuf,
+    pub key: PathBuf,
 }
 
 impl ServeConfig {
@@ -76,6 +87,8 @@ impl Default for ServeConfig {
             seed: 0,
             threads: None,
             runtime: diffpolicy_policy::policy::RuntimeSelection { runtime: diffpolicy_policy::policy::Runtime::Tch, ..Default::default() },
+            auth_token_file: None,
+            tls: None,
         }
     }
 }

@@ -15,6 +15,7 @@
 //! The receding horizon is exactly the in-process one ([`diffpolicy_policy::policy::runner`]): the
 //! observation queue starts as T_o copies of a session's first observation, and a chunk's T_e
 //! actions from step `first_action_step` are executed before the next prediction.
+pub mod auth;
 pub mod batcher;
 pub mod bench;
 pub mod codec;
@@ -31,5 +32,5 @@ pub mod proto {
     tonic::include_proto!("diffpolicy.v1");
 }
 
-pub use config::ServeConfig;
+pub use config::{ServeConfig, TlsFiles};
 pub use service::{serve, Server};

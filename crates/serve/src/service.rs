@@ -10,6 +10,7 @@ use std::time::Instant;
 use sha2::{Digest, Sha256};
 use tonic::{Request, Response, Status};
 
+use crate::auth::{Client, Gate, Tokens};
 use crate::batcher::{Batcher, Loaded};
 use crate::config::ServeConfig;
 use crate::convert::{f32_tensor, noise_to_f32, observation_to_tensors, window_to_tensors};
@@ -20,7 +21,8 @@ use crate::proto::{
 };
 use crate::session::Session;
 
-type Sessions = Mutex<BTreeMap<String, Arc<tokio::sync::Mutex<Session>>>>;
+/// The sessions by client and name: each client's names are its own.
+type Sessions = Mutex<BTreeMap<(Client, String), Arc<tokio::sync::Mutex<Session>>>>;
 
 /// The service: the model thread's queue, the sessions and what `Info` says.
 pub struct Server {
@@ -29,6 +31,8 @@ pub struct Server {
     loaded: Loaded,
     model_hash: String,
     sessions: Sessions,
+    /// The clients (`--auth-token-file`); none: every caller is [`Client::anonymous`].
+    tokens: Option<Arc<Tokens>>,
 }
 
 /// Counts a request as being received until it is answered (see [`Batcher::in_flight`]).
@@ -53,9 +57,22 @@ impl Server {
     /// # Errors
     /// The checkpoint cannot be loaded or hashed.
     pub fn new(cfg: ServeConfig) -> anyhow::Result<Self> {
+        let tokens = cfg.auth_token_file.as_deref().map(Tokens::read).transpose()?.map(Arc::new);
         let model_hash = hash_checkpoint(&cfg.checkpoint)?;
         let (batcher, loaded) = Batcher::start(&cfg)?;
-        Ok(Self { cfg, batcher, loaded, model_hash, sessions: Mutex::new(BTreeMap::new()) })
+        Ok(Self { cfg, batcher, loaded, model_hash, sessions: Mutex::new(BTreeMap::new()), tokens })
+    }
+
+    /// The interceptor that admits callers (see [`crate::auth`]).
+    pub fn gate(&self) -> Gate {
+        Gate(self.tokens.clone())
+    }
+
+    /// The sessions one client may hold: `--max-sessions` shared equally among the token file's
+    /// clients (at least one each), so that no client's flood can push out another's sessions.
+    pub fn session_share(&self) -> usize {
+        let clients = self.tokens.as_ref().map_or(1, |t| t.len().max(1));
+        (self.cfg.max_sessions / clients).max(1)
     }
 
     /// The `Info` answer.
@@ -77,9 +94,9 @@ impl Server {
         }
     }
 
-    fn session(&self, id: &str) -> Result<Arc<tokio::sync::Mutex<Session>>, Status> {
+    fn session(&self, client: &Client, id: &str) -> Result<Arc<tokio::sync::Mutex<Session>>, Status> {
         let sessions = self.sessions.lock().map_err(|_| Status::internal("session table poisoned"))?;
-        sessions.get(id).cloned().ok_or_else(|| Status::not_found(format!("session: unknown session \"{id}\"; call Reset first")))
+        sessions.get(&(client.clone(), id.to_string())).cloned().ok_or_else(|| Status::not_found(format!("session: unknown session \"{id}\"; call Reset first")))
     }
 
     fn new_session(&self) -> Session {
@@ -93,6 +110,11 @@ impl Server {
     }
 }
 
+/// The caller the gate admitted (anonymous where no gate ran, as in-process tests call).
+fn client_of<T>(req: &Request<T>) -> Client {
+    req.extensions().get::<Client>().cloned().unwrap_or_else(Client::anonymous)
+}
+
 /// The longest session name `Reset` accepts, in bytes: names are keys, not payloads (300
 /// names of 3 MiB each once raised the server's memory by 0.9 GB).
 pub const MAX_SESSION_NAME: usize = 256;
@@ -104,6 +126,7 @@ impl PolicyService for Server {
     }
 
     async fn reset(&self, req: Request<ResetRequest>) -> Result<Response<ResetResponse>, Status> {
+        let client = client_of(&req);
         let id = req.into_inner().session;
         if id.is_empty() {
             return Err(Status::invalid_argument("session: empty; name the session"));
@@ -112,38 +135,37 @@ impl PolicyService for Server {
             return Err(Status::invalid_argument(format!("session: a name of {} bytes; at most {MAX_SESSION_NAME}", id.len())));
         }
         let fresh = self.new_session();
+        let share = self.session_share();
+        let key = (client.clone(), id);
         let mut sessions = self.sessions.lock().map_err(|_| Status::internal("session table poisoned"))?;
-        if !sessions.contains_key(&id) && sessions.len() >= self.cfg.max_sessions {
-            // Make room: first every session idle for --session-idle, else the least recently
-            // used one nobody holds now. A flood of made-up sessions thus pushes out only other
-            // unused sessions, and a new client can always start one (its session may be the
-            // next to go under the same flood: it gets `unknown session` and resets again).
+        let held = |sessions: &BTreeMap<(Client, String), _>| sessions.keys().filter(|(c, _)| *c == client).count();
+        if !sessions.contains_key(&key) && held(&sessions) >= share {
+            // Make room among this client's own sessions: first every one idle for
+            // --session-idle, else the least recently used one nobody holds now. A flood of
+            // made-up sessions thus pushes out only the flooding client's unused sessions; with
+            // tokens, never another client's.
             let idle = self.cfg.session_idle;
-            sessions.retain(|_, s| s.try_lock().map_or(true, |s| s.last_used.elapsed() < idle));
-            if sessions.len() >= self.cfg.max_sessions {
-                let lru = sessions.iter().filter_map(|(k, s)| s.try_lock().ok().map(|s| (s.last_used, k.clone()))).min();
+            sessions.retain(|(c, _), s| *c != client || s.try_lock().map_or(true, |s| s.last_used.elapsed() < idle));
+            if held(&sessions) >= share {
+                let lru = sessions.iter().filter(|((c, _), _)| *c == client).filter_map(|(k, s)| s.try_lock().ok().map(|s| (s.last_used, k.clone()))).min();
                 match lru {
                     Some((_, k)) => {
                         sessions.remove(&k);
-                        tracing::info!("session \"{k}\" evicted (least recently used) for \"{id}\": --max-sessions {} reached", self.cfg.max_sessions);
+                        tracing::info!("session \"{}\" evicted (least recently used) for \"{}\": the client's {share} sessions are in use", k.1, key.1);
                     }
-                    None => {
-                        return Err(Status::resource_exhausted(format!(
-                            "session: all {} sessions (--max-sessions) are in a call right now",
-                            self.cfg.max_sessions
-                        )))
-                    }
+                    None => return Err(Status::resource_exhausted(format!("session: all {share} sessions of this client are in a call right now"))),
                 }
             }
         }
-        sessions.insert(id, Arc::new(tokio::sync::Mutex::new(fresh)));
+        sessions.insert(key, Arc::new(tokio::sync::Mutex::new(fresh)));
         Ok(Response::new(ResetResponse {}))
     }
 
     async fn act(&self, req: Request<ActRequest>) -> Result<Response<ActResponse>, Status> {
         let _guard = InFlight::enter(&self.batcher.in_flight);
+        let client = client_of(&req);
         let req = req.into_inner();
-        let session = self.session(&req.session)?;
+        let session = self.session(&client, &req.session)?;
         let obs = req.observation.as_ref().ok_or_else(|| Status::invalid_argument("observation: missing"))?;
         let obs = observation_to_tensors(obs, &self.loaded.spec, "observation")?;
         let mut s = session.lock().await;
@@ -217,6 +239,13 @@ where
     cfg.validate()?;
     let max_message_bytes = cfg.max_message_bytes;
     let listen = cfg.listen;
+    let tls = cfg.tls.clone();
+    if cfg.auth_token_file.is_some() && tls.is_none() && !listen.ip().is_loopback() {
+        tracing::warn!("--auth-token-file without --tls-cert on {listen}: the tokens cross the network in clear text");
+    }
+    if cfg.auth_token_file.is_none() && !listen.ip().is_loopback() {
+        tracing::warn!("listening on {listen} without --auth-token-file: anyone who reaches this port can drive the robot's policy");
+    }
     let t0 = Instant::now();
     let server = tokio::task::spawn_blocking(move || Server::new(cfg)).await??;
     tracing::info!("loaded the policy in {:.1} s", t0.elapsed().as_secs_f64());
@@ -225,8 +254,15 @@ where
         .with_nodelay(Some(true));
     let bound = incoming.local_addr()?;
     on_bound(bound, &server.info());
-    let svc = PolicyServiceServer::new(server).max_decoding_message_size(max_message_bytes);
-    tonic::transport::Server::builder().add_service(svc).serve_with_incoming_shutdown(incoming, shutdown).await?;
+    let gate = server.gate();
+    let svc = tonic::service::interceptor::InterceptedService::new(PolicyServiceServer::new(server).max_decoding_message_size(max_message_bytes), gate);
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &tls {
+        let read = |p: &Path| std::fs::read(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()));
+        let identity = tonic::transport::Identity::from_pem(read(&tls.cert)?, read(&tls.key)?);
+        builder = builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity)).map_err(|e| anyhow::anyhow!("--tls-cert {} / --tls-key {}: {e}", tls.cert.display(), tls.key.display()))?;
+    }
+    builder.add_service(svc).serve_with_incoming_shutdown(incoming, shutdown).await?;
     Ok(())
 }
 

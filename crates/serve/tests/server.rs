@@ -359,3 +359,32 @@ async fn jpeg_and_raw_images_are_the_same_input() {
     assert_eq!(a, b, "JPEG and its decoded pixels give the same chunk");
     server.stop().await;
 }
+
+/// The soak in short form: 4 closed-loop clients for 3 s with a fifth of their requests bad on
+/// purpose, beside connections that vanish mid-call and half-open ones. Every good request is
+/// answered, every bad one refused with INVALID_ARGUMENT or NOT_FOUND, and the server still
+/// answers afterwards (the 10-minute, 32-client figures are in docs/RELIABILITY.md).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_short_soak_with_bad_requests_and_vanishing_clients_holds() {
+    let opts = diffpolicy_serve::bench::BenchOptions {
+        server: ServeConfig { checkpoint: checkpoint(), threads: Some(1), ..Default::default() },
+        requests: 5,
+        warmup: 1,
+        clients: 4,
+        duration: Duration::from_secs(3),
+        bad_fraction: 0.2,
+        abusers: 1,
+    };
+    let report = diffpolicy_serve::bench::run(&opts).await.unwrap();
+    let load = report.load.expect("the load ran");
+    assert!(load.errors_by_code.is_empty(), "good requests failed: {:?} (first: {:?})", load.errors_by_code, load.first_error);
+    assert!(load.requests > 0, "no good request answered");
+    let bad: usize = load.bad_sent.values().sum();
+    assert!(bad > 0, "no bad request was sent");
+    assert_eq!(load.bad_by_code.values().sum::<usize>(), bad);
+    for code in load.bad_by_code.keys() {
+        assert!(code == "InvalidArgument" || code == "NotFound", "a bad request got {code}: {:?}", load.bad_by_code);
+    }
+    assert!(load.vanished_calls > 0 && load.half_open_connections > 0, "the abuser ran: {load:?}");
+    assert!(load.alive_after, "the server answers after the soak");
+}

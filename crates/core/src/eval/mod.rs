@@ -2,6 +2,7 @@
 pub mod obstacle;
 pub mod point_cloud_plot;
 pub mod pusht;
+pub mod robomimic;
 
 use std::path::Path;
 
@@ -72,6 +73,7 @@ pub struct Score {
 pub enum TaskReport {
     Obstacle(obstacle::EvalReport),
     PushT(pusht::PushTReport),
+    Robomimic(robomimic::RobomimicReport),
 }
 
 impl TaskReport {
@@ -79,6 +81,7 @@ impl TaskReport {
         match self {
             TaskReport::Obstacle(r) => Score { mean_score: r.success_rate, success_rate: r.success_rate },
             TaskReport::PushT(r) => Score { mean_score: r.mean_score, success_rate: r.success_rate },
+            TaskReport::Robomimic(r) => Score { mean_score: r.mean_score, success_rate: r.success_rate },
         }
     }
 
@@ -86,6 +89,7 @@ impl TaskReport {
         match self {
             TaskReport::Obstacle(r) => &r.run,
             TaskReport::PushT(r) => &r.run,
+            TaskReport::Robomimic(r) => &r.run,
         }
     }
 
@@ -103,6 +107,7 @@ impl TaskReport {
                 100.0 * r.right_share
             ),
             TaskReport::PushT(r) => format!("mean score {:.3}  success {:.1}%  {tail}", r.mean_score, 100.0 * r.success_rate),
+            TaskReport::Robomimic(r) => format!("{} success {:.1}%  {:.0} env steps/s  {tail}", r.robomimic_task, 100.0 * r.success_rate, r.env_steps_per_s),
         }
     }
 }
@@ -115,6 +120,10 @@ pub fn evaluate_task(policy: &Policy, cfg: &RunConfig, opts: &EvalOptions, noise
         TaskName::Obstacle => Ok(TaskReport::Obstacle(obstacle::evaluate(policy, &cfg.task.obstacle, opts, noise)?)),
         TaskName::PushtLowdim | TaskName::PushtImage | TaskName::PushtPointCloud => Ok(TaskReport::PushT(pusht::evaluate(policy, opts, noise)?)),
         TaskName::Lerobot => anyhow::bail!("task `lerobot` has no evaluation: a LeRobot dataset comes with no simulator"),
+        TaskName::Robomimic => {
+            let r = cfg.task.robomimic.as_ref().ok_or_else(|| anyhow::anyhow!("task `robomimic` needs [task.robomimic]"))?;
+            Ok(TaskReport::Robomimic(robomimic::evaluate(policy, r, opts, noise)?))
+        }
     }
 }
 

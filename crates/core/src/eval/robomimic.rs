@@ -1,0 +1,203 @@
+//! Evaluation on the robomimic tasks with diffusion_policy's robomimic runner's protocol:
+//! `episodes` test episodes with reset seeds `seed, seed+1, …` (100000–100049 by default), at most
+//! `max_steps` control steps (400 for Lift, Can and Square `ph`, 500 `mh`, 700 Transport),
+//! success = `env._check_success()` at any step (an episode ends at its first success, which
+//! gives the same score as running it out), absolute OSC control when the policy predicts
+//! absolute actions (its 6-D rotations turned back into axis-angle before each step).
+//!
+//! robosuite runs in Python behind the simulator bridge ([`diffpolicy_robomimic::bridge`]):
+//! `task.robomimic.workers` worker processes, each stepping its share of the episodes, with one
+//! batched policy call per re-plan across all live episodes. A worker that crashes or hangs
+//! stops the evaluation with an error naming the worker, its episodes' seeds and its stderr.
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+
+use diffpolicy_robomimic::bridge::{Bridge, BridgeConfig, InitRequest, Observation, Timeouts, WorkerCommand};
+use diffpolicy_robomimic::rotation::undo_transform_action;
+
+use super::{EvalOptions, RunInfo};
+use crate::atomic::write_json;
+use crate::config::RobomimicConfig;
+use crate::diffusion::NoiseSource;
+use crate::policy::{Policy, RecedingHorizon};
+use crate::progress::Progress;
+
+/// robosuite 1.5.2 with mujoco 3.3.7, as `scripts/setup-robomimic.sh` installs it.
+pub const VENV_NAME: &str = "venv-robosuite-1.5.2-mujoco-3.3.7";
+
+/// The simulator venv: `DIFFPOLICY_ROBOSUITE_VENV`, else `~/.cache/diffpolicy/<VENV_NAME>`.
+pub fn venv() -> anyhow::Result<PathBuf> {
+    let v = match std::env::var_os("DIFFPOLICY_ROBOSUITE_VENV") {
+        Some(p) => PathBuf::from(p),
+        None => {
+            let cache = std::env::var_os("DIFFPOLICY_CACHE").map(PathBuf::from).or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/diffpolicy")));
+            cache.context("neither DIFFPOLICY_ROBOSUITE_VENV nor HOME is set")?.join(VENV_NAME)
+        }
+    };
+    anyhow::ensure!(v.join("bin/python").is_file(), "no robosuite venv at {}: run scripts/setup-robomimic.sh (or ./scripts/setup.sh --robomimic) first", v.display());
+    Ok(v)
+}
+
+/// The folder holding the worker's Python package (`robomimic_sim`): `DIFFPOLICY_PYTHON_DIR`, else
+/// the `python/` folder of the source tree this binary was built from.
+pub fn python_dir() -> PathBuf {
+    std::env::var_os("DIFFPOLICY_PYTHON_DIR").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python"))
+}
+
+/// One episode's result.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct RobomimicEpisode {
+    pub seed: u64,
+    pub success: bool,
+    /// Control steps taken (until the first success, or `max_steps`).
+    pub steps: usize,
+    pub max_reward: f64,
+}
+
+/// The whole evaluation, as written to `eval.json`.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct RobomimicReport {
+    #[serde(flatten)]
+    pub run: RunInfo,
+    /// `lift`, `can`, `square` or `transport`.
+    pub robomimic_task: String,
+    pub abs_action: bool,
+    pub max_steps: usize,
+    pub workers: usize,
+    /// The success rate (diffusion_policy's score: the maximum reward, 1 on success).
+    pub mean_score: f64,
+    pub success_rate: f64,
+    /// Environment steps per second over the whole evaluation (policy time included).
+    pub env_steps_per_s: f64,
+    pub videos: Vec<String>,
+    pub episodes: Vec<RobomimicEpisode>,
+}
+
+/// The low-dim observation vector of `keys`, concatenated.
+fn obs_vector(obs: &Observation, keys: &[String], seed: u64) -> anyhow::Result<Vec<f32>> {
+    let mut v = Vec::new();
+    for k in keys {
+        let a = obs.get(k).with_context(|| format!("the simulator's observation of seed {seed} has no `{k}` (it has {:?})", obs.keys().collect::<Vec<_>>()))?;
+        v.extend(a.to_f64_vec().into_iter().map(|x| x as f32));
+    }
+    Ok(v)
+}
+
+/// Runs the protocol on `cfg`'s task; writes `eval.json` and GIFs of the first `videos`
+/// episodes (rendered from the task's video camera) into `opts.out_dir`.
+pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, noise: &mut dyn NoiseSource) -> anyhow::Result<RobomimicReport> {
+    anyhow::ensure!(!policy.is_visuomotor(), "the robomimic evaluation runs low-dim policies so far");
+    let t0 = std::time::Instant::now();
+    let (n, max_steps) = (opts.episodes, opts.max_steps);
+    anyhow::ensure!(n > 0, "eval.episodes must be at least 1");
+    let videos = if opts.out_dir.is_some() { opts.videos.min(n) } else { 0 };
+    let keys = cfg.keys();
+    let workers = cfg.workers.min(n).max(1);
+    let command = WorkerCommand::robomimic_sim(&venv()?, &python_dir()).env("OMP_NUM_THREADS", "1").env("NUMBA_NUM_THREADS", "1");
+    let mut bridge = Bridge::spawn(BridgeConfig { command, workers, slots_per_worker: n.div_ceil(workers), timeouts: Timeouts::default() })?;
+    let mut init = InitRequest::new(cfg.task.name(), cfg.abs_action);
+    init.video_camera = (videos > 0).then(|| cfg.task.video_camera().to_string());
+    init.extra.insert("abs_ref_frame".into(), cfg.abs_frame.clone().into());
+    let info = bridge.init(&init)?;
+    anyhow::ensure!(info.action_dim == cfg.task.env_action_dim(), "the simulator's {} takes {}-d actions, the task {}", cfg.task, info.action_dim, cfg.task.env_action_dim());
+
+    let seeds: Vec<u64> = (0..n as u64).map(|i| opts.seed + i).collect();
+    let mut runner = RecedingHorizon::new(n, policy);
+    let resets = bridge.reset(&seeds.iter().enumerate().map(|(i, &s)| (i, s)).collect::<Vec<_>>())?.into_result()?;
+    for r in &resets {
+        runner.reset(r.slot, &obs_vector(&r.obs, &keys, r.seed)?);
+    }
+    let (mut done, mut success, mut steps, mut max_reward) = (vec![false; n], vec![false; n], vec![0usize; n], vec![0f64; n]);
+    let mut frames: Vec<Vec<Vec<u8>>> = vec![Vec::new(); videos];
+    let grab = |bridge: &mut Bridge, slots: &[usize], frames: &mut Vec<Vec<Vec<u8>>>| -> anyhow::Result<()> {
+        let wanted: Vec<usize> = slots.iter().copied().filter(|&s| s < videos).collect();
+        if !wanted.is_empty() {
+            for f in bridge.render(&wanted)?.into_result()? {
+                if let Some(px) = f.video.as_u8() {
+                    frames[f.slot].push(px.to_vec());
+                }
+            }
+        }
+        Ok(())
+    };
+    grab(&mut bridge, &(0..videos).collect::<Vec<_>>(), &mut frames)?;
+    let pb = Progress::new(max_steps as u64, format!("eval robomimic {} {}", cfg.task, opts.title), "env steps", opts.quiet);
+    let mut env_steps = 0usize;
+    for _ in 0..max_steps {
+        let active: Vec<bool> = done.iter().map(|d| !d).collect();
+        if !active.iter().any(|&a| a) {
+            break;
+        }
+        let acts = runner.act(policy, &active, opts.num_inference_steps, noise)?;
+        let mut to_step: Vec<(usize, Vec<f64>)> = Vec::new();
+        for (i, a) in acts.iter().enumerate() {
+            if let (true, Some(a)) = (active[i], a) {
+                let a: Vec<f64> = a.iter().map(|&v| f64::from(v)).collect();
+                let a = if cfg.abs_action { undo_transform_action(&a).with_context(|| format!("the policy's action for seed {}", seeds[i]))? } else { a };
+                to_step.push((i, a));
+            }
+        }
+        let replies = bridge.step(&to_step.iter().map(|(i, a)| (*i, a.as_slice())).collect::<Vec<_>>())?.into_result()?;
+        env_steps += replies.len();
+        for r in &replies {
+            let i = r.slot;
+            steps[i] += 1;
+            max_reward[i] = max_reward[i].max(r.reward);
+            if r.success {
+                (success[i], done[i]) = (true, true);
+            } else {
+                runner.observe(i, &obs_vector(&r.obs, &keys, seeds[i])?);
+            }
+        }
+        grab(&mut bridge, &replies.iter().map(|r| r.slot).collect::<Vec<_>>(), &mut frames)?;
+        pb.inc(1);
+        pb.set_message(format!("success {}/{n}", success.iter().filter(|&&s| s).count()));
+    }
+    pb.finish();
+    bridge.close()?;
+    let wall = t0.elapsed().as_secs_f64();
+    let episodes: Vec<RobomimicEpisode> = (0..n).map(|i| RobomimicEpisode { seed: seeds[i], success: success[i], steps: steps[i], max_reward: if success[i] { 1.0 } else { max_reward[i] } }).collect();
+    let rate = episodes.iter().filter(|e| e.success).count() as f64 / n as f64;
+    let mut report = RobomimicReport {
+        run: RunInfo::new("robomimic", policy, opts, &runner, wall)?,
+        robomimic_task: cfg.task.name().into(),
+        abs_action: cfg.abs_action,
+        max_steps,
+        workers,
+        mean_score: episodes.iter().map(|e| e.max_reward).sum::<f64>() / n as f64,
+        success_rate: rate,
+        env_steps_per_s: env_steps as f64 / wall.max(1e-9),
+        videos: Vec::new(),
+        episodes,
+    };
+    if let Some(dir) = opts.out_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        for (i, f) in frames.iter().enumerate() {
+            if f.is_empty() {
+                continue;
+            }
+            let path = dir.join(format!("episode_seed{}.gif", seeds[i]));
+            write_gif(&path, f, init.video_size, 10)?;
+            report.videos.push(path.display().to_string());
+        }
+        write_json(&dir.join("eval.json"), &report)?;
+    }
+    Ok(report)
+}
+
+/// Square RGB frames (every second one, at `fps`) as a looping GIF.
+fn write_gif(path: &Path, frames: &[Vec<u8>], size: usize, fps: u32) -> anyhow::Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    let file = std::fs::File::create(path).with_context(|| format!("cannot write {}", path.display()))?;
+    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
+    enc.set_repeat(Repeat::Infinite)?;
+    let delay = image::Delay::from_numer_denom_ms(1000, fps);
+    for f in frames.iter().step_by(2) {
+        let rgba: Vec<u8> = f.chunks_exact(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect();
+        let img = image::RgbaImage::from_raw(size as u32, size as u32, rgba).with_context(|| format!("{}: a frame of {} bytes is not {size}x{size} RGB", path.display(), f.len()))?;
+        enc.encode_frame(image::Frame::from_parts(img, 0, 0, delay))?;
+    }
+    Ok(())
+}

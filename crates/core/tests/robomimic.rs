@@ -1,0 +1,86 @@
+//! Plumbing of the robomimic tasks end to end, on a tiny slice: the scripted Lift expert writes
+//! two demonstrations in robomimic's hdf5 layout (Python, robosuite) → read in Rust with the
+//! absolute actions turned into diffusion_policy's 10-d layout → a tiny U-Net trained for 120
+//! steps with a falling loss and one in-loop evaluation → the closed-loop protocol (shortened)
+//! in robosuite through the simulator bridge with two worker processes → eval.json and a GIF.
+//! It checks the plumbing, not success rates. Needs the robosuite venv of
+//! `scripts/setup-robomimic.sh` (the test command installs it).
+use std::process::Command;
+
+use diffpolicy::config::RunConfig;
+use diffpolicy::jobs::{train_and_evaluate, TaskReport};
+use diffpolicy::train::metrics::{self, EvalRecord, Record};
+use diffpolicy::train::TrainOptions;
+
+#[test]
+fn lift_demos_train_and_evaluate_through_the_bridge() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("lift_ph.hdf5");
+    let venv = diffpolicy::eval::robomimic::venv().expect("the robosuite venv (scripts/setup-robomimic.sh)");
+    let out = Command::new(venv.join("bin/python"))
+        .args(["-m", "robomimic_sim.demos", "--task", "lift", "--style", "ph", "--episodes", "2", "--seed", "0", "--out"])
+        .arg(&data)
+        .current_dir(diffpolicy::eval::robomimic::python_dir())
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "demos failed: {}", String::from_utf8_lossy(&out.stderr));
+
+    let o: Vec<String> = vec![
+        format!("task.dataset=\"{}\"", data.display()),
+        "task.robomimic.task=\"lift\"".into(),
+        "train.steps=120".into(),
+        "train.batch_size=16".into(),
+        "train.log_every=20".into(),
+        "train.checkpoint_every=60".into(),
+        "train.lr=1e-3".into(),
+        "train.lr_warmup_steps=5".into(),
+        "train.val_ratio=0.0".into(),
+        "train.eval_every=120".into(),
+        "train.eval_episodes=2".into(),
+        "train.threads=1".into(),
+        "eval.episodes=3".into(),
+        "eval.max_steps=16".into(),
+        "eval.videos=1".into(),
+        "policy.unet.down_dims=[16, 32]".into(),
+        "policy.unet.diffusion_step_embed_dim=16".into(),
+        "policy.scheduler.sampler=\"ddim\"".into(),
+        "eval.num_inference_steps=4".into(),
+    ];
+    let cfg = RunConfig::preset("robomimic-lowdim-cpu").unwrap().with_overrides(&o).unwrap();
+    let run = dir.path().join("run");
+    let (outcome, report) = train_and_evaluate(&cfg, &run, &TrainOptions { quiet: true, ..Default::default() }).unwrap();
+    assert_eq!(outcome.step, 120);
+    let TaskReport::Robomimic(report) = report else { panic!("not a robomimic report") };
+    assert_eq!((report.robomimic_task.as_str(), report.abs_action, report.workers), ("lift", true, 2));
+    assert_eq!(report.episodes.iter().map(|e| e.seed).collect::<Vec<_>>(), [100000, 100001, 100002]);
+    assert!(report.episodes.iter().all(|e| e.steps >= 1 && e.steps <= 16 && (e.success || e.steps == 16)), "{:?}", report.episodes);
+    assert_eq!(report.run.policy_calls, 2, "16 steps at T_e = 8: two batched calls");
+    assert!(report.env_steps_per_s > 0.0);
+
+    let records: Vec<Record> = metrics::read(&run.join("metrics.jsonl")).unwrap();
+    assert!(records.iter().all(|r| r.train_loss.is_finite()), "{records:?}");
+    let (first, last) = (records[0].train_loss, records.last().unwrap().train_loss);
+    assert!(last < first, "the loss did not fall: {first} → {last}");
+    let evals: Vec<EvalRecord> = metrics::read(&run.join("evals.jsonl")).unwrap();
+    assert_eq!(evals.iter().map(|e| (e.step, e.episodes)).collect::<Vec<_>>(), [(120, 2)], "the in-loop evaluation");
+    assert!(run.join("eval/episode_seed100000.gif").is_file(), "the rollout video");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("eval/eval.json")).unwrap()).unwrap();
+    assert_eq!(json["episodes"].as_array().map(Vec::len), Some(3));
+    assert!(json["cpu"].is_string() && json["success_rate"].is_number());
+}
+
+/// The simulator side's own tests (`python/robomimic_sim/tests`: the worker protocol against a
+/// real worker, seeded layouts, the observation keys, absolute control, a demo file's layout).
+#[test]
+fn the_simulator_sides_python_tests_pass() {
+    let venv = diffpolicy::eval::robomimic::venv().expect("the robosuite venv (scripts/setup-robomimic.sh)");
+    let out = Command::new(venv.join("bin/python"))
+        .args(["-m", "unittest", "discover", "-s", "robomimic_sim/tests", "-t", "."])
+        .current_dir(diffpolicy::eval::robomimic::python_dir())
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && log.contains("OK"), "python/robomimic_sim/tests failed:\n{log}");
+}
