@@ -142,14 +142,14 @@ pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
 /// `robomimic bench`: env steps/s of the bridge with each worker count (one batched `step` per
 /// control step over all episodes, small seeded random delta actions, no policy).
 fn bench_bridge(venv: &Path, task: diffpolicy_robomimic::Task, workers: &[usize], episodes: usize, steps: usize) -> anyhow::Result<()> {
-    use diffpolicy_robomimic::bridge::{Bridge, BridgeConfig, InitRequest, Timeouts, WorkerCommand};
+    use diffpolicy_robomimic::bridge::{Bridge, BridgeConfig, InitRequest, Timeouts};
     anyhow::ensure!(episodes > 0 && steps > 0 && workers.iter().all(|&w| w > 0), "--episodes, --steps and every --workers count must be at least 1");
     println!("CPU: {}", diffpolicy::runtime::cpu::CpuFeatures::detect().describe());
     println!("\n| task | workers | episodes | env steps/s | vs 1 worker |\n|---|---:|---:|---:|---:|");
     let mut base = None;
     for &w in workers {
         let w = w.min(episodes);
-        let command = WorkerCommand::robomimic_sim(venv, &diffpolicy::eval::robomimic::python_dir()).env("OMP_NUM_THREADS", "1").env("NUMBA_NUM_THREADS", "1");
+        let command = diffpolicy::eval::robomimic::worker_command(venv);
         let mut bridge = Bridge::spawn(BridgeConfig { command, workers: w, slots_per_worker: episodes.div_ceil(w), timeouts: Timeouts::default() })?;
         let mut init = InitRequest::new(task.name(), false);
         init.video_camera = None;

@@ -46,6 +46,12 @@ pub fn python_dir() -> PathBuf {
     std::env::var_os("DIFFPOLICY_PYTHON_DIR").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python"))
 }
 
+/// The command that starts one simulator worker: the venv's Python on `robomimic_sim.worker`,
+/// single-threaded (the workers are the parallelism).
+pub fn worker_command(venv: &Path) -> WorkerCommand {
+    WorkerCommand::robomimic_sim(venv, &python_dir()).env("OMP_NUM_THREADS", "1").env("NUMBA_NUM_THREADS", "1")
+}
+
 /// One episode's result.
 #[derive(Serialize, Deserialize, Clone, Debug)]
 pub struct RobomimicEpisode {
@@ -95,7 +101,7 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
     let videos = if opts.out_dir.is_some() { opts.videos.min(n) } else { 0 };
     let keys = cfg.keys();
     let workers = cfg.workers.min(n).max(1);
-    let command = WorkerCommand::robomimic_sim(&venv()?, &python_dir()).env("OMP_NUM_THREADS", "1").env("NUMBA_NUM_THREADS", "1");
+    let command = worker_command(&venv()?);
     let mut bridge = Bridge::spawn(BridgeConfig { command, workers, slots_per_worker: n.div_ceil(workers), timeouts: Timeouts::default() })?;
     let mut init = InitRequest::new(cfg.task.name(), cfg.abs_action);
     init.video_camera = (videos > 0).then(|| cfg.task.video_camera().to_string());
