@@ -25,6 +25,7 @@ Facts this module relies on (robosuite 1.5.2 source, checked):
 
 import contextlib
 import copy
+import logging
 import os
 import sys
 
@@ -48,6 +49,10 @@ with contextlib.redirect_stdout(sys.stderr):  # robosuite prints warnings at imp
     import mujoco
     import robosuite as suite
     from robosuite import load_composite_controller_config
+
+# robosuite logs a warning per component the Panda lacks ("left", "torso", ...) on every env it
+# makes, i.e. five lines per episode; keep errors only (DIFFPOLICY_ROBOSUITE_LOG=INFO for all).
+logging.getLogger("robosuite_logs").setLevel((os.environ.get("DIFFPOLICY_ROBOSUITE_LOG") or "ERROR").upper())
 
 POS_SCALE = 0.05  # OSC_POSE output_max, metres per unit delta action
 ROT_SCALE = 0.5   # radians per unit delta action

@@ -109,6 +109,7 @@ fn is_hdf5(path: &Path) -> bool {
 
 /// `diffpolicy robomimic …`: the Python tools of `python/robomimic_sim`, in the robosuite venv.
 pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
+    let dir = diffpolicy::eval::robomimic::python_dir()?;
     let venv = diffpolicy::eval::robomimic::venv()?;
     let mut args: Vec<String> = Vec::new();
     match command {
@@ -129,7 +130,6 @@ pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
             args.extend(["-m".into(), "robomimic_sim.replay".into(), std::path::absolute(&file)?.display().to_string(), "--demo".into(), demo]);
         }
     }
-    let dir = diffpolicy::eval::robomimic::python_dir();
     let status = std::process::Command::new(venv.join("bin/python"))
         .args(&args)
         .current_dir(&dir)
@@ -149,7 +149,7 @@ fn bench_bridge(venv: &Path, task: diffpolicy_robomimic::Task, workers: &[usize]
     let mut base = None;
     for &w in workers {
         let w = w.min(episodes);
-        let command = diffpolicy::eval::robomimic::worker_command(venv);
+        let command = diffpolicy::eval::robomimic::worker_command(venv)?;
         let mut bridge = Bridge::spawn(BridgeConfig { command, workers: w, slots_per_worker: episodes.div_ceil(w), timeouts: Timeouts::default() })?;
         let mut init = InitRequest::new(task.name(), false);
         init.video_camera = None;

@@ -282,6 +282,7 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("lerobot-lowdim-tiny", include_str!("../../../configs/lerobot-lowdim-tiny.toml")),
     ("lerobot-image-tiny", include_str!("../../../configs/lerobot-image-tiny.toml")),
     ("robomimic-lowdim-cpu", include_str!("../../../configs/robomimic-lowdim-cpu.toml")),
+    ("robomimic-image-cpu", include_str!("../../../configs/robomimic-image-cpu.toml")),
 ];
 
 impl RunConfig {
@@ -404,8 +405,11 @@ impl RunConfig {
                 Some(r) if r.abs_frame != "base" && r.abs_frame != "world" => {
                     return invalid("task.robomimic.abs_frame", format!("`base` or `world`, got `{}`", r.abs_frame))
                 }
-                Some(_) if self.policy.image.is_some() || self.policy.point_cloud.is_some() => {
-                    return invalid("policy.image", "the robomimic task trains low-dim policies so far (cameras: a later step)".into())
+                Some(_) if self.policy.point_cloud.is_some() => {
+                    return invalid("policy.point_cloud", "the robomimic task has no point clouds: use low-dim keys or cameras ([policy.image])".into())
+                }
+                Some(_) if self.policy.image.as_ref().is_some_and(|i| i.cameras.iter().any(|c| !c.ends_with("_image"))) => {
+                    return invalid("policy.image.cameras", "robomimic cameras are `<camera>_image` keys, e.g. [\"agentview_image\", \"robot0_eye_in_hand_image\"]".into())
                 }
                 Some(_) => {}
             },

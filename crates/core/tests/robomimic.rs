@@ -12,19 +12,27 @@ use diffpolicy::jobs::{train_and_evaluate, TaskReport};
 use diffpolicy::train::metrics::{self, EvalRecord, Record};
 use diffpolicy::train::TrainOptions;
 
-#[test]
-fn lift_demos_train_and_evaluate_through_the_bridge() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("lift_ph.hdf5");
+/// Two scripted Lift `ph` demonstrations (seeds 0 and 1) into `path`, through the simulator's
+/// own generator.
+fn record_lift_demos(path: &std::path::Path, extra: &[&str]) {
     let venv = diffpolicy::eval::robomimic::venv().expect("the robosuite venv (scripts/setup-robomimic.sh)");
     let out = Command::new(venv.join("bin/python"))
-        .args(["-m", "robomimic_sim.demos", "--task", "lift", "--style", "ph", "--episodes", "2", "--seed", "0", "--out"])
-        .arg(&data)
-        .current_dir(diffpolicy::eval::robomimic::python_dir())
+        .args(["-m", "robomimic_sim.demos", "--task", "lift", "--style", "ph", "--episodes", "2", "--seed", "0"])
+        .args(extra)
+        .arg("--out")
+        .arg(path)
+        .current_dir(diffpolicy::eval::robomimic::python_dir().unwrap())
         .env("OMP_NUM_THREADS", "1")
         .output()
         .unwrap();
     assert!(out.status.success(), "demos failed: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
+fn lift_demos_train_and_evaluate_through_the_bridge() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("lift_ph.hdf5");
+    record_lift_demos(&data, &[]);
 
     let o: Vec<String> = vec![
         format!("task.dataset=\"{}\"", data.display()),
@@ -77,10 +85,54 @@ fn the_simulator_sides_python_tests_pass() {
     let venv = diffpolicy::eval::robomimic::venv().expect("the robosuite venv (scripts/setup-robomimic.sh)");
     let out = Command::new(venv.join("bin/python"))
         .args(["-m", "unittest", "discover", "-s", "robomimic_sim/tests", "-t", "."])
-        .current_dir(diffpolicy::eval::robomimic::python_dir())
+        .current_dir(diffpolicy::eval::robomimic::python_dir().unwrap())
         .env("OMP_NUM_THREADS", "1")
         .output()
         .unwrap();
     let log = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success() && log.contains("OK"), "python/robomimic_sim/tests failed:\n{log}");
+}
+
+/// The image path on a tiny slice: two Lift demonstrations recorded with both cameras (84×84,
+/// upright) → read in Rust as uint8 frames beside the robot state → the `robomimic-image-cpu`
+/// policy (one ResNet-18 per camera) trained a few steps with a finite, falling loss → a shortened
+/// closed loop with the workers rendering both cameras for the policy.
+#[test]
+fn lift_image_demos_train_and_evaluate_through_the_bridge() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("lift_ph_image.hdf5");
+    record_lift_demos(&data, &["--images"]);
+
+    let o: Vec<String> = vec![
+        format!("task.dataset=\"{}\"", data.display()),
+        "task.robomimic.task=\"lift\"".into(),
+        "train.steps=30".into(),
+        "train.batch_size=8".into(),
+        "train.log_every=5".into(),
+        "train.checkpoint_every=30".into(),
+        "train.lr=1e-3".into(),
+        "train.lr_warmup_steps=2".into(),
+        "train.val_ratio=0.0".into(),
+        "train.threads=1".into(),
+        "eval.episodes=2".into(),
+        "eval.max_steps=8".into(),
+        "eval.videos=0".into(),
+        "policy.unet.down_dims=[16, 32]".into(),
+        "policy.unet.diffusion_step_embed_dim=16".into(),
+        "policy.scheduler.sampler=\"ddim\"".into(),
+        "eval.num_inference_steps=2".into(),
+    ];
+    let cfg = RunConfig::preset("robomimic-image-cpu").unwrap().with_overrides(&o).unwrap();
+    let run = dir.path().join("run");
+    let (outcome, report) = train_and_evaluate(&cfg, &run, &TrainOptions { quiet: true, ..Default::default() }).unwrap();
+    assert_eq!(outcome.step, 30);
+    let TaskReport::Robomimic(report) = report else { panic!("not a robomimic report") };
+    assert_eq!(report.episodes.len(), 2);
+    assert!(report.episodes.iter().all(|e| e.steps >= 1 && e.steps <= 8), "{:?}", report.episodes);
+    assert_eq!(report.run.policy_calls, 1, "8 steps at T_e = 8: one batched call");
+
+    let records: Vec<Record> = metrics::read(&run.join("metrics.jsonl")).unwrap();
+    assert!(records.iter().all(|r| r.train_loss.is_finite()), "{records:?}");
+    let (first, last) = (records[0].train_loss, records.last().unwrap().train_loss);
+    assert!(last < first, "the loss did not fall: {first} → {last}");
 }

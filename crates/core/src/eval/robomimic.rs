@@ -9,6 +9,10 @@
 //! `task.robomimic.workers` worker processes, each stepping its share of the episodes, with one
 //! batched policy call per re-plan across all live episodes. A worker that crashes or hangs
 //! stops the evaluation with an error naming the worker, its episodes' seeds and its stderr.
+//!
+//! A visuomotor policy's cameras (`policy.image.cameras`, robomimic's `<camera>_image` keys) are
+//! rendered by the workers at the encoder's image size, upright, as `diffpolicy robomimic demos
+//! --images` records them.
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -41,15 +45,28 @@ pub fn venv() -> anyhow::Result<PathBuf> {
 }
 
 /// The folder holding the worker's Python package (`robomimic_sim`): `DIFFPOLICY_PYTHON_DIR`, else
-/// the `python/` folder of the source tree this binary was built from.
-pub fn python_dir() -> PathBuf {
-    std::env::var_os("DIFFPOLICY_PYTHON_DIR").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python"))
+/// the `python/` folder of the source tree this binary was built from. An error names the folder
+/// and the variable when `robomimic_sim/worker.py` is not in it (a binary copied away from its
+/// source tree, or a removed clone).
+pub fn python_dir() -> anyhow::Result<PathBuf> {
+    let (dir, from_env) = match std::env::var_os("DIFFPOLICY_PYTHON_DIR") {
+        Some(p) => (PathBuf::from(p), true),
+        None => (Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python"), false),
+    };
+    if !dir.join("robomimic_sim/worker.py").is_file() {
+        let why = if from_env { "DIFFPOLICY_PYTHON_DIR points there" } else { "the source tree this binary was built from" };
+        anyhow::bail!(
+            "the simulator's Python sources (robomimic_sim/worker.py) are not in {} ({why}): set DIFFPOLICY_PYTHON_DIR to the `python/` folder of a diffpolicy checkout",
+            dir.display()
+        );
+    }
+    Ok(dir)
 }
 
 /// The command that starts one simulator worker: the venv's Python on `robomimic_sim.worker`,
 /// single-threaded (the workers are the parallelism).
-pub fn worker_command(venv: &Path) -> WorkerCommand {
-    WorkerCommand::robomimic_sim(venv, &python_dir()).env("OMP_NUM_THREADS", "1").env("NUMBA_NUM_THREADS", "1")
+pub fn worker_command(venv: &Path) -> anyhow::Result<WorkerCommand> {
+    Ok(WorkerCommand::robomimic_sim(venv, &python_dir()?).env("OMP_NUM_THREADS", "1").env("NUMBA_NUM_THREADS", "1"))
 }
 
 /// One episode's result.
@@ -91,21 +108,41 @@ fn obs_vector(obs: &Observation, keys: &[String], seed: u64) -> anyhow::Result<V
     Ok(v)
 }
 
+/// Every camera's uint8 (H, W, 3) frame of `cameras`, concatenated in the policy's order.
+fn camera_frames(obs: &Observation, cameras: &[String], seed: u64) -> anyhow::Result<Vec<u8>> {
+    let mut v = Vec::new();
+    for k in cameras {
+        let a = obs.get(k).with_context(|| format!("the simulator's observation of seed {seed} has no camera `{k}` (it has {:?})", obs.keys().collect::<Vec<_>>()))?;
+        v.extend_from_slice(a.as_u8().with_context(|| format!("the simulator's `{k}` of seed {seed} is {}, not uint8", a.dtype().name()))?);
+    }
+    Ok(v)
+}
+
 /// Runs the protocol on `cfg`'s task; writes `eval.json` and GIFs of the first `videos`
 /// episodes (rendered from the task's video camera) into `opts.out_dir`.
 pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, noise: &mut dyn NoiseSource) -> anyhow::Result<RobomimicReport> {
-    anyhow::ensure!(!policy.is_visuomotor(), "the robomimic evaluation runs low-dim policies so far");
+    let image = policy.image_config();
+    let cameras: Vec<String> = image.map(|i| i.cameras.clone()).unwrap_or_default();
     let t0 = std::time::Instant::now();
     let (n, max_steps) = (opts.episodes, opts.max_steps);
     anyhow::ensure!(n > 0, "eval.episodes must be at least 1");
     let videos = if opts.out_dir.is_some() { opts.videos.min(n) } else { 0 };
     let keys = cfg.keys();
     let workers = cfg.workers.min(n).max(1);
-    let command = worker_command(&venv()?);
+    let command = worker_command(&venv()?)?;
     let mut bridge = Bridge::spawn(BridgeConfig { command, workers, slots_per_worker: n.div_ceil(workers), timeouts: Timeouts::default() })?;
     let mut init = InitRequest::new(cfg.task.name(), cfg.abs_action);
     init.video_camera = (videos > 0).then(|| cfg.task.video_camera().to_string());
     init.extra.insert("abs_ref_frame".into(), cfg.abs_frame.clone().into());
+    if let Some(image) = image {
+        let [c, h, w] = image.encoder.image_shape;
+        anyhow::ensure!(c == 3 && h == w, "policy.image.encoder.image_shape {:?}: the simulator renders square RGB frames", image.encoder.image_shape);
+        init.image_size = h as usize;
+        init.cameras = cameras
+            .iter()
+            .map(|k| k.strip_suffix("_image").map(str::to_owned).with_context(|| format!("policy.image.cameras: `{k}` is not a robomimic camera key (`<camera>_image`, e.g. agentview_image)")))
+            .collect::<anyhow::Result<_>>()?;
+    }
     let info = bridge.init(&init)?;
     anyhow::ensure!(info.action_dim == cfg.task.env_action_dim(), "the simulator's {} takes {}-d actions, the task {}", cfg.task, info.action_dim, cfg.task.env_action_dim());
 
@@ -114,6 +151,9 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
     let resets = bridge.reset(&seeds.iter().enumerate().map(|(i, &s)| (i, s)).collect::<Vec<_>>())?.into_result()?;
     for r in &resets {
         runner.reset(r.slot, &obs_vector(&r.obs, &keys, r.seed)?);
+        if image.is_some() {
+            runner.reset_images(r.slot, &camera_frames(&r.obs, &cameras, r.seed)?);
+        }
     }
     let (mut done, mut success, mut steps, mut max_reward) = (vec![false; n], vec![false; n], vec![0usize; n], vec![0f64; n]);
     let mut frames: Vec<Vec<Vec<u8>>> = vec![Vec::new(); videos];
@@ -155,6 +195,9 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
                 (success[i], done[i]) = (true, true);
             } else {
                 runner.observe(i, &obs_vector(&r.obs, &keys, seeds[i])?);
+                if image.is_some() {
+                    runner.observe_images(i, &camera_frames(&r.obs, &cameras, seeds[i])?);
+                }
             }
         }
         grab(&mut bridge, &replies.iter().map(|r| r.slot).collect::<Vec<_>>(), &mut frames)?;

@@ -19,7 +19,7 @@ pub fn episodes_for(cfg: &RunConfig) -> anyhow::Result<EpisodeData> {
         TaskName::Lerobot => lerobot::episodes(std::path::Path::new(&t.dataset), t.skip_video, cfg.policy.image.as_ref(), t.recompute_stats, t.video_loading),
         TaskName::Robomimic => {
             let r = t.robomimic.as_ref().ok_or_else(|| anyhow::anyhow!("task `robomimic` needs [task.robomimic]"))?;
-            robomimic::episodes(std::path::Path::new(&t.dataset), r)
+            robomimic::episodes(std::path::Path::new(&t.dataset), r, cfg.policy.image.as_ref())
         }
     }
 }

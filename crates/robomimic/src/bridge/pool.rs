@@ -506,53 +506,67 @@ impl Bridge {
 
     /// The video camera's frame of each slot.
     pub fn render(&mut self, slots: &[usize]) -> Result<Replies<SlotFrame>, BridgeError> {
-        self.require_init()?;
-        let by_worker = self.group(slots.iter().copied())?;
-        self.require_reset(slots.iter().copied(), "render")?;
-        let frames = by_worker
-            .iter()
-            .map(|(&w, ws)| (w, Frame::command("render").with("slots", ws.clone())))
-            .collect();
-        let timeout = self.timeouts.step;
-        self.collect(
-            by_worker,
-            frames,
-            timeout,
-            slots.iter().copied(),
-            |_, frame, slot| {
-                let name = format!("{slot}/video");
-                let video = frame
-                    .array(&name)
-                    .ok_or_else(|| bad_reply("render", format!("no array `{name}`")))?;
-                if video.dtype() != Dtype::U8
-                    || video.ndim() != 3
-                    || video.shape().get(2) != Some(&3)
-                {
-                    return Err(bad_reply(
-                        "render",
-                        format!(
-                            "`{name}` is {} {:?}, expected u8 (H, W, 3)",
-                            video.dtype(),
-                            video.shape()
-                        ),
-                    ));
-                }
-                Ok(SlotFrame {
-                    slot,
-                    video: video.clone(),
-                })
-            },
-        )
+        self.query_slots("render", slots, |frame, slot| {
+            let name = format!("{slot}/video");
+            let video = frame
+                .array(&name)
+                .ok_or_else(|| bad_reply("render", format!("no array `{name}`")))?;
+            if video.dtype() != Dtype::U8 || video.ndim() != 3 || video.shape().get(2) != Some(&3) {
+                return Err(bad_reply(
+                    "render",
+                    format!(
+                        "`{name}` is {} {:?}, expected u8 (H, W, 3)",
+                        video.dtype(),
+                        video.shape()
+                    ),
+                ));
+            }
+            Ok(SlotFrame {
+                slot,
+                video: video.clone(),
+            })
+        })
     }
 
     /// The flattened sim state and model XML of each slot.
     pub fn state(&mut self, slots: &[usize]) -> Result<Replies<SlotState>, BridgeError> {
+        self.query_slots("state", slots, |frame, slot| {
+            let name = format!("{slot}/states");
+            let states = frame
+                .array(&name)
+                .filter(|a| a.ndim() == 1)
+                .and_then(Array::as_f64)
+                .ok_or_else(|| bad_reply("state", format!("no f64 (S,) array `{name}`")))?
+                .to_vec();
+            let model_xml = frame
+                .header
+                .get("model_xml")
+                .and_then(|m| m.get(slot.to_string()))
+                .and_then(Value::as_str)
+                .ok_or_else(|| bad_reply("state", format!("no `model_xml` for slot {slot}")))?
+                .to_owned();
+            Ok(SlotState {
+                slot,
+                states,
+                model_xml,
+            })
+        })
+    }
+
+    /// A read-only command (`render`, `state`) on reset slots: `{"cmd", "slots"}` to each worker
+    /// holding some, the step timeout, each slot's part parsed by `parse`.
+    fn query_slots<T>(
+        &mut self,
+        cmd: &str,
+        slots: &[usize],
+        parse: impl Fn(&Frame, usize) -> Result<T, WorkerErrorKind>,
+    ) -> Result<Replies<T>, BridgeError> {
         self.require_init()?;
         let by_worker = self.group(slots.iter().copied())?;
-        self.require_reset(slots.iter().copied(), "state")?;
+        self.require_reset(slots.iter().copied(), cmd)?;
         let frames = by_worker
             .iter()
-            .map(|(&w, ws)| (w, Frame::command("state").with("slots", ws.clone())))
+            .map(|(&w, ws)| (w, Frame::command(cmd).with("slots", ws.clone())))
             .collect();
         let timeout = self.timeouts.step;
         self.collect(
@@ -560,27 +574,7 @@ impl Bridge {
             frames,
             timeout,
             slots.iter().copied(),
-            |_, frame, slot| {
-                let name = format!("{slot}/states");
-                let states = frame
-                    .array(&name)
-                    .filter(|a| a.ndim() == 1)
-                    .and_then(Array::as_f64)
-                    .ok_or_else(|| bad_reply("state", format!("no f64 (S,) array `{name}`")))?
-                    .to_vec();
-                let model_xml = frame
-                    .header
-                    .get("model_xml")
-                    .and_then(|m| m.get(slot.to_string()))
-                    .and_then(Value::as_str)
-                    .ok_or_else(|| bad_reply("state", format!("no `model_xml` for slot {slot}")))?
-                    .to_owned();
-                Ok(SlotState {
-                    slot,
-                    states,
-                    model_xml,
-                })
-            },
+            |_, frame, slot| parse(frame, slot),
         )
     }
 
