@@ -12,6 +12,7 @@
 //! | `lerobot-dataset` | LeRobot v3 datasets (info.json, stats, parquet tables, mp4) and their items | the shared dataset fixture |
 //! | `toml-config` | run configs and `--set` overrides | every preset |
 //! | `proto-request` | the server's `Act` and `PredictChunk` requests, decoded and checked | requests built from the LeRobot fixture |
+//! | `robomimic-hdf5` | robomimic hdf5 files (libhdf5 through `hdf5-metno`): `dataset info`, every demo's arrays, the training reader (obs keys, absolute actions, camera frames) | our h5py-written Can fixture (two demos with images) |
 //!
 //! Targets over several files mutate one file per case (chosen by the seed index) in a private
 //! copy of the seed folder, and restore it after the case.
@@ -27,7 +28,7 @@ use crate::Target;
 
 /// Every target's name.
 pub const NAMES: &[&str] =
-    &["pickle", "torch-zip", "native-checkpoint", "tch-checkpoint", "lerobot-config", "lerobot-pretrained", "zarr", "lerobot-dataset", "toml-config", "proto-request"];
+    &["pickle", "torch-zip", "native-checkpoint", "tch-checkpoint", "lerobot-config", "lerobot-pretrained", "zarr", "lerobot-dataset", "toml-config", "proto-request", "robomimic-hdf5"];
 
 /// Builds the target `name`.
 ///
@@ -45,6 +46,7 @@ pub fn make(name: &str) -> anyhow::Result<Box<dyn Target>> {
         "lerobot-dataset" => Box::new(Folder::lerobot_dataset()?),
         "toml-config" => Box::new(TomlConfig::new()?),
         "proto-request" => Box::new(Proto::new()?),
+        "robomimic-hdf5" => Box::new(RobomimicHdf5::new()?),
         other => anyhow::bail!("unknown target `{other}` (targets: {})", NAMES.join(", ")),
     })
 }
@@ -214,6 +216,57 @@ impl Target for Checkpoints {
         use diffpolicy_runtime::policy::{LoadOptions, NativePolicy};
         let ck = Checkpoint::from_bytes(input, &p, true).map_err(|e| e.to_string())?;
         NativePolicy::from_checkpoint(ck, &LoadOptions { threads: 1, ..Default::default() }).map(|_| ()).map_err(|e| e.to_string())
+    }
+}
+
+/// A robomimic hdf5 file, from a temporary file (libhdf5 reads files, not memory): opened, listed
+/// as `dataset info` lists it, every demo read whole, then read as training data would be, low-dim
+/// with absolute actions and with a camera.
+struct RobomimicHdf5 {
+    seeds: Vec<Vec<u8>>,
+    dir: tempfile::TempDir,
+}
+
+impl RobomimicHdf5 {
+    fn new() -> anyhow::Result<Self> {
+        let f = workspace_root().join("crates/robomimic/tests/data/robomimic_fixture.hdf5");
+        let t = Self { seeds: vec![read(&f)?], dir: tempfile::tempdir()? };
+        let p = t.dir.path().join("fuzz.hdf5");
+        std::fs::write(&p, &t.seeds[0])?;
+        Self::read_all(&p).map_err(|e| anyhow::anyhow!("the seed itself is refused: {e}"))?;
+        Ok(t)
+    }
+
+    fn read_all(p: &Path) -> Result<(), String> {
+        use diffpolicy::policy::image_obs::ImageObsConfig;
+        let file = diffpolicy_robomimic::RobomimicFile::open(p).map_err(|e| e.to_string())?;
+        file.info().map_err(|e| e.to_string())?;
+        for demo in file.demos() {
+            file.read_demo(demo).map_err(|e| e.to_string())?;
+        }
+        let cfg: diffpolicy::config::RobomimicConfig = serde_json::from_value(serde_json::json!({"task": "can"})).map_err(|e| format!("harness: {e}"))?;
+        diffpolicy::tasks::robomimic::episodes(p, &cfg, None).map_err(|e| format!("{e:#}"))?;
+        // The fixture's eye-in-hand frames are 84×84 (its agentview ones 8×8).
+        let mut image = ImageObsConfig { cameras: vec!["robot0_eye_in_hand_image".into()], ..ImageObsConfig::default() };
+        image.encoder.image_shape = [3, 84, 84];
+        diffpolicy::tasks::robomimic::episodes(p, &cfg, Some(&image)).map(|_| ()).map_err(|e| format!("{e:#}"))
+    }
+}
+
+impl Target for RobomimicHdf5 {
+    fn name(&self) -> &'static str {
+        "robomimic-hdf5"
+    }
+    fn seeds(&self) -> &[Vec<u8>] {
+        &self.seeds
+    }
+    fn label(&self) -> &str {
+        "fuzz.hdf5"
+    }
+    fn run(&mut self, input: &[u8], _: usize) -> Result<(), String> {
+        let p = self.dir.path().join("fuzz.hdf5");
+        std::fs::write(&p, input).map_err(|e| format!("harness: {e}"))?;
+        Self::read_all(&p)
     }
 }
 

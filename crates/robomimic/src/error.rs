@@ -93,7 +93,7 @@ pub enum RobomimicError {
     },
 
     #[error(
-        "{}: `{group}/{key}` declares {bytes} bytes, over the {limit}-byte limit of one dataset",
+        "{}: `{group}/{key}` declares {bytes} bytes, over the {limit}-byte limit of one dataset (16 GiB, and at most 1032 bytes per byte of the file: more than the file could hold)",
         file.display()
     )]
     TooLarge {

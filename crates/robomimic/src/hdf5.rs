@@ -19,8 +19,11 @@
 //! datasets (robosuite 1.2) say `object`; [`canonical_obs_key`] maps the first to the second.
 //!
 //! Nothing here panics on file contents: every problem is a [`RobomimicError`] naming the file,
-//! the group and the key, and a dataset whose declared size is over the limit
-//! ([`DEFAULT_MAX_DATASET_BYTES`]) is refused before anything is allocated.
+//! the group and the key, and a dataset whose declared size is over the limit is refused before
+//! anything is allocated. The limit is the smaller of [`DEFAULT_MAX_DATASET_BYTES`] and what the
+//! file could hold: [`MAX_EXPANSION`] bytes per byte of the file (deflate's largest ratio), at
+//! least 1 MiB. A dataset's declared shape is only a header field, and a dataset with no stored
+//! data reads as its fill value, so without this bound a few bytes could ask for gigabytes.
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -37,6 +40,15 @@ use crate::error::{Result, RobomimicError};
 
 /// The largest dataset read by default: 16 GiB.
 pub const DEFAULT_MAX_DATASET_BYTES: u64 = 16 << 30;
+
+/// The most bytes a dataset may decode to per byte of its file: deflate (gzip, robomimic's and
+/// h5py's filter) cannot expand data by more than about 1032:1.
+pub const MAX_EXPANSION: u64 = 1032;
+
+/// The largest dataset a file of `file_len` bytes can plausibly hold (at least 1 MiB).
+fn plausible_bytes(file_len: u64) -> u64 {
+    file_len.saturating_mul(MAX_EXPANSION).max(1 << 20)
+}
 
 /// robosuite 1.5's name for robomimic's `object` observation.
 pub const OBJECT_STATE_KEY: &str = "object-state";
@@ -246,6 +258,8 @@ pub struct RobomimicFile {
     demos: Vec<String>,
     masks: BTreeMap<String, Vec<String>>,
     max_dataset_bytes: u64,
+    /// [`plausible_bytes`] of the file's length: `max_dataset_bytes` never exceeds it.
+    plausible_bytes: u64,
 }
 
 impl fmt::Debug for RobomimicFile {
@@ -527,6 +541,8 @@ impl RobomimicFile {
             file: path.clone(),
             source,
         })?;
+        let plausible = plausible_bytes(std::fs::metadata(&path).map_or(u64::MAX, |m| m.len()));
+        let limit = DEFAULT_MAX_DATASET_BYTES.min(plausible);
         let root = At {
             file: &path,
             group: "/",
@@ -553,7 +569,7 @@ impl RobomimicFile {
             });
         }
         let attr = data.attr("env_args").map_err(|e| at.hdf5(e))?;
-        let json = read_one_string(&attr, at, DEFAULT_MAX_DATASET_BYTES)?;
+        let json = read_one_string(&attr, at, limit)?;
         let env_args: EnvArgs =
             serde_json::from_str(&json).map_err(|source| RobomimicError::EnvArgsJson {
                 file: path.clone(),
@@ -597,7 +613,7 @@ impl RobomimicFile {
                 };
                 let ds = mask.dataset(&name).map_err(|e| at.hdf5(e))?;
                 let mut listed = Vec::new();
-                for bytes in read_string_bytes(&ds, at, DEFAULT_MAX_DATASET_BYTES)? {
+                for bytes in read_string_bytes(&ds, at, limit)? {
                     let demo = utf8(bytes, at)?;
                     if !demos.contains(&demo) {
                         return Err(RobomimicError::MaskUnknownDemo {
@@ -618,13 +634,15 @@ impl RobomimicFile {
             total_attr,
             demos,
             masks,
-            max_dataset_bytes: DEFAULT_MAX_DATASET_BYTES,
+            max_dataset_bytes: limit,
+            plausible_bytes: plausible,
         })
     }
 
-    /// Refuses, from now on, any dataset declaring more than `limit` bytes in memory.
+    /// Refuses, from now on, any dataset declaring more than `limit` bytes in memory (and, whatever
+    /// the limit, more than the file could hold: [`MAX_EXPANSION`]).
     pub fn set_max_dataset_bytes(&mut self, limit: u64) {
-        self.max_dataset_bytes = limit;
+        self.max_dataset_bytes = limit.min(self.plausible_bytes);
     }
 
     pub fn path(&self) -> &Path {

@@ -602,3 +602,15 @@ fn corrupted_bytes_give_errors_not_panics() {
         offsets.len()
     );
 }
+
+/// Found by `diffpolicy-fuzz robomimic-hdf5` (`crates/fuzz/findings/robomimic-mask-8gb.hdf5`): a
+/// mutated 200 KB file whose `mask` dataset declares 8.6 GB of 16-byte names, under the 16 GiB
+/// default limit; the reader allocated it. A dataset may not declare more than the file could
+/// hold (1032 bytes per byte of the file), so it is refused by name before anything is allocated.
+#[test]
+fn a_dataset_larger_than_its_file_could_hold_is_refused() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/findings/robomimic-mask-8gb.hdf5");
+    let err = RobomimicFile::open(&path).unwrap_err();
+    assert!(matches!(&err, RobomimicError::TooLarge { group, limit, .. } if group == "mask" && *limit == 201505 * 1032), "{err}");
+    assert!(err.to_string().contains("robomimic-mask-8gb.hdf5") && err.to_string().contains("more than the file could hold"), "{err}");
+}
