@@ -302,8 +302,10 @@ class Worker:
                 rep, rarr = {"ok": False, "error": f"{cmd}: {type(e).__name__}: {e}"}, []
             write_frame(out, rep, rarr, np)
             if cmd == "close":
-                self._close_all()
-                return 0
+                # Nothing is left to save, and closing every env's renderer one by one (and
+                # tearing the interpreter down) took over 10 s on a busy machine: leave now.
+                sys.stderr.flush()
+                os._exit(0)
 
 
 def bench(argv):

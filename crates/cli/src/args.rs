@@ -81,6 +81,8 @@ pub(crate) enum Command {
         /// Use the raw weights even if the run kept EMA weights.
         #[arg(long)]
         no_ema: bool,
+        #[command(flatten)]
+        execution: ExecutionArgs,
         /// Override evaluation settings of the checkpoint's config (`eval.*`), e.g. move the
         /// point-cloud camera: --set eval.camera.yaw_deg=30
         #[arg(long = "set", value_name = "KEY=VALUE")]
@@ -245,6 +247,8 @@ pub(crate) enum BenchCommand {
         /// Write the rows as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        #[command(flatten)]
+        execution: ExecutionArgs,
     },
     /// The policy server over loopback: round-trip overhead beyond the model's compute (p50/p99),
     /// then a load test of concurrent closed-loop clients (throughput, latency, batch sizes, memory).
@@ -523,6 +527,33 @@ pub(crate) struct SamplerList(pub(crate) Vec<Sampling>);
 /// `--samplers`: every name must parse ([`Sampling::parse_list`]).
 fn sampler_list(s: &str) -> Result<SamplerList, String> {
     Sampling::parse_list(s).map(SamplerList).map_err(|e| format!("{e:#}"))
+}
+
+/// `--execution` and `--delay-steps`: how chunks follow each other when inference takes time.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub(crate) struct ExecutionArgs {
+    /// How chunks follow each other under --delay-steps: sync (the robot waits), async (the next
+    /// chunk requested early), rtc (real-time chunking), rtc-inpaint (its inpainting-only variant)
+    /// (default: the config's eval.execution, sync).
+    #[arg(long, value_parser = ["sync", "async", "rtc", "rtc-inpaint"])]
+    pub(crate) execution: Option<String>,
+    /// Simulated inference delay in control steps (default: the config's eval.delay_steps, 0).
+    #[arg(long)]
+    pub(crate) delay_steps: Option<usize>,
+}
+
+impl ExecutionArgs {
+    /// As `eval.*` overrides.
+    pub(crate) fn overrides(&self) -> Vec<String> {
+        let mut o: Vec<String> = self.execution.iter().map(|e| format!("eval.execution=\"{e}\"")).collect();
+        o.extend(self.delay_steps.map(|d| format!("eval.delay_steps={d}")));
+        o
+    }
+
+    /// Whether real-time chunking was asked for (it differentiates through the network: tch).
+    pub(crate) fn needs_gradients(&self) -> bool {
+        self.execution.as_deref().is_some_and(|e| e.starts_with("rtc"))
+    }
 }
 
 /// `--runtime` and `--precision`: the engine that runs a diffpolicy checkpoint's inference.

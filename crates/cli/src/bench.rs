@@ -51,13 +51,14 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
                 write_json(&path, &report)?;
             }
         }
-        BenchCommand::Control { checkpoint, samplers, threads, episodes, max_steps, seed, json } => {
+        BenchCommand::Control { checkpoint, samplers, threads, episodes, max_steps, seed, json, execution } => {
             set_threads(threads);
             let (mut policy, cfg, _) = saved::load_policy(&checkpoint, true)?;
             anyhow::ensure!(cfg.task.name == TaskName::PushtLowdim, "bench control runs keypoint Push-T; {} is a {} policy", checkpoint.display(), cfg.task.name);
+            let execution = cfg.clone().with_overrides(&execution.overrides())?.eval.execution()?;
             let mut rows = Vec::new();
             for s in Sampling::for_kind(&samplers.0, cfg.policy.kind) {
-                let r = diffpolicy::bench::control::run(&mut policy, &s, episodes, max_steps, seed)?;
+                let r = diffpolicy::bench::control::run(&mut policy, &s, episodes, max_steps, seed, execution)?;
                 eprintln!("{}: {:.0} Hz mean, {:.0} Hz synchronous, chunk {:.2} ms", r.sampler, r.mean_hz, r.sync_hz, r.chunk_ms);
                 rows.push(r);
             }

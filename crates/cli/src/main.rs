@@ -78,7 +78,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::Compare { presets, samplers, overrides, out } => compare(&presets, &samplers.0, &overrides, &out)?,
-        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, overrides, threads, runtime } => {
+        Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, execution, mut overrides, threads, mut runtime } => {
+            overrides.extend(execution.overrides());
+            if execution.needs_gradients() && runtime.runtime == diffpolicy::policy::Runtime::Auto {
+                runtime.runtime = diffpolicy::policy::Runtime::Tch;
+            }
             eval(&checkpoint, out, EvalFlags { episodes, seed, inference_steps, sampler, no_ema, overrides, threads, runtime })?
         }
         Command::Inspect { checkpoint, tensors } => inspect(&checkpoint, tensors)?,

@@ -242,10 +242,39 @@ pub struct EvalConfig {
     /// background), the image policy's side of the viewpoint-robustness check; 0: as trained.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub image_yaw_deg: f64,
+    /// How chunks follow each other when inference takes `delay_steps` control steps: `sync`
+    /// (the robot waits), `async` (the next chunk requested early), `rtc` (real-time chunking:
+    /// the next chunk sampled to continue the current one) or `rtc-inpaint` (its cheaper
+    /// inpainting-only variant); see `policy::runner`.
+    #[serde(default = "sync_name", skip_serializing_if = "is_sync")]
+    pub execution: String,
+    /// The simulated inference delay, in control steps (0: none).
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub delay_steps: usize,
 }
 
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
+}
+fn sync_name() -> String {
+    "sync".into()
+}
+fn is_sync(v: &str) -> bool {
+    v == "sync"
+}
+fn is_zero_usize(v: &usize) -> bool {
+    *v == 0
+}
+
+impl EvalConfig {
+    /// `execution` and `delay_steps` as the runner takes them.
+    ///
+    /// # Errors
+    /// An unknown strategy name, naming the key.
+    pub fn execution(&self) -> Result<crate::policy::Execution, ConfigError> {
+        let strategy = crate::policy::Strategy::parse(&self.execution).map_err(|e| ConfigError::Invalid { key: "eval.execution".into(), message: e.to_string() })?;
+        Ok(crate::policy::Execution { strategy, delay: self.delay_steps })
+    }
 }
 
 /// A whole run.
@@ -336,6 +365,7 @@ impl RunConfig {
         let t = &self.train;
         let invalid = |key: &str, message: String| Err(ConfigError::Invalid { key: key.into(), message });
         p.validate().map_err(|e| ConfigError::Invalid { key: e.key, message: e.message })?;
+        self.eval.execution()?;
         if t.eval_every > 0 && self.eval.episodes == 0 && t.eval_episodes == 0 {
             return invalid("train.eval_every", "evaluating in the loop needs eval.episodes or train.eval_episodes > 0".into());
         }

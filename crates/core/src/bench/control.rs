@@ -10,6 +10,10 @@
 //!   the loop;
 //! - **pipelined rate** = T_e / chunk time: the bound when the next chunk is computed while the
 //!   current one executes (the chunk must be ready within T_e control periods).
+//!
+//! With an [`Execution`] other than the default, the loop runs that strategy under its
+//! simulated delay (`--execution`, `--delay-steps`), and the rows carry the executed actions'
+//! smoothness and the steps the robot waited.
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -18,7 +22,7 @@ use diffpolicy_pusht::{EnvConfig, VecPushT};
 
 use super::policy::median;
 use crate::diffusion::TorchNoise;
-use crate::policy::{Policy, RecedingHorizon, Sampling};
+use crate::policy::{Execution, ExecutionReport, Policy, RecedingHorizon, Sampling, Smoothness};
 
 /// The measured rates of one inference setting.
 #[derive(Serialize, Deserialize, Clone, Debug)]
@@ -44,6 +48,10 @@ pub struct ControlRate {
     /// Mean max reward of the episodes (a sanity check that the loop ran the policy, not a score:
     /// too few episodes for that).
     pub mean_score: f64,
+    /// The strategy and simulated delay, the control steps spent waiting for chunks, and the
+    /// executed actions' smoothness (averaged over episodes).
+    #[serde(flatten)]
+    pub execution: ExecutionReport,
 }
 
 /// Runs `episodes` episodes (reset seeds `seed`, `seed + 1`, …, at most `max_steps` steps each)
@@ -51,17 +59,19 @@ pub struct ControlRate {
 ///
 /// # Errors
 /// A setting that does not apply to the policy, or a failing policy call or env step.
-pub fn run(policy: &mut Policy, s: &Sampling, episodes: usize, max_steps: usize, seed: u64) -> anyhow::Result<ControlRate> {
+pub fn run(policy: &mut Policy, s: &Sampling, episodes: usize, max_steps: usize, seed: u64, execution: Execution) -> anyhow::Result<ControlRate> {
     let steps_arg = policy.apply_sampling(s, 0)?;
     let _rng = crate::torch_rng_lock();
     tch::manual_seed(seed as i64);
     let mut step_ms = Vec::new();
     let (mut chunk_ms, mut env_s, mut scores) = (Vec::new(), 0.0, Vec::new());
+    let (mut wait_steps, mut smooth) = (0usize, Vec::new());
     let t_all = Instant::now();
     for e in 0..episodes.max(1) {
         let mut env = VecPushT::new(1, EnvConfig { max_episode_steps: max_steps, ..Default::default() });
         env.reset(&[seed + e as u64])?;
         let mut runner = RecedingHorizon::new(1, policy);
+        runner.set_execution(policy, execution)?;
         runner.reset(0, &keypoint_obs(&env));
         for _ in 0..max_steps {
             if env.done()[0] {
@@ -81,7 +91,11 @@ pub fn run(policy: &mut Policy, s: &Sampling, episodes: usize, max_steps: usize,
             step_ms.push(t0.elapsed().as_secs_f64() * 1e3);
         }
         scores.push(env.max_reward()[0]);
+        wait_steps += runner.wait_steps;
+        smooth.push(runner.smoothness());
     }
+    let mean = |f: fn(&Smoothness) -> f64| smooth.iter().map(f).sum::<f64>() / smooth.len().max(1) as f64;
+    let smoothness = Smoothness { boundary_jump: mean(|s| s.boundary_jump), jerk: mean(|s| s.jerk), boundaries: smooth.iter().map(|s| s.boundaries).sum() };
     let wall_s = t_all.elapsed().as_secs_f64();
     let n = step_ms.len();
     let mut sorted = step_ms.clone();
@@ -104,6 +118,7 @@ pub fn run(policy: &mut Policy, s: &Sampling, episodes: usize, max_steps: usize,
         chunk_ms: chunk,
         env_ms: env_s * 1e3 / n.max(1) as f64,
         mean_score: scores.iter().sum::<f64>() / scores.len().max(1) as f64,
+        execution: ExecutionReport { execution: execution.strategy.name().into(), delay_steps: execution.delay, wait_steps, smoothness },
     })
 }
 
@@ -114,12 +129,26 @@ fn keypoint_obs(env: &VecPushT) -> Vec<f32> {
 /// The rates as a Markdown table.
 pub fn table(rows: &[ControlRate]) -> String {
     let mut s = String::from(
-        "| kind | sampler | env steps | mean rate (Hz) | synchronous rate, 1/p99 (Hz) | pipelined rate, T_e/chunk (Hz) | step p50 / p99 / max (ms) | chunk (ms) | physics (ms/step) |\n|---|---|---:|---:|---:|---:|---|---:|---:|\n",
+        "| kind | sampler | execution (delay) | env steps | mean rate (Hz) | synchronous rate, 1/p99 (Hz) | pipelined rate, T_e/chunk (Hz) | step p50 / p99 / max (ms) | chunk (ms) | physics (ms/step) | boundary jump / jerk |\n|---|---|---|---:|---:|---:|---:|---|---:|---:|---|\n",
     );
     for r in rows {
         s += &format!(
-            "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {:.3} / {:.2} / {:.2} | {:.2} | {:.3} |\n",
-            r.kind, r.sampler, r.env_steps, r.mean_hz, r.sync_hz, r.pipelined_hz, r.step_ms_p50, r.step_ms_p99, r.step_ms_max, r.chunk_ms, r.env_ms
+            "| {} | {} | {} ({}) | {} | {:.0} | {:.0} | {:.0} | {:.3} / {:.2} / {:.2} | {:.2} | {:.3} | {:.3} / {:.3} |\n",
+            r.kind,
+            r.sampler,
+            r.execution.execution,
+            r.execution.delay_steps,
+            r.env_steps,
+            r.mean_hz,
+            r.sync_hz,
+            r.pipelined_hz,
+            r.step_ms_p50,
+            r.step_ms_p99,
+            r.step_ms_max,
+            r.chunk_ms,
+            r.env_ms,
+            r.execution.smoothness.boundary_jump,
+            r.execution.smoothness.jerk
         );
     }
     s

@@ -32,6 +32,8 @@ pub struct EvalOptions<'a> {
     pub point_cloud: Option<diffpolicy_pusht::point_cloud::PointCloudConfig>,
     /// Image Push-T: the camera's yaw at evaluation, degrees (`eval.image_yaw_deg`).
     pub image_yaw_deg: f64,
+    /// The chunk strategy and the simulated inference delay (`eval.execution`, `eval.delay_steps`).
+    pub execution: crate::policy::Execution,
 }
 
 impl<'a> EvalOptions<'a> {
@@ -56,6 +58,8 @@ impl<'a> EvalOptions<'a> {
                 pc
             }),
             image_yaw_deg: e.image_yaw_deg,
+            // Checked when the config was validated.
+            execution: e.execution().unwrap_or_default(),
         }
     }
 }
@@ -97,7 +101,14 @@ impl TaskReport {
     pub fn summary(&self) -> String {
         let run = self.run();
         let per_call = 1e3 * run.policy_s / run.policy_calls.max(1) as f64;
-        let tail = format!("({} episodes, {:.1} s, {} policy calls of {per_call:.1} ms)", run.n_episodes, run.wall_s, run.policy_calls);
+        let mut tail = format!("({} episodes, {:.1} s, {} policy calls of {per_call:.1} ms)", run.n_episodes, run.wall_s, run.policy_calls);
+        let e = &run.execution;
+        if e.execution != "sync" || e.delay_steps > 0 {
+            tail += &format!(
+                "  {} with a {}-step delay: {} steps waited, boundary jump {:.4}, jerk {:.4}",
+                e.execution, e.delay_steps, e.wait_steps, e.smoothness.boundary_jump, e.smoothness.jerk
+            );
+        }
         match self {
             TaskReport::Obstacle(r) => format!(
                 "success {:.1}%  collided {:.1}%  left {:.1}%  right {:.1}%  {tail}",
@@ -151,6 +162,9 @@ pub struct RunInfo {
     /// (`CpuFeatures::describe`): the machine beside the figures.
     #[serde(default)]
     pub cpu: String,
+    /// The chunk strategy, the simulated inference delay, the waiting and the smoothness.
+    #[serde(flatten)]
+    pub execution: crate::policy::ExecutionReport,
 }
 
 fn tch_name() -> String {
@@ -177,6 +191,7 @@ impl RunInfo {
             runtime: policy.engine().0.into(),
             precision: policy.engine().1.name().into(),
             cpu: crate::runtime::cpu::CpuFeatures::detect().describe(),
+            execution: runner.execution_report(),
         })
     }
 

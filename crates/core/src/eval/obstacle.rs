@@ -51,6 +51,7 @@ pub fn evaluate(
     let mut env = VecObstacleEnv::new(cfg.clone(), n);
     let first = env.reset_all(&seeds);
     let mut runner = RecedingHorizon::new(n, policy);
+    runner.set_execution(policy, opts.execution)?;
     for (i, o) in first.iter().enumerate() {
         runner.reset(i, o);
     }

@@ -58,6 +58,7 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions, noise: &mut dyn NoiseSource
     let mut env = VecPushT::new(n, EnvConfig { max_episode_steps: max_steps, ..Default::default() });
     env.reset(&seeds)?;
     let mut runner = RecedingHorizon::new(n, policy);
+    runner.set_execution(policy, opts.execution)?;
     let mut renderer = diffpolicy_pusht::render::Renderer::new();
     let keypoint_obs = |env: &VecPushT, i: usize| -> anyhow::Result<Vec<f32>> {
         Ok(match env.env(i) {

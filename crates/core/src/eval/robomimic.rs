@@ -148,6 +148,7 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
 
     let seeds: Vec<u64> = (0..n as u64).map(|i| opts.seed + i).collect();
     let mut runner = RecedingHorizon::new(n, policy);
+    runner.set_execution(policy, opts.execution)?;
     let resets = bridge.reset(&seeds.iter().enumerate().map(|(i, &s)| (i, s)).collect::<Vec<_>>())?.into_result()?;
     for r in &resets {
         runner.reset(r.slot, &obs_vector(&r.obs, &keys, r.seed)?);
@@ -205,7 +206,11 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
         pb.set_message(format!("success {}/{n}", success.iter().filter(|&&s| s).count()));
     }
     pb.finish();
-    bridge.close()?;
+    // Every episode's result is in: a worker that fails to exit cleanly is reported, and the
+    // evaluation is kept.
+    if let Err(e) = bridge.close() {
+        tracing::warn!("closing the simulator workers: {e}");
+    }
     let wall = t0.elapsed().as_secs_f64();
     let episodes: Vec<RobomimicEpisode> = (0..n).map(|i| RobomimicEpisode { seed: seeds[i], success: success[i], steps: steps[i], max_reward: if success[i] { 1.0 } else { max_reward[i] } }).collect();
     let rate = episodes.iter().filter(|e| e.success).count() as f64 / n as f64;

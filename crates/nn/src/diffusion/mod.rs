@@ -9,17 +9,20 @@
 //! - [`noise`]: injectable noise sources (libtorch's generator, or a replay of recorded noise);
 //! - [`config`]: [`SchedulerConfig`], and its mapping from a diffusers scheduler config;
 //! - [`scheduler`]: [`Scheduler`], the object the policy uses (timesteps, `add_noise`, `step`,
-//!   `sample`, the training target).
+//!   `sample`, the training target);
+//! - [`guidance`]: sampling a chunk that continues committed actions (real-time chunking).
 //!
 //! Replays of diffusers 0.27.2 loops (`schedulers.safetensors`) agree to 1e-4 (see
 //! `tests/parity/scheduler_parity.rs`).
 pub mod config;
 pub mod ddim;
 pub mod ddpm;
+pub mod guidance;
 pub mod noise;
 pub mod schedule;
 pub mod scheduler;
 
+pub use guidance::{rtc_weights, ChunkGuide, GuideMode};
 pub use config::{FromDiffusers, PredictionType, SamplerKind, SchedulerConfig};
 pub use noise::{NoiseSource, ReplayNoise, TorchNoise};
 pub use schedule::BetaSchedule;

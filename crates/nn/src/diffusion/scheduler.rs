@@ -128,7 +128,7 @@ impl Scheduler {
         t - (self.cfg.num_train_timesteps / num_inference_steps.max(1)) as i64
     }
 
-    fn alpha_prod_prev(&self, prev_t: i64) -> f32 {
+    pub(super) fn alpha_prod_prev(&self, prev_t: i64) -> f32 {
         if prev_t >= 0 {
             self.alphas_cumprod[prev_t as usize]
         } else {

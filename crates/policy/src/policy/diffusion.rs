@@ -32,7 +32,7 @@ use std::collections::BTreeMap;
 use crate::policy::config::{NoiseNetKind, PolicyConfig, PolicyKind};
 use super::model::PolicyModel;
 use crate::data::normalizer::LinearNormalizer;
-use crate::diffusion::{NoiseSource, Scheduler};
+use crate::diffusion::{rtc_weights, ChunkGuide, GuideMode, NoiseSource, Scheduler};
 use crate::nn::{ConditionalUnet1D, ConditionalUnet1DConfig, TransformerForDiffusion, TransformerForDiffusionConfig};
 use crate::nn::batch_shard;
 use super::image_obs::ImageObsEncoder;
@@ -317,6 +317,66 @@ impl DiffusionPolicy {
         let action_pred = self.normalizer.unnormalize("action", &naction)?;
         let start = self.cfg.n_obs_steps as i64 - 1;
         let action = action_pred.f_narrow(1, start, self.cfg.n_action_steps as i64)?;
+        Ok(ActionChunk { action, action_pred })
+    }
+}
+
+/// The chunk being executed when the next one is requested, for real-time chunking
+/// ([`crate::diffusion::guidance`]).
+pub struct Continuation<'a> {
+    /// The previous chunks' whole horizons, raw: (B, T, Da).
+    pub prev: &'a Tensor,
+    /// Per row: whether it has a previous chunk (an episode's first chunk has none and is
+    /// sampled freely).
+    pub has_prev: &'a [bool],
+    /// Control steps from the previous request to this one (the execution horizon s).
+    pub shift: usize,
+    /// Actions committed while this chunk is sampled (the delay d, ≥ 1).
+    pub delay: usize,
+    pub mode: GuideMode,
+}
+
+impl DiffusionPolicy {
+    /// [`Self::predict_action`] for a chunk that continues `c.prev`: the previous chunk shifted
+    /// by `c.shift` steps is the target, its `c.delay` actions from index T_o − 1 are frozen, and
+    /// the rest of the overlap is guided (or inpainted) with the RTC weights. Diffusion
+    /// policies only (DDPM or DDIM).
+    ///
+    /// # Shapes
+    /// - `obs`, `images` as [`Self::predict_action`]; `c.prev`: (B, T, Da), raw
+    pub fn predict_action_continuing(
+        &self,
+        obs: &Tensor,
+        images: Option<&Tensor>,
+        num_inference_steps: usize,
+        noise: &mut dyn NoiseSource,
+        c: &Continuation,
+    ) -> anyhow::Result<ActionChunk> {
+        anyhow::ensure!(self.cfg.kind == PolicyKind::Diffusion, "real-time chunking samples a diffusion policy's chunk; a {} policy has no sampler to guide", self.cfg.kind.name());
+        let _guard = tch::no_grad_guard();
+        let (h, start) = (self.cfg.horizon, self.cfg.n_obs_steps - 1);
+        anyhow::ensure!(c.delay >= 1 && start + c.delay + c.shift <= h, "rtc: a delay of {} steps with {} executed per chunk does not fit a horizon of {h} from index {start}", c.delay, c.shift);
+        let nobs = self.normalizer.normalize("obs", obs)?;
+        let b = nobs.size()[0];
+        anyhow::ensure!(c.prev.size() == [b, h as i64, self.action_dim as i64] && c.has_prev.len() == b as usize, "rtc: previous chunks {:?} for {b} rows of ({h}, {})", c.prev.size(), self.action_dim);
+        let cond = self.condition(&nobs, images, false)?;
+        let dev = cond.device();
+        let nprev = self.normalizer.normalize("action", &c.prev.f_to_device(dev)?)?;
+        let target = Tensor::f_cat(&[nprev.f_narrow(1, c.shift as i64, (h - c.shift) as i64)?, Tensor::f_zeros([b, c.shift as i64, self.action_dim as i64], (Kind::Float, dev))?], 1)?;
+        let rows = Tensor::from_slice(&c.has_prev.iter().map(|&p| f32::from(u8::from(p))).collect::<Vec<_>>()).f_reshape([b, 1, 1])?.f_to_device(dev)?;
+        let w = Tensor::from_slice(&rtc_weights(h, start, c.delay, c.shift)).f_reshape([1, h as i64, 1])?.f_to_device(dev)?;
+        let frozen: Vec<f32> = (0..h).map(|j| f32::from(u8::from(j >= start && j < start + c.delay))).collect();
+        let frozen = Tensor::from_slice(&frozen).f_reshape([1, h as i64, 1])?.f_to_device(dev)?;
+        let guide = ChunkGuide { target, weights: w.f_mul(&rows)?, frozen: frozen.f_mul(&rows)?, mode: c.mode };
+        let x_t = noise.randn(&[b, h as i64, self.action_dim as i64], Kind::Float, dev)?;
+        let steps = if num_inference_steps == 0 { self.scheduler.config().default_inference_steps() } else { num_inference_steps };
+        let mut model = |x: &Tensor, t: i64| -> anyhow::Result<Tensor> {
+            let tt = Tensor::full([b], t, (Kind::Int64, x.device()));
+            self.predict(x, &tt, &cond, false)
+        };
+        let naction = self.scheduler.sample_guided(x_t, steps, &mut model, noise, &guide)?;
+        let action_pred = self.normalizer.unnormalize("action", &naction)?;
+        let action = action_pred.f_narrow(1, start as i64, self.cfg.n_action_steps as i64)?;
         Ok(ActionChunk { action, action_pred })
     }
 }

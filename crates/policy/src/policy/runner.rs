@@ -12,14 +12,115 @@
 //!
 //! A recurrent policy (LSTM-GMM) instead steps every environment each call with its newest
 //! observation, carrying one batched LSTM state; all environments must then be reset together.
+//!
+//! # Inference delay ([`Execution`])
+//! On a robot, sampling a chunk takes time. With a delay of d control steps the runner models it
+//! deterministically, as a robot would see it:
+//! - `sync`: the robot waits d steps for every chunk (the closed loop is today's; the waiting is
+//!   counted in [`RecedingHorizon::wait_steps`]);
+//! - `async`: the next chunk is requested while the current one still has d actions left, from
+//!   the observation of that moment; those d actions run during the delay, and the new chunk is
+//!   executed from its index T_o − 1 + d (the step it arrives at). No waiting after an episode's
+//!   first chunk;
+//! - `rtc`: as `async`, with the next chunk sampled to continue the current one (real-time
+//!   chunking: the d committed actions frozen, the rest of the overlap guided;
+//!   [`crate::diffusion::guidance`]).
+//!
+//! Each chunk runs T_e actions whichever the strategy, so the chunks are requested every T_e
+//! steps; d ≤ T − T_e − (T_o − 1). With d = 0 all three are the same loop, bit for bit. The
+//! executed actions are kept per environment for the smoothness figures ([`Smoothness`]).
 use std::collections::VecDeque;
 use std::time::Instant;
 
 use tch::{Kind, Tensor};
 
+use super::diffusion::Continuation;
 use super::dispatch::Policy;
 use super::lstm_gmm::RnnState;
-use crate::diffusion::NoiseSource;
+use crate::diffusion::{GuideMode, NoiseSource};
+
+/// How chunks follow each other under an inference delay (module docs).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Strategy {
+    Sync,
+    Async,
+    /// Real-time chunking, with the paper's guidance or inpainting only.
+    Rtc(GuideMode),
+}
+
+impl Strategy {
+    /// `sync`, `async`, `rtc` (guided, β = 5) or `rtc-inpaint`.
+    pub fn parse(name: &str) -> anyhow::Result<Self> {
+        Ok(match name {
+            "sync" => Self::Sync,
+            "async" => Self::Async,
+            "rtc" => Self::Rtc(GuideMode::Vjp { beta: 5.0 }),
+            "rtc-inpaint" => Self::Rtc(GuideMode::Inpaint),
+            other => anyhow::bail!("execution `{other}`: expected sync, async, rtc or rtc-inpaint"),
+        })
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Sync => "sync",
+            Self::Async => "async",
+            Self::Rtc(GuideMode::Vjp { .. }) => "rtc",
+            Self::Rtc(GuideMode::Inpaint) => "rtc-inpaint",
+        }
+    }
+}
+
+/// The execution strategy and the inference delay in control steps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Execution {
+    pub strategy: Strategy,
+    pub delay: usize,
+}
+
+impl Default for Execution {
+    fn default() -> Self {
+        Self { strategy: Strategy::Sync, delay: 0 }
+    }
+}
+
+/// How an evaluation's chunks were executed, as `eval.json` records it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ExecutionReport {
+    /// The strategy ([`Strategy::name`]) and the simulated delay in control steps.
+    #[serde(default = "sync_name")]
+    pub execution: String,
+    #[serde(default)]
+    pub delay_steps: usize,
+    /// Control steps robots spent waiting for chunks (`sync`, and every episode's first chunk),
+    /// summed over episodes.
+    #[serde(default)]
+    pub wait_steps: usize,
+    /// The executed actions' boundary jump and jerk.
+    #[serde(default)]
+    pub smoothness: Smoothness,
+}
+
+fn sync_name() -> String {
+    "sync".into()
+}
+
+impl Default for ExecutionReport {
+    fn default() -> Self {
+        Self { execution: sync_name(), delay_steps: 0, wait_steps: 0, smoothness: Smoothness::default() }
+    }
+}
+
+/// Smoothness of the executed actions, averaged over environments (raw action units²).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Smoothness {
+    /// Mean squared jump ‖a_b − a_{b−1}‖² at the chunk boundaries b (the first action of every
+    /// chunk but an episode's first).
+    pub boundary_jump: f64,
+    /// Mean squared jerk ‖a_t − 3a_{t−1} + 3a_{t−2} − a_{t−3}‖² over every episode.
+    pub jerk: f64,
+    /// Chunk boundaries counted.
+    pub boundaries: usize,
+}
 
 /// Observation and action queues for `n` environments.
 pub struct RecedingHorizon {
@@ -33,6 +134,14 @@ pub struct RecedingHorizon {
     actions: Vec<VecDeque<Vec<f32>>>,
     /// The batched recurrent state (recurrent policies only).
     rnn: Option<RnnState>,
+    execution: Execution,
+    /// Each environment's last chunk, raw (T × Da), for `rtc`.
+    chunks: Vec<Option<Vec<f32>>>,
+    /// Each environment's executed actions since its reset, and where chunks began among them.
+    executed: Vec<Vec<Vec<f32>>>,
+    boundaries: Vec<Vec<usize>>,
+    /// Control steps robots spent waiting for a chunk (`delay` per synchronous request).
+    pub wait_steps: usize,
     /// Number of batched policy calls made so far.
     pub plans: usize,
     /// Seconds spent inside those policy calls.
@@ -52,17 +161,81 @@ impl RecedingHorizon {
             }),
             images: vec![VecDeque::new(); n_envs],
             actions: vec![VecDeque::new(); n_envs],
+            execution: Execution::default(),
+            chunks: vec![None; n_envs],
+            executed: vec![Vec::new(); n_envs],
+            boundaries: vec![Vec::new(); n_envs],
+            wait_steps: 0,
             rnn: None,
             plans: 0,
             policy_s: 0.0,
         }
     }
 
+    /// Runs the chunks with `execution` from now on (before the first `act`).
+    ///
+    /// # Errors
+    /// A delay that leaves no room in the horizon, or a recurrent policy with a delay.
+    pub fn set_execution(&mut self, policy: &Policy, execution: Execution) -> anyhow::Result<()> {
+        let (h, start, te) = (policy.cfg.horizon, policy.cfg.n_obs_steps.saturating_sub(1), policy.cfg.n_action_steps);
+        if execution != Execution::default() {
+            anyhow::ensure!(!policy.is_recurrent(), "--execution/--delay-steps: a recurrent ({}) policy acts every step; it has no chunks to overlap", policy.kind().name());
+            anyhow::ensure!(
+                start + execution.delay + te <= h,
+                "--delay-steps {}: a chunk of horizon {h} executes {te} actions from index {start}, so the delay can be at most {}",
+                execution.delay,
+                h.saturating_sub(start + te)
+            );
+        }
+        self.execution = execution;
+        Ok(())
+    }
+
+    pub fn execution(&self) -> Execution {
+        self.execution
+    }
+
     /// Starts environment `i` from its first observation.
     pub fn reset(&mut self, i: usize, first_obs: &[f32]) {
         self.obs[i] = std::iter::repeat(first_obs.to_vec()).take(self.n_obs_steps).collect();
         self.actions[i].clear();
+        self.chunks[i] = None;
+        self.executed[i].clear();
+        self.boundaries[i].clear();
         self.rnn = None;
+    }
+
+    /// The executed actions of environment `i` since its reset.
+    pub fn executed(&self, i: usize) -> &[Vec<f32>] {
+        &self.executed[i]
+    }
+
+    /// Where the chunks began among environment `i`'s executed actions (the first excluded).
+    pub fn chunk_starts(&self, i: usize) -> &[usize] {
+        &self.boundaries[i]
+    }
+
+    /// The strategy, the delay, the waiting and the smoothness so far.
+    pub fn execution_report(&self) -> ExecutionReport {
+        ExecutionReport { execution: self.execution.strategy.name().into(), delay_steps: self.execution.delay, wait_steps: self.wait_steps, smoothness: self.smoothness() }
+    }
+
+    /// The boundary jump and the jerk of the executed actions, averaged over environments.
+    pub fn smoothness(&self) -> Smoothness {
+        let sq = |v: &mut dyn Iterator<Item = f32>| v.map(|x| f64::from(x) * f64::from(x)).sum::<f64>();
+        let (mut jump, mut nj, mut jerk, mut nk) = (0.0, 0usize, 0.0, 0usize);
+        for (acts, bounds) in self.executed.iter().zip(&self.boundaries) {
+            for &b in bounds.iter().filter(|&&b| b >= 1 && b < acts.len()) {
+                jump += sq(&mut acts[b].iter().zip(&acts[b - 1]).map(|(x, y)| x - y));
+                nj += 1;
+            }
+            for t in 3..acts.len() {
+                let (a, b, c, d) = (&acts[t], &acts[t - 1], &acts[t - 2], &acts[t - 3]);
+                jerk += sq(&mut (0..a.len()).map(|k| a[k] - 3.0 * b[k] + 3.0 * c[k] - d[k]));
+                nk += 1;
+            }
+        }
+        Smoothness { boundary_jump: jump / nj.max(1) as f64, jerk: jerk / nk.max(1) as f64, boundaries: nj }
     }
 
     /// Records the newest observation of environment `i`.
@@ -146,8 +319,13 @@ impl RecedingHorizon {
         num_inference_steps: usize,
         noise: &mut dyn NoiseSource,
     ) -> anyhow::Result<Vec<Option<Vec<f32>>>> {
-        let need: Vec<usize> = (0..self.obs.len()).filter(|&i| active[i] && self.actions[i].is_empty()).collect();
+        let Execution { strategy, delay } = self.execution;
+        // An environment continues its chunk (asynchronously) when `delay` actions are left;
+        // it starts afresh, waiting, when none is (an episode's first chunk, or `sync`).
+        let continues = |i: usize, q: &VecDeque<Vec<f32>>, chunk: &Option<Vec<f32>>| strategy != Strategy::Sync && delay > 0 && q.len() == delay && chunk.is_some() && active[i];
+        let need: Vec<usize> = (0..self.obs.len()).filter(|&i| active[i] && (self.actions[i].is_empty() || continues(i, &self.actions[i], &self.chunks[i]))).collect();
         if !need.is_empty() {
+            let cont: Vec<bool> = need.iter().map(|&i| continues(i, &self.actions[i], &self.chunks[i])).collect();
             let mut flat = Vec::with_capacity(need.len() * self.n_obs_steps * self.obs_dim);
             for &i in &need {
                 for o in &self.obs[i] {
@@ -158,18 +336,64 @@ impl RecedingHorizon {
                 .reshape([need.len() as i64, self.n_obs_steps as i64, self.obs_dim as i64])
                 .to_device(policy.device());
             let images = self.image_batch(&need)?.map(|t| t.to_device(policy.device()));
-            let chunk = policy.predict_action(&obs, images.as_ref(), num_inference_steps, noise)?;
-            let te = chunk.action.size()[1] as usize;
-            let vals = to_vec(&chunk.action)?;
+            let chunk = match strategy {
+                Strategy::Rtc(mode) if cont.iter().any(|&c| c) => {
+                    let (h, da) = (policy.cfg.horizon, self.action_dim);
+                    let mut prev = Vec::with_capacity(need.len() * h * da);
+                    for &i in &need {
+                        match &self.chunks[i] {
+                            Some(c) => prev.extend_from_slice(c),
+                            None => prev.extend(std::iter::repeat_n(0.0, h * da)),
+                        }
+                    }
+                    let prev = Tensor::from_slice(&prev).reshape([need.len() as i64, h as i64, da as i64]);
+                    let c = Continuation { prev: &prev, has_prev: &cont, shift: policy.cfg.n_action_steps, delay, mode };
+                    policy.predict_action_continuing(&obs, images.as_ref(), num_inference_steps, noise, &c)?
+                }
+                _ => policy.predict_action(&obs, images.as_ref(), num_inference_steps, noise)?,
+            };
+            let (te, da, start) = (chunk.action.size()[1] as usize, self.action_dim, self.n_obs_steps - 1);
+            let acts = to_vec(&chunk.action)?;
+            // The whole horizon, where a chunk may start later than T_o − 1 or be continued.
+            let overlapping = strategy != Strategy::Sync && delay > 0;
+            let h = chunk.action_pred.size()[1] as usize;
+            let full = if overlapping {
+                anyhow::ensure!(h >= start + delay + te, "--execution {}: the {} policy predicts {h} steps, too few to start {delay} steps late", strategy.name(), policy.kind().name());
+                to_vec(&chunk.action_pred)?
+            } else {
+                Vec::new()
+            };
             for (k, &i) in need.iter().enumerate() {
-                for s in 0..te {
-                    let off = (k * te + s) * self.action_dim;
-                    self.actions[i].push_back(vals[off..off + self.action_dim].to_vec());
+                if !cont[k] {
+                    self.wait_steps += delay;
+                }
+                if !self.executed[i].is_empty() {
+                    self.boundaries[i].push(self.executed[i].len() + self.actions[i].len());
+                }
+                if cont[k] {
+                    for s in start + delay..start + delay + te {
+                        let off = (k * h + s) * da;
+                        self.actions[i].push_back(full[off..off + da].to_vec());
+                    }
+                } else {
+                    for s in 0..te {
+                        let off = (k * te + s) * da;
+                        self.actions[i].push_back(acts[off..off + da].to_vec());
+                    }
+                }
+                if overlapping {
+                    self.chunks[i] = Some(full[k * h * da..(k + 1) * h * da].to_vec());
                 }
             }
             self.plans += 1;
         }
-        Ok((0..self.obs.len()).map(|i| if active[i] { self.actions[i].pop_front() } else { None }).collect())
+        let out: Vec<Option<Vec<f32>>> = (0..self.obs.len()).map(|i| if active[i] { self.actions[i].pop_front() } else { None }).collect();
+        for (i, a) in out.iter().enumerate() {
+            if let Some(a) = a {
+                self.executed[i].push(a.clone());
+            }
+        }
+        Ok(out)
     }
 }
 

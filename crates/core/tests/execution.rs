@@ -1,0 +1,151 @@
+//! Chunks under an inference delay (`sync`, `async`, `rtc`; `policy::runner` and
+//! `diffusion::guidance`), on a small untrained U-Net policy and a stand-in environment whose
+//! observation follows the actions: real-time chunking keeps the committed prefix exactly for
+//! both samplers and both guidance modes, and brings the rest of the overlap closer to the
+//! committed chunk than a free sample; with no delay every strategy is `sync` bit for bit; the
+//! asynchronous strategies request chunks `delay` steps early and execute them from the step they
+//! arrive at; `sync` counts the steps robots wait.
+use diffpolicy::config::RunConfig;
+use diffpolicy::data::normalizer::LinearNormalizer;
+use diffpolicy::diffusion::{GuideMode, TorchNoise};
+use diffpolicy::policy::diffusion::Continuation;
+use diffpolicy::policy::{Execution, Policy, RecedingHorizon, Strategy};
+use diffpolicy::tch::{Device, Tensor};
+
+const OBS: usize = 4;
+const ACT: usize = 2;
+
+fn policy(sampler: &str) -> Policy {
+    let cfg = RunConfig::preset("pusht-dp-cpu")
+        .unwrap()
+        .with_overrides(&["policy.unet.down_dims=[8, 16]".into(), "policy.unet.diffusion_step_embed_dim=8".into(), format!("policy.scheduler.sampler=\"{sampler}\"")])
+        .unwrap();
+    let obs: Vec<f32> = (0..400).map(|i| (i * 37 % 101) as f32 / 10.0).collect();
+    let act: Vec<f32> = (0..200).map(|i| (i * 13 % 51) as f32 * 3.0).collect();
+    let normalizer = LinearNormalizer::fit_fields(&[("obs", &obs, OBS), ("action", &act, ACT)]).unwrap();
+    tch::manual_seed(7);
+    Policy::new(&cfg.policy, OBS, ACT, normalizer, Device::Cpu).unwrap()
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(&t.flatten(0, -1).contiguous()).unwrap()
+}
+
+#[test]
+fn real_time_chunking_keeps_the_committed_prefix_for_every_sampler() {
+    let _rng = diffpolicy::torch_rng_lock();
+    for sampler in ["ddpm", "ddim"] {
+        let p = policy(sampler);
+        let (b, h, start, delay, shift) = (3i64, p.cfg.horizon, p.cfg.n_obs_steps - 1, 3usize, p.cfg.n_action_steps);
+        let prev_vals: Vec<f32> = (0..b as usize * h * ACT).map(|i| 20.0 + (i * 29 % 97) as f32).collect();
+        let prev = Tensor::from_slice(&prev_vals).reshape([b, h as i64, ACT as i64]);
+        let obs = Tensor::from_slice(&(0..b as usize * 2 * OBS).map(|i| (i % 7) as f32).collect::<Vec<_>>()).reshape([b, 2, OBS as i64]);
+        let has_prev = [true, false, true];
+        for mode in [GuideMode::Vjp { beta: 5.0 }, GuideMode::Inpaint] {
+            tch::manual_seed(11);
+            let c = Continuation { prev: &prev, has_prev: &has_prev, shift, delay, mode };
+            let chunk = p.predict_action_continuing(&obs, None, 8, &mut TorchNoise, &c).unwrap();
+            let got = values(&chunk.action_pred);
+            for (row, &kept) in has_prev.iter().enumerate() {
+                for j in start..start + delay {
+                    for k in 0..ACT {
+                        let (g, w) = (got[(row * h + j) * ACT + k], prev_vals[(row * h + j + shift) * ACT + k]);
+                        if kept {
+                            assert!((g - w).abs() <= 1e-5 * w.abs().max(1.0), "{sampler} {mode:?} row {row} index {j}: {g} vs the committed {w}");
+                        }
+                    }
+                }
+            }
+            assert!(got.iter().all(|v| v.is_finite()), "{sampler} {mode:?}: {got:?}");
+            // Past the frozen prefix, the guided (or inpainted) overlap is closer to the committed
+            // chunk than a free sample from the same noise is.
+            tch::manual_seed(11);
+            let free = values(&p.predict_action(&obs, None, 8, &mut TorchNoise).unwrap().action_pred);
+            let gap = |v: &[f32]| -> f64 {
+                let mut e = 0.0;
+                for row in [0usize, 2] {
+                    for j in start + delay..h - shift {
+                        for k in 0..ACT {
+                            e += f64::from(v[(row * h + j) * ACT + k] - prev_vals[(row * h + j + shift) * ACT + k]).powi(2);
+                        }
+                    }
+                }
+                e
+            };
+            assert!(gap(&got) < gap(&free), "{sampler} {mode:?}: the overlap's squared gap {} is not below the free sample's {}", gap(&got), gap(&free));
+            // The row without a previous chunk is the free sample's.
+            if mode == GuideMode::Inpaint {
+                let row1 = |v: &[f32]| v[h * ACT..2 * h * ACT].to_vec();
+                assert_eq!(row1(&got), row1(&free), "{sampler}: a row with nothing committed is sampled freely");
+            }
+        }
+        // A delay that leaves no room in the horizon is refused, naming the numbers.
+        let c = Continuation { prev: &prev, has_prev: &has_prev, shift, delay: 8, mode: GuideMode::Inpaint };
+        let err = p.predict_action_continuing(&obs, None, 8, &mut TorchNoise, &c).err().expect("refused").to_string();
+        assert!(err.contains("delay of 8"), "{err}");
+    }
+}
+
+/// `steps` control steps of two stand-in environments (the observation is the previous one
+/// moved by the action, scaled) under `execution`, from a seeded generator: every executed
+/// action, the runner's wait steps and policy calls.
+fn roll(p: &Policy, execution: Execution, steps: usize) -> (Vec<Vec<f32>>, usize, usize, RecedingHorizon) {
+    tch::manual_seed(3);
+    let mut r = RecedingHorizon::new(2, p);
+    r.set_execution(p, execution).unwrap();
+    let mut obs = [vec![1.0, 2.0, 3.0, 4.0], vec![4.0, 3.0, 2.0, 1.0]];
+    for (i, o) in obs.iter().enumerate() {
+        r.reset(i, o);
+    }
+    let mut executed = Vec::new();
+    for _ in 0..steps {
+        let acts = r.act(p, &[true, true], 4, &mut TorchNoise).unwrap();
+        for (i, a) in acts.into_iter().enumerate() {
+            let a = a.unwrap();
+            for k in 0..OBS {
+                obs[i][k] += 0.01 * a[k % ACT];
+            }
+            r.observe(i, &obs[i]);
+            executed.push(a);
+        }
+    }
+    let (wait, plans) = (r.wait_steps, r.plans);
+    (executed, wait, plans, r)
+}
+
+#[test]
+fn without_a_delay_every_strategy_is_sync_bit_for_bit() {
+    let _rng = diffpolicy::torch_rng_lock();
+    let p = policy("ddim");
+    let (sync, ..) = roll(&p, Execution::default(), 20);
+    for name in ["async", "rtc", "rtc-inpaint"] {
+        let (other, wait, ..) = roll(&p, Execution { strategy: Strategy::parse(name).unwrap(), delay: 0 }, 20);
+        assert_eq!(sync, other, "{name} with no delay");
+        assert_eq!(wait, 0);
+    }
+}
+
+#[test]
+fn asynchronous_chunks_are_requested_early_and_start_where_they_arrive() {
+    let _rng = diffpolicy::torch_rng_lock();
+    let p = policy("ddim");
+    let te = p.cfg.n_action_steps;
+    // sync with a delay of 2: the loop is today's, each of the 3 requests in 24 steps waits 2 steps.
+    let (sync0, ..) = roll(&p, Execution::default(), 24);
+    let (sync2, wait, plans, _) = roll(&p, Execution { strategy: Strategy::Sync, delay: 2 }, 24);
+    assert_eq!((sync0 == sync2, wait, plans), (true, 2 * 3 * 2, 3));
+    // async: requests at steps 0, 6, 14, 22 (2 actions left each time); only the first waits.
+    let (_, wait, plans, r) = roll(&p, Execution { strategy: Strategy::Async, delay: 2 }, 24);
+    assert_eq!((wait, plans), (2 * 2, 4));
+    assert_eq!(r.chunk_starts(0), [te, 2 * te, 3 * te], "each chunk still runs T_e actions");
+    let s = r.smoothness();
+    assert_eq!(s.boundaries, 2 * 2, "two environments, boundaries at steps 8 and 16 within 24 steps");
+    assert!(s.boundary_jump.is_finite() && s.jerk.is_finite());
+    // rtc: the same timing, and the executed actions continue the previous chunk.
+    let (_, wait_rtc, plans_rtc, _) = roll(&p, Execution { strategy: Strategy::parse("rtc").unwrap(), delay: 2 }, 24);
+    assert_eq!((wait_rtc, plans_rtc), (wait, plans));
+    // A delay past the horizon is refused, naming the bound.
+    let mut r = RecedingHorizon::new(1, &p);
+    let err = r.set_execution(&p, Execution { strategy: Strategy::Async, delay: 9 }).unwrap_err().to_string();
+    assert!(err.contains("at most 7"), "{err}");
+}

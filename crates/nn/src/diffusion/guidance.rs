@@ -1,0 +1,195 @@
+//! Sampling a chunk that continues actions already committed: real-time chunking (RTC; Black,
+//! Galliker & Levine, "Real-Time Execution of Action Chunking Flow Policies", 2025) for DDPM and
+//! DDIM.
+//!
+//! While a robot executes the last d actions of its current chunk, the next chunk is being
+//! sampled; those d actions are committed. RTC samples the next chunk so that it agrees with them
+//! and, with decaying weight, with the rest of the current chunk where the two overlap, so the
+//! switch between chunks has no jump. The target `Y` is the current chunk re-indexed onto the new
+//! one (normalized, (B, T, D)); `W` (B, T, 1) holds the paper's soft mask (eq. 5): 1 on the
+//! committed prefix, `c·(e^c − 1)/(e − 1)` with `c = (H − s − i)/(H − s − d + 1)` over the rest of
+//! the overlap, 0 beyond it ([`rtc_weights`]).
+//!
+//! # The guidance (mode [`GuideMode::Vjp`])
+//! RTC is stated for flow matching: A_τ = τ·A_1 + (1 − τ)·ε, Â_1 = A_τ + (1 − τ)·v, and the
+//! guided velocity is
+//!
+//!   v' = v + min(β, (1 − τ)/(τ·r_τ²)) · (Y − Â_1)ᵀ diag(W) ∂Â_1/∂A_τ,  r_τ² = (1 − τ)²/(τ² + (1 − τ)²),
+//!
+//! with the vector–Jacobian product taken through the network, and β = 5. A diffusion sample
+//! x_t = √ᾱ_t·x_0 + √(1 − ᾱ_t)·ε is that interpolation rescaled: with s_t = √ᾱ_t + √(1 − ᾱ_t),
+//! A = x_t / s_t and τ = √ᾱ_t / s_t, the denoiser's x̂_0 is exactly Â_1 and v = x̂_0 − ε̂; DDIM
+//! (η = 0) is then exactly an Euler step of this flow, A_prev = A + (τ_prev − τ)·v. So the
+//! guidance is applied as the paper writes it: Δv = λ_τ·s_t·(∂x̂_0/∂x_t)ᵀ W (Y − x̂_0) (the VJP
+//! is taken with respect to x_t, and ∂/∂A = s_t·∂/∂x_t), and the step moves the sample by the
+//! Euler increment of the correction, x_prev += s_prev·(τ_prev − τ)·Δv, on top of the sampler's
+//! own step. The correction is added after the step rather than folded into x̂_0, because
+//! `clip_sample` clamps x̂_0 to [−1, 1], and a clamped corrected x̂_0 would no longer be the
+//! flow's Euler step. For DDPM the same increment is added to the stochastic step.
+//!
+//! # Inpainting
+//! In both modes the committed prefix is frozen: after every step its entries are replaced by the
+//! target noised to the next timestep with the chunk's own initial noise (√ᾱ_prev·Y +
+//! √(1 − ᾱ_prev)·x_T, no extra draws), and by Y itself after the last step, so the returned chunk
+//! holds the committed actions exactly. The cheaper mode [`GuideMode::Inpaint`] skips the VJP
+//! and blends the whole overlap the same way with the soft weights W (the paper's "soft masking"
+//! without guidance): one network evaluation per step instead of a forward and a backward.
+use tch::{Kind, Tensor};
+
+use super::noise::NoiseSource;
+use super::{DiffusionError, PredictionType, Scheduler};
+
+/// How the overlap with the committed chunk is imposed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum GuideMode {
+    /// The paper's guidance through the denoiser's vector–Jacobian product, clipped at `beta`.
+    Vjp { beta: f64 },
+    /// Inpainting only: the overlap replaced by the noised target with the soft weights.
+    Inpaint,
+}
+
+/// The target and weights of one guided sampling call.
+pub struct ChunkGuide {
+    /// The committed chunk on the new chunk's indices, normalized: (B, T, D).
+    pub target: Tensor,
+    /// The soft mask W: (B, T, 1), in [0, 1].
+    pub weights: Tensor,
+    /// 1 on the committed prefix (frozen exactly), 0 elsewhere: (B, T, 1).
+    pub frozen: Tensor,
+    pub mode: GuideMode,
+}
+
+/// The paper's soft mask over a horizon of `horizon` indices, for a chunk whose step `start` is
+/// the present (T_o − 1 in diffusion policy's chunks), with `delay` committed actions from there
+/// and `exec` actions executed per chunk: indices before `start` 0 (past, never executed), then
+/// `delay` ones, then the decaying overlap up to `horizon − exec` (exclusive), then 0.
+pub fn rtc_weights(horizon: usize, start: usize, delay: usize, exec: usize) -> Vec<f32> {
+    let h = horizon.saturating_sub(start) as f64; // the paper's H, counted from the present
+    let (d, s) = (delay as f64, exec as f64);
+    (0..horizon)
+        .map(|j| {
+            if j < start {
+                return 0.0;
+            }
+            let i = (j - start) as f64;
+            if i < d {
+                1.0
+            } else if i < h - s {
+                let c = (h - s - i) / (h - s - d + 1.0);
+                (c * (c.exp() - 1.0) / (std::f64::consts::E - 1.0)) as f32
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+impl Scheduler {
+    /// [`Scheduler::sample`] with the chunk guided towards `guide`'s committed chunk (module
+    /// docs). The model is called with gradient tracking on its input in [`GuideMode::Vjp`], so
+    /// it must be differentiable (a tch network, not under `no_grad` inside the closure).
+    ///
+    /// # Shapes
+    /// - `x_t`: (B, T, D); `guide.target` (B, T, D), `guide.weights` and `guide.frozen`
+    ///   (B, T, 1); returns x_0, (B, T, D).
+    pub fn sample_guided(
+        &self,
+        x_t: Tensor,
+        num_inference_steps: usize,
+        model: &mut dyn FnMut(&Tensor, i64) -> anyhow::Result<Tensor>,
+        noise: &mut dyn NoiseSource,
+        guide: &ChunkGuide,
+    ) -> anyhow::Result<Tensor> {
+        let size = x_t.size();
+        anyhow::ensure!(guide.target.size() == size, "rtc: the committed chunk is {:?}, the sample {size:?}", guide.target.size());
+        let x_init = x_t.shallow_clone();
+        // Where the sample is replaced: the frozen prefix, or the whole soft mask when inpainting.
+        let mask = match guide.mode {
+            GuideMode::Vjp { .. } => guide.frozen.f_to_kind(x_t.kind())?,
+            GuideMode::Inpaint => guide.weights.f_maximum(&guide.frozen)?.f_to_kind(x_t.kind())?,
+        };
+        let target = guide.target.f_to_kind(x_t.kind())?;
+        let mut x = x_t;
+        // τ and s of the flow that a diffusion sample at ᾱ rescales (module docs).
+        let flow = |a: f64| {
+            let (sa, sb) = (a.sqrt(), (1.0 - a).max(0.0).sqrt());
+            (sa / (sa + sb), sa + sb)
+        };
+        for t in self.f_timesteps(num_inference_steps)? {
+            let a_t = f64::from(self.alphas_cumprod()[t as usize]);
+            let prev_t = self.prev_timestep(t, num_inference_steps);
+            let (out, dv) = match guide.mode {
+                GuideMode::Vjp { beta } => {
+                    let (out, dv) = self.guided_velocity(&x, t, a_t, beta, model, guide)?;
+                    (out, Some(dv))
+                }
+                GuideMode::Inpaint => (model(&x, t)?, None),
+            };
+            x = self.f_step(&out, t, &x, num_inference_steps, noise)?;
+            if let Some(dv) = dv {
+                let ((tau, _), (tau_prev, s_prev)) = (flow(a_t), flow(f64::from(self.alpha_prod_prev(prev_t))));
+                x = x.f_add(&dv.f_mul_scalar(s_prev * (tau_prev - tau))?)?;
+            }
+            let y = if prev_t >= 0 {
+                let a_prev = f64::from(self.alphas_cumprod()[prev_t as usize]);
+                target.f_mul_scalar(a_prev.sqrt())?.f_add(&x_init.f_mul_scalar((1.0 - a_prev).sqrt())?)?
+            } else {
+                target.shallow_clone()
+            };
+            x = x.f_add(&mask.f_mul(&y.f_sub(&x)?)?)?;
+        }
+        Ok(x)
+    }
+
+    /// The model output at (x, t) and the RTC velocity correction Δv (module docs).
+    fn guided_velocity(
+        &self,
+        x: &Tensor,
+        t: i64,
+        a_t: f64,
+        beta: f64,
+        model: &mut dyn FnMut(&Tensor, i64) -> anyhow::Result<Tensor>,
+        guide: &ChunkGuide,
+    ) -> anyhow::Result<(Tensor, Tensor)> {
+        let (sa, sb) = (a_t.sqrt(), (1.0 - a_t).sqrt());
+        let s = sa + sb;
+        let tau = sa / s;
+        let xg = x.f_detach()?.f_set_requires_grad(true)?;
+        let (out, x0) = tch::with_grad(|| -> anyhow::Result<(Tensor, Tensor)> {
+            let out = model(&xg, t)?;
+            let x0 = match self.config().prediction_type {
+                PredictionType::Epsilon => xg.f_sub(&out.f_mul_scalar(sb)?)?.f_div_scalar(sa)?,
+                PredictionType::Sample => out.shallow_clone(),
+            };
+            Ok((out, x0))
+        })?;
+        let err = guide.target.f_sub(&x0.f_detach()?)?.f_mul(&guide.weights)?;
+        // (∂x̂_0/∂x_t)ᵀ · err, as the gradient of <x̂_0, err> with err held constant.
+        let inner = tch::with_grad(|| x0.f_mul(&err).and_then(|p| p.f_sum(Kind::Float)))?;
+        let grads = Tensor::f_run_backward(&[inner], &[&xg], false, false)?;
+        let g = grads.into_iter().next().ok_or_else(|| DiffusionError::Shape { what: "rtc vjp", expected: "one gradient".into(), got: vec![] })?;
+        let r2 = (1.0 - tau).powi(2) / (tau * tau + (1.0 - tau).powi(2));
+        let lambda = beta.min((1.0 - tau) / (tau * r2).max(f64::MIN_POSITIVE));
+        Ok((out.f_detach()?, g.f_mul_scalar(lambda * s)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::rtc_weights;
+
+    #[test]
+    fn the_soft_mask_is_the_papers() {
+        // H = 16, present at index 1, d = 3, s = 8: past 0, three committed ones, decay to index 7.
+        let w = rtc_weights(16, 1, 3, 8);
+        assert_eq!(w[0], 0.0);
+        assert_eq!(&w[1..4], &[1.0, 1.0, 1.0]);
+        assert!(w[4] < 1.0 && w[4] > w[5] && w[5] > w[6] && w[6] > 0.0, "{w:?}");
+        assert!(w[7] > 0.0 && w[8..].iter().all(|&v| v == 0.0), "{w:?}");
+        // c = (H − s − i)/(H − s − d + 1) with the paper's H = 15 counted from the present.
+        let c = (15.0 - 8.0 - 3.0) / (15.0 - 8.0 - 3.0 + 1.0);
+        let want = c * (f64::exp(c) - 1.0) / (std::f64::consts::E - 1.0);
+        assert!((f64::from(w[4]) - want).abs() < 1e-6, "{} vs {want}", w[4]);
+        assert!(rtc_weights(16, 1, 0, 8)[1] < 1.0, "no committed prefix without a delay");
+    }
+}
