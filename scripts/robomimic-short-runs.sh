@@ -25,8 +25,10 @@ for task in "${@:-lift can square transport}"; do
     fi
     out=runs/robomimic/short/${t}_ph
     [ -f "$out/eval/eval.json" ] && { echo "$t: done ($out/eval/eval.json)"; continue; }
-    max=400; every=1000
-    [ "$t" = transport ] && { max=700; every=0; }   # a Transport evaluation costs ~15 min
+    # In-loop evaluations every EVAL_EVERY steps (default 1000; 0: only the final one); a
+    # Transport evaluation (50 episodes of up to 700 steps) costs ~15 min, so it has the final one.
+    max=400; every=${EVAL_EVERY:-1000}
+    [ "$t" = transport ] && { max=700; every=0; }
     resume=(); [ -f "$out/checkpoints/latest.safetensors" ] && resume=(--resume)
     nice "$BIN" train --preset robomimic-lowdim-cpu --out "$out" --eval "${resume[@]}" \
       --set task.dataset="$f" --set task.robomimic.task="$t" --set train.steps="$STEPS" \
