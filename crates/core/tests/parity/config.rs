@@ -55,8 +55,12 @@ fn invalid_values_are_rejected_with_their_key() {
     assert!(msg.contains("policy.horizon"), "{msg}");
     let msg = base.clone().with_overrides(&["policy.n_action_steps=20".into()]).unwrap_err().to_string();
     assert!(msg.contains("policy.n_action_steps"), "{msg}");
-    let msg = base.with_overrides(&["train.steps=many".into()]).unwrap_err().to_string();
+    let msg = base.clone().with_overrides(&["train.steps=many".into()]).unwrap_err().to_string();
     assert!(msg.contains("steps"), "{msg}");
+    let msg = base.clone().with_overrides(&["eval.execution=\"later\"".into()]).unwrap_err().to_string();
+    assert!(msg.contains("eval.execution") && msg.contains("rtc"), "{msg}");
+    let ok = base.with_overrides(&["eval.execution=\"rtc\"".into(), "eval.delay_steps=3".into()]).unwrap();
+    assert_eq!((ok.eval.execution().unwrap().delay, ok.eval.execution.as_str()), (3, "rtc"));
 }
 
 #[test]
