@@ -150,7 +150,7 @@ fn bench_bridge(venv: &Path, task: diffpolicy_robomimic::Task, workers: &[usize]
     for &w in workers {
         let w = w.min(episodes);
         let command = diffpolicy::eval::robomimic::worker_command(venv)?;
-        let mut bridge = Bridge::spawn(BridgeConfig { command, workers: w, slots_per_worker: episodes.div_ceil(w), timeouts: Timeouts::default() })?;
+        let mut bridge = Bridge::spawn(BridgeConfig { command, workers: w, slots_per_worker: episodes.div_ceil(w), timeouts: Timeouts::for_slots(episodes.div_ceil(w)) })?;
         let mut init = InitRequest::new(task.name(), false);
         init.video_camera = None;
         bridge.init(&init)?;

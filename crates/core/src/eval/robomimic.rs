@@ -130,7 +130,8 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
     let keys = cfg.keys();
     let workers = cfg.workers.min(n).max(1);
     let command = worker_command(&venv()?)?;
-    let mut bridge = Bridge::spawn(BridgeConfig { command, workers, slots_per_worker: n.div_ceil(workers), timeouts: Timeouts::default() })?;
+    let slots_per_worker = n.div_ceil(workers);
+    let mut bridge = Bridge::spawn(BridgeConfig { command, workers, slots_per_worker, timeouts: Timeouts::for_slots(slots_per_worker) })?;
     let mut init = InitRequest::new(cfg.task.name(), cfg.abs_action);
     init.video_camera = (videos > 0).then(|| cfg.task.video_camera().to_string());
     init.extra.insert("abs_ref_frame".into(), cfg.abs_frame.clone().into());

@@ -36,6 +36,21 @@ pub struct Timeouts {
     pub close: Duration,
 }
 
+impl Timeouts {
+    /// The defaults, with the `reset` bound scaled to the slots a worker creates envs for: a
+    /// first reset creates every slot's env (its renderer too), ~2–15 s each depending on the
+    /// load, so 25 slots on a busy machine took over 300 s (seen on 2 cores beside a training
+    /// run). 60 s, plus 30 s per slot, and never below the default.
+    pub fn for_slots(slots_per_worker: usize) -> Self {
+        let d = Self::default();
+        let scaled = Duration::from_secs(60 + 30 * slots_per_worker as u64);
+        Self {
+            reset: d.reset.max(scaled),
+            ..d
+        }
+    }
+}
+
 impl Default for Timeouts {
     fn default() -> Self {
         Self {
