@@ -16,23 +16,23 @@ BIN=${DIFFPOLICY_BIN:-$CARGO_TARGET_DIR/release/diffpolicy}
 STEPS=${STEPS:-2000}
 DATA=runs/robomimic/data
 mkdir -p "$DATA" runs/robomimic/short
-for task in "${@:-lift can square transport}"; do
-  for t in $task; do
-    f=$DATA/${t}_ph.hdf5
-    if [ ! -f "$f" ]; then
-      nice "$BIN" robomimic demos --task "$t" --style ph --episodes 100 --seed 0 --out "$f.tmp" > "$DATA/${t}_ph.stats.json"
-      mv "$f.tmp" "$f"
-    fi
-    out=runs/robomimic/short/${t}_ph
-    [ -f "$out/eval/eval.json" ] && { echo "$t: done ($out/eval/eval.json)"; continue; }
-    # In-loop evaluations every EVAL_EVERY steps (default 1000; 0: only the final one); a
-    # Transport evaluation (50 episodes of up to 700 steps) costs ~15 min, so it has the final one.
-    max=400; every=${EVAL_EVERY:-1000}
-    [ "$t" = transport ] && { max=700; every=0; }
-    resume=(); [ -f "$out/checkpoints/latest.safetensors" ] && resume=(--resume)
-    nice "$BIN" train --preset robomimic-lowdim-cpu --out "$out" --eval "${resume[@]}" \
-      --set task.dataset="$f" --set task.robomimic.task="$t" --set train.steps="$STEPS" \
-      --set train.eval_every="$every" --set train.threads=1 --set train.checkpoint_every=500 \
-      --set eval.max_steps="$max"
-  done
+tasks=("$@")
+[ ${#tasks[@]} -eq 0 ] && tasks=(lift can square transport)
+for t in "${tasks[@]}"; do
+  f=$DATA/${t}_ph.hdf5
+  if [ ! -f "$f" ]; then
+    nice "$BIN" robomimic demos --task "$t" --style ph --episodes 100 --seed 0 --out "$f.tmp" > "$DATA/${t}_ph.stats.json"
+    mv "$f.tmp" "$f"
+  fi
+  out=runs/robomimic/short/${t}_ph
+  [ -f "$out/eval/eval.json" ] && { echo "$t: done ($out/eval/eval.json)"; continue; }
+  # In-loop evaluations every EVAL_EVERY steps (default 1000; 0: only the final one); a
+  # Transport evaluation (50 episodes of up to 700 steps) costs ~15 min, so it has the final one.
+  max=400; every=${EVAL_EVERY:-1000}
+  [ "$t" = transport ] && { max=700; every=0; }
+  resume=(); [ -f "$out/checkpoints/latest.safetensors" ] && resume=(--resume)
+  nice "$BIN" train --preset robomimic-lowdim-cpu --out "$out" --eval "${resume[@]}" \
+    --set task.dataset="$f" --set task.robomimic.task="$t" --set train.steps="$STEPS" \
+    --set train.eval_every="$every" --set train.threads=1 --set train.checkpoint_every=500 \
+    --set eval.max_steps="$max"
 done
