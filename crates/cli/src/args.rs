@@ -42,9 +42,25 @@ pub(crate) enum Command {
         #[arg(long, value_name = "N")]
         nproc_per_node: Option<NonZeroUsize>,
     },
-    /// The Push-T comparison table: train (or resume) and evaluate each preset with the same
-    /// data and protocol; writes OUT/summary.{md,json}, OUT/scores.png and each run's curves.
+    /// The comparison tables. With --plan (the paper's protocol): train every row and seed of a
+    /// plan in segments, evaluate at evenly spaced points, and report max / mean of the last
+    /// evaluations (docs/RESULTS.md); resumable, a finished evaluation is never redone. Without
+    /// it: train (or resume) each preset and evaluate its last checkpoint. Writes
+    /// OUT/summary.{md,json} and plots.
     Compare {
+        /// A comparison plan (configs/compare/*.toml): rows of preset, overrides and seeds.
+        #[arg(long, conflicts_with_all = ["presets", "samplers"])]
+        plan: Option<PathBuf>,
+        /// With --plan: only these rows (comma-separated names).
+        #[arg(long, value_delimiter = ',', requires = "plan")]
+        only: Vec<String>,
+        /// With --plan: write the summary from the finished evaluations; train nothing.
+        #[arg(long, requires = "plan")]
+        summary_only: bool,
+        /// With --plan: measure each row's cost instead (N training steps and one evaluation),
+        /// and write OUT/estimate.md with the hours the whole plan takes.
+        #[arg(long, value_name = "N", requires = "plan")]
+        estimate: Option<NonZeroUsize>,
         /// Comma-separated presets, one run each.
         #[arg(long, default_value = "pusht-dp-cpu,pusht-bc-cpu,pusht-lstm-gmm-cpu,pusht-ibc-cpu")]
         presets: String,
@@ -56,8 +72,9 @@ pub(crate) enum Command {
         /// (--set pusht-ibc-cpu:train.eval_every=0)
         #[arg(long = "set", value_name = "[PRESET:]KEY=VALUE")]
         overrides: Vec<String>,
-        #[arg(long, default_value = "runs/pusht-compare")]
-        out: PathBuf,
+        /// Output folder (default: runs/pusht-compare, or runs/compare/<plan name> with --plan).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Evaluate a checkpoint in closed loop.
     Eval {
@@ -412,6 +429,20 @@ pub(crate) enum DatasetCommand {
 
 #[derive(Subcommand)]
 pub(crate) enum PushtCommand {
+    /// Differential test against gym-pusht: replay episodes recorded in the reference
+    /// (python/pusht_diff_record.py, scripts/pusht-diff.sh) substep by substep from the same reset
+    /// seed; report where each first deviates, the jump and both simulators' contacts there.
+    Diff {
+        /// Recordings: safetensors files, or folders of them.
+        #[arg(long, required = true, num_args = 1..)]
+        recordings: Vec<PathBuf>,
+        /// Deviation (px) beyond which a substep counts as diverged.
+        #[arg(long, default_value_t = 1e-9)]
+        tolerance: f64,
+        /// Where the JSON report goes.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Replay recorded actions from each episode's first state and write the resulting states and coverage.
     ///
     /// IN is a safetensors file with `E.states` (N+1, 5) and `E.actions` (N, 2) per episode prefix E,

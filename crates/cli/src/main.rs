@@ -77,7 +77,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             }
         }
-        Command::Compare { presets, samplers, overrides, out } => compare(&presets, &samplers.0, &overrides, &out)?,
+        Command::Compare { plan: Some(plan), only, summary_only, estimate, overrides, out, .. } => compare_plan(&plan, only, summary_only, estimate, overrides, out)?,
+        Command::Compare { presets, samplers, overrides, out, .. } => compare(&presets, &samplers.0, &overrides, &out.unwrap_or_else(|| "runs/pusht-compare".into()))?,
         Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, execution, mut overrides, threads, mut runtime } => {
             overrides.extend(execution.overrides());
             if execution.needs_gradients() && runtime.runtime == diffpolicy::policy::Runtime::Auto {

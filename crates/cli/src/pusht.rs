@@ -4,6 +4,40 @@ use super::*;
 pub(crate) fn pusht(command: PushtCommand) -> anyhow::Result<()> {
     use diffpolicy_pusht as pt;
     match command {
+        PushtCommand::Diff { recordings, tolerance, out } => {
+            let mut files = Vec::new();
+            for r in &recordings {
+                if r.is_dir() {
+                    let mut found: Vec<PathBuf> = std::fs::read_dir(r)
+                        .with_context(|| format!("cannot read {}", r.display()))?
+                        .filter_map(|e| e.ok().map(|e| e.path()))
+                        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+                        .collect();
+                    found.sort();
+                    anyhow::ensure!(!found.is_empty(), "{}: no .safetensors recordings", r.display());
+                    files.extend(found);
+                } else {
+                    files.push(r.clone());
+                }
+            }
+            let pb = Progress::new(0, "compare with gym-pusht", "episodes", false);
+            let report = pt::differential::compare_files(&files, tolerance, |n| pb.set_position(n as u64))?;
+            pb.finish();
+            write_json(&out, &report)?;
+            println!(
+                "{} episodes, {} steps: {} ({:.1}%) within {tolerance:e} px at every substep; worst deviation {:.3e} px, worst final {:.3e} px",
+                report.episodes,
+                report.steps,
+                report.exact_episodes,
+                100.0 * report.exact_episodes as f64 / report.episodes.max(1) as f64,
+                report.worst_deviation_px,
+                report.worst_final_deviation_px
+            );
+            for (class, n) in &report.classes {
+                println!("  {n:5}  {class}");
+            }
+            println!("wrote {}", out.display());
+        }
         PushtCommand::Replay { input, output, episode } => {
             let summary = if input.is_dir() {
                 pt::replay_zarr(&input, episode, &output)?

@@ -142,3 +142,27 @@ pub(crate) fn compare(presets: &str, samplers: &[Sampling], overrides: &[String]
     println!("Wrote {0}/summary.md, {0}/summary.json and {0}/scores.png", out.display());
     Ok(())
 }
+
+/// `diffpolicy compare --plan`: the paper's protocol over a plan's rows and seeds.
+pub(crate) fn compare_plan(
+    plan_path: &Path,
+    only: Vec<String>,
+    summary_only: bool,
+    estimate: Option<NonZeroUsize>,
+    overrides: Vec<String>,
+    out: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    use diffpolicy::jobs::paper_protocol as protocol;
+    let plan = protocol::Plan::from_file(plan_path)?;
+    let out = out.unwrap_or_else(|| Path::new("runs/compare").join(plan_path.file_stem().unwrap_or_default()));
+    if let Some(steps) = estimate {
+        let costs = protocol::estimate(&plan, &out, &overrides, steps.get(), false)?;
+        println!("total {:.1} hours; wrote {}/estimate.md", costs.iter().map(|c| c.hours).sum::<f64>(), out.display());
+        return Ok(());
+    }
+    let opts = protocol::Options { plan, out: out.clone(), overrides, only, summary_only, quiet: false };
+    let cells = protocol::run(&opts)?;
+    println!("\n{}", protocol::table(&opts.plan, &cells));
+    println!("Wrote {0}/summary.md, {0}/summary.json and {0}/curves.png", out.display());
+    Ok(())
+}

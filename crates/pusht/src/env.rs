@@ -144,14 +144,28 @@ impl PushTEnv {
     pub fn step(&mut self, action: [f64; 2]) -> StepInfo {
         let mut contacts = 0;
         for _ in 0..SUBSTEPS {
-            let p = self.space.agent_position();
-            let v = self.space.agent_velocity();
-            let acc_x = K_P * (action[0] - p[0]) + K_V * (0.0 - v[0]);
-            let acc_y = K_P * (action[1] - p[1]) + K_V * (0.0 - v[1]);
-            self.space.set_agent_velocity([v[0] + acc_x * DT, v[1] + acc_y * DT]);
-            self.space.step(DT);
+            self.substep(action);
             contacts += self.space.last_contact_points;
         }
+        self.finish_step(contacts)
+    }
+
+    /// One of a step's 10 substeps: the PD controller's velocity update towards `action`, then
+    /// one 100 Hz physics step. [`PushTEnv::step`] is 10 of these and [`PushTEnv::finish_step`];
+    /// the differential tests compare every substep.
+    pub fn substep(&mut self, action: [f64; 2]) {
+        let p = self.space.agent_position();
+        let v = self.space.agent_velocity();
+        let acc_x = K_P * (action[0] - p[0]) + K_V * (0.0 - v[0]);
+        let acc_y = K_P * (action[1] - p[1]) + K_V * (0.0 - v[1]);
+        self.space.set_agent_velocity([v[0] + acc_x * DT, v[1] + acc_y * DT]);
+        self.space.step(DT);
+    }
+
+    /// Ends a step taken as [`PushTEnv::substep`]s: counts it, and computes reward, coverage and
+    /// flags (`contact_points`: the contacts summed over its substeps).
+    pub fn finish_step(&mut self, contact_points: usize) -> StepInfo {
+        let contacts = contact_points;
         self.elapsed += 1;
         let cov = coverage(self.space.block_pose());
         let terminated = cov > SUCCESS_THRESHOLD;

@@ -15,6 +15,7 @@
 //!   [`numpy_rng`].
 pub mod coverage;
 pub mod demos;
+pub mod differential;
 pub mod env;
 pub mod error;
 pub mod expert;

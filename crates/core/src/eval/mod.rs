@@ -89,6 +89,25 @@ impl TaskReport {
         }
     }
 
+    /// Per-episode scores and successes, in seed order (obstacle: the score is the success).
+    pub fn episode_outcomes(&self) -> (Vec<f64>, Vec<bool>) {
+        match self {
+            TaskReport::Obstacle(r) => r.episodes.iter().map(|e| (f64::from(u8::from(e.success)), e.success)).unzip(),
+            TaskReport::PushT(r) => r.episodes.iter().map(|e| (e.max_reward, e.success)).unzip(),
+            TaskReport::Robomimic(r) => r.episodes.iter().map(|e| (e.max_reward, e.success)).unzip(),
+        }
+    }
+
+    /// Environment steps per second over the whole evaluation (policy time included).
+    pub fn env_steps_per_s(&self) -> f64 {
+        let steps: usize = match self {
+            TaskReport::Obstacle(r) => r.episodes.iter().map(|e| e.steps).sum(),
+            TaskReport::PushT(r) => r.episodes.iter().map(|e| e.steps).sum(),
+            TaskReport::Robomimic(r) => return r.env_steps_per_s,
+        };
+        steps as f64 / self.run().wall_s.max(1e-9)
+    }
+
     pub fn run(&self) -> &RunInfo {
         match self {
             TaskReport::Obstacle(r) => &r.run,

@@ -1,6 +1,7 @@
 //! Whole jobs that the CLI runs: train, evaluate a checkpoint on its task, train-then-evaluate,
 //! the quickstart comparison and the Push-T comparison table.
 pub mod comparison;
+pub mod paper_protocol;
 pub mod quickstart;
 
 use std::path::Path;

@@ -74,6 +74,12 @@ fn run_config(header: &checkpoint::Header, path: &Path) -> anyhow::Result<RunCon
     Ok(RunConfig::from_toml_str(&header.config_toml, &format!("config stored in {}", path.display()))?)
 }
 
+/// The loop state (step, elapsed time, …) of the checkpoint at `path`, without its tensors.
+pub fn read_state(path: &Path) -> anyhow::Result<LoopState> {
+    let ck = Checkpoint::load_metadata(path)?;
+    Ok(read_header(&ck, path)?.1)
+}
+
 /// Fails unless the checkpoint at `path` was written by a run of `cfg` (the check
 /// [`restore`] makes), so that a caller can refuse a resume before it changes anything.
 pub fn check_resumable(path: &Path, cfg: &RunConfig) -> anyhow::Result<()> {

@@ -35,6 +35,8 @@ pub struct TrainOptions {
     pub quiet: bool,
     /// Stop after this many steps in this invocation (simulates an interruption; tests).
     pub stop_after: Option<usize>,
+    /// Stop when the run reaches this step (checkpointing there); training in segments.
+    pub stop_at: Option<usize>,
     /// Train as one rank of a data-parallel group (see [`data_parallel`](super::data_parallel));
     /// `train.batch_size` is then the batch of each rank.
     pub distributed: Option<LaunchEnv>,
@@ -154,7 +156,7 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     pb.set_position(step as u64);
 
     let elapsed = || elapsed0 + t0.elapsed().as_secs_f64();
-    let stop = opts.stop_after.map(|n| (step + n).min(tc.steps)).unwrap_or(tc.steps);
+    let stop = opts.stop_at.or(opts.stop_after.map(|n| step + n)).map_or(tc.steps, |s| s.min(tc.steps));
     let mut last_loss = f64::NAN;
     while step < stop {
         // One step: seeded batch and noise, loss, backward, clip, AdamW, EMA.

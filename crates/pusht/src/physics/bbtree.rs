@@ -76,6 +76,8 @@ pub struct BBTrees {
     leaf_of: [usize; N_SHAPES],
     /// Dynamic leaves in `cpHashSetEach` order.
     hash_order: Vec<usize>,
+    /// The shapes whose leaves the last reindex re-inserted (diagnostics).
+    pub reinserted: Vec<usize>,
 }
 
 #[inline]
@@ -89,6 +91,11 @@ fn area(a: &BB) -> f64 {
 #[inline]
 fn merged_area(a: &BB, b: &BB) -> f64 {
     (fmax(a.r, b.r) - fmin(a.l, b.l)) * (fmax(a.t, b.t) - fmin(a.b, b.b))
+}
+/// `cpBBProximity`: the L1 distance between the boxes' centres, doubled.
+#[inline]
+fn proximity(a: &BB, b: &BB) -> f64 {
+    (a.l + a.r - b.l - b.r).abs() + (a.b + a.t - b.b - b.t).abs()
 }
 #[inline]
 fn contains(bb: &BB, o: &BB) -> bool {
@@ -118,6 +125,7 @@ impl BBTrees {
             stamp: 0,
             leaf_of: [0; N_SHAPES],
             hash_order: Vec::new(),
+            reinserted: Vec::new(),
         };
         for (obj, bb) in bbs.iter().enumerate().take(FIRST_DYNAMIC) {
             let leaf = t.leaf_new(obj, *bb);
@@ -218,8 +226,15 @@ impl BBTrees {
         }
         let (a, b) = (self.nodes[s].a, self.nodes[s].b);
         let lbb = self.nodes[leaf].bb;
-        let cost_a = area(&self.nodes[b].bb) + merged_area(&self.nodes[a].bb, &lbb);
-        let cost_b = area(&self.nodes[a].bb) + merged_area(&self.nodes[b].bb, &lbb);
+        let mut cost_a = area(&self.nodes[b].bb) + merged_area(&self.nodes[a].bb, &lbb);
+        let mut cost_b = area(&self.nodes[a].bb) + merged_area(&self.nodes[b].bb, &lbb);
+        // Chipmunk 7.0.3 (pymunk's build) breaks an exact tie by proximity; later Chipmunk
+        // masters dropped this. Ties are common here: a small leaf inside both children's boxes
+        // makes both costs area(A) + area(B). Found by the differential tests (docs/PUSHT.md).
+        if cost_a == cost_b {
+            cost_a = proximity(&self.nodes[a].bb, &lbb);
+            cost_b = proximity(&self.nodes[b].bb, &lbb);
+        }
         if cost_b < cost_a {
             let nb = self.subtree_insert(Some(b), leaf);
             self.set_b(s, nb);
@@ -382,6 +397,7 @@ impl BBTrees {
     /// velocities `vels`, and appends the collision callbacks, in Chipmunk's order, to `calls`.
     pub fn reindex_query(&mut self, bbs: &[BB; N_SHAPES], vels: &[V; N_SHAPES], calls: &mut Vec<Call>) {
         let Some(_) = self.root else { return };
+        self.reinserted.clear();
         for k in 0..self.hash_order.len() {
             let obj = self.hash_order[k];
             let leaf = self.leaf_of[obj];
@@ -393,12 +409,26 @@ impl BBTrees {
                 }
                 self.pairs_clear(leaf);
                 self.nodes[leaf].stamp = self.stamp;
+                self.reinserted.push(obj);
             }
         }
         if let Some(root) = self.root {
             self.mark_subtree(root, calls);
         }
         self.stamp += 1;
+    }
+
+    /// The dynamic tree as an s-expression, A before B: `(shape s<stamp> [l b r t])` per leaf,
+    /// `[A B]` per node (the layout `python/pusht_diff_record.py --trace` reads from Chipmunk).
+    pub fn dump(&self) -> String {
+        fn node(t: &BBTrees, n: usize) -> String {
+            let nd = &t.nodes[n];
+            match nd.obj {
+                Some(o) => format!("({o} s{} [{:?} {:?} {:?} {:?}])", nd.stamp, nd.bb.l, nd.bb.b, nd.bb.r, nd.bb.t),
+                None => format!("[{} {}]", node(t, nd.a), node(t, nd.b)),
+            }
+        }
+        self.root.map_or(String::new(), |r| node(self, r))
     }
 
     /// The cached collision id of a tree pair.

@@ -172,6 +172,13 @@ pub struct ArbiterReport {
     pub count: usize,
     /// Accumulated normal impulse per contact.
     pub jn: [f64; 2],
+    /// World contact points on shape A (the agent or the wall).
+    pub points: [[f64; 2]; 2],
+    /// Signed distance per contact along the normal, as pymunk's `ContactPoint.distance`
+    /// (negative: penetration).
+    pub depth: [f64; 2],
+    /// The solver's whole record (contact hashes, impulses, biases, effective masses).
+    pub arbiter: Arbiter,
 }
 
 impl Default for Space {
@@ -190,17 +197,19 @@ impl Space {
         agent.set_position(v(256.0, 400.0));
         block.set_position(v(256.0, 300.0));
         block.set_angle(0.0);
-        // Shape hash ids: creation order in gym-pusht (walls, agent, bar, stem).
+        // Shape hash ids as Chipmunk numbers them (`space->shapeIDCounter` from 0, in gym-pusht's
+        // creation order): walls 0-3, agent 4, bar 5, stem 6. Contact feature hashes are built from
+        // them, so ours equal pymunk's (checked by the differential traces).
         let walls = [0, 1, 2, 3].map(|i| {
             let w = WALLS[i];
-            collision::segment(v(w[0][0], w[0][1]), v(w[1][0], w[1][1]), WALL_RADIUS, i as u64 + 1)
+            collision::segment(v(w[0][0], w[0][1]), v(w[1][0], w[1][1]), WALL_RADIUS, i as u64)
         });
         let mut sp = Space {
             agent,
             block,
             local_bar: local_planes(&BAR),
             local_stem: local_planes(&STEM),
-            polys: [Poly { hashid: 6, ..Default::default() }, Poly { hashid: 7, ..Default::default() }],
+            polys: [Poly { hashid: 5, ..Default::default() }, Poly { hashid: 6, ..Default::default() }],
             walls,
             pairs: [PairState::default(); N_PAIRS],
             active: [0; N_PAIRS],
@@ -282,15 +291,33 @@ impl Space {
         for k in 0..self.n_active {
             let pair = self.active[k] as usize;
             if let Some(arb) = self.pairs[pair].arb.as_ref() {
+                let a_p = if pair < 2 { self.agent.s.p } else { V::ZERO };
+                let world = |k: usize| (a_p.add(arb.contacts[k].r1), self.block.s.p.add(arb.contacts[k].r2));
+                let depth = |k: usize| if k < arb.count { let (p1, p2) = world(k); p2.sub(p1).dot(arb.n) } else { 0.0 };
+                let point = |k: usize| if k < arb.count { let p1 = world(k).0; [p1.x, p1.y] } else { [0.0; 2] };
                 out.push(ArbiterReport {
                     pair,
                     n: [arb.n.x, arb.n.y],
                     count: arb.count,
                     jn: [arb.contacts[0].jn_acc, arb.contacts[1].jn_acc],
+                    points: [point(0), point(1)],
+                    depth: [depth(0), depth(1)],
+                    arbiter: *arb,
                 });
             }
         }
         out
+    }
+
+    /// The broad phase's collision calls of the last step, in order, and the shapes whose leaves
+    /// it re-inserted (diagnostics for the differential tests).
+    pub fn broad_phase_trace(&self) -> (Vec<(usize, usize, bool)>, Vec<usize>) {
+        (self.calls.iter().map(|c| (c.a, c.b, c.pair.is_some())).collect(), self.trees.reinserted.clone())
+    }
+
+    /// The dynamic broad-phase tree ([`bbtree::BBTrees::dump`]) and its stamp.
+    pub fn broad_phase_tree(&self) -> String {
+        self.trees.dump()
     }
 
     /// Block velocity `(vx, vy, w)`.
