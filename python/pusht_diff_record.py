@@ -174,23 +174,21 @@ class Recorder:
 
 
 def policy_actor(addr):
+    """Actions from `diffpolicy serve` at ADDR, one session per episode (the server keeps the
+    observation history and the action queue), as examples/gym_pusht_eval.py runs them."""
     from diffpolicy_client import Client  # pip install ./clients/python
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "examples"))
-    from gym_pusht_eval import keypoints
+    from gym_pusht_eval import observation
 
-    client = Client(addr)
+    with Client(addr) as c:
+        keys = {f["key"] for f in c.info()["features"]}
 
     def actor(env, u, seed, steps):
-        session = client.session(f"pusht-diff-{seed}")
-        queue, actions = [], []
-        history = []
-        for _ in range(steps):
-            state = np.array([*u.agent.position, *u.block.position, u.block.angle])
-            history = (history + [np.concatenate([keypoints(state), state[:2]])])[-2:]
-            if not queue:
-                obs = np.stack([history[0]] * (2 - len(history)) + history)
-                queue = list(session.act({"obs": obs.astype(np.float32)}))
-            yield np.asarray(queue.pop(0), float)
+        with Client(addr, session=f"pusht-diff-{seed}") as client:
+            client.reset()
+            for t in range(steps):
+                state = np.array([*u.agent.position, *u.block.position, u.block.angle])
+                yield np.asarray(client.act(observation(state, keys), seed=seed * 1000 + t), np.float64)
 
     return actor
 

@@ -566,7 +566,7 @@ pub(crate) struct ExecutionArgs {
     /// How chunks follow each other under --delay-steps: sync (the robot waits), async (the next
     /// chunk requested early), rtc (real-time chunking), rtc-inpaint (its inpainting-only variant)
     /// (default: the config's eval.execution, sync).
-    #[arg(long, value_parser = ["sync", "async", "rtc", "rtc-inpaint"])]
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(diffpolicy::policy::Strategy::NAMES))]
     pub(crate) execution: Option<String>,
     /// Simulated inference delay in control steps (default: the config's eval.delay_steps, 0).
     #[arg(long)]

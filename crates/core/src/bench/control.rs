@@ -49,7 +49,7 @@ pub struct ControlRate {
     /// too few episodes for that).
     pub mean_score: f64,
     /// The strategy and simulated delay, the control steps spent waiting for chunks, and the
-    /// executed actions' smoothness (averaged over episodes).
+    /// executed actions' smoothness (pooled over the episodes' boundaries and steps, as `eval`'s).
     #[serde(flatten)]
     pub execution: ExecutionReport,
 }
@@ -94,8 +94,8 @@ pub fn run(policy: &mut Policy, s: &Sampling, episodes: usize, max_steps: usize,
         wait_steps += runner.wait_steps;
         smooth.push(runner.smoothness());
     }
-    let mean = |f: fn(&Smoothness) -> f64| smooth.iter().map(f).sum::<f64>() / smooth.len().max(1) as f64;
-    let smoothness = Smoothness { boundary_jump: mean(|s| s.boundary_jump), jerk: mean(|s| s.jerk), boundaries: smooth.iter().map(|s| s.boundaries).sum() };
+    // Pooled over every boundary and step of every episode, as `eval` reports them.
+    let smoothness = Smoothness::pooled(&smooth);
     let wall_s = t_all.elapsed().as_secs_f64();
     let n = step_ms.len();
     let mut sorted = step_ms.clone();

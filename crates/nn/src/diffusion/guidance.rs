@@ -110,11 +110,6 @@ impl Scheduler {
         };
         let target = guide.target.f_to_kind(x_t.kind())?;
         let mut x = x_t;
-        // τ and s of the flow that a diffusion sample at ᾱ rescales (module docs).
-        let flow = |a: f64| {
-            let (sa, sb) = (a.sqrt(), (1.0 - a).max(0.0).sqrt());
-            (sa / (sa + sb), sa + sb)
-        };
         for t in self.f_timesteps(num_inference_steps)? {
             let a_t = f64::from(self.alphas_cumprod()[t as usize]);
             let prev_t = self.prev_timestep(t, num_inference_steps);
@@ -151,9 +146,8 @@ impl Scheduler {
         model: &mut dyn FnMut(&Tensor, i64) -> anyhow::Result<Tensor>,
         guide: &ChunkGuide,
     ) -> anyhow::Result<(Tensor, Tensor)> {
-        let (sa, sb) = (a_t.sqrt(), (1.0 - a_t).sqrt());
-        let s = sa + sb;
-        let tau = sa / s;
+        let (sa, sb) = (a_t.sqrt(), (1.0 - a_t).max(0.0).sqrt());
+        let (tau, s) = flow(a_t);
         let xg = x.f_detach()?.f_set_requires_grad(true)?;
         let (out, x0) = tch::with_grad(|| -> anyhow::Result<(Tensor, Tensor)> {
             let out = model(&xg, t)?;
@@ -172,6 +166,13 @@ impl Scheduler {
         let lambda = beta.min((1.0 - tau) / (tau * r2).max(f64::MIN_POSITIVE));
         Ok((out.f_detach()?, g.f_mul_scalar(lambda * s)?))
     }
+}
+
+/// τ = √ᾱ / s and s = √ᾱ + √(1 − ᾱ): the time and scale of the flow that a diffusion sample at
+/// ᾱ rescales (module docs).
+fn flow(alpha_prod: f64) -> (f64, f64) {
+    let (sa, sb) = (alpha_prod.sqrt(), (1.0 - alpha_prod).max(0.0).sqrt());
+    (sa / (sa + sb), sa + sb)
 }
 
 #[cfg(test)]

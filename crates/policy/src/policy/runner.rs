@@ -49,6 +49,9 @@ pub enum Strategy {
 }
 
 impl Strategy {
+    /// Every strategy's name, as [`Strategy::parse`] reads them (and `--execution` offers them).
+    pub const NAMES: [&'static str; 4] = ["sync", "async", "rtc", "rtc-inpaint"];
+
     /// `sync`, `async`, `rtc` (guided, β = 5) or `rtc-inpaint`.
     pub fn parse(name: &str) -> anyhow::Result<Self> {
         Ok(match name {
@@ -56,7 +59,7 @@ impl Strategy {
             "async" => Self::Async,
             "rtc" => Self::Rtc(GuideMode::Vjp { beta: 5.0 }),
             "rtc-inpaint" => Self::Rtc(GuideMode::Inpaint),
-            other => anyhow::bail!("execution `{other}`: expected sync, async, rtc or rtc-inpaint"),
+            other => anyhow::bail!("execution `{other}`: expected one of {}", Self::NAMES.join(", ")),
         })
     }
 
@@ -110,7 +113,7 @@ impl Default for ExecutionReport {
     }
 }
 
-/// Smoothness of the executed actions, averaged over environments (raw action units²).
+/// Smoothness of the executed actions, pooled over environments (raw action units²).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Smoothness {
     /// Mean squared jump ‖a_b − a_{b−1}‖² at the chunk boundaries b (the first action of every
@@ -120,6 +123,20 @@ pub struct Smoothness {
     pub jerk: f64,
     /// Chunk boundaries counted.
     pub boundaries: usize,
+    /// Jerk terms counted (steps from each episode's fourth on).
+    #[serde(default)]
+    pub jerk_terms: usize,
+}
+
+impl Smoothness {
+    /// The figures of several runs pooled, each mean weighted by its count (as one run over all
+    /// of them would give).
+    pub fn pooled(parts: &[Smoothness]) -> Smoothness {
+        let (nj, nk) = (parts.iter().map(|s| s.boundaries).sum::<usize>(), parts.iter().map(|s| s.jerk_terms).sum::<usize>());
+        let jump = parts.iter().map(|s| s.boundary_jump * s.boundaries as f64).sum::<f64>() / nj.max(1) as f64;
+        let jerk = parts.iter().map(|s| s.jerk * s.jerk_terms as f64).sum::<f64>() / nk.max(1) as f64;
+        Smoothness { boundary_jump: jump, jerk, boundaries: nj, jerk_terms: nk }
+    }
 }
 
 /// Observation and action queues for `n` environments.
@@ -220,7 +237,7 @@ impl RecedingHorizon {
         ExecutionReport { execution: self.execution.strategy.name().into(), delay_steps: self.execution.delay, wait_steps: self.wait_steps, smoothness: self.smoothness() }
     }
 
-    /// The boundary jump and the jerk of the executed actions, averaged over environments.
+    /// The boundary jump and the jerk of the executed actions, pooled over environments.
     pub fn smoothness(&self) -> Smoothness {
         let sq = |v: &mut dyn Iterator<Item = f32>| v.map(|x| f64::from(x) * f64::from(x)).sum::<f64>();
         let (mut jump, mut nj, mut jerk, mut nk) = (0.0, 0usize, 0.0, 0usize);
@@ -235,7 +252,7 @@ impl RecedingHorizon {
                 nk += 1;
             }
         }
-        Smoothness { boundary_jump: jump / nj.max(1) as f64, jerk: jerk / nk.max(1) as f64, boundaries: nj }
+        Smoothness { boundary_jump: jump / nj.max(1) as f64, jerk: jerk / nk.max(1) as f64, boundaries: nj, jerk_terms: nk }
     }
 
     /// Records the newest observation of environment `i`.
