@@ -12,6 +12,20 @@ pub enum RobomimicError {
         source: hdf5_metno::Error,
     },
 
+    #[error(
+        "{}: libhdf5 crashed reading this file (signal {signal}) in the child process that reads every \
+         untrusted hdf5 file first; the file is malformed (nothing was loaded)",
+        file.display()
+    )]
+    ReaderCrashed { file: PathBuf, signal: i32 },
+
+    #[error(
+        "{}: reading this file did not finish within {seconds} s in the child process that reads every \
+         untrusted hdf5 file first (set DIFFPOLICY_HDF5_TIMEOUT_S for a larger bound)",
+        file.display()
+    )]
+    ReaderTimedOut { file: PathBuf, seconds: u64 },
+
     #[error("{}: missing group `{group}` (a robomimic dataset has `data/demo_N/...`)", file.display())]
     MissingGroup { file: PathBuf, group: String },
 

@@ -535,7 +535,27 @@ fn member_names(g: &Group, at: At<'_>) -> Result<Vec<String>> {
 impl RobomimicFile {
     /// Opens `path` and reads its metadata: `data.attrs["env_args"]` (required), `total`, the
     /// demo names and the masks (each must name demos of `data`).
+    ///
+    /// libhdf5 is C and can crash on a malformed file (one such file is in the fuzz findings), so
+    /// the file is first read whole — metadata, every demo, every key — in a forked child process
+    /// ([`crate::isolation`]); a crash there is a [`RobomimicError::ReaderCrashed`] naming the
+    /// file, and only a file that read cleanly is opened here.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        crate::isolation::probe(path, || {
+            if let Ok(f) = Self::open_in_process(path) {
+                let _ = f.info();
+                for demo in f.demos() {
+                    let _ = f.read_demo(demo);
+                }
+            }
+        })?;
+        Self::open_in_process(path)
+    }
+
+    /// [`RobomimicFile::open`] without the child-process read first: for files this process
+    /// wrote or already read that way.
+    pub fn open_in_process(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref().to_owned();
         let file = hdf5::File::open(&path).map_err(|source| RobomimicError::Open {
             file: path.clone(),

@@ -17,6 +17,7 @@ pub mod bridge;
 pub mod convert;
 pub mod error;
 pub mod hdf5;
+pub mod isolation;
 pub mod rotation;
 pub mod task;
 

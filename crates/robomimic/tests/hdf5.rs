@@ -614,3 +614,19 @@ fn a_dataset_larger_than_its_file_could_hold_is_refused() {
     assert!(matches!(&err, RobomimicError::TooLarge { group, limit, .. } if group == "mask" && *limit == 201505 * 1032), "{err}");
     assert!(err.to_string().contains("robomimic-mask-8gb.hdf5") && err.to_string().contains("more than the file could hold"), "{err}");
 }
+
+/// A file that crashes libhdf5 itself (found by fuzzing: a variable-length `env_args` whose
+/// global-heap reference points nowhere segfaults in `H5HG_read`) is read in a child process
+/// first: the caller gets an error naming the file, and this process lives on.
+#[cfg(unix)]
+#[test]
+fn a_file_that_crashes_libhdf5_is_an_error_not_a_crash() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/findings/libhdf5-h5hg-read-segfault.hdf5");
+    assert!(path.exists(), "{}", path.display());
+    let err = RobomimicFile::open(&path).unwrap_err();
+    assert!(matches!(err, diffpolicy_robomimic::error::RobomimicError::ReaderCrashed { signal: 11, .. }), "{err}");
+    let msg = err.to_string();
+    assert!(msg.contains("libhdf5-h5hg-read-segfault.hdf5") && msg.contains("crashed"), "{msg}");
+    // The fixture still opens (through the same child-process read).
+    RobomimicFile::open(data("robomimic_fixture.hdf5")).unwrap().info().unwrap();
+}
