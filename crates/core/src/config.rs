@@ -93,6 +93,12 @@ pub struct RobomimicConfig {
     /// Simulator worker processes at evaluation (each steps its share of the episodes).
     #[serde(default = "two")]
     pub workers: usize,
+    /// At most this many episodes alive at once at evaluation (0: all of them): the episodes run
+    /// in waves of this size on the same workers, so memory is bounded (a Transport env with its
+    /// renderer takes ~650 MB; 50 at once did not fit in 24 GB). The numbers depend on it (the
+    /// policy's noise is drawn per batch), so it is part of the run's config.
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub max_live_episodes: usize,
     /// The frame of absolute goals: `base` (robosuite 1.5, our generated data) or `world`
     /// (robomimic's released `*_abs.hdf5`, made with robosuite 1.2).
     #[serde(default = "base_frame")]

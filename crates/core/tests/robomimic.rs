@@ -76,6 +76,16 @@ fn lift_demos_train_and_evaluate_through_the_bridge() {
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("eval/eval.json")).unwrap()).unwrap();
     assert_eq!(json["episodes"].as_array().map(Vec::len), Some(3));
     assert!(json["cpu"].is_string() && json["success_rate"].is_number());
+
+    // At most 2 episodes alive at once: waves of 2 and 1 on the same workers, every episode run.
+    let (policy, mut cfg, _) = diffpolicy::train::saved::load_policy(&outcome.checkpoint, true).unwrap();
+    cfg = cfg.with_overrides(&["task.robomimic.max_live_episodes=2".into()]).unwrap();
+    let out = dir.path().join("waves");
+    let TaskReport::Robomimic(waves) = diffpolicy::jobs::evaluate_checkpoint(&policy, &outcome.checkpoint, &out, &cfg, true).unwrap() else { panic!() };
+    assert_eq!(waves.episodes.iter().map(|e| e.seed).collect::<Vec<_>>(), [100000, 100001, 100002]);
+    assert!(waves.episodes.iter().all(|e| e.steps >= 1 && e.steps <= 16 && (e.success || e.steps == 16)), "{:?}", waves.episodes);
+    assert_eq!(waves.run.policy_calls, 4, "two calls per wave");
+    assert!(out.join("episode_seed100000.gif").is_file(), "the rollout video of the first wave");
 }
 
 /// The simulator side's own tests (`python/robomimic_sim/tests`: the worker protocol against a

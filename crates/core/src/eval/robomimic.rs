@@ -128,9 +128,11 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
     anyhow::ensure!(n > 0, "eval.episodes must be at least 1");
     let videos = if opts.out_dir.is_some() { opts.videos.min(n) } else { 0 };
     let keys = cfg.keys();
-    let workers = cfg.workers.min(n).max(1);
+    // Episodes alive at once: all, or waves of `max_live_episodes` on the same workers' slots.
+    let live = if cfg.max_live_episodes == 0 { n } else { cfg.max_live_episodes.min(n) };
+    let workers = cfg.workers.min(live).max(1);
     let command = worker_command(&venv()?)?;
-    let slots_per_worker = n.div_ceil(workers);
+    let slots_per_worker = live.div_ceil(workers);
     let mut bridge = Bridge::spawn(BridgeConfig { command, workers, slots_per_worker, timeouts: Timeouts::for_slots(slots_per_worker) })?;
     let mut init = InitRequest::new(cfg.task.name(), cfg.abs_action);
     init.video_camera = (videos > 0).then(|| cfg.task.video_camera().to_string());
@@ -148,63 +150,75 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
     anyhow::ensure!(info.action_dim == cfg.task.env_action_dim(), "the simulator's {} takes {}-d actions, the task {}", cfg.task, info.action_dim, cfg.task.env_action_dim());
 
     let seeds: Vec<u64> = (0..n as u64).map(|i| opts.seed + i).collect();
+    // One runner over all n episodes (their queues, and the policy-call and smoothness figures);
+    // in a wave only its episodes are active, episode i living in bridge slot i − wave start.
     let mut runner = RecedingHorizon::new(n, policy);
     runner.set_execution(policy, opts.execution)?;
-    let resets = bridge.reset(&seeds.iter().enumerate().map(|(i, &s)| (i, s)).collect::<Vec<_>>())?.into_result()?;
-    for r in &resets {
-        runner.reset(r.slot, &obs_vector(&r.obs, &keys, r.seed)?);
-        if image.is_some() {
-            runner.reset_images(r.slot, &camera_frames(&r.obs, &cameras, r.seed)?);
-        }
-    }
-    let (mut done, mut success, mut steps, mut max_reward) = (vec![false; n], vec![false; n], vec![0usize; n], vec![0f64; n]);
+    let (mut done, mut success, mut steps, mut max_reward) = (vec![true; n], vec![false; n], vec![0usize; n], vec![0f64; n]);
     let mut frames: Vec<Vec<Vec<u8>>> = vec![Vec::new(); videos];
-    let grab = |bridge: &mut Bridge, slots: &[usize], frames: &mut Vec<Vec<Vec<u8>>>| -> anyhow::Result<()> {
-        let wanted: Vec<usize> = slots.iter().copied().filter(|&s| s < videos).collect();
+    // Frames of the episodes that have videos (the first `videos`), by episode index.
+    let grab = |bridge: &mut Bridge, first: usize, slots: &[usize], frames: &mut Vec<Vec<Vec<u8>>>| -> anyhow::Result<()> {
+        let wanted: Vec<usize> = slots.iter().copied().filter(|&s| first + s < videos).collect();
         if !wanted.is_empty() {
             for f in bridge.render(&wanted)?.into_result()? {
                 if let Some(px) = f.video.as_u8() {
-                    frames[f.slot].push(px.to_vec());
+                    frames[first + f.slot].push(px.to_vec());
                 }
             }
         }
         Ok(())
     };
-    grab(&mut bridge, &(0..videos).collect::<Vec<_>>(), &mut frames)?;
-    let pb = Progress::new(max_steps as u64, format!("eval robomimic {} {}", cfg.task, opts.title), "env steps", opts.quiet);
+    let pb = Progress::new((max_steps * n.div_ceil(live)) as u64, format!("eval robomimic {} {}", cfg.task, opts.title), "env steps", opts.quiet);
     let mut env_steps = 0usize;
-    for _ in 0..max_steps {
-        let active: Vec<bool> = done.iter().map(|d| !d).collect();
-        if !active.iter().any(|&a| a) {
-            break;
-        }
-        let acts = runner.act(policy, &active, opts.num_inference_steps, noise)?;
-        let mut to_step: Vec<(usize, Vec<f64>)> = Vec::new();
-        for (i, a) in acts.iter().enumerate() {
-            if let (true, Some(a)) = (active[i], a) {
-                let a: Vec<f64> = a.iter().map(|&v| f64::from(v)).collect();
-                let a = if cfg.abs_action { undo_transform_action(&a).with_context(|| format!("the policy's action for seed {}", seeds[i]))? } else { a };
-                to_step.push((i, a));
+    for first in (0..n).step_by(live) {
+        let wave = first..(first + live).min(n);
+        let resets = bridge.reset(&wave.clone().map(|i| (i - first, seeds[i])).collect::<Vec<_>>())?.into_result()?;
+        for r in &resets {
+            let i = first + r.slot;
+            done[i] = false;
+            runner.reset(i, &obs_vector(&r.obs, &keys, r.seed)?);
+            if image.is_some() {
+                runner.reset_images(i, &camera_frames(&r.obs, &cameras, r.seed)?);
             }
         }
-        let replies = bridge.step(&to_step.iter().map(|(i, a)| (*i, a.as_slice())).collect::<Vec<_>>())?.into_result()?;
-        env_steps += replies.len();
-        for r in &replies {
-            let i = r.slot;
-            steps[i] += 1;
-            max_reward[i] = max_reward[i].max(r.reward);
-            if r.success {
-                (success[i], done[i]) = (true, true);
-            } else {
-                runner.observe(i, &obs_vector(&r.obs, &keys, seeds[i])?);
-                if image.is_some() {
-                    runner.observe_images(i, &camera_frames(&r.obs, &cameras, seeds[i])?);
+        grab(&mut bridge, first, &(0..wave.len()).collect::<Vec<_>>(), &mut frames)?;
+        for _ in 0..max_steps {
+            let active: Vec<bool> = done.iter().map(|d| !d).collect();
+            if !active.iter().any(|&a| a) {
+                break;
+            }
+            let acts = runner.act(policy, &active, opts.num_inference_steps, noise)?;
+            let mut to_step: Vec<(usize, Vec<f64>)> = Vec::new();
+            for (i, a) in acts.iter().enumerate() {
+                if let (true, Some(a)) = (active[i], a) {
+                    let a: Vec<f64> = a.iter().map(|&v| f64::from(v)).collect();
+                    let a = if cfg.abs_action { undo_transform_action(&a).with_context(|| format!("the policy's action for seed {}", seeds[i]))? } else { a };
+                    to_step.push((i - first, a));
                 }
             }
+            let replies = bridge.step(&to_step.iter().map(|(s, a)| (*s, a.as_slice())).collect::<Vec<_>>())?.into_result()?;
+            env_steps += replies.len();
+            for r in &replies {
+                let i = first + r.slot;
+                steps[i] += 1;
+                max_reward[i] = max_reward[i].max(r.reward);
+                if r.success {
+                    (success[i], done[i]) = (true, true);
+                } else {
+                    runner.observe(i, &obs_vector(&r.obs, &keys, seeds[i])?);
+                    if image.is_some() {
+                        runner.observe_images(i, &camera_frames(&r.obs, &cameras, seeds[i])?);
+                    }
+                }
+            }
+            grab(&mut bridge, first, &replies.iter().map(|r| r.slot).collect::<Vec<_>>(), &mut frames)?;
+            pb.inc(1);
+            pb.set_message(format!("success {}/{n}", success.iter().filter(|&&s| s).count()));
         }
-        grab(&mut bridge, &replies.iter().map(|r| r.slot).collect::<Vec<_>>(), &mut frames)?;
-        pb.inc(1);
-        pb.set_message(format!("success {}/{n}", success.iter().filter(|&&s| s).count()));
+        // Episodes of this wave that ran out of steps end here.
+        for d in &mut done[wave] {
+            *d = true;
+        }
     }
     pb.finish();
     // Every episode's result is in: a worker that fails to exit cleanly is reported, and the

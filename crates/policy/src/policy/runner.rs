@@ -317,9 +317,13 @@ impl RecedingHorizon {
     fn act_recurrent(&mut self, policy: &Policy, active: &[bool], noise: &mut dyn NoiseSource) -> anyhow::Result<Vec<Option<Vec<f32>>>> {
         let n = self.obs.len();
         let mut flat = Vec::with_capacity(n * self.obs_dim);
-        for q in &self.obs {
-            let newest = q.back().ok_or_else(|| anyhow::anyhow!("receding horizon: an environment was not reset"))?;
-            flat.extend_from_slice(newest);
+        for (i, q) in self.obs.iter().enumerate() {
+            match q.back() {
+                Some(newest) => flat.extend_from_slice(newest),
+                // An environment not started yet (evaluations in waves) rides along on zeros.
+                None if !active[i] => flat.extend(std::iter::repeat_n(0.0, self.obs_dim)),
+                None => anyhow::bail!("receding horizon: environment {i} was not reset"),
+            }
         }
         let obs = Tensor::from_slice(&flat).reshape([n as i64, self.obs_dim as i64]).to_device(policy.device());
         let a = policy.step_recurrent(&obs, &mut self.rnn, noise)?;
