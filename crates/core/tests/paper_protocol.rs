@@ -41,6 +41,7 @@ fn segments_are_exact_points_are_never_redone_and_the_summary_has_every_row() {
     assert_eq!((dp.finished.clone(), bc.finished.clone(), bc.steps), (vec![3, 3], vec![3], 8));
     assert_eq!(dp.curve.iter().map(|p| p.1).collect::<Vec<_>>(), [4, 8, 12, 4, 8, 12]);
     assert!(dp.max_success.se.is_some() && bc.max_success.se.is_none(), "two seeds give a standard error, one does not");
+    assert!(dp.params > 0 && dp.latency_ms.is_finite() && bc.latency_ms.is_finite(), "size and latency of the finished runs");
     // max ≥ mean of the last 2, per seed and so on average.
     assert!(dp.max_success.mean >= dp.last_success.mean - 1e-12);
     let seed1: Vec<f64> = dp.curve.iter().filter(|p| p.0 == 1).map(|p| p.2).collect();

@@ -168,7 +168,8 @@ pub struct Cell {
     /// Standard errors of the final evaluation's 50-episode means (first seed).
     pub episode_se_success: f64,
     pub episode_se_score: f64,
-    /// Median wall time of one batch-1 policy call on the final checkpoint (one chunk), ms.
+    /// Median wall time of one batch-1 policy call on the final checkpoint (one chunk), ms; NaN
+    /// until the row's first run is finished.
     pub latency_ms: f64,
     pub env_steps_per_s: f64,
     /// Training seconds per step and per evaluation (first seed, wall clock).
@@ -285,6 +286,12 @@ fn run_one(plan: &Plan, row: &PlanRow, seed: u64, opts: &Options) -> anyhow::Res
             train_elapsed_s: state.elapsed_s,
         };
         write_json(&marker, &p)?;
+        if i + 1 == points.len() {
+            // Measured once, on the final checkpoint (11 batch-1 calls), not at every summary.
+            let steps = eval_cfg.eval.num_inference_steps;
+            let f = Final { params: policy.num_params(), latency_ms: crate::bench::policy::chunk_latency_ms(&policy, steps, 11)? };
+            write_json(&dir.join("final.json"), &f)?;
+        }
         if !opts.quiet {
             eprintln!("{} seed {seed} @ {point}: {}", row.name, report.summary());
         }
@@ -352,6 +359,13 @@ pub fn estimate(plan: &Plan, out: &Path, overrides: &[String], steps: usize, qui
     Ok(costs)
 }
 
+/// A finished run's size and the batch-1 latency of its final checkpoint (`final.json`).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug)]
+pub struct Final {
+    pub params: i64,
+    pub latency_ms: f64,
+}
+
 /// The finished points of a run, in step order.
 fn read_points(dir: &Path) -> anyhow::Result<Vec<Point>> {
     let evals = dir.join("evals");
@@ -388,11 +402,9 @@ pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Resul
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
         let (first_seed, first) = (started[0].0, &started[0].1);
         let final_point = first.last().context("no points")?;
-        let latest = saved::latest_path(&run_dir(out, r, first_seed));
-        let (params, latency_ms) = match saved::load_policy(&latest, true) {
-            Ok((policy, c, _)) => (policy.num_params(), crate::bench::policy::chunk_latency_ms(&policy, c.eval.num_inference_steps, 11)?),
-            Err(_) => (0, f64::NAN),
-        };
+        // Size and latency once the first seed's run is finished (NaN before).
+        let fin: Option<Final> = std::fs::read_to_string(run_dir(out, r, first_seed).join("final.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+        let (params, latency_ms) = fin.map_or((0, f64::NAN), |f| (f.params, f.latency_ms));
         let n = final_point.episode_success.len().max(1) as f64;
         let p = final_point.success_rate;
         let train_s_per_step = final_point.train_elapsed_s / final_point.step.max(1) as f64;
