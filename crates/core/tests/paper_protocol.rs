@@ -6,7 +6,7 @@ use diffpolicy::policy::checkpoint::Checkpoint;
 use diffpolicy::train::{saved, TrainOptions};
 
 const TINY: &str = r#"["train.checkpoint_every=100", "train.log_every=5", "train.batch_size=16", "task.n_demos=12",
-  "policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16", "eval.episodes=6", "eval.videos=0",
+  "policy.unet.down_dims=[16, 32]", "policy.unet.diffusion_step_embed_dim=16", "eval.episodes=6", "eval.videos=1",
   "policy.scheduler.num_train_timesteps=10"]"#;
 
 fn plan() -> Plan {

@@ -240,7 +240,7 @@ fn point_dir(run_dir: &Path, step: usize) -> PathBuf {
 
 /// Trains and evaluates one (row, seed) up to its last evaluation point, skipping finished points.
 fn run_one(plan: &Plan, row: &PlanRow, seed: u64, opts: &Options) -> anyhow::Result<()> {
-    let mut cfg = plan.run_config(row, seed, &opts.overrides)?;
+    let cfg = plan.run_config(row, seed, &opts.overrides)?;
     let dir = run_dir(&opts.out, row, seed);
     let points = plan.points(cfg.train.steps);
     let videos = cfg.eval.videos;
@@ -265,11 +265,10 @@ fn run_one(plan: &Plan, row: &PlanRow, seed: u64, opts: &Options) -> anyhow::Res
         let train_opts = TrainOptions { resume: true, quiet: opts.quiet, stop_at: Some(point), ..Default::default() };
         let outcome = super::prepare_and_train(&cfg, &dir, &train_opts)?;
         anyhow::ensure!(outcome.step == point, "{}: training stopped at step {} instead of {point}", dir.display(), outcome.step);
-        let (policy, saved_cfg, state) = saved::load_policy(&outcome.checkpoint, true)?;
-        // Videos only of the final evaluation; the config's other settings as trained.
-        cfg.eval.videos = if i + 1 == points.len() { videos } else { 0 };
-        let mut eval_cfg = saved_cfg;
-        eval_cfg.eval.videos = cfg.eval.videos;
+        let (policy, mut eval_cfg, state) = saved::load_policy(&outcome.checkpoint, true)?;
+        // Videos only of the final evaluation (the run's own config stays as it is: a changed
+        // one would refuse the next segment's resume).
+        eval_cfg.eval.videos = if i + 1 == points.len() { videos } else { 0 };
         let out = point_dir(&dir, point);
         let t0 = std::time::Instant::now();
         let report = super::evaluate_checkpoint(&policy, &outcome.checkpoint, &out, &eval_cfg, opts.quiet)?;
