@@ -544,6 +544,29 @@ mod tests {
         assert_eq!(Stat::of(&[0.3]).se, None);
     }
 
+    /// Every shipped plan parses, and every row and seed gives a valid run config: a typo in a
+    /// plan fails here, not hours into a background table.
+    #[test]
+    fn every_shipped_plan_resolves() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/compare");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let plan = Plan::from_file(&path).unwrap();
+                for r in &plan.rows {
+                    for &seed in &r.seeds {
+                        let cfg = plan.run_config(r, seed, &["train.threads=1".into()]).unwrap();
+                        assert_eq!((cfg.train.seed, cfg.train.eval_every), (seed, 0), "{}: {}", path.display(), r.name);
+                        assert!(plan.points(cfg.train.steps).windows(2).all(|w| w[0] < w[1]));
+                    }
+                }
+                n += 1;
+            }
+        }
+        assert!(n >= 1, "no plans in {}", dir.display());
+    }
+
     #[test]
     fn plans_are_checked_before_anything_runs() {
         let parse = |t: &str| toml::from_str::<Plan>(t).map_err(|e| e.to_string()).and_then(|p: Plan| p.validate().map(|_| p).map_err(|e| e.to_string()));
