@@ -458,7 +458,7 @@ pub fn table(plan: &Plan, cells: &[Cell]) -> String {
     s += "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n";
     for c in cells {
         s += &format!(
-            "| {} | {} | {} | {} | {}% | {}% | {} | {} | {:.0}% / {:.3} | {:.2}M | {:.2} | {:.0} | {:.1} ms | {:.0} |\n",
+            "| {} | {} | {} | {} | {}% | {}% | {} | {} | {:.0}% / {:.3} | {} | {:.2} | {:.0} | {} | {:.0} |\n",
             c.name,
             c.method,
             c.seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", "),
@@ -469,10 +469,11 @@ pub fn table(plan: &Plan, cells: &[Cell]) -> String {
             fmt_stat(&c.last_score, false),
             100.0 * c.episode_se_success,
             c.episode_se_score,
-            c.params as f64 / 1e6,
+            // Size and latency come with the row's first finished run.
+            if c.params > 0 { format!("{:.2}M", c.params as f64 / 1e6) } else { "-".into() },
             c.train_s_per_step,
             c.eval_s,
-            c.latency_ms,
+            if c.latency_ms.is_finite() { format!("{:.1} ms", c.latency_ms) } else { "-".into() },
             c.env_steps_per_s,
         );
     }
