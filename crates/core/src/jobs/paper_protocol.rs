@@ -284,13 +284,14 @@ fn run_one(plan: &Plan, row: &PlanRow, seed: u64, opts: &Options) -> anyhow::Res
             env_steps_per_s: report.env_steps_per_s(),
             train_elapsed_s: state.elapsed_s,
         };
-        write_json(&marker, &p)?;
         if i + 1 == points.len() {
-            // Measured once, on the final checkpoint (11 batch-1 calls), not at every summary.
+            // Measured once, on the final checkpoint (11 batch-1 calls), not at every summary;
+            // before the point's marker, so an interrupted run cannot end without it.
             let steps = eval_cfg.eval.num_inference_steps;
             let f = Final { params: policy.num_params(), latency_ms: crate::bench::policy::chunk_latency_ms(&policy, steps, 11)? };
             write_json(&dir.join("final.json"), &f)?;
         }
+        write_json(&marker, &p)?;
         if !opts.quiet {
             eprintln!("{} seed {seed} @ {point}: {}", row.name, report.summary());
         }
@@ -397,8 +398,8 @@ pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Resul
         }
         let stat = |f: &dyn Fn(&[Point]) -> f64| Stat::of(&started.iter().map(|(_, p)| f(p)).collect::<Vec<_>>());
         let last = plan.last;
-        let tail = move |p: &[Point]| p[p.len().saturating_sub(last)..].to_vec();
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let last_mean = |p: &[Point], f: fn(&Point) -> f64| mean(&p[p.len().saturating_sub(last)..].iter().map(f).collect::<Vec<_>>());
         let (first_seed, first) = (started[0].0, &started[0].1);
         let final_point = first.last().context("no points")?;
         // Size and latency once the first seed's run is finished (NaN before).
@@ -418,9 +419,9 @@ pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Resul
             finished: per_seed.iter().map(|(_, p)| p.len()).collect(),
             evaluations: plan.evaluations,
             max_success: stat(&|p| p.iter().map(|q| q.success_rate).fold(f64::MIN, f64::max)),
-            last_success: stat(&|p| mean(&tail(p).iter().map(|q| q.success_rate).collect::<Vec<_>>())),
+            last_success: stat(&|p| last_mean(p, |q| q.success_rate)),
             max_score: stat(&|p| p.iter().map(|q| q.mean_score).fold(f64::MIN, f64::max)),
-            last_score: stat(&|p| mean(&tail(p).iter().map(|q| q.mean_score).collect::<Vec<_>>())),
+            last_score: stat(&|p| last_mean(p, |q| q.mean_score)),
             episode_se_success: (p * (1.0 - p) / n).sqrt(),
             episode_se_score: standard_error(&final_point.episode_scores),
             latency_ms,
