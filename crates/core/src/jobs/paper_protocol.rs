@@ -96,6 +96,7 @@ impl Plan {
             anyhow::ensure!(!r.seeds.is_empty(), "row `{}`: no seeds", r.name);
             anyhow::ensure!(self.rows[..i].iter().all(|o| o.name != r.name), "row `{}` appears twice", r.name);
             let mut seeds = r.seeds.clone();
+            seeds.sort_unstable();
             seeds.dedup();
             anyhow::ensure!(seeds.len() == r.seeds.len(), "row `{}`: a seed repeats", r.name);
         }
@@ -579,6 +580,7 @@ mod tests {
         assert!(parse(&ok.replace("last=5", "last=11")).unwrap_err().contains("`last`"));
         assert!(parse(&ok.replace("name='dp'", "name='../x'")).unwrap_err().contains("names a folder"));
         assert!(parse(&ok.replace("[42,43]", "[42,42]")).unwrap_err().contains("seed repeats"));
+        assert!(parse(&ok.replace("[42,43]", "[42,43,42]")).unwrap_err().contains("seed repeats"), "not only adjacent repeats");
         assert!(parse(&ok.replace("seeds=", "sedes=")).unwrap_err().contains("sedes"));
         let cfg = plan.run_config(&plan.rows[0], 43, &["train.threads=1".into()]).unwrap();
         assert_eq!((cfg.train.steps, cfg.train.seed, cfg.train.eval_every, cfg.train.threads), (100, 43, 0, 1));
