@@ -61,7 +61,7 @@ pub fn shape_name(id: u8) -> &'static str {
 }
 
 /// How one episode compared.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Default, Serialize)]
 pub struct EpisodeDiff {
     pub seed: u64,
     pub steps: usize,
@@ -82,16 +82,13 @@ pub struct EpisodeDiff {
     pub our_contacts_before: Vec<ContactPair>,
 }
 
+/// An (N, `cols`) F64 tensor: recordings are float64 throughout, so F32 is refused.
 fn f64s(st: &SafeTensors, path: &Path, key: &str, cols: usize) -> Result<Vec<f64>, PushTError> {
     let view = st.tensor(key).map_err(|_| PushTError::MissingKey { path: path.into(), key: key.into() })?;
-    let shape = view.shape().to_vec();
     if view.dtype() != Dtype::F64 {
         return Err(PushTError::BadDtype { path: path.into(), key: key.into(), found: format!("{:?}", view.dtype()), expected: "F64".into() });
     }
-    if shape.len() != 2 || shape[1] != cols {
-        return Err(PushTError::BadShape { path: path.into(), key: key.into(), found: shape, expected: format!("(N, {cols})") });
-    }
-    Ok(view.data().chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect())
+    crate::replay::read_f64_matrix(path, &view, key, cols)
 }
 
 fn rows<const N: usize>(flat: &[f64]) -> Vec<[f64; N]> {
@@ -175,20 +172,7 @@ pub fn compare(rec: &Recorded, tolerance: f64) -> EpisodeDiff {
     let mut env = PushTEnv::new(EnvConfig { max_episode_steps: usize::MAX, ..Default::default() });
     env.reset(rec.seed);
     let mut prev_dev = 0.0;
-    let mut diff = EpisodeDiff {
-        seed: rec.seed,
-        steps: rec.actions.len(),
-        first_substep: None,
-        first_step: None,
-        deviation_at_first: 0.0,
-        jump_px: 0.0,
-        max_deviation: 0.0,
-        final_deviation: 0.0,
-        reference_contacts: vec![],
-        our_contacts: vec![],
-        reference_contacts_before: vec![],
-        our_contacts_before: vec![],
-    };
+    let mut diff = EpisodeDiff { seed: rec.seed, steps: rec.actions.len(), ..Default::default() };
     let mut ours_before = our_pairs(&env);
     let mut check = |env: &PushTEnv, k: usize, diff: &mut EpisodeDiff, ours_before: &mut Vec<ContactPair>| {
         let dev = deviation(env, &rec.substeps[k]);
@@ -222,7 +206,7 @@ pub fn compare(rec: &Recorded, tolerance: f64) -> EpisodeDiff {
 }
 
 /// A whole comparison: every episode of every recording.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Default, Serialize)]
 pub struct Report {
     pub tolerance_px: f64,
     pub episodes: usize,
@@ -255,16 +239,7 @@ pub fn classify(d: &EpisodeDiff) -> String {
 
 /// Compares every episode of the recordings in `files`.
 pub fn compare_files(files: &[std::path::PathBuf], tolerance: f64, mut progress: impl FnMut(usize)) -> Result<Report, PushTError> {
-    let mut report = Report {
-        tolerance_px: tolerance,
-        episodes: 0,
-        steps: 0,
-        exact_episodes: 0,
-        worst_deviation_px: 0.0,
-        worst_final_deviation_px: 0.0,
-        classes: BTreeMap::new(),
-        diverging: vec![],
-    };
+    let mut report = Report { tolerance_px: tolerance, ..Default::default() };
     for f in files {
         for rec in read_recording(f)? {
             let d = compare(&rec, tolerance);

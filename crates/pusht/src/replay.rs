@@ -40,7 +40,8 @@ pub fn replay_actions(state0: [f64; 5], actions: &[[f64; 2]]) -> (Vec<[f64; 5]>,
     (states, cov)
 }
 
-fn read_f64_matrix(path: &Path, view: &TensorView, key: &str, cols: usize) -> Result<Vec<f64>, PushTError> {
+/// An (N, `cols`) F64 or F32 tensor as f64 values, row-major; errors name the file and key.
+pub(crate) fn read_f64_matrix(path: &Path, view: &TensorView, key: &str, cols: usize) -> Result<Vec<f64>, PushTError> {
     let shape = view.shape().to_vec();
     if shape.len() != 2 || shape[1] != cols {
         return Err(PushTError::BadShape { path: path.into(), key: key.into(), found: shape, expected: format!("(N, {cols})") });
