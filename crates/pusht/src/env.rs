@@ -164,8 +164,7 @@ impl PushTEnv {
 
     /// Ends a step taken as [`PushTEnv::substep`]s: counts it, and computes reward, coverage and
     /// flags (`contact_points`: the contacts summed over its substeps).
-    pub fn finish_step(&mut self, contact_points: usize) -> StepInfo {
-        let contacts = contact_points;
+    pub fn finish_step(&mut self, contacts: usize) -> StepInfo {
         self.elapsed += 1;
         let cov = coverage(self.space.block_pose());
         let terminated = cov > SUCCESS_THRESHOLD;

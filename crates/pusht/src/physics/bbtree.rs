@@ -76,8 +76,6 @@ pub struct BBTrees {
     leaf_of: [usize; N_SHAPES],
     /// Dynamic leaves in `cpHashSetEach` order.
     hash_order: Vec<usize>,
-    /// The shapes whose leaves the last reindex re-inserted (diagnostics).
-    pub reinserted: Vec<usize>,
 }
 
 #[inline]
@@ -125,7 +123,6 @@ impl BBTrees {
             stamp: 0,
             leaf_of: [0; N_SHAPES],
             hash_order: Vec::new(),
-            reinserted: Vec::new(),
         };
         for (obj, bb) in bbs.iter().enumerate().take(FIRST_DYNAMIC) {
             let leaf = t.leaf_new(obj, *bb);
@@ -397,7 +394,6 @@ impl BBTrees {
     /// velocities `vels`, and appends the collision callbacks, in Chipmunk's order, to `calls`.
     pub fn reindex_query(&mut self, bbs: &[BB; N_SHAPES], vels: &[V; N_SHAPES], calls: &mut Vec<Call>) {
         let Some(_) = self.root else { return };
-        self.reinserted.clear();
         for k in 0..self.hash_order.len() {
             let obj = self.hash_order[k];
             let leaf = self.leaf_of[obj];
@@ -409,13 +405,18 @@ impl BBTrees {
                 }
                 self.pairs_clear(leaf);
                 self.nodes[leaf].stamp = self.stamp;
-                self.reinserted.push(obj);
             }
         }
         if let Some(root) = self.root {
             self.mark_subtree(root, calls);
         }
         self.stamp += 1;
+    }
+
+    /// The shapes whose leaves the last reindex re-inserted, in hash-set order (diagnostics): the
+    /// leaves it stamped, since a reindex stamps exactly those and then advances the stamp.
+    pub fn reinserted(&self) -> Vec<usize> {
+        self.hash_order.iter().copied().filter(|&o| self.nodes[self.leaf_of[o]].stamp + 1 == self.stamp).collect()
     }
 
     /// The dynamic tree as an s-expression, A before B: `(shape s<stamp> [l b r t])` per leaf,

@@ -312,10 +312,10 @@ impl Space {
     /// The broad phase's collision calls of the last step, in order, and the shapes whose leaves
     /// it re-inserted (diagnostics for the differential tests).
     pub fn broad_phase_trace(&self) -> (Vec<(usize, usize, bool)>, Vec<usize>) {
-        (self.calls.iter().map(|c| (c.a, c.b, c.pair.is_some())).collect(), self.trees.reinserted.clone())
+        (self.calls.iter().map(|c| (c.a, c.b, c.pair.is_some())).collect(), self.trees.reinserted())
     }
 
-    /// The dynamic broad-phase tree ([`bbtree::BBTrees::dump`]) and its stamp.
+    /// The dynamic broad-phase tree ([`bbtree::BBTrees::dump`]), leaf stamps included.
     pub fn broad_phase_tree(&self) -> String {
         self.trees.dump()
     }
