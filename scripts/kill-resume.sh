@@ -8,7 +8,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
-# The cached build, as .ci/run uses it (keyed by the compiler and torch versions).
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$DIFFPOLICY_CACHE/target-rustc-$(rustc --version | awk '{print $2}')-torch-$TORCH_VERSION}"
-[ -f "$VENV/.complete" ] && export LIBTORCH="$("$PY" -c 'import os, torch; print(os.path.dirname(torch.__file__))')"
+use_cached_build
 DIFFPOLICY_KILLS=${1:-20} cargo test --workspace --test reliability killed_anywhere -- --nocapture

@@ -17,8 +17,7 @@ if [ -f "$OUT/run.pid" ] && kill -0 "$(cat "$OUT/run.pid")" 2>/dev/null; then
   exit 0
 fi
 source scripts/env.sh
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$DIFFPOLICY_CACHE/target-rustc-$(rustc --version | awk '{print $2}')-torch-$TORCH_VERSION}"
-[ -x "$PY" ] && export LIBTORCH="${LIBTORCH:-$("$PY" -c 'import os, torch; print(os.path.dirname(torch.__file__))')}"
+use_cached_build
 cargo build --release -p diffpolicy-cli
 mkdir -p "$OUT/.bin"
 cp "$CARGO_TARGET_DIR/release/diffpolicy" "$OUT/.bin/diffpolicy.tmp" && mv "$OUT/.bin/diffpolicy.tmp" "$OUT/.bin/diffpolicy"

@@ -18,8 +18,7 @@ if [ ! -x "$GYM_VENV/bin/python" ]; then
   "$GYM_VENV.tmp/bin/pip" install -q gym-pusht==0.1.8 pymunk==6.11.1 safetensors==0.4.5 ./clients/python
   mv "$GYM_VENV.tmp" "$GYM_VENV"
 fi
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$DIFFPOLICY_CACHE/target-rustc-$(rustc --version | awk '{print $2}')-torch-$TORCH_VERSION}"
-[ -x "$PY" ] && export LIBTORCH="${LIBTORCH:-$("$PY" -c 'import os, torch; print(os.path.dirname(torch.__file__))')}"
+use_cached_build
 cargo build --release -p diffpolicy-cli
 BIN=$CARGO_TARGET_DIR/release/diffpolicy
 kinds=(walk uniform expert)

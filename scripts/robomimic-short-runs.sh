@@ -9,8 +9,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
-# The release build of the cached target (`cargo build --release -p diffpolicy-cli`), as .ci/run keys it.
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$DIFFPOLICY_CACHE/target-rustc-$(rustc --version | awk '{print $2}')-torch-$TORCH_VERSION}"
+# The release build of the cached target (`cargo build --release -p diffpolicy-cli`).
+use_cached_build
 BIN=${DIFFPOLICY_BIN:-$CARGO_TARGET_DIR/release/diffpolicy}
 [ -x "$BIN" ] || { echo "no release binary at $BIN: run cargo build --release -p diffpolicy-cli" >&2; exit 1; }
 STEPS=${STEPS:-2000}
