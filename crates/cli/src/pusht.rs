@@ -33,6 +33,13 @@ pub(crate) fn pusht(command: PushtCommand) -> anyhow::Result<()> {
                 report.worst_deviation_px,
                 report.worst_final_deviation_px
             );
+            let share = |n: usize| 100.0 * n as f64 / report.substeps.max(1) as f64;
+            println!(
+                "  {} substeps: {:.1}% with a contact in the reference, {:.2}% with two or more contact pairs",
+                report.substeps,
+                share(report.contact_substeps),
+                share(report.multi_contact_substeps)
+            );
             for (class, n) in &report.classes {
                 println!("  {n:5}  {class}");
             }

@@ -65,6 +65,12 @@ pub fn shape_name(id: u8) -> &'static str {
 pub struct EpisodeDiff {
     pub seed: u64,
     pub steps: usize,
+    /// Physics substeps, those after which the reference solver kept a contact pair, and those
+    /// with two or more pairs (a block pushed against a wall, or by two faces): how hard the
+    /// episode tests the solver.
+    pub substeps: usize,
+    pub contact_substeps: usize,
+    pub multi_contact_substeps: usize,
     /// The first substep (0 = right after the reset) beyond the tolerance, and its env step (1-based).
     pub first_substep: Option<usize>,
     pub first_step: Option<usize>,
@@ -172,7 +178,19 @@ pub fn compare(rec: &Recorded, tolerance: f64) -> EpisodeDiff {
     let mut env = PushTEnv::new(EnvConfig { max_episode_steps: usize::MAX, ..Default::default() });
     env.reset(rec.seed);
     let mut prev_dev = 0.0;
-    let mut diff = EpisodeDiff { seed: rec.seed, steps: rec.actions.len(), ..Default::default() };
+    // One contact row per pair and substep.
+    let mut pairs_per_substep = BTreeMap::<u64, usize>::new();
+    for r in &rec.contacts {
+        *pairs_per_substep.entry(r[0] as u64).or_default() += 1;
+    }
+    let mut diff = EpisodeDiff {
+        seed: rec.seed,
+        steps: rec.actions.len(),
+        substeps: rec.substeps.len() - 1,
+        contact_substeps: pairs_per_substep.len(),
+        multi_contact_substeps: pairs_per_substep.values().filter(|&&n| n >= 2).count(),
+        ..Default::default()
+    };
     let mut ours_before = our_pairs(&env);
     let mut check = |env: &PushTEnv, k: usize, diff: &mut EpisodeDiff, ours_before: &mut Vec<ContactPair>| {
         let dev = deviation(env, &rec.substeps[k]);
@@ -211,6 +229,10 @@ pub struct Report {
     pub tolerance_px: f64,
     pub episodes: usize,
     pub steps: usize,
+    /// Substeps compared, and those with one or more / two or more reference contact pairs.
+    pub substeps: usize,
+    pub contact_substeps: usize,
+    pub multi_contact_substeps: usize,
     /// Episodes whose every substep is within the tolerance.
     pub exact_episodes: usize,
     pub worst_deviation_px: f64,
@@ -245,6 +267,9 @@ pub fn compare_files(files: &[std::path::PathBuf], tolerance: f64, mut progress:
             let d = compare(&rec, tolerance);
             report.episodes += 1;
             report.steps += d.steps;
+            report.substeps += d.substeps;
+            report.contact_substeps += d.contact_substeps;
+            report.multi_contact_substeps += d.multi_contact_substeps;
             report.worst_deviation_px = report.worst_deviation_px.max(d.max_deviation);
             report.worst_final_deviation_px = report.worst_final_deviation_px.max(d.final_deviation);
             let class = classify(&d);

@@ -19,6 +19,8 @@ fn assert_exact(file: &str, seed: u64, steps: usize) {
     let rec = &recs[0];
     assert_eq!((rec.seed, rec.actions.len(), rec.substeps.len()), (seed, steps, 10 * steps + 1), "{file}");
     let d = compare(rec, 0.0);
+    assert_eq!(d.substeps, 10 * steps);
+    assert!(d.multi_contact_substeps > 0 && d.multi_contact_substeps <= d.contact_substeps, "the case pins the block: {} / {}", d.multi_contact_substeps, d.contact_substeps);
     assert_eq!(d.first_substep, None, "{file}: {} (deviation {:e} px at substep {:?})", classify(&d), d.deviation_at_first, d.first_substep);
     assert_eq!(d.max_deviation, 0.0);
 }
