@@ -125,14 +125,33 @@ class Client:
             "temporal_ensemble_coeff": r.temporal_ensemble_coeff,
             "max_batch": r.max_batch,
             "max_message_bytes": r.max_message_bytes,
+            "execution": r.execution,
+            "delay_steps": r.delay_steps,
         }
         return self._info
 
-    def reset(self, session: Optional[str] = None) -> None:
-        """Starts a new episode: the server empties this session's queues."""
+    def reset(self, session: Optional[str] = None, execution: Optional[str] = None,
+              delay_steps: Optional[int] = None) -> None:
+        """Starts a new episode: the server empties this session's queues.
+
+        `execution` chooses how the session's chunks follow each other when inference takes
+        time: "sync" (the call that needs a chunk waits for it), "async" (the next chunk is
+        requested `delay_steps` actions early and computed while this one runs out), "rtc"
+        (as async, sampled to continue the current chunk: real-time chunking), "rtc-inpaint"
+        or "ensemble" (ACT's temporal ensembling). `delay_steps` is the inference delay in
+        control steps: at least the chunk latency times the control rate. None: the server's
+        --execution and --delay-steps. After each `act`, `last_response.requested` says whether
+        that call started the next chunk early, and `last_response.waited_us` how long it waited
+        for one.
+        """
         if session is not None:
             self.session = session
-        _call(self._stub.Reset, pb.ResetRequest(session=self.session), self.timeout)
+        req = pb.ResetRequest(session=self.session)
+        if execution is not None:
+            req.execution = execution
+        if delay_steps is not None:
+            req.delay_steps = delay_steps
+        _call(self._stub.Reset, req, self.timeout)
 
     def act(self, obs: Mapping[str, object], seed: Optional[int] = None) -> np.ndarray:
         """Sends this step's observation; returns the action to execute now, (action_dim,)."""

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 import unittest
 from pathlib import Path
 
@@ -24,13 +25,13 @@ CHECKPOINT = FIXTURES / "lerobot_diffusion_small" / "pretrained_model"
 IO = FIXTURES / "lerobot_diffusion_small" / "io.safetensors"
 
 
-def start_server(*extra):
+def start_server(*extra, checkpoint=CHECKPOINT):
     binary = os.environ.get("DIFFPOLICY_BIN")
     if not binary:
         raise RuntimeError("set DIFFPOLICY_BIN to the diffpolicy binary (cargo test does)")
-    if not CHECKPOINT.is_dir():
-        raise FileNotFoundError(f"fixture missing: {CHECKPOINT}")
-    proc = subprocess.Popen([binary, "serve", "--checkpoint", str(CHECKPOINT), "--listen", "127.0.0.1:0",
+    if not Path(checkpoint).exists():
+        raise FileNotFoundError(f"checkpoint missing: {checkpoint}")
+    proc = subprocess.Popen([binary, "serve", "--checkpoint", str(checkpoint), "--listen", "127.0.0.1:0",
                              "--threads", "1", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in proc.stdout:
         if line.startswith("listening on "):
@@ -129,6 +130,77 @@ class ClientTest(unittest.TestCase):
         with Client(self.addr) as c:
             c.reset()
             self.assertEqual(c.act(self.obs()).shape, (2,))
+
+
+    def test_async_sessions_request_chunks_early_and_rtc_needs_a_sampler_to_guide(self):
+        with Client(self.addr) as c:
+            n = c.info()["n_action_steps"]
+            c.reset(execution="sync")
+            sync = [c.act(self.obs(), seed=k) for k in range(12)]
+            c.reset(execution="async", delay_steps=0)
+            self.assertEqual([c.act(self.obs(), seed=k).tolist() for k in range(12)], [a.tolist() for a in sync])
+            c.reset(execution="async", delay_steps=2)
+            requested = []
+            for k in range(2 * n):
+                c.act(self.obs(), seed=k)
+                requested.append(c.last_response.requested)
+            self.assertEqual([k for k, r in enumerate(requested) if r], [n - 2, 2 * n - 2])
+            # LeRobot's network is run by its own sampler, which real-time chunking cannot guide.
+            with self.assertRaises(PolicyError) as e:
+                c.reset(execution="rtc", delay_steps=2)
+            self.assertEqual(e.exception.code, grpc.StatusCode.INVALID_ARGUMENT)
+            self.assertIn("execution rtc", e.exception.details)
+            with self.assertRaises(PolicyError) as e:
+                c.reset(execution="async", delay_steps=99)
+            self.assertIn("delay_steps 99", e.exception.details)
+
+
+class ExecutionTest(unittest.TestCase):
+    """Sessions under an inference delay on a diffusion checkpoint of ours (DIFFPOLICY_TEST_CHECKPOINT,
+    which the Rust harness trains): real-time chunking with no delay is sync bit for bit; with a
+    delay, each strategy's actions do not depend on when the calls come."""
+
+    @classmethod
+    def setUpClass(cls):
+        ck = os.environ.get("DIFFPOLICY_TEST_CHECKPOINT")
+        if not ck:
+            raise RuntimeError("set DIFFPOLICY_TEST_CHECKPOINT to a diffpolicy diffusion checkpoint "
+                               "(cargo test --test python_client trains one)")
+        cls.proc, cls.addr = start_server("--execution", "rtc", "--delay-steps", "2", checkpoint=ck)
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.proc.terminate()
+        cls.proc.wait(timeout=30)
+
+    @staticmethod
+    def obs(k):
+        return {"obs": (256 + 150 * np.sin(0.07 * k + np.arange(20))).astype(np.float32)}
+
+    def episode(self, c, pause=0.0, **reset):
+        c.reset(**reset)
+        actions, requested = [], []
+        for k in range(20):
+            actions.append(c.act(self.obs(k), seed=100 + k).tolist())
+            requested.append(c.last_response.requested)
+            time.sleep(pause)
+        return actions, requested
+
+    def test_strategies_through_the_client(self):
+        with Client(self.addr) as c:
+            info = c.info()
+            self.assertEqual((info["execution"], info["delay_steps"]), ("rtc", 2))
+            sync, _ = self.episode(c, execution="sync")
+            for name in ("rtc", "rtc-inpaint", "async"):
+                self.assertEqual(self.episode(c, execution=name, delay_steps=0)[0], sync, name)
+            for name in ("rtc", "rtc-inpaint", "async"):
+                fast, requested = self.episode(c, execution=name, delay_steps=2)
+                paced, _ = self.episode(c, pause=0.03, execution=name, delay_steps=2)
+                self.assertEqual(fast, paced, name)
+                self.assertNotEqual(fast, sync, name)
+                self.assertEqual([k for k, r in enumerate(requested) if r], [6, 14], name)
+            # The server's default (rtc, d = 2) when Reset names none.
+            self.assertEqual(self.episode(c)[0], self.episode(c, execution="rtc", delay_steps=2)[0])
 
 
 class AuthTest(unittest.TestCase):

@@ -267,6 +267,35 @@ pub(crate) enum BenchCommand {
         #[command(flatten)]
         execution: ExecutionArgs,
     },
+    /// One keypoint Push-T episode per execution strategy under one inference delay: the
+    /// executed actions over time with the chunk boundaries marked (a PNG and its JSON).
+    Boundaries {
+        /// A diffpolicy checkpoint trained on keypoint Push-T (diffusion or consistency).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Inference setting (ddpm-N, ddim-N, cm-1, cm-3).
+        #[arg(long, default_value = "ddim-10", value_parser = sampler_name)]
+        sampler: String,
+        /// Simulated inference delay in control steps.
+        #[arg(long, default_value_t = 3)]
+        delay_steps: usize,
+        /// The strategies, one panel each.
+        #[arg(long, value_delimiter = ',', default_value = "sync,async,rtc,rtc-inpaint",
+              value_parser = clap::builder::PossibleValuesParser::new(diffpolicy::policy::Strategy::NAMES))]
+        strategies: Vec<String>,
+        /// Reset seed of the episode.
+        #[arg(long, default_value_t = 100000)]
+        seed: u64,
+        /// Control steps shown (the episode may end earlier).
+        #[arg(long, default_value_t = 80)]
+        steps: usize,
+        /// libtorch threads.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
+        /// The PNG; its traces go beside it as .json.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The policy server over loopback: round-trip overhead beyond the model's compute (p50/p99),
     /// then a load test of concurrent closed-loop clients (throughput, latency, batch sizes, memory).
     Serve {
@@ -565,10 +594,12 @@ fn sampler_list(s: &str) -> Result<SamplerList, String> {
 pub(crate) struct ExecutionArgs {
     /// How chunks follow each other under --delay-steps: sync (the robot waits), async (the next
     /// chunk requested early), rtc (real-time chunking), rtc-inpaint (its inpainting-only variant)
-    /// (default: the config's eval.execution, sync).
+    /// (default: the config's eval.execution, sync; with serve, that of sessions whose Reset
+    /// names none).
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(diffpolicy::policy::Strategy::NAMES))]
     pub(crate) execution: Option<String>,
-    /// Simulated inference delay in control steps (default: the config's eval.delay_steps, 0).
+    /// Inference delay in control steps: simulated by eval and bench control (default: the
+    /// config's eval.delay_steps, 0); with serve, that of sessions whose Reset gives none.
     #[arg(long)]
     pub(crate) delay_steps: Option<usize>,
 }
@@ -581,9 +612,11 @@ impl ExecutionArgs {
         o
     }
 
-    /// Whether real-time chunking was asked for (it differentiates through the network: tch).
-    pub(crate) fn needs_gradients(&self) -> bool {
-        self.execution.as_deref().is_some_and(|e| e.starts_with("rtc"))
+    /// Real-time chunking differentiates through the network: with it, `--runtime auto` is tch.
+    pub(crate) fn settle_runtime(&self, runtime: &mut RuntimeArgs) {
+        if self.execution.as_deref().is_some_and(|e| e.starts_with("rtc")) && runtime.runtime == diffpolicy::policy::Runtime::Auto {
+            runtime.runtime = diffpolicy::policy::Runtime::Tch;
+        }
     }
 }
 
@@ -769,8 +802,10 @@ pub(crate) struct ServeArgs {
     pub(crate) max_message_bytes: usize,
     /// ACT-style temporal ensembling with this coefficient (ACT uses 0.01): predict at every step
     /// and average the overlapping chunks. Off by default.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "execution")]
     pub(crate) temporal_ensemble: Option<f64>,
+    #[command(flatten)]
+    pub(crate) execution: ExecutionArgs,
     /// Seed of the noise for requests that bring none.
     #[arg(long, default_value_t = 0)]
     pub(crate) seed: u64,

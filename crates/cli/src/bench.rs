@@ -68,6 +68,24 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
                 write_json(&path, &rows)?;
             }
         }
+        BenchCommand::Boundaries { checkpoint, sampler, delay_steps, strategies, seed, steps, threads, out } => {
+            set_threads(threads);
+            let (mut policy, cfg, _) = saved::load_policy(&checkpoint, true)?;
+            anyhow::ensure!(cfg.task.name == TaskName::PushtLowdim, "bench boundaries runs keypoint Push-T; {} is a {} policy", checkpoint.display(), cfg.task.name);
+            let strategies = strategies.iter().map(|s| Strategy::parse(s)).collect::<anyhow::Result<Vec<_>>>()?;
+            let s = Sampling::parse(&sampler)?;
+            let traces = diffpolicy::bench::boundaries::run(&mut policy, &s, &strategies, delay_steps, seed, steps)?;
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            }
+            let title = format!("{} with {}, Push-T seed {seed}, delay {delay_steps} steps", cfg.policy.method_name(), s.name());
+            diffpolicy::bench::boundaries::plot(&traces, &out, &title)?;
+            write_json(&out.with_extension("json"), &traces)?;
+            for t in &traces {
+                println!("{:<12} boundary jump {:>8.2} px²  jerk {:>8.2} px²  waited {:>3} steps  score {:.3}", t.execution, t.smoothness.boundary_jump, t.smoothness.jerk, t.wait_steps, t.score);
+            }
+            println!("Wrote {} and {}", out.display(), out.with_extension("json").display());
+        }
         BenchCommand::Unet { threads, rounds, reps, train_reps, dsed, skip_train, cpu_time, no_python, json } => {
             let mut o = diffpolicy::bench::BenchOptions { threads: torch_threads(threads), rounds, reps, train_reps, dsed, skip_train, cpu_time, ..Default::default() };
             if no_python {

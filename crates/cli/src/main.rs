@@ -9,7 +9,7 @@ use clap::{Args, Parser, Subcommand};
 use diffpolicy::config::{RunConfig, TaskName};
 use diffpolicy::atomic::write_json;
 use diffpolicy::jobs::quickstart;
-use diffpolicy::policy::Sampling;
+use diffpolicy::policy::{Sampling, Strategy};
 use diffpolicy::progress::Progress;
 use diffpolicy::policy::checkpoint::Checkpoint;
 use diffpolicy::train::{saved, TrainOptions};
@@ -81,9 +81,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Compare { presets, samplers, overrides, out, .. } => compare(&presets, &samplers.0, &overrides, &out.unwrap_or_else(|| "runs/pusht-compare".into()))?,
         Command::Eval { checkpoint, out, episodes, seed, inference_steps, sampler, no_ema, execution, mut overrides, threads, mut runtime } => {
             overrides.extend(execution.overrides());
-            if execution.needs_gradients() && runtime.runtime == diffpolicy::policy::Runtime::Auto {
-                runtime.runtime = diffpolicy::policy::Runtime::Tch;
-            }
+            execution.settle_runtime(&mut runtime);
             eval(&checkpoint, out, EvalFlags { episodes, seed, inference_steps, sampler, no_ema, overrides, threads, runtime })?
         }
         Command::Inspect { checkpoint, tensors } => inspect(&checkpoint, tensors)?,

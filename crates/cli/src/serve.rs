@@ -1,7 +1,8 @@
 //! `diffpolicy serve`: flags to a validated `ServeConfig`, and the server until Ctrl-C.
 use super::*;
 
-pub(crate) fn serve(a: ServeArgs) -> anyhow::Result<()> {
+pub(crate) fn serve(mut a: ServeArgs) -> anyhow::Result<()> {
+    a.execution.settle_runtime(&mut a.runtime);
     // Checked before Duration::from_secs_f64, which panics on a negative or NaN value; the rest
     // is checked by ServeConfig::validate.
     anyhow::ensure!(a.batch_wait_ms >= 0.0 && a.batch_wait_ms.is_finite(), "--batch-wait-ms {}: must be a non-negative number", a.batch_wait_ms);
@@ -16,6 +17,10 @@ pub(crate) fn serve(a: ServeArgs) -> anyhow::Result<()> {
         max_sessions: a.max_sessions,
         max_message_bytes: a.max_message_bytes,
         temporal_ensemble: a.temporal_ensemble,
+        execution: diffpolicy::policy::Execution {
+            strategy: diffpolicy::policy::Strategy::parse(a.execution.execution.as_deref().unwrap_or("sync"))?,
+            delay: a.execution.delay_steps.unwrap_or(0),
+        },
         seed: a.seed,
         threads: a.threads.map(|n| n.get()),
         runtime: a.runtime.selection(a.threads.map_or(0, |n| n.get())),

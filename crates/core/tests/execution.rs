@@ -9,7 +9,7 @@ use diffpolicy::config::RunConfig;
 use diffpolicy::data::normalizer::LinearNormalizer;
 use diffpolicy::diffusion::{GuideMode, TorchNoise};
 use diffpolicy::policy::diffusion::Continuation;
-use diffpolicy::policy::{Execution, Policy, RecedingHorizon, Strategy};
+use diffpolicy::policy::{Execution, Policy, RecedingHorizon, Sampling, Strategy};
 use diffpolicy::tch::{Device, Tensor};
 
 const OBS: usize = 4;
@@ -83,6 +83,62 @@ fn real_time_chunking_keeps_the_committed_prefix_for_every_sampler() {
         let c = Continuation { prev: &prev, has_prev: &has_prev, shift, delay: 8, mode: GuideMode::Inpaint };
         let err = p.predict_action_continuing(&obs, None, 8, &mut TorchNoise, &c).err().expect("refused").to_string();
         assert!(err.contains("delay of 8"), "{err}");
+    }
+}
+
+#[test]
+fn real_time_chunking_keeps_the_committed_prefix_for_the_consistency_student() {
+    let _rng = diffpolicy::torch_rng_lock();
+    let cfg = RunConfig::preset("pusht-cp-cpu")
+        .unwrap()
+        .with_overrides(&["policy.unet.down_dims=[8, 16]".into(), "policy.unet.diffusion_step_embed_dim=8".into()])
+        .unwrap();
+    let obs_v: Vec<f32> = (0..400).map(|i| (i * 37 % 101) as f32 / 10.0).collect();
+    let act_v: Vec<f32> = (0..200).map(|i| (i * 13 % 51) as f32 * 3.0).collect();
+    let normalizer = LinearNormalizer::fit_fields(&[("obs", &obs_v, OBS), ("action", &act_v, ACT)]).unwrap();
+    tch::manual_seed(7);
+    let mut p = Policy::new(&cfg.policy, OBS, ACT, normalizer, Device::Cpu).unwrap();
+    let (b, h, start, delay, shift) = (3i64, p.cfg.horizon, p.cfg.n_obs_steps - 1, 2usize, p.cfg.n_action_steps);
+    let prev_vals: Vec<f32> = (0..b as usize * h * ACT).map(|i| 20.0 + (i * 29 % 97) as f32).collect();
+    let prev = Tensor::from_slice(&prev_vals).reshape([b, h as i64, ACT as i64]);
+    let obs = Tensor::from_slice(&(0..b as usize * 2 * OBS).map(|i| (i % 7) as f32).collect::<Vec<_>>()).reshape([b, 2, OBS as i64]);
+    let has_prev = [true, false, true];
+    for (sampler, want_steps) in [("cm-1", 1usize), ("cm-3", 3)] {
+        let steps = p.apply_sampling(&Sampling::parse(sampler).unwrap(), 0).unwrap();
+        assert_eq!(steps, want_steps, "{sampler}");
+        for mode in [GuideMode::Vjp { beta: 5.0 }, GuideMode::Inpaint] {
+            tch::manual_seed(11);
+            let c = Continuation { prev: &prev, has_prev: &has_prev, shift, delay, mode };
+            let got = values(&p.predict_action_continuing(&obs, None, steps, &mut TorchNoise, &c).unwrap().action_pred);
+            tch::manual_seed(11);
+            let free = values(&p.predict_action(&obs, None, steps, &mut TorchNoise).unwrap().action_pred);
+            let mut gaps = (0.0f64, 0.0f64);
+            for row in [0usize, 2] {
+                for j in start..h - shift {
+                    for k in 0..ACT {
+                        let (g, w) = (got[(row * h + j) * ACT + k], prev_vals[(row * h + j + shift) * ACT + k]);
+                        if j < start + delay {
+                            assert!((g - w).abs() <= 1e-4 * w.abs().max(1.0), "cm-{steps} {mode:?} row {row} index {j}: {g} vs the committed {w}");
+                        } else {
+                            gaps.0 += f64::from(g - w).powi(2);
+                            gaps.1 += f64::from(free[(row * h + j) * ACT + k] - w).powi(2);
+                        }
+                    }
+                }
+            }
+            // Inpainting pulls the overlap towards the committed chunk by construction. The VJP
+            // guidance follows the student's Jacobian, which for this untrained student is a random
+            // matrix whose identity part is ~σ_min/σ (not the near-identity of a DDPM step's x̂_0):
+            // its direction means nothing here, so only the frozen prefix is checked for it (it
+            // over-shot: a squared gap 3.4 times the free sample's, at cm-1). A trained student's
+            // closed loop measures it (docs/SERVING.md).
+            if mode == GuideMode::Inpaint {
+                assert!(gaps.0 < gaps.1, "cm-{steps} {mode:?}: the overlap's squared gap {} is not below the free sample's {}", gaps.0, gaps.1);
+            } else {
+                assert_ne!(got, free, "cm-{steps}: the guidance changed nothing");
+            }
+            assert!(got.iter().all(|v| v.is_finite()), "cm-{steps} {mode:?}");
+        }
     }
 }
 

@@ -90,19 +90,7 @@ fn exported_unets_match_tch_in_onnxruntime() {
 
 /// A checkpoint of `preset` with `net`'s network, trained for 3 steps on two Push-T episodes.
 fn tiny_checkpoint(dir: &Path, preset: &str, net: &[&str]) -> PathBuf {
-    let zarr = diffpolicy::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
-    let mut o: Vec<String> = vec![
-        format!("task.dataset=\"{}\"", zarr.display()),
-        "train.steps=3".into(),
-        "train.batch_size=8".into(),
-        "train.max_train_episodes=2".into(),
-        "train.lr_warmup_steps=1".into(),
-        "train.eval_every=0".into(),
-        "train.threads=1".into(),
-    ];
-    o.extend(net.iter().map(|s| s.to_string()));
-    let cfg = RunConfig::preset(preset).unwrap().with_overrides(&o).unwrap();
-    diffpolicy::jobs::prepare_and_train(&cfg, dir, &TrainOptions { quiet: true, ..Default::default() }).unwrap().checkpoint
+    diffpolicy::jobs::tiny_checkpoint(dir, preset, net).unwrap()
 }
 
 #[test]

@@ -241,6 +241,21 @@ impl LoadedPolicy {
     ///   float in [0, 1]);
     /// - returns [`Prediction`]: (B, n_action_steps, Da) and (B, horizon, Da).
     pub fn predict(&self, inputs: &BTreeMap<String, Tensor>, noise: &mut dyn NoiseSource) -> Result<Prediction, InteropError> {
+        self.check_inputs(inputs)?;
+        let steps = Some(self.spec.num_inference_steps);
+        let obs = || inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input { key: OBS_KEY.into(), msg: "missing from the input".into() });
+        let seq = match &self.inner {
+            Inner::LeRobot(p) => p.predict_sequence(inputs, None, steps, noise)?,
+            Inner::DpLowdim(p) => p.predict_sequence(obs()?, None, steps, noise)?,
+            Inner::Diffpolicy(p) => return self.predict_ours(p, obs()?, inputs, noise),
+            Inner::DpHybrid(p) => return self.predict_ours(&p.policy, &join_low_dim(inputs, &p.config.low_dim)?, inputs, noise),
+        };
+        let action = seq.f_narrow(1, self.spec.first_action_step as i64, self.spec.n_action_steps as i64)?;
+        Ok(Prediction { action, action_pred: seq })
+    }
+
+    /// Every feature present, each window as [`check_input`] wants it.
+    fn check_inputs(&self, inputs: &BTreeMap<String, Tensor>) -> Result<(), InteropError> {
         for f in &self.spec.features {
             if !inputs.contains_key(&f.key) {
                 let reads: Vec<String> =
@@ -254,20 +269,67 @@ impl LoadedPolicy {
         for f in &self.spec.features {
             check_input(f, &inputs[&f.key])?;
         }
-        let steps = Some(self.spec.num_inference_steps);
-        let obs = || inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input { key: OBS_KEY.into(), msg: "missing from the input".into() });
-        let seq = match &self.inner {
-            Inner::LeRobot(p) => p.predict_sequence(inputs, None, steps, noise)?,
-            Inner::DpLowdim(p) => p.predict_sequence(obs()?, None, steps, noise)?,
-            Inner::Diffpolicy(p) => return self.predict_ours(p, obs()?, inputs, noise),
-            Inner::DpHybrid(p) => return self.predict_ours(&p.policy, &join_low_dim(inputs, &p.config.low_dim)?, inputs, noise),
-        };
-        let action = seq.f_narrow(1, self.spec.first_action_step as i64, self.spec.n_action_steps as i64)?;
-        Ok(Prediction { action, action_pred: seq })
+        Ok(())
     }
 
-    /// One of our policies (or one mapped onto ours) on `obs` and the spec's cameras.
+    /// Whether [`Self::predict_continuing`] can run this policy (real-time chunking guides our
+    /// own diffusion sampler on tch, executing from T_o − 1), and if not, why.
+    pub fn continuation_support(&self) -> Result<(), String> {
+        let p = match &self.inner {
+            Inner::Diffpolicy(p) => p.as_ref(),
+            Inner::DpHybrid(h) => &h.policy,
+            Inner::LeRobot(_) | Inner::DpLowdim(_) => {
+                return Err(format!("real-time chunking runs on diffpolicy checkpoints and converted diffusion_policy image checkpoints; this is a {}", self.spec.format.describe()))
+            }
+        };
+        if !matches!(p.kind(), crate::policy::PolicyKind::Diffusion | crate::policy::PolicyKind::Consistency) {
+            return Err(format!("real-time chunking guides a diffusion or consistency policy's sampler; this is a {} policy", p.kind().name()));
+        }
+        if p.engine().0 == "native" {
+            return Err("real-time chunking differentiates through the network: serve with --runtime tch".into());
+        }
+        if self.spec.first_action_step + 1 != self.spec.n_obs_steps {
+            return Err(format!("real-time chunking continues chunks executed from step T_o - 1; this checkpoint executes from step {}", self.spec.first_action_step));
+        }
+        Ok(())
+    }
+
+    /// [`Self::predict`] for chunks that continue the ones in `c` (real-time chunking:
+    /// `Policy::predict_action_continuing`); see [`Self::continuation_support`].
+    ///
+    /// # Shapes
+    /// - `inputs` as [`Self::predict`]; `c.prev`: (B, horizon, Da), raw
+    pub fn predict_continuing(
+        &self,
+        inputs: &BTreeMap<String, Tensor>,
+        noise: &mut dyn NoiseSource,
+        c: &crate::policy::diffusion::Continuation,
+    ) -> Result<Prediction, InteropError> {
+        self.check_inputs(inputs)?;
+        let unsupported = |msg: String| InteropError::Input { key: "execution".into(), msg };
+        self.continuation_support().map_err(unsupported)?;
+        let obs = || inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input { key: OBS_KEY.into(), msg: "missing from the input".into() });
+        match &self.inner {
+            Inner::Diffpolicy(p) => self.run_ours(p, obs()?, inputs, Some(c), noise),
+            Inner::DpHybrid(h) => self.run_ours(&h.policy, &join_low_dim(inputs, &h.config.low_dim)?, inputs, Some(c), noise),
+            Inner::LeRobot(_) | Inner::DpLowdim(_) => Err(unsupported("no sampler of ours to guide".into())),
+        }
+    }
+
     fn predict_ours(&self, p: &Policy, obs: &Tensor, inputs: &BTreeMap<String, Tensor>, noise: &mut dyn NoiseSource) -> Result<Prediction, InteropError> {
+        self.run_ours(p, obs, inputs, None, noise)
+    }
+
+    /// One of our policies (or one mapped onto ours) on `obs` and the spec's cameras, continuing
+    /// `c` when given.
+    fn run_ours(
+        &self,
+        p: &Policy,
+        obs: &Tensor,
+        inputs: &BTreeMap<String, Tensor>,
+        c: Option<&crate::policy::diffusion::Continuation>,
+        noise: &mut dyn NoiseSource,
+    ) -> Result<Prediction, InteropError> {
         let o = obs.f_to_kind(Kind::Float)?.f_to_device(p.device())?;
         // A visuomotor policy's cameras, each (B, T_o, C, H, W), stacked at dim 2.
         let cams: Vec<Tensor> = self
@@ -279,8 +341,13 @@ impl LoadedPolicy {
             .map(|t| float_images(t).and_then(|t| t.f_to_device(p.device())))
             .collect::<Result<_, _>>()?;
         let images = if cams.is_empty() { None } else { Some(Tensor::f_stack(&cams, 2)?) };
-        let chunk = tch::no_grad(|| p.predict_action(&o, images.as_ref(), self.spec.num_inference_steps, noise))
-            .map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
+        let steps = self.spec.num_inference_steps;
+        let chunk = match c {
+            // The guidance takes its own gradients; it turns them off everywhere else.
+            Some(c) => p.predict_action_continuing(&o, images.as_ref(), steps, noise, c),
+            None => tch::no_grad(|| p.predict_action(&o, images.as_ref(), steps, noise)),
+        }
+        .map_err(|e| InteropError::Input { key: OBS_KEY.into(), msg: format!("{e:#}") })?;
         // Ours executes from T_o − 1; a mapped reference policy may start at T_o.
         let action = if self.spec.first_action_step + 1 == self.spec.n_obs_steps {
             chunk.action

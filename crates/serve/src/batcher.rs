@@ -16,8 +16,9 @@ use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TryS
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use diffpolicy_nn::diffusion::{DiffusionError, NoiseSource};
+use diffpolicy_nn::diffusion::{DiffusionError, GuideMode, NoiseSource};
 use diffpolicy_interop::{LoadedPolicy, PolicySpec};
+use diffpolicy_policy::policy::diffusion::Continuation;
 use diffpolicy_policy::policy::sampling::Sampling;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -36,8 +37,24 @@ pub struct ChunkRequest {
     pub seed: u64,
     /// This item's x_T, (horizon·Da) values, when the request brings it.
     pub initial_noise: Option<Vec<f32>>,
+    /// The chunk this one continues (real-time chunking), if any.
+    pub continuation: Option<Continue>,
     reply: oneshot::Sender<Result<ChunkReply, Status>>,
 }
+
+/// What a real-time-chunking request continues: the session's chunk being executed
+/// (`Policy::predict_action_continuing`; the shift is the policy's n_action_steps).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Continue {
+    /// The chunk's whole horizon, (horizon·Da) values, raw.
+    pub prev: Vec<f32>,
+    /// Its actions executed while this chunk is sampled (frozen), ≥ 1.
+    pub delay: usize,
+    pub mode: GuideMode,
+}
+
+/// A submitted request's answer, to await now or later.
+pub type PendingChunk = oneshot::Receiver<Result<ChunkReply, Status>>;
 
 /// One window's prediction.
 #[derive(Debug, Clone)]
@@ -56,6 +73,8 @@ pub struct ChunkReply {
 #[derive(Debug, Clone)]
 pub struct Loaded {
     pub spec: PolicySpec,
+    /// Why the policy's chunks cannot be continued (real-time chunking), if they cannot.
+    pub continuation_unsupported: Option<String>,
 }
 
 /// The handlers' side of the model thread.
@@ -86,7 +105,7 @@ impl Batcher {
             }
             match load(&cfg2) {
                 Ok(policy) => {
-                    let _ = ready_tx.send(Ok(Loaded { spec: policy.spec().clone() }));
+                    let _ = ready_tx.send(Ok(Loaded { spec: policy.spec().clone(), continuation_unsupported: policy.continuation_support().err() }));
                     worker.run(&policy, &rx);
                 }
                 Err(e) => {
@@ -106,21 +125,35 @@ impl Batcher {
     /// Predicts from one window (each feature (T_o, …)).
     ///
     /// # Errors
-    /// RESOURCE_EXHAUSTED when `max_queue` requests already wait; UNAVAILABLE when the model
-    /// thread has stopped; INTERNAL when the network call fails.
+    /// As [`Self::submit`], and INTERNAL when the network call fails.
     pub async fn predict(&self, inputs: BTreeMap<String, Tensor>, seed: u64, initial_noise: Option<Vec<f32>>) -> Result<ChunkReply, Status> {
+        Self::answer(self.submit(inputs, seed, initial_noise, None)?).await
+    }
+
+    /// Queues one window (each feature (T_o, …)) for the model thread without waiting for it:
+    /// the answer comes through the returned receiver ([`Self::answer`]).
+    ///
+    /// # Errors
+    /// RESOURCE_EXHAUSTED when `max_queue` requests already wait; UNAVAILABLE when the model
+    /// thread has stopped.
+    pub fn submit(&self, inputs: BTreeMap<String, Tensor>, seed: u64, initial_noise: Option<Vec<f32>>, continuation: Option<Continue>) -> Result<PendingChunk, Status> {
         let (reply, rx) = oneshot::channel();
-        match self.tx.try_send(ChunkRequest { inputs, seed, initial_noise, reply }) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_)) => {
-                return Err(Status::resource_exhausted(format!(
-                    "server busy: {} requests already wait for the model (--max-queue); retry later",
-                    self.max_queue
-                )))
-            }
-            Err(TrySendError::Disconnected(_)) => return Err(Status::unavailable("the model thread has stopped")),
+        match self.tx.try_send(ChunkRequest { inputs, seed, initial_noise, continuation, reply }) {
+            Ok(()) => Ok(rx),
+            Err(TrySendError::Full(_)) => Err(Status::resource_exhausted(format!(
+                "server busy: {} requests already wait for the model (--max-queue); retry later",
+                self.max_queue
+            ))),
+            Err(TrySendError::Disconnected(_)) => Err(Status::unavailable("the model thread has stopped")),
         }
-        rx.await.map_err(|_| Status::unavailable("the model thread dropped the request"))?
+    }
+
+    /// Waits for a submitted request's answer.
+    ///
+    /// # Errors
+    /// UNAVAILABLE when the model thread dropped the request; INTERNAL when the call failed.
+    pub async fn answer(pending: PendingChunk) -> Result<ChunkReply, Status> {
+        pending.await.map_err(|_| Status::unavailable("the model thread dropped the request"))?
     }
 }
 
@@ -172,27 +205,44 @@ impl Worker {
             if batch.is_empty() {
                 continue;
             }
-            let t0 = Instant::now();
-            // A panic inside the call (a bug, not bad input: inputs are checked before) fails
-            // this batch's requests only; the model thread goes on serving.
-            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| predict_batch(policy, &batch, self.max_batch)))
-                .unwrap_or_else(|p| {
-                    let msg = p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
-                    Err(anyhow::anyhow!("internal panic: {msg}"))
-                });
-            let compute_us = t0.elapsed().as_micros() as u64;
-            let n = batch.len();
-            match result {
-                Ok(replies) => {
-                    for (r, (action, action_pred)) in batch.into_iter().zip(replies) {
-                        let _ = r.reply.send(Ok(ChunkReply { action, action_pred, batch_size: n, compute_us }));
-                    }
+            // One network call per kind of request: free samples, and continuations of each
+            // (delay, guidance) (a call guides every row the same way).
+            let mut groups: Vec<Vec<ChunkRequest>> = Vec::new();
+            for r in batch {
+                let key = |r: &ChunkRequest| r.continuation.as_ref().map(|c| (c.delay, c.mode));
+                match groups.iter_mut().find(|g| key(&g[0]) == key(&r)) {
+                    Some(g) => g.push(r),
+                    None => groups.push(vec![r]),
                 }
-                Err(e) => {
-                    tracing::warn!("policy call failed for a batch of {n}: {e:#}");
-                    for r in batch {
-                        let _ = r.reply.send(Err(Status::internal(format!("the policy failed: {e:#}"))));
-                    }
+            }
+            for group in groups {
+                self.call(policy, group);
+            }
+        }
+    }
+
+    /// One network call over `batch`, answering each request.
+    fn call(&self, policy: &LoadedPolicy, batch: Vec<ChunkRequest>) {
+        let t0 = Instant::now();
+        // A panic inside the call (a bug, not bad input: inputs are checked before) fails
+        // this batch's requests only; the model thread goes on serving.
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| predict_batch(policy, &batch, self.max_batch)))
+            .unwrap_or_else(|p| {
+                let msg = p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
+                Err(anyhow::anyhow!("internal panic: {msg}"))
+            });
+        let compute_us = t0.elapsed().as_micros() as u64;
+        let n = batch.len();
+        match result {
+            Ok(replies) => {
+                for (r, (action, action_pred)) in batch.into_iter().zip(replies) {
+                    let _ = r.reply.send(Ok(ChunkReply { action, action_pred, batch_size: n, compute_us }));
+                }
+            }
+            Err(e) => {
+                tracing::warn!("policy call failed for a batch of {n}: {e:#}");
+                for r in batch {
+                    let _ = r.reply.send(Err(Status::internal(format!("the policy failed: {e:#}"))));
                 }
             }
         }
@@ -224,7 +274,22 @@ fn predict_batch(policy: &LoadedPolicy, batch: &[ChunkRequest], max_batch: usize
     let mut rngs: Vec<ChaCha8Rng> = batch.iter().map(|r| ChaCha8Rng::seed_from_u64(r.seed)).collect();
     rngs.resize_with(padded, || ChaCha8Rng::seed_from_u64(0));
     let mut noise = PerItemNoise { rngs, first: Some(batch.iter().map(|r| r.initial_noise.clone()).collect()) };
-    let pred = policy.predict(&inputs, &mut noise)?;
+    let pred = match &batch[0].continuation {
+        None => policy.predict(&inputs, &mut noise)?,
+        Some(first) => {
+            // Every row continues its own chunk (the padded rows the first's).
+            let (h, da) = (spec.horizon as i64, spec.action_dim);
+            let mut prev: Vec<f32> = batch.iter().filter_map(|r| r.continuation.as_ref()).flat_map(|c| c.prev.iter().copied()).collect();
+            anyhow::ensure!(prev.len() == batch.len() * (h * da) as usize, "a continued chunk is not ({h}, {da})");
+            for _ in batch.len()..padded {
+                prev.extend_from_slice(&first.prev);
+            }
+            let prev = Tensor::f_from_slice(&prev)?.f_reshape([padded as i64, h, da])?;
+            let has_prev = vec![true; padded];
+            let c = Continuation { prev: &prev, has_prev: &has_prev, shift: spec.n_action_steps, delay: first.delay, mode: first.mode };
+            policy.predict_continuing(&inputs, &mut noise, &c)?
+        }
+    };
     let action = to_vec(&pred.action)?;
     let action_pred = to_vec(&pred.action_pred)?;
     let (na, np) = (action.len() / padded, action_pred.len() / padded);

@@ -233,7 +233,7 @@ async fn overhead_act(
     obs: &Observation,
     opts: &BenchOptions,
 ) -> anyhow::Result<OverheadRow> {
-    client.reset(ResetRequest { session: "bench-overhead".into() }).await?;
+    client.reset(ResetRequest { session: "bench-overhead".into(), ..Default::default() }).await?;
     let req = ActRequest { session: "bench-overhead".into(), observation: Some(obs.clone()), seed: Some(0) };
     let bytes = prost::Message::encoded_len(&req);
     let (mut rtt, mut compute) = (Vec::new(), Vec::new());
@@ -331,7 +331,7 @@ async fn abuse(url: String, addr: SocketAddr, obs: Observation, deadline: Instan
     while Instant::now() < deadline {
         if let Ok(mut c) = connect(&url).await {
             let req = ActRequest { session: "abuser".into(), observation: Some(obs.clone()), seed: None };
-            let _ = c.reset(ResetRequest { session: "abuser".into() }).await;
+            let _ = c.reset(ResetRequest { session: "abuser".into(), ..Default::default() }).await;
             // Gone before the answer: the call is cancelled and the channel dropped.
             let _ = tokio::time::timeout(Duration::from_millis(1), c.act(req)).await;
             vanished += 1;
@@ -356,7 +356,7 @@ async fn load(url: &str, obs: &Observation, opts: &BenchOptions) -> anyhow::Resu
     for i in 0..opts.clients {
         let mut c = connect(url).await?;
         let session = format!("bench-load-{i}");
-        c.reset(ResetRequest { session: session.clone() }).await?;
+        c.reset(ResetRequest { session: session.clone(), ..Default::default() }).await?;
         c.act(ActRequest { session: session.clone(), observation: Some(obs.clone()), seed: None }).await?;
         clients.push((c, session));
     }

@@ -32,6 +32,9 @@ pub struct ServeConfig {
     /// every step and averages the overlapping predictions of the current step with weights
     /// exp(−coeff·i), i = 0 for the oldest (ACT's 0.01). Off (`None`) by default.
     pub temporal_ensemble: Option<f64>,
+    /// The execution of sessions whose `Reset` names none (`--execution`, `--delay-steps`;
+    /// [`crate::session`]): sync with no delay by default.
+    pub execution: diffpolicy_policy::policy::Execution,
     /// Seeds the noise of requests that bring no seed of their own.
     pub seed: u64,
     /// libtorch intra-op threads (default: libtorch's).
@@ -84,6 +87,7 @@ impl Default for ServeConfig {
             session_idle: Duration::from_secs(600),
             max_message_bytes: 4 << 20,
             temporal_ensemble: None,
+            execution: diffpolicy_policy::policy::Execution::default(),
             seed: 0,
             threads: None,
             runtime: diffpolicy_policy::policy::RuntimeSelection { runtime: diffpolicy_policy::policy::Runtime::Tch, ..Default::default() },

@@ -19,7 +19,8 @@ use crate::proto::policy_service_server::{PolicyService, PolicyServiceServer};
 use crate::proto::{
     ActRequest, ActResponse, FeatureInfo, InfoRequest, InfoResponse, PredictChunkRequest, PredictChunkResponse, ResetRequest, ResetResponse,
 };
-use crate::session::Session;
+use crate::session::{Mode, Need, Session};
+use diffpolicy_policy::policy::{Execution, Strategy};
 
 /// The sessions by client and name: each client's names are its own.
 type Sessions = Mutex<BTreeMap<(Client, String), Arc<tokio::sync::Mutex<Session>>>>;
@@ -60,6 +61,9 @@ impl Server {
         let tokens = cfg.auth_token_file.as_deref().map(Tokens::read).transpose()?.map(Arc::new);
         let model_hash = hash_checkpoint(&cfg.checkpoint)?;
         let (batcher, loaded) = Batcher::start(&cfg)?;
+        if cfg.temporal_ensemble.is_none() {
+            check_execution(&loaded, &cfg.execution).map_err(|(field, msg)| anyhow::anyhow!("--{} {msg}", field.replace('_', "-")))?;
+        }
         Ok(Self { cfg, batcher, loaded, model_hash, sessions: Mutex::new(BTreeMap::new()), tokens })
     }
 
@@ -91,6 +95,8 @@ impl Server {
             temporal_ensemble_coeff: self.cfg.temporal_ensemble.unwrap_or(0.0),
             max_batch: self.cfg.max_batch as u32,
             max_message_bytes: self.cfg.max_message_bytes as u64,
+            execution: if self.cfg.temporal_ensemble.is_some() { "ensemble".into() } else { self.cfg.execution.strategy.name().into() },
+            delay_steps: self.cfg.execution.delay as u32,
         }
     }
 
@@ -99,15 +105,60 @@ impl Server {
         sessions.get(&(client.clone(), id.to_string())).cloned().ok_or_else(|| Status::not_found(format!("session: unknown session \"{id}\"; call Reset first")))
     }
 
-    fn new_session(&self) -> Session {
+    /// A session executing `execution` (a strategy name, `ensemble`, or empty for the server's)
+    /// with `delay` control steps (`None`: the server's).
+    ///
+    /// # Errors
+    /// INVALID_ARGUMENT for an unknown name, a delay the horizon cannot hold, or real-time
+    /// chunking on a policy whose sampler it cannot guide.
+    fn new_session(&self, execution: &str, delay: Option<u32>) -> Result<Session, Status> {
         let s = &self.loaded.spec;
         let tail = s.horizon.saturating_sub(s.first_action_step).max(1);
-        Session::new(s.n_obs_steps, self.cfg.temporal_ensemble.map(|c| TemporalEnsembler::new(c, tail)))
+        let ensemble = |c: f64| Mode::Ensemble(TemporalEnsembler::new(c, tail));
+        let delay = delay.map_or(self.cfg.execution.delay, |d| d as usize);
+        let mode = match execution {
+            "" => match self.cfg.temporal_ensemble {
+                Some(c) => ensemble(c),
+                None => Mode::Chunks(Execution { delay, ..self.cfg.execution }),
+            },
+            "ensemble" => ensemble(self.cfg.temporal_ensemble.unwrap_or(ACT_ENSEMBLE_COEFF)),
+            name => {
+                let strategy = Strategy::parse(name).map_err(|_| {
+                    Status::invalid_argument(format!("execution \"{name}\": expected one of {}, ensemble (or empty for the server's)", Strategy::NAMES.join(", ")))
+                })?;
+                Mode::Chunks(Execution { strategy, delay })
+            }
+        };
+        if let Mode::Chunks(e) = &mode {
+            check_execution(&self.loaded, e).map_err(|(field, msg)| Status::invalid_argument(format!("{field} {msg}")))?;
+        }
+        Ok(Session::new(s.n_obs_steps, s.n_action_steps, mode))
     }
 
     fn seed(&self, seed: Option<u64>) -> u64 {
         seed.unwrap_or_else(|| self.batcher.fresh_seed())
     }
+}
+
+/// ACT's temporal-ensembling coefficient, for `ensemble` sessions of a server started without
+/// `--temporal-ensemble`.
+pub const ACT_ENSEMBLE_COEFF: f64 = 0.01;
+
+/// Whether the policy can run execution `e`: its delay must leave T_e actions in the horizon
+/// after the committed ones, and real-time chunking needs a sampler it can guide. The error
+/// names the field (`delay_steps` or `execution`); its message starts with the value.
+pub fn check_execution(loaded: &Loaded, e: &Execution) -> Result<(), (&'static str, String)> {
+    let s = &loaded.spec;
+    let room = s.horizon.saturating_sub(s.first_action_step + s.n_action_steps);
+    if e.strategy != Strategy::Sync && e.delay > room {
+        return Err(("delay_steps", format!("{}: a chunk of horizon {} executes {} actions from index {}, so the delay can be at most {room}", e.delay, s.horizon, s.n_action_steps, s.first_action_step)));
+    }
+    if matches!(e.strategy, Strategy::Rtc(_)) {
+        if let Some(why) = &loaded.continuation_unsupported {
+            return Err(("execution", format!("{}: {why}", e.strategy.name())));
+        }
+    }
+    Ok(())
 }
 
 /// The caller the gate admitted (anonymous where no gate ran, as in-process tests call).
@@ -127,14 +178,14 @@ impl PolicyService for Server {
 
     async fn reset(&self, req: Request<ResetRequest>) -> Result<Response<ResetResponse>, Status> {
         let client = client_of(&req);
-        let id = req.into_inner().session;
+        let ResetRequest { session: id, execution, delay_steps } = req.into_inner();
         if id.is_empty() {
             return Err(Status::invalid_argument("session: empty; name the session"));
         }
         if id.len() > MAX_SESSION_NAME {
             return Err(Status::invalid_argument(format!("session: a name of {} bytes; at most {MAX_SESSION_NAME}", id.len())));
         }
-        let fresh = self.new_session();
+        let fresh = self.new_session(&execution, delay_steps)?;
         let share = self.session_share();
         let key = (client.clone(), id);
         let mut sessions = self.sessions.lock().map_err(|_| Status::internal("session table poisoned"))?;
@@ -170,16 +221,39 @@ impl PolicyService for Server {
         let obs = observation_to_tensors(obs, &self.loaded.spec, "observation")?;
         let mut s = session.lock().await;
         s.observe(obs);
+        let spec = &self.loaded.spec;
+        let (da, start) = (spec.action_dim as usize, spec.first_action_step);
+        // A chunk requested early that has arrived joins the queue (session.rs).
+        s.poll_pending(da, start)?;
         let mut out = ActResponse { predicted: false, ..Default::default() };
-        if s.needs_chunk() {
-            let reply = self.batcher.predict(s.window(), self.seed(req.seed), None).await?;
-            let spec = &self.loaded.spec;
-            let da = spec.action_dim as usize;
-            let tail = &reply.action_pred[spec.first_action_step.min(spec.horizon) * da..];
-            if let Some(a) = s.push_chunk(&reply.action, tail, da) {
-                out.action = a;
+        loop {
+            match s.next_request() {
+                Need::Nothing => break,
+                Need::Now => {
+                    let reply = self.batcher.predict(s.window(), self.seed(req.seed), None).await?;
+                    let tail = &reply.action_pred[start.min(spec.horizon) * da..];
+                    if let Some(a) = s.push_chunk(&reply.action, tail, &reply.action_pred, da) {
+                        out.action = a;
+                    }
+                    (out.predicted, out.batch_size, out.compute_us) = (true, reply.batch_size as u32, reply.compute_us);
+                    break;
+                }
+                Need::Early(continuation) => {
+                    let pending = self.batcher.submit(s.window(), self.seed(req.seed), None, continuation)?;
+                    s.set_pending(pending);
+                    out.requested = true;
+                    break;
+                }
+                Need::Wait(pending) => {
+                    // The robot waits: the chunk takes longer than the delay it was given.
+                    let t0 = Instant::now();
+                    let reply = Batcher::answer(pending).await?;
+                    s.push_early_chunk(&reply.action_pred, da, start)?;
+                    out.waited_us = t0.elapsed().as_micros() as u64;
+                    (out.predicted, out.batch_size, out.compute_us) = (true, reply.batch_size as u32, reply.compute_us);
+                    // With T_e = d the chunk that just arrived is itself due to be continued.
+                }
             }
-            (out.predicted, out.batch_size, out.compute_us) = (true, reply.batch_size as u32, reply.compute_us);
         }
         if out.action.is_empty() {
             out.action = s.pop_action().ok_or_else(|| Status::internal("the policy returned an empty chunk"))?;

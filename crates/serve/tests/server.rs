@@ -124,7 +124,7 @@ async fn serves_the_reference_actions_and_the_receding_horizon() {
 
     // Act: a chunk at the first step and every 8 steps after; seeded, the first chunk is the
     // chunk of the window made of two copies of the first observation.
-    c.reset(ResetRequest { session: "robot-1".into() }).await.unwrap();
+    c.reset(ResetRequest { session: "robot-1".into(), ..Default::default() }).await.unwrap();
     let mut acted = Vec::new();
     let mut predicted = Vec::new();
     for _ in 0..9 {
@@ -177,7 +177,7 @@ async fn temporal_ensembling_predicts_every_step_and_averages() {
     let server = start(ServeConfig { temporal_ensemble: Some(0.01), ..Default::default() }).await;
     let mut c = server.client().await;
     let io = io();
-    c.reset(ResetRequest { session: "s".into() }).await.unwrap();
+    c.reset(ResetRequest { session: "s".into(), ..Default::default() }).await.unwrap();
     let act = |c: &mut PolicyServiceClient<Channel>, seed| {
         let req = ActRequest { session: "s".into(), observation: Some(observation(&io, 0, 1)), seed: Some(seed) };
         let mut c = c.clone();
@@ -205,7 +205,7 @@ async fn bad_requests_get_a_status_naming_the_field() {
     let server = start(ServeConfig { max_message_bytes: 512 << 10, ..Default::default() }).await;
     let mut c = server.client().await;
     let io = io();
-    c.reset(ResetRequest { session: "r".into() }).await.unwrap();
+    c.reset(ResetRequest { session: "r".into(), ..Default::default() }).await.unwrap();
     let good = observation(&io, 0, 1);
     let with = |key: &str, v: Option<Value>| {
         let mut o = good.clone();
@@ -299,21 +299,21 @@ async fn a_full_queue_is_an_explicit_error_and_sessions_are_bounded() {
 
     let mut c = server.client().await;
     for s in ["a", "b"] {
-        c.reset(ResetRequest { session: s.into() }).await.unwrap();
+        c.reset(ResetRequest { session: s.into(), ..Default::default() }).await.unwrap();
     }
     // At --max-sessions a new session pushes out the least recently used one ("a"), so a flood
     // of made-up sessions cannot lock new clients out; the evicted one must reset again.
-    c.reset(ResetRequest { session: "c".into() }).await.unwrap();
+    c.reset(ResetRequest { session: "c".into(), ..Default::default() }).await.unwrap();
     let good = observation(&io, 0, 0);
     let e = c.act(ActRequest { session: "a".into(), observation: Some(good.clone()), seed: None }).await.unwrap_err();
     assert_eq!(e.code(), Code::NotFound, "{}", e.message());
     c.act(ActRequest { session: "b".into(), observation: Some(good), seed: None }).await.unwrap();
     // Names are bounded.
-    let e = c.reset(ResetRequest { session: "x".repeat(257) }).await.unwrap_err();
+    let e = c.reset(ResetRequest { session: "x".repeat(257), ..Default::default() }).await.unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().contains("at most 256"), "{}", e.message());
     // Resetting an open session is always allowed, and the server still predicts.
-    c.reset(ResetRequest { session: "a".into() }).await.unwrap();
+    c.reset(ResetRequest { session: "a".into(), ..Default::default() }).await.unwrap();
     let req = PredictChunkRequest { window: vec![observation(&io, 0, 0), observation(&io, 0, 1)], seed: None, noise: None };
     c.predict_chunk(req).await.unwrap();
     server.stop().await;

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x0cpolicy.proto\x12\rdiffpolicy.v1\"J\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\x03\x12#\n\x05\x64type\x18\x02 \x01(\x0e\x32\x14.diffpolicy.v1.DType\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"T\n\x05Image\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\x10\n\x08\x63hannels\x18\x03 \x01(\r\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\x12\x0c\n\x04jpeg\x18\x05 \x01(\x0c\"_\n\x05Value\x12\'\n\x06tensor\x18\x01 \x01(\x0b\x32\x15.diffpolicy.v1.TensorH\x00\x12%\n\x05image\x18\x02 \x01(\x0b\x32\x14.diffpolicy.v1.ImageH\x00\x42\x06\n\x04kind\"\x90\x01\n\x0bObservation\x12:\n\x08\x66\x65\x61tures\x18\x01 \x03(\x0b\x32(.diffpolicy.v1.Observation.FeaturesEntry\x1a\x45\n\rFeaturesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12#\n\x05value\x18\x02 \x01(\x0b\x32\x14.diffpolicy.v1.Value:\x02\x38\x01\"\r\n\x0bInfoRequest\"8\n\x0b\x46\x65\x61tureInfo\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\r\n\x05\x64type\x18\x03 \x01(\t\"\xb0\x02\n\x0cInfoResponse\x12,\n\x08\x66\x65\x61tures\x18\x01 \x03(\x0b\x32\x1a.diffpolicy.v1.FeatureInfo\x12\x14\n\x0c\x61\x63tion_shape\x18\x02 \x03(\x03\x12\x13\n\x0bn_obs_steps\x18\x03 \x01(\r\x12\x0f\n\x07horizon\x18\x04 \x01(\r\x12\x16\n\x0en_action_steps\x18\x05 \x01(\r\x12\x1b\n\x13num_inference_steps\x18\x06 \x01(\r\x12\x12\n\nmodel_hash\x18\x07 \x01(\t\x12\x0e\n\x06\x66ormat\x18\x08 \x01(\t\x12\x0e\n\x06policy\x18\t \x01(\t\x12\x1f\n\x17temporal_ensemble_coeff\x18\n \x01(\x01\x12\x11\n\tmax_batch\x18\x0b \x01(\r\x12\x19\n\x11max_message_bytes\x18\x0c \x01(\x04\"\x1f\n\x0cResetRequest\x12\x0f\n\x07session\x18\x01 \x01(\t\"\x0f\n\rResetResponse\"j\n\nActRequest\x12\x0f\n\x07session\x18\x01 \x01(\t\x12/\n\x0bobservation\x18\x02 \x01(\x0b\x32\x1a.diffpolicy.v1.Observation\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x00\x88\x01\x01\x42\x07\n\x05_seed\"X\n\x0b\x41\x63tResponse\x12\x0e\n\x06\x61\x63tion\x18\x01 \x03(\x02\x12\x11\n\tpredicted\x18\x02 \x01(\x08\x12\x12\n\nbatch_size\x18\x03 \x01(\r\x12\x12\n\ncompute_us\x18\x04 \x01(\x04\"\x83\x01\n\x13PredictChunkRequest\x12*\n\x06window\x18\x01 \x03(\x0b\x32\x1a.diffpolicy.v1.Observation\x12\x11\n\x04seed\x18\x02 \x01(\x04H\x00\x88\x01\x01\x12$\n\x05noise\x18\x03 \x01(\x0b\x32\x15.diffpolicy.v1.TensorB\x07\n\x05_seed\"\x92\x01\n\x14PredictChunkResponse\x12&\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x15.diffpolicy.v1.Tensor\x12*\n\x0b\x61\x63tion_pred\x18\x02 \x01(\x0b\x32\x15.diffpolicy.v1.Tensor\x12\x12\n\nbatch_size\x18\x03 \x01(\r\x12\x12\n\ncompute_us\x18\x04 \x01(\x04*>\n\x05\x44Type\x12\x11\n\rDTYPE_FLOAT32\x10\x00\x12\x11\n\rDTYPE_FLOAT64\x10\x01\x12\x0f\n\x0b\x44TYPE_UINT8\x10\x02\x32\xab\x02\n\rPolicyService\x12?\n\x04Info\x12\x1a.diffpolicy.v1.InfoRequest\x1a\x1b.diffpolicy.v1.InfoResponse\x12\x42\n\x05Reset\x12\x1b.diffpolicy.v1.ResetRequest\x1a\x1c.diffpolicy.v1.ResetResponse\x12<\n\x03\x41\x63t\x12\x19.diffpolicy.v1.ActRequest\x1a\x1a.diffpolicy.v1.ActResponse\x12W\n\x0cPredictChunk\x12\".diffpolicy.v1.PredictChunkRequest\x1a#.diffpolicy.v1.PredictChunkResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x0cpolicy.proto\x12\rdiffpolicy.v1\"J\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\x03\x12#\n\x05\x64type\x18\x02 \x01(\x0e\x32\x14.diffpolicy.v1.DType\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"T\n\x05Image\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\x10\n\x08\x63hannels\x18\x03 \x01(\r\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\x12\x0c\n\x04jpeg\x18\x05 \x01(\x0c\"_\n\x05Value\x12\'\n\x06tensor\x18\x01 \x01(\x0b\x32\x15.diffpolicy.v1.TensorH\x00\x12%\n\x05image\x18\x02 \x01(\x0b\x32\x14.diffpolicy.v1.ImageH\x00\x42\x06\n\x04kind\"\x90\x01\n\x0bObservation\x12:\n\x08\x66\x65\x61tures\x18\x01 \x03(\x0b\x32(.diffpolicy.v1.Observation.FeaturesEntry\x1a\x45\n\rFeaturesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12#\n\x05value\x18\x02 \x01(\x0b\x32\x14.diffpolicy.v1.Value:\x02\x38\x01\"\r\n\x0bInfoRequest\"8\n\x0b\x46\x65\x61tureInfo\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\r\n\x05\x64type\x18\x03 \x01(\t\"\xd8\x02\n\x0cInfoResponse\x12,\n\x08\x66\x65\x61tures\x18\x01 \x03(\x0b\x32\x1a.diffpolicy.v1.FeatureInfo\x12\x14\n\x0c\x61\x63tion_shape\x18\x02 \x03(\x03\x12\x13\n\x0bn_obs_steps\x18\x03 \x01(\r\x12\x0f\n\x07horizon\x18\x04 \x01(\r\x12\x16\n\x0en_action_steps\x18\x05 \x01(\r\x12\x1b\n\x13num_inference_steps\x18\x06 \x01(\r\x12\x12\n\nmodel_hash\x18\x07 \x01(\t\x12\x0e\n\x06\x66ormat\x18\x08 \x01(\t\x12\x0e\n\x06policy\x18\t \x01(\t\x12\x1f\n\x17temporal_ensemble_coeff\x18\n \x01(\x01\x12\x11\n\tmax_batch\x18\x0b \x01(\r\x12\x19\n\x11max_message_bytes\x18\x0c \x01(\x04\x12\x11\n\texecution\x18\r \x01(\t\x12\x13\n\x0b\x64\x65lay_steps\x18\x0e \x01(\r\"\\\n\x0cResetRequest\x12\x0f\n\x07session\x18\x01 \x01(\t\x12\x11\n\texecution\x18\x02 \x01(\t\x12\x18\n\x0b\x64\x65lay_steps\x18\x03 \x01(\rH\x00\x88\x01\x01\x42\x0e\n\x0c_delay_steps\"\x0f\n\rResetResponse\"j\n\nActRequest\x12\x0f\n\x07session\x18\x01 \x01(\t\x12/\n\x0bobservation\x18\x02 \x01(\x0b\x32\x1a.diffpolicy.v1.Observation\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x00\x88\x01\x01\x42\x07\n\x05_seed\"~\n\x0b\x41\x63tResponse\x12\x0e\n\x06\x61\x63tion\x18\x01 \x03(\x02\x12\x11\n\tpredicted\x18\x02 \x01(\x08\x12\x12\n\nbatch_size\x18\x03 \x01(\r\x12\x12\n\ncompute_us\x18\x04 \x01(\x04\x12\x11\n\trequested\x18\x05 \x01(\x08\x12\x11\n\twaited_us\x18\x06 \x01(\x04\"\x83\x01\n\x13PredictChunkRequest\x12*\n\x06window\x18\x01 \x03(\x0b\x32\x1a.diffpolicy.v1.Observation\x12\x11\n\x04seed\x18\x02 \x01(\x04H\x00\x88\x01\x01\x12$\n\x05noise\x18\x03 \x01(\x0b\x32\x15.diffpolicy.v1.TensorB\x07\n\x05_seed\"\x92\x01\n\x14PredictChunkResponse\x12&\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x15.diffpolicy.v1.Tensor\x12*\n\x0b\x61\x63tion_pred\x18\x02 \x01(\x0b\x32\x15.diffpolicy.v1.Tensor\x12\x12\n\nbatch_size\x18\x03 \x01(\r\x12\x12\n\ncompute_us\x18\x04 \x01(\x04*>\n\x05\x44Type\x12\x11\n\rDTYPE_FLOAT32\x10\x00\x12\x11\n\rDTYPE_FLOAT64\x10\x01\x12\x0f\n\x0b\x44TYPE_UINT8\x10\x02\x32\xab\x02\n\rPolicyService\x12?\n\x04Info\x12\x1a.diffpolicy.v1.InfoRequest\x1a\x1b.diffpolicy.v1.InfoResponse\x12\x42\n\x05Reset\x12\x1b.diffpolicy.v1.ResetRequest\x1a\x1c.diffpolicy.v1.ResetResponse\x12<\n\x03\x41\x63t\x12\x19.diffpolicy.v1.ActRequest\x1a\x1a.diffpolicy.v1.ActResponse\x12W\n\x0cPredictChunk\x12\".diffpolicy.v1.PredictChunkRequest\x1a#.diffpolicy.v1.PredictChunkResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,8 +33,8 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_OBSERVATION_FEATURESENTRY']._loaded_options = None
   _globals['_OBSERVATION_FEATURESENTRY']._serialized_options = b'8\001'
-  _globals['_DTYPE']._serialized_start=1348
-  _globals['_DTYPE']._serialized_end=1410
+  _globals['_DTYPE']._serialized_start=1487
+  _globals['_DTYPE']._serialized_end=1549
   _globals['_TENSOR']._serialized_start=31
   _globals['_TENSOR']._serialized_end=105
   _globals['_IMAGE']._serialized_start=107
@@ -50,19 +50,19 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_FEATUREINFO']._serialized_start=452
   _globals['_FEATUREINFO']._serialized_end=508
   _globals['_INFORESPONSE']._serialized_start=511
-  _globals['_INFORESPONSE']._serialized_end=815
-  _globals['_RESETREQUEST']._serialized_start=817
-  _globals['_RESETREQUEST']._serialized_end=848
-  _globals['_RESETRESPONSE']._serialized_start=850
-  _globals['_RESETRESPONSE']._serialized_end=865
-  _globals['_ACTREQUEST']._serialized_start=867
-  _globals['_ACTREQUEST']._serialized_end=973
-  _globals['_ACTRESPONSE']._serialized_start=975
-  _globals['_ACTRESPONSE']._serialized_end=1063
-  _globals['_PREDICTCHUNKREQUEST']._serialized_start=1066
-  _globals['_PREDICTCHUNKREQUEST']._serialized_end=1197
-  _globals['_PREDICTCHUNKRESPONSE']._serialized_start=1200
-  _globals['_PREDICTCHUNKRESPONSE']._serialized_end=1346
-  _globals['_POLICYSERVICE']._serialized_start=1413
-  _globals['_POLICYSERVICE']._serialized_end=1712
+  _globals['_INFORESPONSE']._serialized_end=855
+  _globals['_RESETREQUEST']._serialized_start=857
+  _globals['_RESETREQUEST']._serialized_end=949
+  _globals['_RESETRESPONSE']._serialized_start=951
+  _globals['_RESETRESPONSE']._serialized_end=966
+  _globals['_ACTREQUEST']._serialized_start=968
+  _globals['_ACTREQUEST']._serialized_end=1074
+  _globals['_ACTRESPONSE']._serialized_start=1076
+  _globals['_ACTRESPONSE']._serialized_end=1202
+  _globals['_PREDICTCHUNKREQUEST']._serialized_start=1205
+  _globals['_PREDICTCHUNKREQUEST']._serialized_end=1336
+  _globals['_PREDICTCHUNKRESPONSE']._serialized_start=1339
+  _globals['_PREDICTCHUNKRESPONSE']._serialized_end=1485
+  _globals['_POLICYSERVICE']._serialized_start=1552
+  _globals['_POLICYSERVICE']._serialized_end=1851
 # @@protoc_insertion_point(module_scope)

@@ -76,7 +76,7 @@ class FeatureInfo(_message.Message):
     def __init__(self, key: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., dtype: _Optional[str] = ...) -> None: ...
 
 class InfoResponse(_message.Message):
-    __slots__ = ("features", "action_shape", "n_obs_steps", "horizon", "n_action_steps", "num_inference_steps", "model_hash", "format", "policy", "temporal_ensemble_coeff", "max_batch", "max_message_bytes")
+    __slots__ = ("features", "action_shape", "n_obs_steps", "horizon", "n_action_steps", "num_inference_steps", "model_hash", "format", "policy", "temporal_ensemble_coeff", "max_batch", "max_message_bytes", "execution", "delay_steps")
     FEATURES_FIELD_NUMBER: _ClassVar[int]
     ACTION_SHAPE_FIELD_NUMBER: _ClassVar[int]
     N_OBS_STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -89,6 +89,8 @@ class InfoResponse(_message.Message):
     TEMPORAL_ENSEMBLE_COEFF_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_FIELD_NUMBER: _ClassVar[int]
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    EXECUTION_FIELD_NUMBER: _ClassVar[int]
+    DELAY_STEPS_FIELD_NUMBER: _ClassVar[int]
     features: _containers.RepeatedCompositeFieldContainer[FeatureInfo]
     action_shape: _containers.RepeatedScalarFieldContainer[int]
     n_obs_steps: int
@@ -101,13 +103,19 @@ class InfoResponse(_message.Message):
     temporal_ensemble_coeff: float
     max_batch: int
     max_message_bytes: int
-    def __init__(self, features: _Optional[_Iterable[_Union[FeatureInfo, _Mapping]]] = ..., action_shape: _Optional[_Iterable[int]] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., num_inference_steps: _Optional[int] = ..., model_hash: _Optional[str] = ..., format: _Optional[str] = ..., policy: _Optional[str] = ..., temporal_ensemble_coeff: _Optional[float] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ...) -> None: ...
+    execution: str
+    delay_steps: int
+    def __init__(self, features: _Optional[_Iterable[_Union[FeatureInfo, _Mapping]]] = ..., action_shape: _Optional[_Iterable[int]] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., num_inference_steps: _Optional[int] = ..., model_hash: _Optional[str] = ..., format: _Optional[str] = ..., policy: _Optional[str] = ..., temporal_ensemble_coeff: _Optional[float] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., execution: _Optional[str] = ..., delay_steps: _Optional[int] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
-    __slots__ = ("session",)
+    __slots__ = ("session", "execution", "delay_steps")
     SESSION_FIELD_NUMBER: _ClassVar[int]
+    EXECUTION_FIELD_NUMBER: _ClassVar[int]
+    DELAY_STEPS_FIELD_NUMBER: _ClassVar[int]
     session: str
-    def __init__(self, session: _Optional[str] = ...) -> None: ...
+    execution: str
+    delay_steps: int
+    def __init__(self, session: _Optional[str] = ..., execution: _Optional[str] = ..., delay_steps: _Optional[int] = ...) -> None: ...
 
 class ResetResponse(_message.Message):
     __slots__ = ()
@@ -124,16 +132,20 @@ class ActRequest(_message.Message):
     def __init__(self, session: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., seed: _Optional[int] = ...) -> None: ...
 
 class ActResponse(_message.Message):
-    __slots__ = ("action", "predicted", "batch_size", "compute_us")
+    __slots__ = ("action", "predicted", "batch_size", "compute_us", "requested", "waited_us")
     ACTION_FIELD_NUMBER: _ClassVar[int]
     PREDICTED_FIELD_NUMBER: _ClassVar[int]
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
     COMPUTE_US_FIELD_NUMBER: _ClassVar[int]
+    REQUESTED_FIELD_NUMBER: _ClassVar[int]
+    WAITED_US_FIELD_NUMBER: _ClassVar[int]
     action: _containers.RepeatedScalarFieldContainer[float]
     predicted: bool
     batch_size: int
     compute_us: int
-    def __init__(self, action: _Optional[_Iterable[float]] = ..., predicted: _Optional[bool] = ..., batch_size: _Optional[int] = ..., compute_us: _Optional[int] = ...) -> None: ...
+    requested: bool
+    waited_us: int
+    def __init__(self, action: _Optional[_Iterable[float]] = ..., predicted: _Optional[bool] = ..., batch_size: _Optional[int] = ..., compute_us: _Optional[int] = ..., requested: _Optional[bool] = ..., waited_us: _Optional[int] = ...) -> None: ...
 
 class PredictChunkRequest(_message.Message):
     __slots__ = ("window", "seed", "noise")

@@ -5,8 +5,11 @@
 //!   (`diffpolicy bench unet`);
 //! - [`policy`]: the batch-1 latency of one action chunk, for several checkpoints and inference
 //!   settings side by side, with ratios (`diffpolicy bench policy`);
+//! - [`boundaries`]: one episode's executed actions around the chunk boundaries, per execution
+//!   strategy (`diffpolicy bench boundaries`);
 //! - [`control`]: the end-to-end control rate of a closed Push-T loop that asks for a chunk every
 //!   T_e steps (`diffpolicy bench control`).
+pub mod boundaries;
 pub mod control;
 pub mod policy;
 pub mod unet;

@@ -15,6 +15,25 @@ use crate::eval::{evaluate_task, EvalOptions};
 use crate::policy::Policy;
 use crate::train::{saved, train, TrainOptions, TrainOutcome};
 
+/// A checkpoint of keypoint-Push-T `preset` with `overrides` (a smaller network, …), trained for
+/// 3 steps on two episodes of the shared expert data, in `dir`: a real checkpoint in seconds, for
+/// tests that need one (export, serving).
+pub fn tiny_checkpoint(dir: &Path, preset: &str, overrides: &[&str]) -> anyhow::Result<std::path::PathBuf> {
+    let zarr = crate::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
+    let mut o: Vec<String> = vec![
+        format!("task.dataset=\"{}\"", zarr.display()),
+        "train.steps=3".into(),
+        "train.batch_size=8".into(),
+        "train.max_train_episodes=2".into(),
+        "train.lr_warmup_steps=1".into(),
+        "train.eval_every=0".into(),
+        "train.threads=1".into(),
+    ];
+    o.extend(overrides.iter().map(|s| s.to_string()));
+    let cfg = RunConfig::preset(preset)?.with_overrides(&o)?;
+    Ok(prepare_and_train(&cfg, dir, &TrainOptions { quiet: true, ..Default::default() })?.checkpoint)
+}
+
 /// Loads `cfg.task`'s data, writes `run_dir/config.toml` and trains into `run_dir`.
 pub fn prepare_and_train(cfg: &RunConfig, run_dir: &Path, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
     // A resume that will be refused must not overwrite the run's config.toml first.

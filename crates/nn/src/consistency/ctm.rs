@@ -24,7 +24,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::edm::{time_input, Karras};
 use super::{per_batch, per_sample, StudentNetwork};
-use crate::diffusion::NoiseSource;
+use crate::diffusion::{ChunkGuide, GuideMode, NoiseSource};
 
 /// The re-noising levels of chained inference, after the first σ_max → σ_min jump.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
@@ -150,6 +150,79 @@ pub fn sample(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chain: &[f6
         let eps = noise.randn(&out.size(), out.kind(), dev)?;
         let x = out.f_add(&eps.f_mul(&st.f_to_kind(out.kind())?)?)?;
         out = jump(k, net, &x, &st, &s_min, clamp)?;
+    }
+    Ok(out)
+}
+
+/// [`sample`] for a chunk that continues a committed one (real-time chunking, Black, Galliker &
+/// Levine 2025; [`crate::diffusion::guidance`] carries it over to DDPM/DDIM the same way).
+///
+/// A sample at σ is the flow point A_τ = x/s with τ = 1/(1 + σ) and s = 1 + σ (x = x₀ + σ·ε
+/// rescaled), and each jump a = G(x, σ, σ_min) is an Euler step of that flow to τ_min =
+/// 1/(1 + σ_min). In [`GuideMode::Vjp`] the step takes the paper's velocity correction,
+///
+/// ```text
+/// a ← a + s_min·(τ_min − τ) · λ_τ · s·(∂a/∂x)ᵀ (W ⊙ (Y − a)),
+/// λ_τ = min(β, (1 − τ)/(τ·r_τ²), 1/(τ_min − τ)),
+/// ```
+///
+/// r_τ² = (1 − τ)²/(τ² + (1 − τ)²): the paper's clipped weight, and a cap of 1 on the step's gain
+/// λ_τ·(τ_min − τ), which the paper's many small steps never reach but one jump across most of the
+/// flow would exceed (from σ_max, or the 3-step chain's σ ≈ 12, the gain would be ≈ β = 5: where
+/// the Jacobian is near the identity the correction would overshoot the target by 4 times the
+/// error; the chain's last jump, from σ ≈ 0.89, has gain 0.94 and is not capped). The
+/// vector–Jacobian product is taken through the network (so
+/// `net` must be differentiable); then the frozen prefix (with [`GuideMode::Inpaint`], instead
+/// of the correction, the whole soft mask W) is replaced by the target Y, before re-noising, so
+/// the chunk returned holds the committed actions exactly. The first jump is taken from σ_max,
+/// as [`sample`]'s, whatever `x_init`'s scale.
+///
+/// # Shapes
+/// - `x_init` as [`sample`]; `guide.target` (B, T, D), `guide.weights`, `guide.frozen` (B, T, 1).
+pub fn sample_guided(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chain: &[f64], noise: &mut dyn NoiseSource, guide: &ChunkGuide) -> anyhow::Result<Tensor> {
+    let _no_grad = tch::no_grad_guard();
+    anyhow::ensure!(guide.target.size() == x_init.size(), "rtc: the committed chunk is {:?}, the sample {:?}", guide.target.size(), x_init.size());
+    let clamp = k.config().clamp;
+    let dev = x_init.device();
+    let s_min = sigma_tensor(k.sigma_min(), dev)?;
+    let target = guide.target.f_to_kind(x_init.kind())?;
+    let mask = match guide.mode {
+        GuideMode::Vjp { .. } => guide.frozen.f_to_kind(x_init.kind())?,
+        GuideMode::Inpaint => guide.weights.f_maximum(&guide.frozen)?.f_to_kind(x_init.kind())?,
+    };
+    let tau_min = 1.0 / (1.0 + k.sigma_min());
+    let mut x = x_init.shallow_clone();
+    let mut out = Tensor::zeros_like(x_init);
+    for (i, sigma) in std::iter::once(k.sigma_max()).chain(chain.iter().copied()).enumerate() {
+        if i > 0 {
+            let eps = noise.randn(&out.size(), out.kind(), dev)?;
+            x = out.f_add(&eps.f_mul_scalar(sigma)?)?;
+        }
+        let st = sigma_tensor(sigma, dev)?;
+        out = match guide.mode {
+            GuideMode::Vjp { beta } => {
+                let xg = x.f_detach()?.f_set_requires_grad(true)?;
+                let a = tch::with_grad(|| jump(k, net, &xg, &st, &s_min, clamp))?;
+                let err = target.f_sub(&a.f_detach()?)?.f_mul(&guide.weights)?;
+                // (∂a/∂x)ᵀ · err, as the gradient of <a, err> with err held constant.
+                let inner = tch::with_grad(|| a.f_mul(&err).and_then(|p| p.f_sum(Kind::Float)))?;
+                let g = Tensor::f_run_backward(&[inner], &[&xg], false, false)?.into_iter().next().ok_or_else(|| anyhow::anyhow!("rtc: no gradient"))?;
+                let (tau, s) = (1.0 / (1.0 + sigma), 1.0 + sigma);
+                let r2 = (1.0 - tau).powi(2) / (tau * tau + (1.0 - tau).powi(2));
+                // A jump spans most of the flow (τ from ~0 to ~1 in one step), where β alone would
+                // give the correction a gain of ~β: the step's gain λ·(τ_min − τ) is also capped
+                // at 1 (at most closing the error where the Jacobian is near the identity).
+                let lambda = beta.min((1.0 - tau) / (tau * r2).max(f64::MIN_POSITIVE)).min(1.0 / (tau_min - tau).max(f64::MIN_POSITIVE));
+                let guided = a.f_detach()?.f_add(&g.f_mul_scalar((1.0 + k.sigma_min()) * (tau_min - tau) * lambda * s)?)?;
+                if clamp {
+                    guided.f_clamp(-1.0, 1.0)?
+                } else {
+                    guided
+                }
+            }
+            GuideMode::Inpaint => jump(k, net, &x, &st, &s_min, clamp)?,
+        };
+        out = out.f_add(&mask.f_mul(&target.f_sub(&out)?)?)?;
     }
     Ok(out)
 }

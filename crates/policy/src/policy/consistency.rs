@@ -23,7 +23,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Device, Tensor};
 
-use super::diffusion::ActionChunk;
+use super::diffusion::{continuation_guide, ActionChunk, Continuation};
 use super::edm::{ChunkWindows, EdmPolicy};
 use crate::consistency::distill::distill_losses;
 use crate::consistency::{
@@ -292,15 +292,7 @@ impl ConsistencyPolicy {
     /// - `obs`: (B, ≥T_o, Do), raw; returns actions (B, T_e, Da) and the whole horizon (B, T, Da), raw.
     pub fn predict_action(&self, obs: &Tensor, num_inference_steps: usize, noise: &mut dyn NoiseSource) -> anyhow::Result<ActionChunk> {
         let _guard = tch::no_grad_guard();
-        let chain: &[f64] = match num_inference_steps {
-            0 => &self.chain,
-            1 => &[],
-            n if n == 1 + self.chain.len() => &self.chain,
-            n => anyhow::bail!(
-                "the consistency policy samples in 1 or {} steps, not {n}: set [policy.consistency.sampling] chain",
-                1 + self.chain.len()
-            ),
-        };
+        let chain = self.chain_for(num_inference_steps)?;
         let cond = self.cfg.windows.condition(&self.normalizer, obs, self.obs_dim)?;
         let shape = [cond.size()[0], self.cfg.windows.horizon as i64, self.action_dim as i64];
         let x_init = self.karras.initial_sample(&shape, cond.device(), noise)?;
@@ -308,6 +300,37 @@ impl ConsistencyPolicy {
             |x: &Tensor, t: &Tensor, s: &Tensor| -> anyhow::Result<Tensor> { Ok(self.net.forward_with_stop_time(x, t, s, Some(&cond))?) };
         let naction = ctm::sample(&self.karras, &mut student, &x_init, chain, noise)?;
         self.cfg.windows.action_chunk(&self.normalizer, &naction)
+    }
+
+    /// [`Self::predict_action`] for a chunk that continues `c.prev` (real-time chunking,
+    /// [`ctm::sample_guided`]): the previous chunk shifted by `c.shift` steps is the target, its
+    /// `c.delay` actions from index T_o − 1 are frozen, the rest of the overlap guided (or
+    /// inpainted), in the same 1 or chained steps.
+    ///
+    /// # Shapes
+    /// - `obs` as [`Self::predict_action`]; `c.prev`: (B, T, Da), raw
+    pub fn predict_action_continuing(&self, obs: &Tensor, num_inference_steps: usize, noise: &mut dyn NoiseSource, c: &Continuation) -> anyhow::Result<ActionChunk> {
+        let _guard = tch::no_grad_guard();
+        let chain = self.chain_for(num_inference_steps)?;
+        let w = &self.cfg.windows;
+        let cond = w.condition(&self.normalizer, obs, self.obs_dim)?;
+        let b = cond.size()[0];
+        let guide = continuation_guide(&self.normalizer, c, b, w.horizon, w.n_obs_steps - 1, self.action_dim, cond.device())?;
+        let x_init = self.karras.initial_sample(&[b, w.horizon as i64, self.action_dim as i64], cond.device(), noise)?;
+        let mut student =
+            |x: &Tensor, t: &Tensor, s: &Tensor| -> anyhow::Result<Tensor> { Ok(self.net.forward_with_stop_time(x, t, s, Some(&cond))?) };
+        let naction = ctm::sample_guided(&self.karras, &mut student, &x_init, chain, noise, &guide)?;
+        w.action_chunk(&self.normalizer, &naction)
+    }
+
+    /// The chain σ's of an `n`-step sample (0: the configured one).
+    fn chain_for(&self, n: usize) -> anyhow::Result<&[f64]> {
+        Ok(match n {
+            0 => &self.chain,
+            1 => &[],
+            n if n == 1 + self.chain.len() => &self.chain,
+            n => anyhow::bail!("the consistency policy samples in 1 or {} steps, not {n}: set [policy.consistency.sampling] chain", 1 + self.chain.len()),
+        })
     }
 }
 

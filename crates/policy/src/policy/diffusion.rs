@@ -355,19 +355,11 @@ impl DiffusionPolicy {
         anyhow::ensure!(self.cfg.kind == PolicyKind::Diffusion, "real-time chunking samples a diffusion policy's chunk; a {} policy has no sampler to guide", self.cfg.kind.name());
         let _guard = tch::no_grad_guard();
         let (h, start) = (self.cfg.horizon, self.cfg.n_obs_steps - 1);
-        anyhow::ensure!(c.delay >= 1 && start + c.delay + c.shift <= h, "rtc: a delay of {} steps with {} executed per chunk does not fit a horizon of {h} from index {start}", c.delay, c.shift);
         let nobs = self.normalizer.normalize("obs", obs)?;
         let b = nobs.size()[0];
-        anyhow::ensure!(c.prev.size() == [b, h as i64, self.action_dim as i64] && c.has_prev.len() == b as usize, "rtc: previous chunks {:?} for {b} rows of ({h}, {})", c.prev.size(), self.action_dim);
         let cond = self.condition(&nobs, images, false)?;
         let dev = cond.device();
-        let nprev = self.normalizer.normalize("action", &c.prev.f_to_device(dev)?)?;
-        let target = Tensor::f_cat(&[nprev.f_narrow(1, c.shift as i64, (h - c.shift) as i64)?, Tensor::f_zeros([b, c.shift as i64, self.action_dim as i64], (Kind::Float, dev))?], 1)?;
-        let rows = Tensor::from_slice(&c.has_prev.iter().map(|&p| f32::from(u8::from(p))).collect::<Vec<_>>()).f_reshape([b, 1, 1])?.f_to_device(dev)?;
-        let w = Tensor::from_slice(&rtc_weights(h, start, c.delay, c.shift)).f_reshape([1, h as i64, 1])?.f_to_device(dev)?;
-        let frozen: Vec<f32> = (0..h).map(|j| f32::from(u8::from(j >= start && j < start + c.delay))).collect();
-        let frozen = Tensor::from_slice(&frozen).f_reshape([1, h as i64, 1])?.f_to_device(dev)?;
-        let guide = ChunkGuide { target, weights: w.f_mul(&rows)?, frozen: frozen.f_mul(&rows)?, mode: c.mode };
+        let guide = continuation_guide(&self.normalizer, c, b, h, start, self.action_dim, dev)?;
         let x_t = noise.randn(&[b, h as i64, self.action_dim as i64], Kind::Float, dev)?;
         let steps = if num_inference_steps == 0 { self.scheduler.config().default_inference_steps() } else { num_inference_steps };
         let mut model = |x: &Tensor, t: i64| -> anyhow::Result<Tensor> {
@@ -379,6 +371,24 @@ impl DiffusionPolicy {
         let action = action_pred.f_narrow(1, start as i64, self.cfg.n_action_steps as i64)?;
         Ok(ActionChunk { action, action_pred })
     }
+}
+
+/// The guide of a chunk that continues `c.prev` (real-time chunking), in normalized units: the
+/// previous chunks shifted by `c.shift` as the target, the RTC soft weights over the overlap and
+/// the `c.delay` frozen actions from index `start`, both zero on rows without a previous chunk.
+///
+/// # Shapes
+/// - `c.prev`: (B, h, Da), raw; the guide's target (B, h, Da), weights and frozen (B, h, 1)
+pub fn continuation_guide(normalizer: &LinearNormalizer, c: &Continuation, b: i64, h: usize, start: usize, da: usize, dev: Device) -> anyhow::Result<ChunkGuide> {
+    anyhow::ensure!(c.delay >= 1 && start + c.delay + c.shift <= h, "rtc: a delay of {} steps with {} executed per chunk does not fit a horizon of {h} from index {start}", c.delay, c.shift);
+    anyhow::ensure!(c.prev.size() == [b, h as i64, da as i64] && c.has_prev.len() == b as usize, "rtc: previous chunks {:?} for {b} rows of ({h}, {da})", c.prev.size());
+    let nprev = normalizer.normalize("action", &c.prev.f_to_device(dev)?)?;
+    let target = Tensor::f_cat(&[nprev.f_narrow(1, c.shift as i64, (h - c.shift) as i64)?, Tensor::f_zeros([b, c.shift as i64, da as i64], (Kind::Float, dev))?], 1)?;
+    let rows = Tensor::from_slice(&c.has_prev.iter().map(|&p| f32::from(u8::from(p))).collect::<Vec<_>>()).f_reshape([b, 1, 1])?.f_to_device(dev)?;
+    let w = Tensor::from_slice(&rtc_weights(h, start, c.delay, c.shift)).f_reshape([1, h as i64, 1])?.f_to_device(dev)?;
+    let frozen: Vec<f32> = (0..h).map(|j| f32::from(u8::from(j >= start && j < start + c.delay))).collect();
+    let frozen = Tensor::from_slice(&frozen).f_reshape([1, h as i64, 1])?.f_to_device(dev)?;
+    Ok(ChunkGuide { target, weights: w.f_mul(&rows)?, frozen: frozen.f_mul(&rows)?, mode: c.mode })
 }
 
 /// `cfg` with the noise network's data-dependent widths filled in for `obs_dim`/`action_dim`

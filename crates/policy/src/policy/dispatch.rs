@@ -214,9 +214,9 @@ impl Policy {
         }
     }
 
-    /// [`DiffusionPolicy::predict_action_continuing`]: a chunk sampled to continue the chunks in
-    /// `c` (real-time chunking); the tch engine only (the guidance differentiates through the
-    /// network).
+    /// [`DiffusionPolicy::predict_action_continuing`] (or the consistency student's): a chunk
+    /// sampled to continue the chunks in `c` (real-time chunking); the tch engine only (the
+    /// guidance differentiates through the network).
     pub fn predict_action_continuing(
         &self,
         obs: &Tensor,
@@ -227,10 +227,13 @@ impl Policy {
     ) -> anyhow::Result<ActionChunk> {
         self.check_images(images)?;
         anyhow::ensure!(self.native.is_none(), "real-time chunking differentiates through the network: use the tch runtime (--runtime tch)");
-        let p = self
-            .downcast_ref::<super::diffusion::DiffusionPolicy>()
-            .ok_or_else(|| anyhow::anyhow!("real-time chunking guides a diffusion policy's sampler; this is a {} policy", self.kind().name()))?;
-        p.predict_action_continuing(obs, images, num_inference_steps, noise, c)
+        if let Some(p) = self.downcast_ref::<super::diffusion::DiffusionPolicy>() {
+            return p.predict_action_continuing(obs, images, num_inference_steps, noise, c);
+        }
+        let p = self.downcast_ref::<super::consistency::ConsistencyPolicy>().ok_or_else(|| {
+            anyhow::anyhow!("real-time chunking guides a diffusion or consistency policy's sampler; this is a {} policy", self.kind().name())
+        })?;
+        p.predict_action_continuing(obs, num_inference_steps, noise, c)
     }
 
     /// One closed-loop step of a recurrent policy; `state` starts as `None` and is created (and
