@@ -1,27 +1,48 @@
 #!/usr/bin/env bash
-# Runs (or resumes) a comparison plan in the background with the paper's protocol
-# (`diffpolicy compare --plan`): niced, on one thread, with a frozen copy of the release binary, so
-# the other core stays free for building and a rebuild cannot change a run half-way.
-# Never redoes a finished evaluation; a second start while one runs is a no-op.
+# Runs (or resumes) comparison plans in the background with the paper's protocol
+# (`diffpolicy compare --plan`), one plan after another: niced, on one thread, with a frozen copy
+# of the release binary, so the other core stays free for building and a rebuild cannot change a
+# run half-way. Never redoes a finished evaluation. One table runs at a time on this machine: a
+# start while any plan runs is a no-op.
 #
-#   scripts/paper-compare.sh [PLAN]            (default: configs/compare/pusht-paper.toml)
+#   scripts/paper-compare.sh [PLAN ...]          (default: configs/compare/pusht-paper.toml)
+#   scripts/paper-compare.sh configs/compare/robomimic-*.toml     (the robomimic tables; data
+#                                                 first: scripts/robomimic-data.sh)
 #   tail -f runs/compare/<plan>/run.log;  cat runs/compare/<plan>/summary.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PLAN=${1:-configs/compare/pusht-paper.toml}
-[ -f "$PLAN" ] || { echo "no plan at $PLAN" >&2; exit 1; }
-OUT=${OUT:-runs/compare/$(basename "$PLAN" .toml)}
-mkdir -p "$OUT"
-if [ -f "$OUT/run.pid" ] && kill -0 "$(cat "$OUT/run.pid")" 2>/dev/null; then
-  echo "already running (pid $(cat "$OUT/run.pid")); log: $OUT/run.log"
-  exit 0
-fi
+plans=("$@")
+[ ${#plans[@]} -gt 0 ] || plans=(configs/compare/pusht-paper.toml)
+for p in "${plans[@]}"; do
+  [ -f "$p" ] || { echo "no plan at $p" >&2; exit 1; }
+done
+mkdir -p runs/compare
+for pidfile in runs/compare/*/run.pid; do
+  if [ -f "$pidfile" ] && kill -0 "$(cat "$pidfile")" 2>/dev/null; then
+    echo "already running (pid $(cat "$pidfile")); log: $(dirname "$pidfile")/run.log"
+    exit 0
+  fi
+done
 source scripts/env.sh
 use_cached_build
 cargo build --release -p diffpolicy-cli
-mkdir -p "$OUT/.bin"
-cp "$CARGO_TARGET_DIR/release/diffpolicy" "$OUT/.bin/diffpolicy.tmp" && mv "$OUT/.bin/diffpolicy.tmp" "$OUT/.bin/diffpolicy"
-echo "== $(date -u +%FT%TZ) $(git rev-parse --short HEAD) $(lscpu | sed -n 's/^Model name: *//p' | head -1)" >> "$OUT/run.log"
-nohup nice -n 10 "$OUT/.bin/diffpolicy" compare --plan "$PLAN" --out "$OUT" --set train.threads=1 >> "$OUT/run.log" 2>&1 &
-echo $! > "$OUT/run.pid"
-echo "started pid $! on $PLAN; log: $OUT/run.log, table: $OUT/summary.md"
+mkdir -p runs/compare/.bin
+cp "$CARGO_TARGET_DIR/release/diffpolicy" runs/compare/.bin/diffpolicy.tmp && mv runs/compare/.bin/diffpolicy.tmp runs/compare/.bin/diffpolicy
+cpu=$(lscpu | sed -n 's/^Model name: *//p' | head -1)
+rev=$(git rev-parse --short HEAD)
+run_plans() {
+  for p in "${plans[@]}"; do
+    out=runs/compare/$(basename "$p" .toml)
+    mkdir -p "$out"
+    echo "$BASHPID" > "$out/run.pid"
+    echo "== $(date -u +%FT%TZ) $rev $cpu" >> "$out/run.log"
+    nice -n 10 runs/compare/.bin/diffpolicy compare --plan "$p" --out "$out" --set train.threads=1 >> "$out/run.log" 2>&1 || {
+      echo "$p failed; see $out/run.log" >&2
+      rm -f "$out/run.pid"
+      exit 1
+    }
+    rm -f "$out/run.pid"
+  done
+}
+( trap '' HUP; run_plans ) > runs/compare/paper-compare.log 2>&1 < /dev/null &
+echo "started pid $! on ${plans[*]}; logs: runs/compare/<plan>/run.log, tables: runs/compare/<plan>/summary.md"

@@ -317,6 +317,17 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("lerobot-lowdim-tiny", include_str!("../../../configs/lerobot-lowdim-tiny.toml")),
     ("lerobot-image-tiny", include_str!("../../../configs/lerobot-image-tiny.toml")),
     ("robomimic-lowdim-cpu", include_str!("../../../configs/robomimic-lowdim-cpu.toml")),
+    // The same DP-C preset under the name the other robomimic methods' presets follow.
+    ("robomimic-dp-cpu", include_str!("../../../configs/robomimic-lowdim-cpu.toml")),
+    ("robomimic-dp", include_str!("../../../configs/robomimic-dp.toml")),
+    ("robomimic-dpt-cpu", include_str!("../../../configs/robomimic-dpt-cpu.toml")),
+    ("robomimic-dpt", include_str!("../../../configs/robomimic-dpt.toml")),
+    ("robomimic-bc-cpu", include_str!("../../../configs/robomimic-bc-cpu.toml")),
+    ("robomimic-bc", include_str!("../../../configs/robomimic-bc.toml")),
+    ("robomimic-lstm-gmm-cpu", include_str!("../../../configs/robomimic-lstm-gmm-cpu.toml")),
+    ("robomimic-lstm-gmm", include_str!("../../../configs/robomimic-lstm-gmm.toml")),
+    ("robomimic-ibc-cpu", include_str!("../../../configs/robomimic-ibc-cpu.toml")),
+    ("robomimic-ibc", include_str!("../../../configs/robomimic-ibc.toml")),
     ("robomimic-image-cpu", include_str!("../../../configs/robomimic-image-cpu.toml")),
 ];
 

@@ -46,6 +46,14 @@ pub struct Plan {
     pub evaluations: usize,
     /// How many of the last evaluations are averaged.
     pub last: usize,
+    /// Where the first evaluation is, as a fraction of a run's steps (default 1/E: the E
+    /// evaluations at steps/E, 2·steps/E, …, steps); the rest are evenly spaced up to the end.
+    #[serde(default)]
+    pub first_evaluation: Option<f64>,
+    /// `key=value` overrides of every row (the task, its data and its evaluation), before the
+    /// row's own.
+    #[serde(default)]
+    pub set: Vec<String>,
     #[serde(rename = "row")]
     pub rows: Vec<PlanRow>,
 }
@@ -84,6 +92,9 @@ impl Plan {
         anyhow::ensure!(self.evaluations > 0, "`evaluations` must be at least 1");
         anyhow::ensure!((1..=self.evaluations).contains(&self.last), "`last` = {} must be between 1 and `evaluations` = {}", self.last, self.evaluations);
         anyhow::ensure!(!self.rows.is_empty(), "no [[row]]");
+        if let Some(f) = self.first_evaluation {
+            anyhow::ensure!(f > 0.0 && f <= 1.0, "`first_evaluation` = {f} must be a fraction of the run in (0, 1]");
+        }
         for (i, r) in self.rows.iter().enumerate() {
             let steps = r.steps.unwrap_or(self.steps);
             anyhow::ensure!(steps >= self.evaluations, "row `{}`: {steps} steps cannot hold {} evaluations", r.name, self.evaluations);
@@ -103,15 +114,25 @@ impl Plan {
         Ok(())
     }
 
-    /// The evaluation points of a run of `steps` steps.
+    /// The evaluation points of a run of `steps` steps: evenly spaced from the first
+    /// ([`Self::first_evaluation`]) to `steps`.
     pub fn points(&self, steps: usize) -> Vec<usize> {
-        (1..=self.evaluations).map(|e| e * steps / self.evaluations).collect()
+        let e = self.evaluations;
+        match self.first_evaluation {
+            None => (1..=e).map(|i| i * steps / e).collect(),
+            Some(_) if e == 1 => vec![steps],
+            Some(f) => {
+                let first = ((f * steps as f64).round() as usize).clamp(1, steps);
+                (0..e).map(|i| first + i * (steps - first) / (e - 1)).collect()
+            }
+        }
     }
 
     /// Row `r`'s config for `seed`, with the shared `overrides` (`train.threads=1`, …) last.
     pub fn run_config(&self, r: &PlanRow, seed: u64, overrides: &[String]) -> anyhow::Result<RunConfig> {
         let steps = r.steps.unwrap_or(self.steps);
-        let mut set = r.set.clone();
+        let mut set = self.set.clone();
+        set.extend(r.set.iter().cloned());
         // The protocol evaluates between segments; in-loop evaluations would only repeat them.
         set.extend([format!("train.steps={steps}"), format!("train.seed={seed}"), "train.eval_every=0".into()]);
         set.extend(overrides.iter().cloned());
@@ -314,10 +335,15 @@ pub struct Cost {
     pub hours: f64,
 }
 
+/// The episodes [`estimate`] runs of an evaluation (scaled to the evaluation's count).
+pub const ESTIMATE_EPISODES: usize = 10;
+
 /// Measures every row's cost before the table is run: `steps` training steps (timed as the
 /// difference between runs of `steps + 5` and 5 steps, so start-up and the first steps' warm-up
-/// cancel) and one full evaluation, on the machine as it is (give `train.threads=1` to measure
-/// the background setting). Writes `OUT/estimate.{md,json}`; the runs go to a scratch folder.
+/// cancel) and an evaluation ([`ESTIMATE_EPISODES`] episodes, scaled), on the machine as it is
+/// (give `train.threads=1` to measure the background setting). Writes `OUT/estimate.{md,json}`;
+/// the runs go to a scratch folder.
+
 pub fn estimate(plan: &Plan, out: &Path, overrides: &[String], steps: usize, quiet: bool) -> anyhow::Result<Vec<Cost>> {
     let scratch = out.join("estimate-runs");
     let mut costs = Vec::new();
@@ -338,9 +364,13 @@ pub fn estimate(plan: &Plan, out: &Path, overrides: &[String], steps: usize, qui
         let s_per_step = ((long - short) / steps as f64).max(0.0);
         let (policy, mut eval_cfg, _) = saved::load_policy(&checkpoint, true)?;
         eval_cfg.eval.videos = 0;
+        // An untrained policy's episodes all run to max_steps, so each costs about the same: a
+        // few of them, scaled, measure an evaluation (an upper bound: trained ones end earlier).
+        let episodes = eval_cfg.eval.episodes;
+        eval_cfg.eval.episodes = episodes.min(ESTIMATE_EPISODES);
         let t0 = std::time::Instant::now();
         super::evaluate_checkpoint(&policy, &checkpoint, &scratch.join(format!("{}-eval", r.name)), &eval_cfg, true)?;
-        let eval_s = t0.elapsed().as_secs_f64();
+        let eval_s = t0.elapsed().as_secs_f64() * episodes as f64 / eval_cfg.eval.episodes.max(1) as f64;
         let hours = r.seeds.len() as f64 * (cfg.train.steps as f64 * s_per_step + plan.evaluations as f64 * eval_s) / 3600.0;
         if !quiet {
             eprintln!("{}: {s_per_step:.3} s/step, {eval_s:.0} s per evaluation: {hours:.1} h for {} run(s) of {} steps", r.name, r.seeds.len(), cfg.train.steps);
@@ -349,7 +379,10 @@ pub fn estimate(plan: &Plan, out: &Path, overrides: &[String], steps: usize, qui
     }
     std::fs::remove_dir_all(&scratch).with_context(|| format!("cannot remove {}", scratch.display()))?;
     let total: f64 = costs.iter().map(|c| c.hours).sum();
-    let mut md = format!("# Cost of `{}`\n\n| row | s/step | s/evaluation | steps | runs | hours |\n|---|---:|---:|---:|---:|---:|\n", plan.title);
+    let mut md = format!(
+        "# Cost of `{}`\n\nTraining: the time of {steps} steps after 5 warm-up ones; an evaluation: {ESTIMATE_EPISODES} episodes of an untrained policy (each to max_steps), scaled to the protocol's count (an upper bound).\n\n| row | s/step | s/evaluation | steps | runs | hours |\n|---|---:|---:|---:|---:|---:|\n",
+        plan.title
+    );
     for c in &costs {
         md += &format!("| {} | {:.3} | {:.0} | {} | {} | {:.1} |\n", c.name, c.s_per_step, c.eval_s, c.steps, c.runs, c.hours);
     }
@@ -584,5 +617,11 @@ mod tests {
         assert!(parse(&ok.replace("seeds=", "sedes=")).unwrap_err().contains("sedes"));
         let cfg = plan.run_config(&plan.rows[0], 43, &["train.threads=1".into()]).unwrap();
         assert_eq!((cfg.train.steps, cfg.train.seed, cfg.train.eval_every, cfg.train.threads), (100, 43, 0, 1));
+        // The evaluations may start later in the run; the plan's overrides come before the row's.
+        let late = parse(&ok.replace("last=5\n", "last=5\nfirst_evaluation=0.5\nset=['train.batch_size=7', 'eval.max_steps=9']\n").replace("seeds=[42,43]", "seeds=[42,43]\nset=['eval.max_steps=11']")).unwrap();
+        assert_eq!(late.points(100), vec![50, 55, 61, 66, 72, 77, 83, 88, 94, 100]);
+        let cfg = late.run_config(&late.rows[0], 42, &[]).unwrap();
+        assert_eq!((cfg.train.batch_size, cfg.eval.max_steps), (7, 11));
+        assert!(parse(&ok.replace("last=5", "last=5\nfirst_evaluation=1.5")).unwrap_err().contains("first_evaluation"));
     }
 }
