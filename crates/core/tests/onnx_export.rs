@@ -16,7 +16,7 @@ use diffpolicy::interop::diffusion_policy::python_interpreter;
 use diffpolicy::onnx::tract::TractUnet;
 use diffpolicy::policy::consistency::ConsistencyPolicy;
 use diffpolicy::runtime::checkpoint::Checkpoint;
-use diffpolicy::train::{saved, TrainOptions};
+use diffpolicy::train::saved;
 use tch::{Kind, Tensor};
 
 fn data(name: &str) -> PathBuf {

@@ -319,6 +319,39 @@ async fn a_full_queue_is_an_explicit_error_and_sessions_are_bounded() {
     server.stop().await;
 }
 
+/// A client that never reads its answers (an HTTP/2 stream window of 0 bytes, so the server can
+/// send it no data) holds only its own streams: the model thread predicts its chunks and serves
+/// everyone else meanwhile.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_never_reads_stalls_only_itself() {
+    let server = start(ServeConfig::default()).await;
+    let io = io();
+    let stalled = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr)).unwrap().initial_stream_window_size(Some(0)).connect().await.unwrap();
+    let mut slow = Vec::new();
+    for seed in 0..16u64 {
+        let mut c = PolicyServiceClient::new(stalled.clone());
+        let req = PredictChunkRequest { window: vec![observation(&io, 0, 0), observation(&io, 0, 1)], seed: Some(seed), noise: None };
+        slow.push(tokio::spawn(async move { c.predict_chunk(req).await }));
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mut c = server.client().await;
+    let work = async {
+        c.reset(ResetRequest { session: "reader".into(), ..Default::default() }).await.unwrap();
+        for step in 0..10 {
+            let r = c.act(ActRequest { session: "reader".into(), observation: Some(observation(&io, 0, 0)), seed: Some(step) }).await.unwrap().into_inner();
+            assert_eq!(r.action.len(), 2);
+        }
+        c.info(InfoRequest {}).await.unwrap();
+    };
+    tokio::time::timeout(Duration::from_secs(60), work).await.expect("a reading client is served while another never reads");
+    assert!(slow.iter().all(|t| !t.is_finished()), "the non-reading client got its answers: the test did not stall it");
+    for t in slow {
+        t.abort();
+    }
+    drop(stalled);
+    server.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_missing_checkpoint_fails_at_start_naming_the_path() {
     let cfg = ServeConfig { checkpoint: "/nonexistent/model".into(), listen: "127.0.0.1:0".parse().unwrap(), ..Default::default() };

@@ -1,5 +1,6 @@
-//! Sessions under an inference delay (`Reset`'s `execution` and `delay_steps`; session.rs), on
-//! a tiny diffusion checkpoint of ours trained here: every strategy executes exactly the actions
+//! Sessions of `diffpolicy serve` under an inference delay (`Reset`'s `execution` and
+//! `delay_steps`; crates/serve/src/session.rs), on a tiny diffusion checkpoint of ours trained
+//! here (so the test lives above both the server and training): every strategy executes exactly the actions
 //! the in-process receding horizon executes from the same per-step seeds, whatever the timing of
 //! the calls; with no delay `rtc` is `sync` bit for bit; chunks are requested `delay` steps early;
 //! and executions the policy cannot run are refused naming the field.
