@@ -225,6 +225,29 @@ pub fn names_something(msg: &str, label: &str) -> bool {
 }
 
 /// Runs `target` on mutations of its seeds.
+/// Runs one saved input (a `--crash-dir` file) as case `case` of a run would: on the seed
+/// `case % seeds` (for a folder target, the file it replaces). Returns what happened, in words,
+/// and the case's time.
+pub fn replay(target: &mut dyn Target, input: &[u8], case: u64) -> (String, u128) {
+    let previous = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|info| {
+        let msg = info.payload().downcast_ref::<String>().cloned().or_else(|| info.payload().downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
+        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        PANIC_MESSAGE.with(|m| *m.borrow_mut() = Some(format!("{msg}{at}")));
+    }));
+    let si = (case as usize) % target.seeds().len().max(1);
+    let c0 = Instant::now();
+    let out = std::panic::catch_unwind(AssertUnwindSafe(|| target.run(input, si)));
+    let ms = c0.elapsed().as_millis();
+    std::panic::set_hook(previous);
+    let what = match out {
+        Ok(Ok(())) => format!("accepted (seed {si})"),
+        Ok(Err(msg)) => format!("refused (seed {si}): {msg}"),
+        Err(_) => format!("PANIC (seed {si}): {}", PANIC_MESSAGE.with(|m| m.borrow_mut().take()).unwrap_or_default()),
+    };
+    (what, ms)
+}
+
 pub fn fuzz(target: &mut dyn Target, opts: &FuzzOptions) -> Report {
     // Panic messages go to the report, not the terminal.
     let previous = std::panic::take_hook();

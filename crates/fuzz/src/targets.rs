@@ -409,9 +409,16 @@ impl Target for Folder {
     fn run(&mut self, input: &[u8], seed_index: usize) -> Result<(), String> {
         let file = self.dir.path().join(&self.files[seed_index]);
         std::fs::write(&file, input).map_err(|e| format!("harness: {e}"))?;
-        let out = (self.run)(&self.root);
-        std::fs::write(&file, &self.seeds[seed_index]).map_err(|e| format!("harness: {e}"))?;
-        out
+        // The seed file is put back however the reader ends, a panic included: a mutated file
+        // left behind would make every later case read it (a cascade of one finding).
+        struct Restore<'a>(&'a Path, &'a [u8]);
+        impl Drop for Restore<'_> {
+            fn drop(&mut self) {
+                let _ = std::fs::write(self.0, self.1);
+            }
+        }
+        let _restore = Restore(&file, &self.seeds[seed_index]);
+        (self.run)(&self.root)
     }
 }
 

@@ -96,7 +96,10 @@ impl LeRobotDataset {
         for (chunk, file) in files {
             let path = root.join(info.data_file(chunk, file));
             if !path.is_file() {
-                return Err(DatasetError::Io { path, source: std::io::Error::new(std::io::ErrorKind::NotFound, "data file listed by meta/episodes is missing") });
+                return Err(DatasetError::Format {
+                    path,
+                    msg: format!("missing: the data file of chunk {chunk}, file {file} (meta/episodes), by meta/info.json's data_path {:?}", info.data_path),
+                });
             }
             let present = read_columns(&path, None)?;
             for key in &wanted {

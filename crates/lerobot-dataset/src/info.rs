@@ -123,7 +123,9 @@ fn fill_template(template: &str, chunk: i64, file: i64, video_key: Option<&str>)
         };
         let field = &rest[open + 1..open + close];
         let (name, spec) = field.split_once(':').unwrap_or((field, ""));
-        let width = spec.trim_end_matches('d').trim_start_matches('0').parse::<usize>().unwrap_or(0);
+        // At most 20 digits (an i64's): a width read from the file, beyond what `format!` takes
+        // (u16), once panicked here (found by the fuzzer).
+        let width = spec.trim_end_matches('d').trim_start_matches('0').parse::<usize>().unwrap_or(0).min(20);
         match name {
             "chunk_index" | "episode_chunk" => out.push_str(&format!("{chunk:0width$}")),
             "file_index" | "episode_index" => out.push_str(&format!("{file:0width$}")),

@@ -124,6 +124,17 @@ impl Column {
 /// # Errors
 /// An unreadable or truncated file, a missing wanted column, or a ragged or nullable one.
 pub fn read_columns(path: &Path, wanted: Option<&[&str]>) -> Result<BTreeMap<String, Column>> {
+    // The parquet crate (60.2) panics inside its decoders on some corrupted files ("Decoder for
+    // dict should have been set", an index out of bounds in the byte-stream-split decoder, "Num
+    // of bytes exceed MAX_VLQ_BYTE_LEN"; found by the fuzzer): a panic on user data becomes this
+    // file's error.
+    std::panic::catch_unwind(|| read_columns_unguarded(path, wanted)).unwrap_or_else(|p| {
+        let msg = p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
+        Err(DatasetError::Format { path: path.to_path_buf(), msg: format!("not a readable parquet file: the decoder failed on it ({msg})") })
+    })
+}
+
+fn read_columns_unguarded(path: &Path, wanted: Option<&[&str]>) -> Result<BTreeMap<String, Column>> {
     let fmt = |msg: String| DatasetError::Format { path: path.to_path_buf(), msg };
     let file = File::open(path).map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| fmt(format!("not a readable parquet file: {e}")))?;

@@ -383,6 +383,11 @@ fn planes_to_rgb(y: &[u8], u: &[u8], v: &[u8], ys: usize, cs: usize, w: usize, h
 /// its header, every child inside its parent (container boxes walked down to `stbl`). `re_mp4`
 /// loops forever on some files that break this (found by `diffpolicy-fuzz lerobot-dataset`:
 /// `crates/fuzz/findings/re_mp4-hang.mp4`, a `moov` child reaching 170 MB past its parent).
+/// The video sample entries whose child boxes the demuxer reads.
+const SAMPLE_ENTRIES: &[&[u8; 4]] = &[b"av01", b"avc1", b"avc3", b"hvc1", b"hev1", b"vp09"];
+/// The bytes of a VisualSampleEntry before its child boxes (ISO 14496-12 §12.1.3).
+const VISUAL_SAMPLE_ENTRY: usize = 78;
+
 fn check_boxes(b: &[u8], start: usize, end: usize, depth: usize) -> std::result::Result<(), String> {
     const CONTAINERS: &[&[u8; 4]] = &[b"moov", b"trak", b"mdia", b"minf", b"stbl", b"edts", b"dinf", b"mvex", b"moof", b"traf"];
     if depth > 16 {
@@ -396,6 +401,9 @@ fn check_boxes(b: &[u8], start: usize, end: usize, depth: usize) -> std::result:
         let size32 = u32::from_be_bytes([b[off], b[off + 1], b[off + 2], b[off + 3]]) as u64;
         let kind: [u8; 4] = [b[off + 4], b[off + 5], b[off + 6], b[off + 7]];
         let (size, header) = match size32 {
+            // "To the end of the file" is for the last top-level box only: re_mp4 skips a nested
+            // size-0 box by seeking back to its own header and loops forever (found by the fuzzer).
+            0 if depth > 0 => return Err(format!("box {:?} at offset {off} has size 0 (to the end of the file) inside another box", String::from_utf8_lossy(&kind))),
             0 => ((end - off) as u64, 8u64),
             1 if end - off >= 16 => (u64::from_be_bytes(b[off + 8..off + 16].try_into().unwrap_or([0; 8])), 16),
             1 => return Err(format!("a truncated 64-bit box size at offset {off}")),
@@ -405,8 +413,15 @@ fn check_boxes(b: &[u8], start: usize, end: usize, depth: usize) -> std::result:
             return Err(format!("box {:?} at offset {off} claims {size} bytes, {} are left in its parent", String::from_utf8_lossy(&kind), end - off));
         }
         let size = size as usize;
+        let body = off + header as usize;
         if CONTAINERS.contains(&&kind) {
-            check_boxes(b, off + header as usize, off + size, depth + 1)?;
+            check_boxes(b, body, off + size, depth + 1)?;
+        } else if &kind == b"stsd" && off + size >= body + 8 {
+            // A full box (version, flags) and an entry count, then the sample entries.
+            check_boxes(b, body + 8, off + size, depth + 1)?;
+        } else if SAMPLE_ENTRIES.contains(&&kind) && off + size >= body + VISUAL_SAMPLE_ENTRY {
+            // A visual sample entry's fixed fields, then its boxes (av1C, avcC, btrt, colr, …).
+            check_boxes(b, body + VISUAL_SAMPLE_ENTRY, off + size, depth + 1)?;
         }
         off += size;
     }

@@ -200,3 +200,33 @@ fn bad_data_fails_naming_the_file_and_field() {
     let e = LeRobotDataset::open(t.path()).unwrap_err();
     assert!(e.to_string().contains("episodes.jsonl"), "{e}");
 }
+
+/// The long fuzz run's findings (crates/fuzz/findings), each put in place of the file it mutated
+/// in a copy of the fixture: every one is an error naming that file, at once, not a panic or a
+/// hang (three parquet decoder panics, a path template with a width `format!` cannot take, and an
+/// MP4 with a nested size-0 box on which the demuxer looped forever).
+#[test]
+fn the_long_fuzz_runs_findings_are_errors_naming_the_file() {
+    let findings = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/findings");
+    for (finding, replaces) in [
+        ("parquet-dict-decoder-panic.parquet", "meta/episodes/chunk-000/file-000.parquet"),
+        ("parquet-vlq-panic.parquet", "data/chunk-000/file-000.parquet"),
+        ("parquet-byte-stream-split-panic.parquet", "data/chunk-000/file-000.parquet"),
+        ("info-template-width-panic.json", "meta/info.json"),
+        ("re_mp4-nested-size0-hang.mp4", "videos/observation.image/chunk-000/file-000.mp4"),
+    ] {
+        let t = copy();
+        std::fs::copy(findings.join(finding), t.path().join(replaces)).unwrap();
+        let t0 = std::time::Instant::now();
+        let result = std::panic::catch_unwind(|| {
+            let ds = LeRobotDataset::open(t.path())?;
+            let n = ds.len() as i64;
+            let req = diffpolicy_lerobot_dataset::ItemsRequest { obs: Window::frames(vec![-1, 0]), action: Window::frames((0..4).collect()), indices: vec![0, n / 2, (n - 1).max(0)], skip_video: false };
+            diffpolicy_lerobot_dataset::items(&ds, &req).map(|_| ())
+        });
+        let e = result.unwrap_or_else(|_| panic!("{finding}: the reader panicked")).expect_err(finding).to_string();
+        let file = Path::new(replaces).file_name().unwrap().to_string_lossy().into_owned();
+        assert!(e.contains(&file), "{finding}: the error names no file: {e}");
+        assert!(t0.elapsed() < std::time::Duration::from_secs(10), "{finding}: {:?}", t0.elapsed());
+    }
+}

@@ -1,6 +1,7 @@
 //! `diffpolicy-fuzz TARGET [--cases N] [--seconds S] [--seed K] [--slow-ms MS] [--crash-dir DIR]`:
 //! fuzzes one reader (`diffpolicy-fuzz list` names them) and prints one line of figures; exits 1
-//! when a case failed. The global allocator here aborts, naming the size, on any single
+//! when a case failed. `diffpolicy-fuzz TARGET --replay FILE CASE` runs one saved input (a
+//! crash-dir file named KIND-CASE) as that case of the run did. The global allocator here aborts, naming the size, on any single
 //! allocation over `ALLOCATION_CAP` (an allocation sized by a length read from the file and
 //! never checked); `--crash-dir` then holds the input as `current`.
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -46,6 +47,16 @@ fn main() -> anyhow::Result<()> {
     };
     if name == "list" {
         println!("{}", targets::NAMES.join("\n"));
+        return Ok(());
+    }
+    if args.get(1).map(String::as_str) == Some("--replay") {
+        // diffpolicy-fuzz TARGET --replay FILE CASE: one saved input, as case CASE of a run.
+        let (Some(file), Some(case)) = (args.get(2), args.get(3)) else { anyhow::bail!("usage: diffpolicy-fuzz TARGET --replay FILE CASE") };
+        let input = std::fs::read(file).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+        let case: u64 = case.parse().map_err(|_| anyhow::anyhow!("CASE {case}: not a whole number"))?;
+        let mut target = targets::make(name)?;
+        let (what, ms) = diffpolicy_fuzz::replay(target.as_mut(), &input, case);
+        println!("{what} ({ms} ms)");
         return Ok(());
     }
     let mut opts = FuzzOptions { cases: 100_000, duration: Duration::from_secs(1800), seed: 0, slow_ms: 2000, crash_dir: None };
