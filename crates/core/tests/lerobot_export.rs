@@ -7,25 +7,21 @@ use std::path::Path;
 use diffpolicy::config::RunConfig;
 use diffpolicy::interop::predict::{predict_tensors, CheckpointFormat, PredictOptions};
 use diffpolicy::interop::{export_lerobot, ExportOptions};
-use diffpolicy::train::{saved, TrainOptions};
+use diffpolicy::train::saved;
 use tch::{Device, Kind, Tensor};
 
 fn train(preset: &str, extra: &[&str], dir: &Path) -> std::path::PathBuf {
-    let zarr = diffpolicy::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
-    let mut o: Vec<String> = vec![
-        format!("task.dataset=\"{}\"", zarr.display()),
-        "train.steps=30".into(),
-        "train.batch_size=32".into(),
-        "train.max_train_episodes=6".into(),
-        "train.lr_warmup_steps=2".into(),
-        "train.eval_every=0".into(),
-        "train.threads=1".into(),
-        "policy.unet.down_dims=[8, 16, 32]".into(), // three levels, as the fixture
-        "policy.unet.diffusion_step_embed_dim=16".into(),
+    // 30 steps on 6 episodes, with the fixture's three-level U-Net.
+    let mut o = vec![
+        "train.steps=30",
+        "train.batch_size=32",
+        "train.max_train_episodes=6",
+        "train.lr_warmup_steps=2",
+        "policy.unet.down_dims=[8, 16, 32]",
+        "policy.unet.diffusion_step_embed_dim=16",
     ];
-    o.extend(extra.iter().map(|s| s.to_string()));
-    let cfg = RunConfig::preset(preset).unwrap().with_overrides(&o).unwrap();
-    diffpolicy::jobs::prepare_and_train(&cfg, dir, &TrainOptions { quiet: true, ..Default::default() }).unwrap().checkpoint
+    o.extend_from_slice(extra);
+    diffpolicy::jobs::tiny_checkpoint(dir, preset, &o).unwrap()
 }
 
 fn keys_of(path: &Path) -> BTreeSet<String> {

@@ -224,38 +224,49 @@ pub fn names_something(msg: &str, label: &str) -> bool {
     (!label.is_empty() && msg.contains(label)) || msg.contains('`') || msg.contains("features[") || msg.contains('"')
 }
 
-/// Runs `target` on mutations of its seeds.
-/// Runs one saved input (a `--crash-dir` file) as case `case` of a run would: on the seed
-/// `case % seeds` (for a folder target, the file it replaces). Returns what happened, in words,
-/// and the case's time.
-pub fn replay(target: &mut dyn Target, input: &[u8], case: u64) -> (String, u128) {
+/// Runs `f` with panic messages (and where they were raised) kept for [`run_case`] instead of
+/// printed, then puts the previous panic hook back.
+fn capturing_panics<T>(f: impl FnOnce() -> T) -> T {
     let previous = std::panic::take_hook();
     std::panic::set_hook(Box::new(|info| {
         let msg = info.payload().downcast_ref::<String>().cloned().or_else(|| info.payload().downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
         let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
         PANIC_MESSAGE.with(|m| *m.borrow_mut() = Some(format!("{msg}{at}")));
     }));
-    let si = (case as usize) % target.seeds().len().max(1);
+    let out = f();
+    std::panic::set_hook(previous);
+    out
+}
+
+/// One case on seed `si`: the reader's verdict, or `Err(panic message)`, and its time in ms.
+fn run_case(target: &mut dyn Target, input: &[u8], si: usize) -> (Result<Result<(), String>, String>, u64) {
     let c0 = Instant::now();
     let out = std::panic::catch_unwind(AssertUnwindSafe(|| target.run(input, si)));
-    let ms = c0.elapsed().as_millis();
-    std::panic::set_hook(previous);
+    let ms = c0.elapsed().as_millis() as u64;
+    (out.map_err(|_| PANIC_MESSAGE.with(|m| m.borrow_mut().take()).unwrap_or_default()), ms)
+}
+
+/// Runs one saved input (a `--crash-dir` file) as case `case` of a run would: on the seed
+/// `case % seeds` (for a folder target, the file it replaces). Returns what happened, in words,
+/// and the case's time in ms.
+pub fn replay(target: &mut dyn Target, input: &[u8], case: u64) -> (String, u64) {
+    let si = (case as usize) % target.seeds().len().max(1);
+    let (out, ms) = capturing_panics(|| run_case(target, input, si));
     let what = match out {
         Ok(Ok(())) => format!("accepted (seed {si})"),
         Ok(Err(msg)) => format!("refused (seed {si}): {msg}"),
-        Err(_) => format!("PANIC (seed {si}): {}", PANIC_MESSAGE.with(|m| m.borrow_mut().take()).unwrap_or_default()),
+        Err(panic) => format!("PANIC (seed {si}): {panic}"),
     };
     (what, ms)
 }
 
+/// Runs `target` on mutations of its seeds.
 pub fn fuzz(target: &mut dyn Target, opts: &FuzzOptions) -> Report {
     // Panic messages go to the report, not the terminal.
-    let previous = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|info| {
-        let msg = info.payload().downcast_ref::<String>().cloned().or_else(|| info.payload().downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
-        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
-        PANIC_MESSAGE.with(|m| *m.borrow_mut() = Some(format!("{msg}{at}")));
-    }));
+    capturing_panics(|| fuzz_cases(target, opts))
+}
+
+fn fuzz_cases(target: &mut dyn Target, opts: &FuzzOptions) -> Report {
     let mut m = Mutator::new(opts.seed);
     let mut r = Report { target: target.name().to_string(), ..Default::default() };
     let t0 = Instant::now();
@@ -274,9 +285,7 @@ pub fn fuzz(target: &mut dyn Target, opts: &FuzzOptions) -> Report {
         if let Some(d) = &opts.crash_dir {
             let _ = std::fs::write(d.join("current"), &input);
         }
-        let c0 = Instant::now();
-        let out = std::panic::catch_unwind(AssertUnwindSafe(|| target.run(&input, si)));
-        let ms = c0.elapsed().as_millis() as u64;
+        let (out, ms) = run_case(target, &input, si);
         r.max_case_ms = r.max_case_ms.max(ms);
         let case = r.cases;
         r.cases += 1;
@@ -301,14 +310,12 @@ pub fn fuzz(target: &mut dyn Target, opts: &FuzzOptions) -> Report {
                     save("unnamed");
                 }
             }
-            Err(_) => {
-                let msg = PANIC_MESSAGE.with(|m| m.borrow_mut().take()).unwrap_or_default();
+            Err(msg) => {
                 r.panics.push((case, msg));
                 save("panic");
             }
         }
     }
     r.seconds = t0.elapsed().as_secs_f64();
-    std::panic::set_hook(previous);
     r
 }

@@ -247,8 +247,8 @@ impl LoadedPolicy {
         let seq = match &self.inner {
             Inner::LeRobot(p) => p.predict_sequence(inputs, None, steps, noise)?,
             Inner::DpLowdim(p) => p.predict_sequence(obs()?, None, steps, noise)?,
-            Inner::Diffpolicy(p) => return self.predict_ours(p, obs()?, inputs, noise),
-            Inner::DpHybrid(p) => return self.predict_ours(&p.policy, &join_low_dim(inputs, &p.config.low_dim)?, inputs, noise),
+            Inner::Diffpolicy(p) => return self.predict_ours(p, obs()?, inputs, None, noise),
+            Inner::DpHybrid(p) => return self.predict_ours(&p.policy, &join_low_dim(inputs, &p.config.low_dim)?, inputs, None, noise),
         };
         let action = seq.f_narrow(1, self.spec.first_action_step as i64, self.spec.n_action_steps as i64)?;
         Ok(Prediction { action, action_pred: seq })
@@ -310,19 +310,15 @@ impl LoadedPolicy {
         self.continuation_support().map_err(unsupported)?;
         let obs = || inputs.get(OBS_KEY).ok_or_else(|| InteropError::Input { key: OBS_KEY.into(), msg: "missing from the input".into() });
         match &self.inner {
-            Inner::Diffpolicy(p) => self.run_ours(p, obs()?, inputs, Some(c), noise),
-            Inner::DpHybrid(h) => self.run_ours(&h.policy, &join_low_dim(inputs, &h.config.low_dim)?, inputs, Some(c), noise),
+            Inner::Diffpolicy(p) => self.predict_ours(p, obs()?, inputs, Some(c), noise),
+            Inner::DpHybrid(h) => self.predict_ours(&h.policy, &join_low_dim(inputs, &h.config.low_dim)?, inputs, Some(c), noise),
             Inner::LeRobot(_) | Inner::DpLowdim(_) => Err(unsupported("no sampler of ours to guide".into())),
         }
     }
 
-    fn predict_ours(&self, p: &Policy, obs: &Tensor, inputs: &BTreeMap<String, Tensor>, noise: &mut dyn NoiseSource) -> Result<Prediction, InteropError> {
-        self.run_ours(p, obs, inputs, None, noise)
-    }
-
     /// One of our policies (or one mapped onto ours) on `obs` and the spec's cameras, continuing
     /// `c` when given.
-    fn run_ours(
+    fn predict_ours(
         &self,
         p: &Policy,
         obs: &Tensor,

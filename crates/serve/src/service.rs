@@ -149,7 +149,7 @@ pub const ACT_ENSEMBLE_COEFF: f64 = 0.01;
 /// names the field (`delay_steps` or `execution`); its message starts with the value.
 pub fn check_execution(loaded: &Loaded, e: &Execution) -> Result<(), (&'static str, String)> {
     let s = &loaded.spec;
-    let room = s.horizon.saturating_sub(s.first_action_step + s.n_action_steps);
+    let room = Execution::max_delay(s.horizon, s.first_action_step, s.n_action_steps);
     if e.strategy != Strategy::Sync && e.delay > room {
         return Err(("delay_steps", format!("{}: a chunk of horizon {} executes {} actions from index {}, so the delay can be at most {room}", e.delay, s.horizon, s.n_action_steps, s.first_action_step)));
     }

@@ -67,14 +67,6 @@ impl Session {
         Self { n_obs_steps, n_action_steps, obs: VecDeque::new(), actions: VecDeque::new(), mode, chunk: None, pending: None, last_used: Instant::now() }
     }
 
-    /// The strategy and delay (none for an ensemble).
-    pub fn execution(&self) -> Option<Execution> {
-        match &self.mode {
-            Mode::Chunks(e) => Some(*e),
-            Mode::Ensemble(_) => None,
-        }
-    }
-
     /// Records the newest observation (per-step tensors by feature); the first one of an
     /// episode fills the whole queue.
     pub fn observe(&mut self, obs: BTreeMap<String, Tensor>) {
@@ -162,10 +154,11 @@ impl Session {
     /// A chunk too short for the delay (the delay is checked at `Reset`, so not expected).
     pub fn push_early_chunk(&mut self, full: &[f32], da: usize, first_action_step: usize) -> Result<(), tonic::Status> {
         let Mode::Chunks(Execution { delay, .. }) = self.mode else { return Ok(()) };
-        let (from, to) = (first_action_step + delay, first_action_step + delay + self.n_action_steps);
-        let rows: Vec<Vec<f32>> = full.chunks(da.max(1)).map(<[f32]>::to_vec).collect();
-        let slice = rows.get(from..to).ok_or_else(|| tonic::Status::internal(format!("a chunk of {} steps cannot start {delay} steps late", rows.len())))?;
-        self.actions.extend(slice.iter().cloned());
+        let from = first_action_step + delay;
+        let slice = full
+            .get(from * da..(from + self.n_action_steps) * da)
+            .ok_or_else(|| tonic::Status::internal(format!("a chunk of {} steps cannot start {delay} steps late", full.len() / da.max(1))))?;
+        self.actions.extend(slice.chunks(da.max(1)).map(<[f32]>::to_vec));
         self.chunk = Some(full.to_vec());
         Ok(())
     }

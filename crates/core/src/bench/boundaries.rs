@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use diffpolicy_pusht::{EnvConfig, VecPushT};
 
+use super::control::keypoint_obs;
 use crate::diffusion::TorchNoise;
 use crate::policy::{Execution, Policy, RecedingHorizon, Sampling, Smoothness, Strategy};
 
@@ -69,10 +70,6 @@ pub fn run(policy: &mut Policy, s: &Sampling, strategies: &[Strategy], delay: us
         });
     }
     Ok(traces)
-}
-
-fn keypoint_obs(env: &VecPushT) -> Vec<f32> {
-    env.env(0).map(|e| e.keypoint_obs().iter().map(|&v| v as f32).collect()).unwrap_or_default()
 }
 
 /// The traces as a PNG, one panel per strategy (action x in blue, y in red, boundaries grey).

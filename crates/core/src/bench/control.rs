@@ -122,7 +122,8 @@ pub fn run(policy: &mut Policy, s: &Sampling, episodes: usize, max_steps: usize,
     })
 }
 
-fn keypoint_obs(env: &VecPushT) -> Vec<f32> {
+/// Environment 0's keypoint observation, as the policy reads it.
+pub(super) fn keypoint_obs(env: &VecPushT) -> Vec<f32> {
     env.env(0).map(|e| e.keypoint_obs().iter().map(|&v| v as f32).collect()).unwrap_or_default()
 }
 

@@ -15,9 +15,9 @@ use crate::eval::{evaluate_task, EvalOptions};
 use crate::policy::Policy;
 use crate::train::{saved, train, TrainOptions, TrainOutcome};
 
-/// A checkpoint of keypoint-Push-T `preset` with `overrides` (a smaller network, …), trained for
-/// 3 steps on two episodes of the shared expert data, in `dir`: a real checkpoint in seconds, for
-/// tests that need one (export, serving).
+/// A checkpoint of keypoint-Push-T `preset`, trained for 3 steps on two episodes of the shared
+/// expert data (batch 8, one thread), in `dir`: a real checkpoint in seconds, for tests that need
+/// one (export, serving). `overrides` come after these settings, so they may change them too.
 pub fn tiny_checkpoint(dir: &Path, preset: &str, overrides: &[&str]) -> anyhow::Result<std::path::PathBuf> {
     let zarr = crate::fixtures::shared_data_dir().join("pusht_expert_v0.zarr");
     let mut o: Vec<String> = vec![

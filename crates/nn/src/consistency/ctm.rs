@@ -24,6 +24,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::edm::{time_input, Karras};
 use super::{per_batch, per_sample, StudentNetwork};
+use crate::diffusion::guidance::{guidance_weight, vjp};
 use crate::diffusion::{ChunkGuide, GuideMode, NoiseSource};
 
 /// The re-noising levels of chained inference, after the first σ_max → σ_min jump.
@@ -204,15 +205,12 @@ pub fn sample_guided(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chai
                 let xg = x.f_detach()?.f_set_requires_grad(true)?;
                 let a = tch::with_grad(|| jump(k, net, &xg, &st, &s_min, clamp))?;
                 let err = target.f_sub(&a.f_detach()?)?.f_mul(&guide.weights)?;
-                // (∂a/∂x)ᵀ · err, as the gradient of <a, err> with err held constant.
-                let inner = tch::with_grad(|| a.f_mul(&err).and_then(|p| p.f_sum(Kind::Float)))?;
-                let g = Tensor::f_run_backward(&[inner], &[&xg], false, false)?.into_iter().next().ok_or_else(|| anyhow::anyhow!("rtc: no gradient"))?;
+                let g = vjp(&a, &xg, &err)?;
                 let (tau, s) = (1.0 / (1.0 + sigma), 1.0 + sigma);
-                let r2 = (1.0 - tau).powi(2) / (tau * tau + (1.0 - tau).powi(2));
                 // A jump spans most of the flow (τ from ~0 to ~1 in one step), where β alone would
                 // give the correction a gain of ~β: the step's gain λ·(τ_min − τ) is also capped
                 // at 1 (at most closing the error where the Jacobian is near the identity).
-                let lambda = beta.min((1.0 - tau) / (tau * r2).max(f64::MIN_POSITIVE)).min(1.0 / (tau_min - tau).max(f64::MIN_POSITIVE));
+                let lambda = guidance_weight(tau, beta).min(1.0 / (tau_min - tau).max(f64::MIN_POSITIVE));
                 let guided = a.f_detach()?.f_add(&g.f_mul_scalar((1.0 + k.sigma_min()) * (tau_min - tau) * lambda * s)?)?;
                 if clamp {
                     guided.f_clamp(-1.0, 1.0)?

@@ -158,14 +158,24 @@ impl Scheduler {
             Ok((out, x0))
         })?;
         let err = guide.target.f_sub(&x0.f_detach()?)?.f_mul(&guide.weights)?;
-        // (∂x̂_0/∂x_t)ᵀ · err, as the gradient of <x̂_0, err> with err held constant.
-        let inner = tch::with_grad(|| x0.f_mul(&err).and_then(|p| p.f_sum(Kind::Float)))?;
-        let grads = Tensor::f_run_backward(&[inner], &[&xg], false, false)?;
-        let g = grads.into_iter().next().ok_or_else(|| DiffusionError::Shape { what: "rtc vjp", expected: "one gradient".into(), got: vec![] })?;
-        let r2 = (1.0 - tau).powi(2) / (tau * tau + (1.0 - tau).powi(2));
-        let lambda = beta.min((1.0 - tau) / (tau * r2).max(f64::MIN_POSITIVE));
-        Ok((out.f_detach()?, g.f_mul_scalar(lambda * s)?))
+        let g = vjp(&x0, &xg, &err)?;
+        Ok((out.f_detach()?, g.f_mul_scalar(guidance_weight(tau, beta) * s)?))
     }
+}
+
+/// (∂y/∂x)ᵀ · err, as the gradient of <y, err> with err held constant; `y` was computed from `x`
+/// (which requires grad) with gradients on.
+pub(crate) fn vjp(y: &Tensor, x: &Tensor, err: &Tensor) -> anyhow::Result<Tensor> {
+    let inner = tch::with_grad(|| y.f_mul(err).and_then(|p| p.f_sum(Kind::Float)))?;
+    let grads = Tensor::f_run_backward(&[inner], &[x], false, false)?;
+    Ok(grads.into_iter().next().ok_or_else(|| DiffusionError::Shape { what: "rtc vjp", expected: "one gradient".into(), got: vec![] })?)
+}
+
+/// The paper's clipped guidance weight at flow time τ: min(β, (1 − τ)/(τ·r_τ²)), with
+/// r_τ² = (1 − τ)²/(τ² + (1 − τ)²).
+pub(crate) fn guidance_weight(tau: f64, beta: f64) -> f64 {
+    let r2 = (1.0 - tau).powi(2) / (tau * tau + (1.0 - tau).powi(2));
+    beta.min((1.0 - tau) / (tau * r2).max(f64::MIN_POSITIVE))
 }
 
 /// τ = √ᾱ / s and s = √ᾱ + √(1 − ᾱ): the time and scale of the flow that a diffusion sample at

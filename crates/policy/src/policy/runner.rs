@@ -80,6 +80,14 @@ pub struct Execution {
     pub delay: usize,
 }
 
+impl Execution {
+    /// The longest delay a chunk of `horizon` steps can take when it executes `n_action_steps`
+    /// actions from index `start`: the new chunk must still hold them after the d committed ones.
+    pub fn max_delay(horizon: usize, start: usize, n_action_steps: usize) -> usize {
+        horizon.saturating_sub(start + n_action_steps)
+    }
+}
+
 impl Default for Execution {
     fn default() -> Self {
         Self { strategy: Strategy::Sync, delay: 0 }
@@ -197,11 +205,11 @@ impl RecedingHorizon {
         let (h, start, te) = (policy.cfg.horizon, policy.cfg.n_obs_steps.saturating_sub(1), policy.cfg.n_action_steps);
         if execution != Execution::default() {
             anyhow::ensure!(!policy.is_recurrent(), "--execution/--delay-steps: a recurrent ({}) policy acts every step; it has no chunks to overlap", policy.kind().name());
+            let max = Execution::max_delay(h, start, te);
             anyhow::ensure!(
                 start + execution.delay + te <= h,
-                "--delay-steps {}: a chunk of horizon {h} executes {te} actions from index {start}, so the delay can be at most {}",
-                execution.delay,
-                h.saturating_sub(start + te)
+                "--delay-steps {}: a chunk of horizon {h} executes {te} actions from index {start}, so the delay can be at most {max}",
+                execution.delay
             );
         }
         self.execution = execution;
