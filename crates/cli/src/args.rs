@@ -267,6 +267,35 @@ pub(crate) enum BenchCommand {
         #[command(flatten)]
         execution: ExecutionArgs,
     },
+    /// The execution strategies under inference delay, closed-loop on keypoint Push-T: one
+    /// evaluation per sampler, delay and strategy (d = 0 once, as sync), with score, success,
+    /// boundary jump, jerk and waiting, the ratios real-time chunking is judged by, and a plot.
+    /// Resumable: a cell whose OUT/<sampler>/<strategy>-d<d>/eval.json exists is not rerun.
+    Execution {
+        /// diffpolicy checkpoints trained on keypoint Push-T (repeat the flag: a diffusion policy
+        /// for ddpm-N/ddim-N, a consistency student for cm-1/cm-3).
+        #[arg(long, required = true)]
+        checkpoint: Vec<PathBuf>,
+        /// Inference settings, each run on the checkpoints it applies to.
+        #[arg(long, default_value = "ddpm-100,ddim-10", value_parser = sampler_list)]
+        samplers: SamplerList,
+        /// Simulated inference delays in control steps.
+        #[arg(long, value_delimiter = ',', default_value = "0,1,2,3,4")]
+        delays: Vec<usize>,
+        /// The strategies compared at each delay above 0.
+        #[arg(long, value_delimiter = ',', default_value = "sync,async,rtc,rtc-inpaint",
+              value_parser = clap::builder::PossibleValuesParser::new(diffpolicy::policy::Strategy::NAMES))]
+        strategies: Vec<String>,
+        /// Episodes per cell (reset seeds from the checkpoint's eval.seed, 100000 for Push-T).
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// libtorch threads.
+        #[arg(long, default_value = "2")]
+        threads: Threads,
+        /// Output folder: one eval.json per cell, summary.md, summary.json and execution.png.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// One keypoint Push-T episode per execution strategy under one inference delay: the
     /// executed actions over time with the chunk boundaries marked (a PNG and its JSON).
     Boundaries {
