@@ -205,3 +205,27 @@ fn asynchronous_chunks_are_requested_early_and_start_where_they_arrive() {
     let err = r.set_execution(&p, Execution { strategy: Strategy::Async, delay: 9 }).unwrap_err().to_string();
     assert!(err.contains("at most 7"), "{err}");
 }
+
+#[test]
+fn a_continued_chunk_freezes_the_actions_executed_during_its_delay_from_the_second_chunk_on() {
+    let _rng = diffpolicy::torch_rng_lock();
+    let p = policy("ddim");
+    let (te, start, d) = (p.cfg.n_action_steps, p.cfg.n_obs_steps - 1, 2);
+    for name in ["rtc", "rtc-inpaint"] {
+        // The first chunk runs from step 0; the second is requested at step T_e − d, while the
+        // first chunk's last d actions run (steps T_e − d .. T_e − 1): those are its committed
+        // prefix, at its indices T_o − 1 .. T_o − 1 + d. The third is requested T_e steps later.
+        for (steps, requested_at) in [(te, te - d), (2 * te, 2 * te - d)] {
+            let (executed, .., r) = roll(&p, Execution { strategy: Strategy::parse(name).unwrap(), delay: d }, steps);
+            let kept = r.kept_chunk(0).expect("a kept chunk");
+            for k in 0..d {
+                let done = &executed[2 * (requested_at + k)]; // environment 0's action at that step
+                let frozen = &kept[(start + k) * ACT..(start + k + 1) * ACT];
+                for (a, b) in done.iter().zip(frozen) {
+                    assert!((a - b).abs() <= 1e-3 * a.abs().max(1.0), "{name}, chunk requested at step {requested_at}, committed action {k}: executed {done:?}, frozen {frozen:?}");
+                }
+            }
+        }
+    }
+}
+

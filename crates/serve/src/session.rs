@@ -17,7 +17,7 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::time::Instant;
 
-use diffpolicy_policy::policy::{Execution, Strategy};
+use diffpolicy_policy::policy::{kept_for_continuation, Execution, Strategy};
 use tch::Tensor;
 
 use crate::batcher::{Continue, PendingChunk};
@@ -140,7 +140,7 @@ impl Session {
             Mode::Chunks(Execution { strategy, delay }) => {
                 self.actions.extend(rows(action));
                 if *strategy != Strategy::Sync && *delay > 0 {
-                    self.chunk = Some(full.to_vec());
+                    self.chunk = Some(kept_for_continuation(full, false, *delay, action_dim));
                 }
                 None
             }

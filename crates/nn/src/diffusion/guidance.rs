@@ -123,7 +123,9 @@ impl Scheduler {
             x = self.f_step(&out, t, &x, num_inference_steps, noise)?;
             if let Some(dv) = dv {
                 let ((tau, _), (tau_prev, s_prev)) = (flow(a_t), flow(f64::from(self.alpha_prod_prev(prev_t))));
-                x = x.f_add(&dv.f_mul_scalar(s_prev * (tau_prev - tau))?)?;
+                let inc = dv.f_mul_scalar(s_prev * (tau_prev - tau))?;
+                trace_step(t, tau, tau_prev, &inc, guide)?;
+                x = x.f_add(&inc)?;
             }
             let y = if prev_t >= 0 {
                 let a_prev = f64::from(self.alphas_cumprod()[prev_t as usize]);
@@ -159,8 +161,23 @@ impl Scheduler {
         })?;
         let err = guide.target.f_sub(&x0.f_detach()?)?.f_mul(&guide.weights)?;
         let g = vjp(&x0, &xg, &err)?;
+        if tracing::enabled!(tracing::Level::DEBUG) {
+            // How much the denoiser's output answers its input along the error: |Jᵀe| / |e|.
+            let (e, je) = (f64::try_from(err.f_norm()?)?, f64::try_from(g.f_norm()?)?);
+            tracing::debug!(t, tau, error = e, vjp = je, gain = je / e.max(f64::MIN_POSITIVE), "rtc guidance: weighted error and its vector-Jacobian product");
+        }
         Ok((out.f_detach()?, g.f_mul_scalar(guidance_weight(tau, beta) * s)?))
     }
+}
+
+/// A debug event with the size of one step's guidance increment (`RUST_LOG=diffpolicy_nn=debug`).
+fn trace_step(t: i64, tau: f64, tau_prev: f64, inc: &Tensor, guide: &ChunkGuide) -> anyhow::Result<()> {
+    if tracing::enabled!(tracing::Level::DEBUG) {
+        let overlap = guide.weights.f_gt(0.0)?.f_to_kind(inc.kind())?;
+        let on = f64::try_from(inc.f_mul(&overlap)?.f_abs()?.f_max()?)?;
+        tracing::debug!(t, tau, tau_prev, increment_max = on, "rtc guidance: the step's increment on the overlap (normalized actions)");
+    }
+    Ok(())
 }
 
 /// (∂y/∂x)ᵀ · err, as the gradient of <y, err> with err held constant; `y` was computed from `x`

@@ -24,5 +24,5 @@ pub use diffusion::{ActionChunk, DiffusionPolicy};
 pub use dispatch::Policy;
 pub use engine::{EngineInfo, Runtime, RuntimeSelection};
 pub use model::PolicyModel;
-pub use runner::{Execution, ExecutionReport, RecedingHorizon, Smoothness, Strategy};
+pub use runner::{kept_for_continuation, Execution, ExecutionReport, RecedingHorizon, Smoothness, Strategy};
 pub use sampling::Sampling;

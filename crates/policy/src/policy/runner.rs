@@ -88,6 +88,28 @@ impl Execution {
     }
 }
 
+/// The chunk to keep for a later continuation: `full` (the whole horizon, `action_dim` values
+/// per step) as it will be continued. A continued chunk is kept as it is: the next one is
+/// requested T_e steps after it and takes it shifted by T_e. An episode's first chunk (or any
+/// chunk sampled while the robot waited) runs from index T_o − 1 instead of T_o − 1 + d, so its
+/// successor is requested T_e − d steps after it: it is kept shifted d steps later (its first
+/// step repeated in front), which puts every kept chunk on the same clock and lets one shift of
+/// T_e serve both (without it, the second chunk of every episode would be continued from the
+/// wrong actions, d steps off).
+pub fn kept_for_continuation(full: &[f32], started_late: bool, delay: usize, action_dim: usize) -> Vec<f32> {
+    if started_late || delay == 0 || full.len() < action_dim {
+        return full.to_vec();
+    }
+    let steps = full.len() / action_dim.max(1);
+    let d = delay.min(steps);
+    let mut kept = Vec::with_capacity(full.len());
+    for _ in 0..d {
+        kept.extend_from_slice(&full[..action_dim]);
+    }
+    kept.extend_from_slice(&full[..(steps - d) * action_dim]);
+    kept
+}
+
 impl Default for Execution {
     fn default() -> Self {
         Self { strategy: Strategy::Sync, delay: 0 }
@@ -238,6 +260,12 @@ impl RecedingHorizon {
     /// Where the chunks began among environment `i`'s executed actions (the first excluded).
     pub fn chunk_starts(&self, i: usize) -> &[usize] {
         &self.boundaries[i]
+    }
+
+    /// The last chunk of environment `i` kept to be continued (`async` and `rtc` with a delay;
+    /// raw actions over the horizon, [`kept_for_continuation`]'s clock).
+    pub fn kept_chunk(&self, i: usize) -> Option<&[f32]> {
+        self.chunks.get(i)?.as_deref()
     }
 
     /// The strategy, the delay, the waiting and the smoothness so far.
@@ -411,7 +439,7 @@ impl RecedingHorizon {
                     }
                 }
                 if overlapping {
-                    self.chunks[i] = Some(full[k * h * da..(k + 1) * h * da].to_vec());
+                    self.chunks[i] = Some(kept_for_continuation(&full[k * h * da..(k + 1) * h * da], cont[k], delay, da));
                 }
             }
             self.plans += 1;
