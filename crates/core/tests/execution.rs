@@ -87,6 +87,39 @@ fn real_time_chunking_keeps_the_committed_prefix_for_every_sampler() {
 }
 
 #[test]
+fn the_guidance_stays_bounded_through_all_100_ddpm_steps() {
+    // At DDPM's first timestep ᾱ is about 2·10⁻⁷: an epsilon model's unclipped x̂_0 there is
+    // (x − √(1 − ᾱ)·ε̂)/√ᾱ, thousands of times the sample, and so is its Jacobian. The guidance
+    // takes the clipped x̂_0 the sampler steps with; on the unclipped one, the correction
+    // diverged and the chunk came out as noise.
+    let _rng = diffpolicy::torch_rng_lock();
+    let p = policy("ddpm");
+    let (b, h, start, delay, shift) = (2i64, p.cfg.horizon, p.cfg.n_obs_steps - 1, 3usize, p.cfg.n_action_steps);
+    let prev_vals: Vec<f32> = (0..b as usize * h * ACT).map(|i| 60.0 + (i * 29 % 37) as f32).collect();
+    let prev = Tensor::from_slice(&prev_vals).reshape([b, h as i64, ACT as i64]);
+    let obs = Tensor::from_slice(&(0..b as usize * 2 * OBS).map(|i| (i % 7) as f32).collect::<Vec<_>>()).reshape([b, 2, OBS as i64]);
+    let has_prev = [true, true];
+    let gap = |v: &[f32]| -> f64 {
+        let mut e = 0.0;
+        for row in 0..b as usize {
+            for j in start + delay..h - shift {
+                for k in 0..ACT {
+                    e += f64::from(v[(row * h + j) * ACT + k] - prev_vals[(row * h + j + shift) * ACT + k]).powi(2);
+                }
+            }
+        }
+        e
+    };
+    tch::manual_seed(5);
+    let c = Continuation { prev: &prev, has_prev: &has_prev, shift, delay, mode: GuideMode::Vjp { beta: 5.0 } };
+    let got = values(&p.predict_action_continuing(&obs, None, 100, &mut TorchNoise, &c).unwrap().action_pred);
+    tch::manual_seed(5);
+    let free = values(&p.predict_action(&obs, None, 100, &mut TorchNoise).unwrap().action_pred);
+    assert!(got.iter().all(|v| v.is_finite()), "{got:?}");
+    assert!(gap(&got) < gap(&free), "the guided overlap's squared gap {} is not below the free sample's {}", gap(&got), gap(&free));
+}
+
+#[test]
 fn real_time_chunking_keeps_the_committed_prefix_for_the_consistency_student() {
     let _rng = diffpolicy::torch_rng_lock();
     let cfg = RunConfig::preset("pusht-cp-cpu")

@@ -27,6 +27,13 @@
 //! `clip_sample` clamps x̂_0 to [−1, 1], and a clamped corrected x̂_0 would no longer be the
 //! flow's Euler step. For DDPM the same increment is added to the stochastic step.
 //!
+//! The denoiser Â_1 is the x̂_0 the sampler steps with: clipped when `clip_sample`, so the error
+//! and its VJP go through the clamp (zero gradient where x̂_0 is clipped). This matters for an
+//! epsilon model at DDPM's first timesteps: with the squared-cosine schedule ᾱ_99 ≈ 2·10⁻⁷, and
+//! the unclipped x̂_0 = (x_t − √(1 − ᾱ)·ε̂)/√ᾱ and its Jacobian are thousands of times the sample;
+//! guided through them, DDPM-100's correction diverged and its chunks came out as noise (a flow
+//! policy's Â_1 = A + (1 − τ)·v has no such factor, which is why the paper needs none).
+//!
 //! # Inpainting
 //! In both modes the committed prefix is frozen: after every step its entries are replaced by the
 //! target noised to the next timestep with the chunk's own initial noise (√ᾱ_prev·Y +
@@ -157,6 +164,9 @@ impl Scheduler {
                 PredictionType::Epsilon => xg.f_sub(&out.f_mul_scalar(sb)?)?.f_div_scalar(sa)?,
                 PredictionType::Sample => out.shallow_clone(),
             };
+            // The denoiser the sampler steps with: x̂_0 clipped when `clip_sample` (module docs).
+            let cfg = self.config();
+            let x0 = if cfg.clip_sample { x0.f_clamp(-cfg.clip_sample_range, cfg.clip_sample_range)? } else { x0 };
             Ok((out, x0))
         })?;
         let err = guide.target.f_sub(&x0.f_detach()?)?.f_mul(&guide.weights)?;
