@@ -283,7 +283,7 @@ pub(crate) enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "0,1,2,3,4")]
         delays: Vec<usize>,
         /// The strategies compared at each delay above 0.
-        #[arg(long, value_delimiter = ',', default_value = "sync,async,rtc,rtc-inpaint",
+        #[arg(long, value_delimiter = ',', default_value = "sync,async,rtc,rtc-step,rtc-inpaint",
               value_parser = clap::builder::PossibleValuesParser::new(diffpolicy::policy::Strategy::NAMES))]
         strategies: Vec<String>,
         /// Episodes per cell (reset seeds from the checkpoint's eval.seed, 100000 for Push-T).
@@ -309,7 +309,7 @@ pub(crate) enum BenchCommand {
         #[arg(long, default_value_t = 3)]
         delay_steps: usize,
         /// The strategies, one panel each.
-        #[arg(long, value_delimiter = ',', default_value = "sync,async,rtc,rtc-inpaint",
+        #[arg(long, value_delimiter = ',', default_value = "sync,async,rtc,rtc-step,rtc-inpaint",
               value_parser = clap::builder::PossibleValuesParser::new(diffpolicy::policy::Strategy::NAMES))]
         strategies: Vec<String>,
         /// Reset seed of the episode.
@@ -622,7 +622,7 @@ fn sampler_list(s: &str) -> Result<SamplerList, String> {
 #[derive(clap::Args, Clone, Debug, Default)]
 pub(crate) struct ExecutionArgs {
     /// How chunks follow each other under --delay-steps: sync (the robot waits), async (the next
-    /// chunk requested early), rtc (real-time chunking), rtc-inpaint (its inpainting-only variant)
+    /// chunk requested early), rtc (real-time chunking), rtc-step (its guidance clipped per step), rtc-inpaint (its inpainting-only variant)
     /// (default: the config's eval.execution, sync; with serve, that of sessions whose Reset
     /// names none).
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(diffpolicy::policy::Strategy::NAMES))]

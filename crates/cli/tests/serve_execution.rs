@@ -118,7 +118,7 @@ async fn sessions_execute_what_the_in_process_runner_executes() {
     for name in ["async", "rtc", "rtc-inpaint"] {
         assert_eq!(episode(&mut c, name, name, Some(0), Duration::ZERO).await.0, sync, "{name} with no delay");
     }
-    for (name, d) in [("async", 2usize), ("rtc", 2), ("rtc-inpaint", 3)] {
+    for (name, d) in [("async", 2usize), ("rtc", 2), ("rtc-step", 3), ("rtc-inpaint", 3)] {
         let strategy = Strategy::parse(name).unwrap();
         let want = in_process(&ck, Execution { strategy, delay: d });
         // Back-to-back calls (each early chunk is waited for) and paced ones (it arrives first).

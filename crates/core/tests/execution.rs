@@ -41,7 +41,7 @@ fn real_time_chunking_keeps_the_committed_prefix_for_every_sampler() {
         let prev = Tensor::from_slice(&prev_vals).reshape([b, h as i64, ACT as i64]);
         let obs = Tensor::from_slice(&(0..b as usize * 2 * OBS).map(|i| (i % 7) as f32).collect::<Vec<_>>()).reshape([b, 2, OBS as i64]);
         let has_prev = [true, false, true];
-        for mode in [GuideMode::Vjp { beta: 5.0 }, GuideMode::Inpaint] {
+        for mode in [GuideMode::Vjp { beta: 5.0 }, GuideMode::VjpPerStep, GuideMode::Inpaint] {
             tch::manual_seed(11);
             let c = Continuation { prev: &prev, has_prev: &has_prev, shift, delay, mode };
             let chunk = p.predict_action_continuing(&obs, None, 8, &mut TorchNoise, &c).unwrap();
@@ -111,12 +111,14 @@ fn the_guidance_stays_bounded_through_all_100_ddpm_steps() {
         e
     };
     tch::manual_seed(5);
-    let c = Continuation { prev: &prev, has_prev: &has_prev, shift, delay, mode: GuideMode::Vjp { beta: 5.0 } };
-    let got = values(&p.predict_action_continuing(&obs, None, 100, &mut TorchNoise, &c).unwrap().action_pred);
-    tch::manual_seed(5);
     let free = values(&p.predict_action(&obs, None, 100, &mut TorchNoise).unwrap().action_pred);
-    assert!(got.iter().all(|v| v.is_finite()), "{got:?}");
-    assert!(gap(&got) < gap(&free), "the guided overlap's squared gap {} is not below the free sample's {}", gap(&got), gap(&free));
+    for mode in [GuideMode::Vjp { beta: 5.0 }, GuideMode::VjpPerStep] {
+        tch::manual_seed(5);
+        let c = Continuation { prev: &prev, has_prev: &has_prev, shift, delay, mode };
+        let got = values(&p.predict_action_continuing(&obs, None, 100, &mut TorchNoise, &c).unwrap().action_pred);
+        assert!(got.iter().all(|v| v.is_finite()), "{mode:?}: {got:?}");
+        assert!(gap(&got) < gap(&free), "{mode:?}: the guided overlap's squared gap {} is not below the free sample's {}", gap(&got), gap(&free));
+    }
 }
 
 #[test]
@@ -139,7 +141,7 @@ fn real_time_chunking_keeps_the_committed_prefix_for_the_consistency_student() {
     for (sampler, want_steps) in [("cm-1", 1usize), ("cm-3", 3)] {
         let steps = p.apply_sampling(&Sampling::parse(sampler).unwrap(), 0).unwrap();
         assert_eq!(steps, want_steps, "{sampler}");
-        for mode in [GuideMode::Vjp { beta: 5.0 }, GuideMode::Inpaint] {
+        for mode in [GuideMode::Vjp { beta: 5.0 }, GuideMode::VjpPerStep, GuideMode::Inpaint] {
             tch::manual_seed(11);
             let c = Continuation { prev: &prev, has_prev: &has_prev, shift, delay, mode };
             let got = values(&p.predict_action_continuing(&obs, None, steps, &mut TorchNoise, &c).unwrap().action_pred);
@@ -207,7 +209,7 @@ fn without_a_delay_every_strategy_is_sync_bit_for_bit() {
     let _rng = diffpolicy::torch_rng_lock();
     let p = policy("ddim");
     let (sync, ..) = roll(&p, Execution::default(), 20);
-    for name in ["async", "rtc", "rtc-inpaint"] {
+    for name in ["async", "rtc", "rtc-step", "rtc-inpaint"] {
         let (other, wait, ..) = roll(&p, Execution { strategy: Strategy::parse(name).unwrap(), delay: 0 }, 20);
         assert_eq!(sync, other, "{name} with no delay");
         assert_eq!(wait, 0);
@@ -244,7 +246,7 @@ fn a_continued_chunk_freezes_the_actions_executed_during_its_delay_from_the_seco
     let _rng = diffpolicy::torch_rng_lock();
     let p = policy("ddim");
     let (te, start, d) = (p.cfg.n_action_steps, p.cfg.n_obs_steps - 1, 2);
-    for name in ["rtc", "rtc-inpaint"] {
+    for name in ["rtc", "rtc-step", "rtc-inpaint"] {
         // The first chunk runs from step 0; the second is requested at step T_e − d, while the
         // first chunk's last d actions run (steps T_e − d .. T_e − 1): those are its committed
         // prefix, at its indices T_o − 1 .. T_o − 1 + d. The third is requested T_e steps later.

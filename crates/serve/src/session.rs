@@ -12,7 +12,7 @@
 //!   calling; its actions from index T_o − 1 + d (the step it arrives at) queue behind the d
 //!   left. A call that finds the queue empty waits for it (the robot waits: the chunk took
 //!   longer than d steps);
-//! - `rtc`, `rtc-inpaint`: as `async`, with the next chunk sampled to continue the current one
+//! - `rtc`, `rtc-step`, `rtc-inpaint`: as `async`, with the next chunk sampled to continue the current one
 //!   (its d committed actions frozen, the rest of the overlap guided or inpainted).
 use std::collections::{BTreeMap, VecDeque};
 use std::time::Instant;

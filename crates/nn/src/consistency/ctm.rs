@@ -188,7 +188,7 @@ pub fn sample_guided(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chai
     let s_min = sigma_tensor(k.sigma_min(), dev)?;
     let target = guide.target.f_to_kind(x_init.kind())?;
     let mask = match guide.mode {
-        GuideMode::Vjp { .. } => guide.frozen.f_to_kind(x_init.kind())?,
+        GuideMode::Vjp { .. } | GuideMode::VjpPerStep => guide.frozen.f_to_kind(x_init.kind())?,
         GuideMode::Inpaint => guide.weights.f_maximum(&guide.frozen)?.f_to_kind(x_init.kind())?,
     };
     let tau_min = 1.0 / (1.0 + k.sigma_min());
@@ -201,7 +201,8 @@ pub fn sample_guided(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chai
         }
         let st = sigma_tensor(sigma, dev)?;
         out = match guide.mode {
-            GuideMode::Vjp { beta } => {
+            GuideMode::Vjp { .. } | GuideMode::VjpPerStep => {
+                let beta = if let GuideMode::Vjp { beta } = guide.mode { beta } else { f64::INFINITY };
                 let xg = x.f_detach()?.f_set_requires_grad(true)?;
                 let a = tch::with_grad(|| jump(k, net, &xg, &st, &s_min, clamp))?;
                 let err = target.f_sub(&a.f_detach()?)?.f_mul(&guide.weights)?;

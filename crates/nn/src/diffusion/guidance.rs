@@ -34,6 +34,17 @@
 //! guided through them, DDPM-100's correction diverged and its chunks came out as noise (a flow
 //! policy's Â_1 = A + (1 − τ)·v has no such factor, which is why the paper needs none).
 //!
+//! # The clip per step (mode [`GuideMode::VjpPerStep`], strategy `rtc-step`)
+//! The paper clips the weight at β = 5 for a flow sampled in 5 Euler steps (Δτ = 0.2), which
+//! bounds one step's gain λ·Δτ by 1: the correction at most closes the error where the Jacobian
+//! is the identity. With DDIM-10's and DDPM-100's smaller steps the same β bounds the gain far
+//! lower (0.12 at DDIM-10's last step, Δτ ≈ 0.025), and on a trained Push-T policy, whose
+//! denoiser answers its input along the error with a gain of only 0.05–0.2 before the last step
+//! (`RUST_LOG=diffpolicy_nn=debug`), the guided chunk barely moves towards the committed one.
+//! This mode keeps the paper's weight but clips it at 1/Δτ instead of β, the paper's own bound
+//! on the step's gain (equal to its β = 5 at 5 uniform steps, and the bound the consistency
+//! student's one-jump guidance uses).
+//!
 //! # Inpainting
 //! In both modes the committed prefix is frozen: after every step its entries are replaced by the
 //! target noised to the next timestep with the chunk's own initial noise (√ᾱ_prev·Y +
@@ -51,6 +62,9 @@ use super::{DiffusionError, PredictionType, Scheduler};
 pub enum GuideMode {
     /// The paper's guidance through the denoiser's vector–Jacobian product, clipped at `beta`.
     Vjp { beta: f64 },
+    /// The same guidance with its weight clipped per step instead: λ ≤ 1/Δτ, so one step's gain
+    /// λ·Δτ is at most 1 (module docs, "The clip per step").
+    VjpPerStep,
     /// Inpainting only: the overlap replaced by the noised target with the soft weights.
     Inpaint,
 }
@@ -112,7 +126,7 @@ impl Scheduler {
         let x_init = x_t.shallow_clone();
         // Where the sample is replaced: the frozen prefix, or the whole soft mask when inpainting.
         let mask = match guide.mode {
-            GuideMode::Vjp { .. } => guide.frozen.f_to_kind(x_t.kind())?,
+            GuideMode::Vjp { .. } | GuideMode::VjpPerStep => guide.frozen.f_to_kind(x_t.kind())?,
             GuideMode::Inpaint => guide.weights.f_maximum(&guide.frozen)?.f_to_kind(x_t.kind())?,
         };
         let target = guide.target.f_to_kind(x_t.kind())?;
@@ -121,7 +135,11 @@ impl Scheduler {
             let a_t = f64::from(self.alphas_cumprod()[t as usize]);
             let prev_t = self.prev_timestep(t, num_inference_steps);
             let (out, dv) = match guide.mode {
-                GuideMode::Vjp { beta } => {
+                GuideMode::Vjp { .. } | GuideMode::VjpPerStep => {
+                    let beta = match guide.mode {
+                        GuideMode::Vjp { beta } => beta,
+                        _ => 1.0 / (flow(f64::from(self.alpha_prod_prev(prev_t))).0 - flow(a_t).0).max(f64::MIN_POSITIVE),
+                    };
                     let (out, dv) = self.guided_velocity(&x, t, a_t, beta, model, guide)?;
                     (out, Some(dv))
                 }

@@ -50,14 +50,16 @@ pub enum Strategy {
 
 impl Strategy {
     /// Every strategy's name, as [`Strategy::parse`] reads them (and `--execution` offers them).
-    pub const NAMES: [&'static str; 4] = ["sync", "async", "rtc", "rtc-inpaint"];
+    pub const NAMES: [&'static str; 5] = ["sync", "async", "rtc", "rtc-step", "rtc-inpaint"];
 
-    /// `sync`, `async`, `rtc` (guided, β = 5) or `rtc-inpaint`.
+    /// `sync`, `async`, `rtc` (guided, β = 5), `rtc-step` (guided, the weight clipped per step)
+    /// or `rtc-inpaint`.
     pub fn parse(name: &str) -> anyhow::Result<Self> {
         Ok(match name {
             "sync" => Self::Sync,
             "async" => Self::Async,
             "rtc" => Self::Rtc(GuideMode::Vjp { beta: 5.0 }),
+            "rtc-step" => Self::Rtc(GuideMode::VjpPerStep),
             "rtc-inpaint" => Self::Rtc(GuideMode::Inpaint),
             other => anyhow::bail!("execution `{other}`: expected one of {}", Self::NAMES.join(", ")),
         })
@@ -68,6 +70,7 @@ impl Strategy {
             Self::Sync => "sync",
             Self::Async => "async",
             Self::Rtc(GuideMode::Vjp { .. }) => "rtc",
+            Self::Rtc(GuideMode::VjpPerStep) => "rtc-step",
             Self::Rtc(GuideMode::Inpaint) => "rtc-inpaint",
         }
     }
