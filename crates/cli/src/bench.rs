@@ -75,7 +75,7 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
             let cells = diffpolicy::bench::execution::run(&opts, &out)?;
             let cpu = diffpolicy::runtime::cpu::CpuFeatures::detect().describe();
             let table = diffpolicy::bench::execution::table(&cells);
-            let head = format!("closed-loop keypoint Push-T, {episodes} episodes per cell, {threads} threads; CPU: {cpu}\n\n");
+            let head = format!("closed-loop keypoint Push-T, {episodes} episodes per cell, libtorch threads: {threads}; CPU: {cpu}\n\n");
             diffpolicy::atomic::write_atomic(&out.join("summary.md"), format!("{head}{table}").as_bytes())?;
             write_json(&out.join("summary.json"), &cells)?;
             diffpolicy::bench::execution::plot(&cells, &out.join("execution.png"), "Push-T under inference delay: score and boundary jump per strategy")?;

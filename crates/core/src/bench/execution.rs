@@ -280,7 +280,9 @@ pub fn plot(cells: &[Cell], path: &Path, title: &str) -> anyhow::Result<()> {
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
                 chart.draw_series(points.iter().map(|&q| Circle::new(q, 3, color.filled())))?;
             }
-            chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+            // Scores fall with the delay and jumps rise: keep the legend off the lines' ends.
+            let corner = if metric == 0 { SeriesLabelPosition::LowerLeft } else { SeriesLabelPosition::UpperLeft };
+            chart.configure_series_labels().position(corner).background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
         }
     }
     root.present().with_context(|| format!("cannot write {}", path.display()))?;
