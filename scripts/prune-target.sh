@@ -20,3 +20,11 @@ done
 # Object files a failed link (a full disk, a kill) left behind, and the incremental caches.
 find "$target" -path '*/deps/*' -name '*.rcgu.o' -delete 2>/dev/null || true
 rm -rf "$target"/*/incremental
+# A build from a clone at another path relinks every test binary (the packages' hashes include
+# their path) before the old ones can go, so it needs room for two sets (~25 GB in debug): with
+# less than 40 GB free, the remaining executables go too (they are relinked when next needed; a
+# full disk made the linker die with SIGBUS mid-build).
+free_kb=$(df -Pk "$target" | awk 'NR == 2 {print $4}')
+if [ "${free_kb:-0}" -lt $((40 * 1024 * 1024)) ]; then
+  find "$target" -maxdepth 3 -path '*/deps/*' -type f -perm -u+x ! -name '*.*' -delete 2>/dev/null || true
+fi

@@ -7,13 +7,10 @@
 //!   settings side by side, with ratios (`diffpolicy bench policy`);
 //! - [`boundaries`]: one episode's executed actions around the chunk boundaries, per execution
 //!   strategy (`diffpolicy bench boundaries`);
-//! - [`execution`]: score and smoothness of the execution strategies under inference delay,
-//!   closed-loop on Push-T, resumable cell by cell (`diffpolicy bench execution`);
 //! - [`control`]: the end-to-end control rate of a closed Push-T loop that asks for a chunk every
 //!   T_e steps (`diffpolicy bench control`).
 pub mod boundaries;
 pub mod control;
-pub mod execution;
 pub mod policy;
 pub mod unet;
 

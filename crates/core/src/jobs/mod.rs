@@ -1,6 +1,8 @@
 //! Whole jobs that the CLI runs: train, evaluate a checkpoint on its task, train-then-evaluate,
-//! the quickstart comparison and the Push-T comparison table.
+//! the quickstart comparison, the Push-T comparison table and the execution strategies' grid
+//! under inference delay (`diffpolicy bench execution`, [`execution_grid`]).
 pub mod comparison;
+pub mod execution_grid;
 pub mod paper_protocol;
 pub mod quickstart;
 

@@ -25,7 +25,7 @@ use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{RunConfig, TaskName};
-use crate::jobs::paper_protocol::standard_error;
+use super::paper_protocol::standard_error;
 use crate::eval::pusht::PushTReport;
 use crate::policy::{Sampling, Strategy};
 use crate::train::saved;
@@ -144,7 +144,7 @@ fn cell(policy: &crate::policy::Policy, base: &RunConfig, checkpoint: &Path, sam
         if !opts.quiet {
             eprintln!("== {sampler}, {} with a {delay}-step delay: {} episodes into {}", strategy.name(), opts.episodes, dir.display());
         }
-        match crate::jobs::evaluate_checkpoint(policy, checkpoint, &dir, &cfg, opts.quiet)? {
+        match super::evaluate_checkpoint(policy, checkpoint, &dir, &cfg, opts.quiet)? {
             crate::eval::TaskReport::PushT(r) => r,
             _ => anyhow::bail!("{}: not a Push-T evaluation", checkpoint.display()),
         }
