@@ -110,6 +110,9 @@ pub(crate) fn eval(checkpoint: &Path, out: Option<PathBuf>, flags: EvalFlags) ->
     cfg.eval.episodes = episodes.unwrap_or(cfg.eval.episodes);
     cfg.eval.seed = seed.unwrap_or(cfg.eval.seed);
     cfg.eval.num_inference_steps = inference_steps.map_or(cfg.eval.num_inference_steps, NonZeroUsize::get);
+    if cfg.eval.n_action_steps > 0 {
+        policy.set_action_steps(cfg.eval.n_action_steps).context("--set eval.n_action_steps")?;
+    }
     let out = out.unwrap_or_else(|| default_eval_dir(checkpoint));
     let report = diffpolicy::jobs::evaluate_checkpoint(&policy, checkpoint, &out, &cfg, false)?;
     println!("{}; wrote {}", report.summary(), out.join("eval.json").display());

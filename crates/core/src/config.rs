@@ -257,6 +257,10 @@ pub struct EvalConfig {
     /// The simulated inference delay, in control steps (0: none).
     #[serde(default, skip_serializing_if = "is_zero_usize")]
     pub delay_steps: usize,
+    /// Actions executed per chunk at evaluation, instead of the policy's `n_action_steps`
+    /// (0: the policy's; diffusion policies on the tch engine).
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub n_action_steps: usize,
 }
 
 fn is_zero(v: &f64) -> bool {

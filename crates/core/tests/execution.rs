@@ -264,3 +264,20 @@ fn a_continued_chunk_freezes_the_actions_executed_during_its_delay_from_the_seco
     }
 }
 
+
+#[test]
+fn the_executed_actions_per_chunk_can_be_changed_at_evaluation_within_the_horizon() {
+    let _rng = diffpolicy::torch_rng_lock();
+    let mut p = policy("ddim");
+    let (h, start) = (p.cfg.horizon, p.cfg.n_obs_steps - 1);
+    p.set_action_steps(11).unwrap();
+    let obs = Tensor::from_slice(&[0.5f32; 2 * OBS]).reshape([1, 2, OBS as i64]);
+    let chunk = p.predict_action(&obs, None, 4, &mut TorchNoise).unwrap();
+    assert_eq!(chunk.action.size(), [1, 11, ACT as i64]);
+    // The runner requests a chunk every 11 steps.
+    let (_, wait, plans, _) = roll(&p, Execution::default(), 22);
+    assert_eq!((wait, plans), (0, 2));
+    let err = p.set_action_steps(h - start + 1).unwrap_err().to_string();
+    assert!(err.contains(&format!("1 to {} actions", h - start)), "{err}");
+    assert!(p.set_action_steps(0).is_err());
+}

@@ -112,6 +112,23 @@ impl Policy {
         Ok(())
     }
 
+    /// Executes `n` actions per chunk instead of the trained `n_action_steps` (a diffusion policy
+    /// on the tch engine; the chunk must still hold them from index T_o − 1).
+    ///
+    /// # Errors
+    /// Another kind, the native engine attached, or `n` outside 1..=horizon − (T_o − 1).
+    pub fn set_action_steps(&mut self, n: usize) -> anyhow::Result<()> {
+        let (kind, start, horizon) = (self.kind(), self.cfg.n_obs_steps - 1, self.cfg.horizon);
+        anyhow::ensure!(n >= 1 && start + n <= horizon, "n_action_steps {n}: a chunk of {horizon} steps holds 1 to {} actions from index {start}", horizon - start);
+        anyhow::ensure!(self.native.is_none(), "n_action_steps: the native runtime keeps the trained {}; evaluate with --runtime tch", self.cfg.n_action_steps);
+        match self.downcast_mut::<DiffusionPolicy>() {
+            Some(p) if kind == PolicyKind::Diffusion => p.cfg.n_action_steps = n,
+            _ => anyhow::bail!("n_action_steps: a {} policy executes its trained number of actions", kind.name()),
+        }
+        self.cfg.n_action_steps = n;
+        Ok(())
+    }
+
     /// Training mode switches dropout on (IBC's energy MLP, the diffusion transformer, a U-Net
     /// with `unet.dropout`).
     pub fn set_training(&mut self, on: bool) {
