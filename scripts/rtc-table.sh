@@ -43,11 +43,11 @@ student() {
 grid() {
   dpc=runs/rtc/dpc-seed42-step12000.safetensors
   [ -f "$dpc" ] || { echo "no DP-C checkpoint at $dpc (a copy of runs/compare/pusht-paper/dp-c/seed-42 at step 12000)" >&2; exit 1; }
-  nice -n 10 "$bin" bench execution --checkpoint "$dpc" --samplers ddim-10,ddpm-100 --threads 1 --out runs/rtc/grid
+  student=runs/rtc/cp-student/checkpoints/latest.safetensors
   if [ -f runs/rtc/cp-student/eval/eval.json ]; then
-    nice -n 10 "$bin" bench execution --checkpoint "$dpc" --checkpoint runs/rtc/cp-student/checkpoints/latest.safetensors \
-      --samplers ddim-10,ddpm-100,cm-1,cm-3 --threads 1 --out runs/rtc/grid
+    nice -n 10 "$bin" bench execution --checkpoint "$dpc" --checkpoint "$student" --samplers ddim-10,ddpm-100,cm-1,cm-3 --threads 1 --out runs/rtc/grid
   else
+    nice -n 10 "$bin" bench execution --checkpoint "$dpc" --samplers ddim-10,ddpm-100 --threads 1 --out runs/rtc/grid
     echo "the student has not finished (scripts/rtc-table.sh student); its rows wait"
   fi
 }

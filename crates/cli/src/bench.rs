@@ -71,15 +71,9 @@ pub(crate) fn bench(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Execution { checkpoint, samplers, delays, strategies, episodes, threads, out } => {
             set_threads(threads);
             let strategies = strategies.iter().map(|s| Strategy::parse(s)).collect::<anyhow::Result<Vec<_>>>()?;
-            let opts = diffpolicy::jobs::execution_grid::ExecutionGridOptions { checkpoints: checkpoint, samplers: samplers.0, delays, strategies, episodes, quiet: false };
+            let opts = diffpolicy::jobs::execution_grid::ExecutionGridOptions { checkpoints: checkpoint, samplers: samplers.0, delays, strategies, episodes, threads: threads.get(), quiet: false };
             let cells = diffpolicy::jobs::execution_grid::run(&opts, &out)?;
-            let cpu = diffpolicy::runtime::cpu::CpuFeatures::detect().describe();
-            let table = diffpolicy::jobs::execution_grid::table(&cells);
-            let head = format!("closed-loop keypoint Push-T, {episodes} episodes per cell, libtorch threads: {threads}; CPU: {cpu}\n\n");
-            diffpolicy::atomic::write_atomic(&out.join("summary.md"), format!("{head}{table}").as_bytes())?;
-            write_json(&out.join("summary.json"), &cells)?;
-            diffpolicy::jobs::execution_grid::plot(&cells, &out.join("execution.png"), "Push-T under inference delay: score and boundary jump per strategy")?;
-            print!("{head}{table}");
+            print!("{}", diffpolicy::jobs::execution_grid::write_summary(&cells, &opts, &out)?);
             println!("Wrote {0}/summary.md, {0}/summary.json and {0}/execution.png", out.display());
         }
         BenchCommand::Boundaries { checkpoint, sampler, delay_steps, strategies, seed, steps, threads, out } => {

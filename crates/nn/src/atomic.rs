@@ -80,6 +80,13 @@ pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> anyhow::Result
     Ok(write_atomic(path, text.as_bytes())?)
 }
 
+/// Reads a JSON report back (an eval.json, an evaluation point), naming the file in the error and,
+/// when it does not parse as `T`, what it should have been (`what`: "a Push-T eval.json", …).
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path, what: &str) -> anyhow::Result<T> {
+    let text = read_to_string(path)?;
+    Ok(serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{} is not {what}: {e}", path.display()))?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -119,7 +119,7 @@ impl TaskReport {
     /// One line for the terminal.
     pub fn summary(&self) -> String {
         let run = self.run();
-        let per_call = 1e3 * run.policy_s / run.policy_calls.max(1) as f64;
+        let per_call = run.ms_per_call();
         let mut tail = format!("({} episodes, {:.1} s, {} policy calls of {per_call:.1} ms)", run.n_episodes, run.wall_s, run.policy_calls);
         let e = &run.execution;
         if e.execution != "sync" || e.delay_steps > 0 {
@@ -195,6 +195,11 @@ fn f32_name() -> String {
 }
 
 impl RunInfo {
+    /// Milliseconds per (batched) policy call.
+    pub fn ms_per_call(&self) -> f64 {
+        1e3 * self.policy_s / self.policy_calls.max(1) as f64
+    }
+
     /// The header of an evaluation of `policy` on `task` that used `runner`.
     pub fn new(task: &str, policy: &Policy, opts: &EvalOptions, runner: &RecedingHorizon, wall_s: f64) -> Result<Self, crate::config::ConfigError> {
         Ok(Self {

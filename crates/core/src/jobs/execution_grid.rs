@@ -24,6 +24,7 @@ use anyhow::Context;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{read_json, write_atomic, write_json};
 use crate::config::{RunConfig, TaskName};
 use super::paper_protocol::standard_error;
 use crate::eval::pusht::PushTReport;
@@ -40,6 +41,8 @@ pub struct ExecutionGridOptions {
     pub delays: Vec<usize>,
     pub strategies: Vec<Strategy>,
     pub episodes: usize,
+    /// libtorch threads of the evaluations (set by the caller; recorded in summary.md).
+    pub threads: usize,
     pub quiet: bool,
 }
 
@@ -115,8 +118,7 @@ fn cell(policy: &crate::policy::Policy, base: &RunConfig, checkpoint: &Path, sam
     let dir = cell_dir(out, sampler, strategy.name(), delay);
     let path = dir.join("eval.json");
     let report: PushTReport = if path.exists() {
-        let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        let r: PushTReport = serde_json::from_str(&text).with_context(|| format!("{} is not a Push-T eval.json", path.display()))?;
+        let r: PushTReport = read_json(&path, "a Push-T eval.json")?;
         let same = r.run.checkpoint.as_deref() == Some(&*checkpoint.display().to_string())
             && r.run.execution.execution == strategy.name()
             && r.run.execution.delay_steps == delay
@@ -163,7 +165,7 @@ fn cell(policy: &crate::policy::Policy, base: &RunConfig, checkpoint: &Path, sam
         boundary_jump: run.execution.smoothness.boundary_jump,
         jerk: run.execution.smoothness.jerk,
         wait_steps_per_episode: run.execution.wait_steps as f64 / scores.len().max(1) as f64,
-        chunk_ms: 1e3 * run.policy_s / run.policy_calls.max(1) as f64,
+        chunk_ms: run.ms_per_call(),
         wall_s: run.wall_s,
         eval_json: path.display().to_string(),
     })
@@ -194,6 +196,20 @@ pub fn ratios(cells: &[Cell]) -> Vec<Ratios> {
             jump_vs_async: find(&c.sampler, "async", c.delay_steps).filter(|a| a.boundary_jump > 0.0).map(|a| c.boundary_jump / a.boundary_jump),
         })
         .collect()
+}
+
+/// Writes `OUT/summary.md` (a header naming the episodes, threads and CPU, then [`table`]),
+/// `OUT/summary.json` (the cells) and `OUT/execution.png` ([`plot`]); returns summary.md's text.
+///
+/// # Errors
+/// A file cannot be written.
+pub fn write_summary(cells: &[Cell], opts: &ExecutionGridOptions, out: &Path) -> anyhow::Result<String> {
+    let cpu = crate::runtime::cpu::CpuFeatures::detect().describe();
+    let md = format!("closed-loop keypoint Push-T, {} episodes per cell, libtorch threads: {}; CPU: {cpu}\n\n{}", opts.episodes, opts.threads, table(cells));
+    write_atomic(&out.join("summary.md"), md.as_bytes())?;
+    write_json(&out.join("summary.json"), &cells)?;
+    plot(cells, &out.join("execution.png"), "Push-T under inference delay: score and boundary jump per strategy")?;
+    Ok(md)
 }
 
 /// The grid as a markdown table, then the ratios.

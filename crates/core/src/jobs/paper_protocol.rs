@@ -412,8 +412,7 @@ fn read_points(dir: &Path) -> anyhow::Result<Vec<Point>> {
     for entry in entries {
         let path = entry.with_context(|| format!("cannot read {}", evals.display()))?.path().join("point.json");
         if path.exists() {
-            let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-            points.push(serde_json::from_str::<Point>(&text).with_context(|| format!("{} is not an evaluation point", path.display()))?);
+            points.push(crate::atomic::read_json::<Point>(&path, "an evaluation point")?);
         }
     }
     points.sort_by_key(|p| p.step);

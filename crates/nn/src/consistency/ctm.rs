@@ -202,7 +202,6 @@ pub fn sample_guided(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chai
         let st = sigma_tensor(sigma, dev)?;
         out = match guide.mode {
             GuideMode::Vjp { .. } | GuideMode::VjpPerStep => {
-                let beta = if let GuideMode::Vjp { beta } = guide.mode { beta } else { f64::INFINITY };
                 let xg = x.f_detach()?.f_set_requires_grad(true)?;
                 let a = tch::with_grad(|| jump(k, net, &xg, &st, &s_min, clamp))?;
                 let err = target.f_sub(&a.f_detach()?)?.f_mul(&guide.weights)?;
@@ -211,7 +210,7 @@ pub fn sample_guided(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chai
                 // A jump spans most of the flow (τ from ~0 to ~1 in one step), where β alone would
                 // give the correction a gain of ~β: the step's gain λ·(τ_min − τ) is also capped
                 // at 1 (at most closing the error where the Jacobian is near the identity).
-                let lambda = guidance_weight(tau, beta).min(1.0 / (tau_min - tau).max(f64::MIN_POSITIVE));
+                let lambda = guidance_weight(tau, guide.mode.weight_clip(tau_min - tau)).min(1.0 / (tau_min - tau).max(f64::MIN_POSITIVE));
                 let guided = a.f_detach()?.f_add(&g.f_mul_scalar((1.0 + k.sigma_min()) * (tau_min - tau) * lambda * s)?)?;
                 if clamp {
                     guided.f_clamp(-1.0, 1.0)?

@@ -69,6 +69,18 @@ pub enum GuideMode {
     Inpaint,
 }
 
+impl GuideMode {
+    /// The clip of the guidance weight for a step from τ to τ + `dtau`: β ([`GuideMode::Vjp`]),
+    /// 1/Δτ ([`GuideMode::VjpPerStep`]), or 0 when inpainting (no guidance).
+    pub fn weight_clip(self, dtau: f64) -> f64 {
+        match self {
+            Self::Vjp { beta } => beta,
+            Self::VjpPerStep => 1.0 / dtau.max(f64::MIN_POSITIVE),
+            Self::Inpaint => 0.0,
+        }
+    }
+}
+
 /// The target and weights of one guided sampling call.
 pub struct ChunkGuide {
     /// The committed chunk on the new chunk's indices, normalized: (B, T, D).
@@ -134,20 +146,16 @@ impl Scheduler {
         for t in self.f_timesteps(num_inference_steps)? {
             let a_t = f64::from(self.alphas_cumprod()[t as usize]);
             let prev_t = self.prev_timestep(t, num_inference_steps);
+            let ((tau, _), (tau_prev, s_prev)) = (flow(a_t), flow(f64::from(self.alpha_prod_prev(prev_t))));
             let (out, dv) = match guide.mode {
                 GuideMode::Vjp { .. } | GuideMode::VjpPerStep => {
-                    let beta = match guide.mode {
-                        GuideMode::Vjp { beta } => beta,
-                        _ => 1.0 / (flow(f64::from(self.alpha_prod_prev(prev_t))).0 - flow(a_t).0).max(f64::MIN_POSITIVE),
-                    };
-                    let (out, dv) = self.guided_velocity(&x, t, a_t, beta, model, guide)?;
+                    let (out, dv) = self.guided_velocity(&x, t, a_t, guide.mode.weight_clip(tau_prev - tau), model, guide)?;
                     (out, Some(dv))
                 }
                 GuideMode::Inpaint => (model(&x, t)?, None),
             };
             x = self.f_step(&out, t, &x, num_inference_steps, noise)?;
             if let Some(dv) = dv {
-                let ((tau, _), (tau_prev, s_prev)) = (flow(a_t), flow(f64::from(self.alpha_prod_prev(prev_t))));
                 let inc = dv.f_mul_scalar(s_prev * (tau_prev - tau))?;
                 trace_step(t, tau, tau_prev, &inc, guide)?;
                 x = x.f_add(&inc)?;
