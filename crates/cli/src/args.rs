@@ -791,6 +791,29 @@ pub(crate) enum RobomimicCommand {
         #[arg(long, default_value_t = 100)]
         steps: usize,
     },
+    /// Draw end-effector paths: a demonstration file's under each evaluation's rollouts (the
+    /// `eef_paths.json` a robomimic evaluation writes beside its eval.json), a top and a side
+    /// view per evaluation: where a regression policy averages multimodal demonstrations.
+    Paths {
+        /// The robomimic hdf5 file the policies were trained on.
+        #[arg(long)]
+        demos: PathBuf,
+        /// `LABEL=DIR`: an evaluation folder (or its eef_paths.json) and its row's label; repeat
+        /// the flag for several methods.
+        #[arg(long = "run", required = true)]
+        runs: Vec<String>,
+        /// Rollouts drawn per evaluation (its first episodes, the same seeds for every method).
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Demonstrations drawn (the file's first).
+        #[arg(long, default_value_t = 100)]
+        max_demos: usize,
+        #[arg(long)]
+        title: Option<String>,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Replay a demo's stored actions from its stored first state and report the deviation.
     Replay {
         file: PathBuf,

@@ -109,6 +109,9 @@ fn is_hdf5(path: &Path) -> bool {
 
 /// `diffpolicy robomimic …`: the Python tools of `python/robomimic_sim`, in the robosuite venv.
 pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
+    if let RobomimicCommand::Paths { demos, runs, episodes, max_demos, title, out } = command {
+        return plot_paths(&demos, &runs, episodes, max_demos, title, &out);
+    }
     let dir = diffpolicy::eval::robomimic::python_dir()?;
     let venv = diffpolicy::eval::robomimic::venv()?;
     let mut args: Vec<String> = Vec::new();
@@ -126,6 +129,7 @@ pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
                 args.push("--images".into());
             }
         }
+        RobomimicCommand::Paths { .. } => unreachable!("drawn above, without the simulator"),
         RobomimicCommand::Replay { file, demo } => {
             args.extend(["-m".into(), "robomimic_sim.replay".into(), std::path::absolute(&file)?.display().to_string(), "--demo".into(), demo]);
         }
@@ -136,6 +140,24 @@ pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
         .status()
         .with_context(|| format!("cannot run {} in {}", venv.join("bin/python").display(), dir.display()))?;
     anyhow::ensure!(status.success(), "robomimic_sim ({}) failed: {status}", args[1]);
+    Ok(())
+}
+
+/// `robomimic paths`: the demonstrations' end-effector paths under each evaluation's.
+fn plot_paths(demos: &Path, runs: &[String], episodes: usize, max_demos: usize, title: Option<String>, out: &Path) -> anyhow::Result<()> {
+    use diffpolicy::eval::eef_paths::{self, EefPaths};
+    anyhow::ensure!(episodes > 0 && max_demos > 0, "--episodes and --max-demos must be at least 1");
+    let rows = runs
+        .iter()
+        .map(|r| {
+            let (label, dir) = r.split_once('=').with_context(|| format!("--run `{r}`: expected LABEL=DIR"))?;
+            Ok((label.to_owned(), EefPaths::read(Path::new(dir))?))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let demo_paths = eef_paths::demo_paths(demos, max_demos)?;
+    let title = title.unwrap_or_else(|| format!("{}: {} demonstrations (grey) and each policy's rollouts", demos.display(), demo_paths.len()));
+    eef_paths::plot(out, &title, &demo_paths, &rows, episodes)?;
+    println!("wrote {}", out.display());
     Ok(())
 }
 

@@ -77,6 +77,24 @@ fn lift_demos_train_and_evaluate_through_the_bridge() {
     assert_eq!(json["episodes"].as_array().map(Vec::len), Some(3));
     assert!(json["cpu"].is_string() && json["success_rate"].is_number());
 
+    // Every episode's end-effector path, from the reset to its last step, and the picture of
+    // them over the demonstrations'.
+    use diffpolicy::eval::eef_paths;
+    let paths = eef_paths::EefPaths::read(&run.join("eval")).unwrap();
+    assert_eq!(paths.task, "lift");
+    for (p, e) in paths.episodes.iter().zip(&report.episodes) {
+        assert_eq!((p.seed, p.success, p.arms.len()), (e.seed, e.success, 1));
+        assert_eq!(p.arms[0].len(), e.steps + 1, "seed {}: a position per step and the reset's", e.seed);
+        assert!(p.arms[0].iter().flatten().all(|x| x.is_finite() && x.abs() < 3.0), "{:?}", p.arms[0]);
+        assert!(p.arms[0].windows(2).any(|w| w[0] != w[1]), "seed {}: the gripper never moved", e.seed);
+    }
+    let demos = eef_paths::demo_paths(&data, 100).unwrap();
+    assert_eq!(demos.len(), 2);
+    assert!(demos.iter().all(|d| d.len() == 1 && d[0].len() > 20), "{:?}", demos.iter().map(|d| d[0].len()).collect::<Vec<_>>());
+    let png = dir.path().join("paths.png");
+    eef_paths::plot(&png, "lift", &demos, &[("tiny".into(), paths)], 10).unwrap();
+    assert!(png.is_file());
+
     // At most 2 episodes alive at once: waves of 2 and 1 on the same workers, every episode run.
     let (policy, mut cfg, _) = diffpolicy::train::saved::load_policy(&outcome.checkpoint, true).unwrap();
     cfg = cfg.with_overrides(&["task.robomimic.max_live_episodes=2".into()]).unwrap();

@@ -1,4 +1,5 @@
 //! Closed-loop evaluation of policies in their environments.
+pub mod eef_paths;
 pub mod obstacle;
 pub mod point_cloud_plot;
 pub mod pusht;

@@ -13,6 +13,9 @@
 //! A visuomotor policy's cameras (`policy.image.cameras`, robomimic's `<camera>_image` keys) are
 //! rendered by the workers at the encoder's image size, upright, as `diffpolicy robomimic demos
 //! --images` records them.
+//!
+//! Beside `eval.json`, every episode's end-effector path per arm goes into `eef_paths.json`
+//! (the picture of [`super::eef_paths`]).
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -21,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use diffpolicy_robomimic::bridge::{Bridge, BridgeConfig, InitRequest, Observation, Timeouts, WorkerCommand};
 use diffpolicy_robomimic::rotation::undo_transform_action;
 
-use super::{EvalOptions, RunInfo};
+use super::{eef_paths, EvalOptions, RunInfo};
 use crate::atomic::write_json;
 use crate::config::RobomimicConfig;
 use crate::diffusion::NoiseSource;
@@ -155,6 +158,17 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
     let mut runner = RecedingHorizon::new(n, policy);
     runner.set_execution(policy, opts.execution)?;
     let (mut done, mut success, mut steps, mut max_reward) = (vec![true; n], vec![false; n], vec![0usize; n], vec![0f64; n]);
+    // Every episode's end-effector path per arm (the multimodality picture, eef_paths.rs).
+    let arms = cfg.task.arms();
+    let mut paths: Vec<Vec<eef_paths::Path3>> = vec![vec![Vec::new(); arms]; n];
+    let record = |paths: &mut Vec<eef_paths::Path3>, obs: &Observation, seed: u64| -> anyhow::Result<()> {
+        for (r, path) in paths.iter_mut().enumerate() {
+            let p = obs_vector(obs, &[eef_paths::key(r)], seed)?;
+            anyhow::ensure!(p.len() == 3, "the simulator's `{}` of seed {seed} has {} values, not 3", eef_paths::key(r), p.len());
+            path.push([p[0], p[1], p[2]]);
+        }
+        Ok(())
+    };
     let mut frames: Vec<Vec<Vec<u8>>> = vec![Vec::new(); videos];
     // Frames of the episodes that have videos (the first `videos`), by episode index.
     let grab = |bridge: &mut Bridge, first: usize, slots: &[usize], frames: &mut Vec<Vec<Vec<u8>>>| -> anyhow::Result<()> {
@@ -176,6 +190,7 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
         for r in &resets {
             let i = first + r.slot;
             done[i] = false;
+            record(&mut paths[i], &r.obs, r.seed)?;
             runner.reset(i, &obs_vector(&r.obs, &keys, r.seed)?);
             if image.is_some() {
                 runner.reset_images(i, &camera_frames(&r.obs, &cameras, r.seed)?);
@@ -202,6 +217,7 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
                 let i = first + r.slot;
                 steps[i] += 1;
                 max_reward[i] = max_reward[i].max(r.reward);
+                record(&mut paths[i], &r.obs, seeds[i])?;
                 if r.success {
                     (success[i], done[i]) = (true, true);
                 } else {
@@ -251,6 +267,8 @@ pub fn evaluate(policy: &Policy, cfg: &RobomimicConfig, opts: &EvalOptions, nois
             write_gif(&path, f, init.video_size, 10)?;
             report.videos.push(path.display().to_string());
         }
+        let episodes = report.episodes.iter().zip(paths).map(|(e, arms)| eef_paths::EpisodePath { seed: e.seed, success: e.success, arms }).collect();
+        write_json(&dir.join(eef_paths::FILE), &eef_paths::EefPaths { task: cfg.task.name().into(), episodes })?;
         write_json(&dir.join("eval.json"), &report)?;
     }
     Ok(report)

@@ -468,7 +468,32 @@ pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Resul
     write_json(&out.join("summary.json"), &cells)?;
     crate::atomic::write_atomic(&out.join("summary.md"), table(plan, &cells).as_bytes())?;
     curves(&out.join("curves.png"), plan, &cells)?;
+    eef_paths_picture(plan, out, overrides)?;
     Ok(cells)
+}
+
+/// On a robomimic plan: `OUT/eef_paths.png`, the demonstrations' end-effector paths under the
+/// first 10 rollouts of each row's latest evaluation (its first seed), once one has them.
+fn eef_paths_picture(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Result<()> {
+    use crate::eval::eef_paths::{self, EefPaths, FILE};
+    let cfg = plan.run_config(&plan.rows[0], plan.rows[0].seeds[0], overrides)?;
+    let (Some(task), data) = (&cfg.task.robomimic, Path::new(&cfg.task.dataset)) else { return Ok(()) };
+    let mut rows = Vec::new();
+    for r in &plan.rows {
+        let dir = run_dir(out, r, r.seeds[0]);
+        if let Some(p) = read_points(&dir)?.last() {
+            let file = point_dir(&dir, p.step).join(FILE);
+            if file.exists() {
+                rows.push((format!("{} @ {}", r.name, p.step), EefPaths::read(&file)?));
+            }
+        }
+    }
+    if rows.is_empty() || !data.is_file() {
+        return Ok(());
+    }
+    let demos = eef_paths::demo_paths(data, 100).with_context(|| format!("the end-effector picture's demonstrations ({})", data.display()))?;
+    let title = format!("{}: {} demonstrations (grey), each row's first 10 test seeds (green: success, red: failure)", task.task, demos.len());
+    eef_paths::plot(&out.join("eef_paths.png"), &title, &demos, &rows, 10)
 }
 
 fn fmt_stat(s: &Stat, pct: bool) -> String {
