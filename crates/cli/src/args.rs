@@ -47,19 +47,25 @@ pub(crate) enum Command {
     /// evaluations (docs/RESULTS.md); resumable, a finished evaluation is never redone. Without
     /// it: train (or resume) each preset and evaluate its last checkpoint. Writes
     /// OUT/summary.{md,json} and plots.
+    #[command(group(clap::ArgGroup::new("protocol").args(["plan", "task"])))]
     Compare {
-        /// A comparison plan (configs/compare/*.toml): rows of preset, overrides and seeds.
+        /// A comparison plan: a file (configs/compare/*.toml: rows of preset, overrides and
+        /// seeds) or a shipped plan's name (pusht-paper, robomimic-can-mh, …).
         #[arg(long, conflicts_with_all = ["presets", "samplers"])]
         plan: Option<PathBuf>,
-        /// With --plan: only these rows (comma-separated names).
-        #[arg(long, value_delimiter = ',', requires = "plan")]
+        /// Every shipped plan of a task, one after another: robomimic-can (its mh and ph
+        /// tables), robomimic-square, robomimic-transport, robomimic (all six), pusht-paper.
+        #[arg(long, conflicts_with_all = ["presets", "samplers"])]
+        task: Option<String>,
+        /// With --plan or --task: only these rows (comma-separated names).
+        #[arg(long, value_delimiter = ',', requires = "protocol")]
         only: Vec<String>,
-        /// With --plan: write the summary from the finished evaluations; train nothing.
-        #[arg(long, requires = "plan")]
+        /// With --plan or --task: write the summary from the finished evaluations; train nothing.
+        #[arg(long, requires = "protocol")]
         summary_only: bool,
-        /// With --plan: measure each row's cost instead (N training steps and one evaluation),
-        /// and write OUT/estimate.md with the hours the whole plan takes.
-        #[arg(long, value_name = "N", requires = "plan")]
+        /// With --plan or --task: measure each row's cost instead (N training steps and one
+        /// evaluation), and write OUT/estimate.md with the hours the whole plan takes.
+        #[arg(long, value_name = "N", requires = "protocol")]
         estimate: Option<NonZeroUsize>,
         /// Comma-separated presets, one run each.
         #[arg(long, default_value = "pusht-dp-cpu,pusht-bc-cpu,pusht-lstm-gmm-cpu,pusht-ibc-cpu")]
@@ -72,7 +78,8 @@ pub(crate) enum Command {
         /// (--set pusht-ibc-cpu:train.eval_every=0)
         #[arg(long = "set", value_name = "[PRESET:]KEY=VALUE")]
         overrides: Vec<String>,
-        /// Output folder (default: runs/pusht-compare, or runs/compare/<plan name> with --plan).
+        /// Output folder (default: runs/pusht-compare, or runs/compare/<plan name> with --plan;
+        /// with --task, the folder that holds a subfolder per plan, default runs/compare).
         #[arg(long)]
         out: Option<PathBuf>,
     },

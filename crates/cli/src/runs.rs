@@ -149,17 +149,18 @@ pub(crate) fn compare(presets: &str, samplers: &[Sampling], overrides: &[String]
 /// `diffpolicy compare --plan`: the paper's protocol over a plan's rows and seeds.
 pub(crate) fn compare_plan(
     plan_path: &Path,
-    only: Vec<String>,
+    only: &[String],
     summary_only: bool,
     estimate: Option<NonZeroUsize>,
-    overrides: Vec<String>,
+    overrides: &[String],
     out: Option<PathBuf>,
 ) -> anyhow::Result<()> {
     use diffpolicy::jobs::paper_protocol as protocol;
-    let plan = protocol::Plan::from_file(plan_path)?;
-    let out = out.unwrap_or_else(|| Path::new("runs/compare").join(plan_path.file_stem().unwrap_or_default()));
+    let (name, plan) = protocol::Plan::resolve(plan_path)?;
+    let out = out.unwrap_or_else(|| Path::new("runs/compare").join(name));
+    let (only, overrides) = (only.to_vec(), overrides.to_vec());
     if let Some(steps) = estimate {
-        let costs = protocol::estimate(&plan, &out, &overrides, steps.get(), false)?;
+        let costs = protocol::estimate(&plan, &out, &overrides, &only, steps.get(), false)?;
         println!("total {:.1} hours; wrote {}/estimate.md", costs.iter().map(|c| c.hours).sum::<f64>(), out.display());
         return Ok(());
     }

@@ -79,7 +79,42 @@ pub struct PlanRow {
     pub note: String,
 }
 
+/// The shipped plans (`configs/compare/<name>.toml`), built into the binary so that
+/// `diffpolicy compare --plan NAME` and `--task PREFIX` work outside the source tree.
+pub const PLANS: &[(&str, &str)] = &[
+    ("pusht-paper", include_str!("../../../../configs/compare/pusht-paper.toml")),
+    ("robomimic-can-mh", include_str!("../../../../configs/compare/robomimic-can-mh.toml")),
+    ("robomimic-can-ph", include_str!("../../../../configs/compare/robomimic-can-ph.toml")),
+    ("robomimic-square-mh", include_str!("../../../../configs/compare/robomimic-square-mh.toml")),
+    ("robomimic-square-ph", include_str!("../../../../configs/compare/robomimic-square-ph.toml")),
+    ("robomimic-transport-mh", include_str!("../../../../configs/compare/robomimic-transport-mh.toml")),
+    ("robomimic-transport-ph", include_str!("../../../../configs/compare/robomimic-transport-ph.toml")),
+];
+
+/// The shipped plans of a task, in [`PLANS`]' order: `robomimic-can` gives `robomimic-can-mh`
+/// and `robomimic-can-ph`, `robomimic` every robomimic plan, a full name that plan alone.
+pub fn task_plans(task: &str) -> anyhow::Result<Vec<&'static str>> {
+    let names: Vec<&str> = PLANS.iter().map(|(n, _)| *n).filter(|n| *n == task || n.starts_with(&format!("{task}-"))).collect();
+    anyhow::ensure!(!names.is_empty(), "no shipped plan for task `{task}` (the plans: {})", PLANS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "));
+    Ok(names)
+}
+
 impl Plan {
+    /// A plan file, or a shipped plan by name ([`PLANS`]); returns the plan's name (the file's
+    /// stem) with it.
+    pub fn resolve(arg: &Path) -> anyhow::Result<(String, Self)> {
+        let name = arg.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+        if arg.is_file() {
+            return Ok((name, Self::from_file(arg)?));
+        }
+        let text = arg.to_str().and_then(|a| PLANS.iter().find(|(n, _)| *n == a)).map(|(_, t)| *t).with_context(|| {
+            format!("no plan file {} and no shipped plan of that name (the plans: {})", arg.display(), PLANS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "))
+        })?;
+        let plan: Plan = toml::from_str(text).with_context(|| format!("shipped plan {name}"))?;
+        plan.validate().with_context(|| format!("shipped plan {name}"))?;
+        Ok((name, plan))
+    }
+
     /// Reads and checks a plan file.
     pub fn from_file(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read plan {}", path.display()))?;
@@ -227,9 +262,7 @@ pub fn standard_error(values: &[f64]) -> f64 {
 /// lists first what must finish first.
 pub fn run(opts: &Options) -> anyhow::Result<Vec<Cell>> {
     let plan = &opts.plan;
-    for name in &opts.only {
-        anyhow::ensure!(plan.rows.iter().any(|r| &r.name == name), "--only {name}: the plan has no row `{name}` (rows: {})", row_names(plan));
-    }
+    check_only(plan, &opts.only)?;
     let chosen = |r: &PlanRow| opts.only.is_empty() || opts.only.contains(&r.name);
     // Every config first: a typo in the plan fails before hours of training.
     for r in plan.rows.iter().filter(|r| chosen(r)) {
@@ -245,6 +278,14 @@ pub fn run(opts: &Options) -> anyhow::Result<Vec<Cell>> {
         }
     }
     summarize(plan, &opts.out, &opts.overrides)
+}
+
+/// Every `--only` name is a row of the plan.
+fn check_only(plan: &Plan, only: &[String]) -> anyhow::Result<()> {
+    for name in only {
+        anyhow::ensure!(plan.rows.iter().any(|r| &r.name == name), "--only {name}: the plan has no row `{name}` (rows: {})", row_names(plan));
+    }
+    Ok(())
 }
 
 fn row_names(plan: &Plan) -> String {
@@ -344,10 +385,11 @@ pub const ESTIMATE_EPISODES: usize = 10;
 /// (give `train.threads=1` to measure the background setting). Writes `OUT/estimate.{md,json}`;
 /// the runs go to a scratch folder.
 
-pub fn estimate(plan: &Plan, out: &Path, overrides: &[String], steps: usize, quiet: bool) -> anyhow::Result<Vec<Cost>> {
+pub fn estimate(plan: &Plan, out: &Path, overrides: &[String], only: &[String], steps: usize, quiet: bool) -> anyhow::Result<Vec<Cost>> {
+    check_only(plan, only)?;
     let scratch = out.join("estimate-runs");
     let mut costs = Vec::new();
-    for r in &plan.rows {
+    for r in plan.rows.iter().filter(|r| only.is_empty() || only.contains(&r.name)) {
         let cfg = plan.run_config(r, r.seeds[0], overrides)?;
         let timed = |n: usize| -> anyhow::Result<(f64, PathBuf)> {
             let dir = scratch.join(format!("{}-{n}", r.name));
@@ -625,6 +667,23 @@ mod tests {
             }
         }
         assert!(n >= 1, "no plans in {}", dir.display());
+        // Every file is shipped, under its own name, with the file's text.
+        assert_eq!(n, PLANS.len(), "configs/compare and PLANS differ");
+        for (name, text) in PLANS {
+            assert_eq!(std::fs::read_to_string(dir.join(format!("{name}.toml"))).unwrap(), *text, "{name}");
+        }
+    }
+
+    #[test]
+    fn a_task_names_its_plans_and_a_plan_resolves_by_name() {
+        assert_eq!(task_plans("robomimic-can").unwrap(), ["robomimic-can-mh", "robomimic-can-ph"]);
+        assert_eq!(task_plans("robomimic").unwrap().len(), 6);
+        assert_eq!(task_plans("pusht-paper").unwrap(), ["pusht-paper"]);
+        let err = task_plans("robomimic-ca").unwrap_err().to_string();
+        assert!(err.contains("robomimic-ca") && err.contains("robomimic-can-mh"), "{err}");
+        let (name, plan) = Plan::resolve(Path::new("robomimic-square-mh")).unwrap();
+        assert_eq!((name.as_str(), plan.rows[0].name.as_str()), ("robomimic-square-mh", "dp-c"));
+        assert!(Plan::resolve(Path::new("no-such-plan")).unwrap_err().to_string().contains("pusht-paper"));
     }
 
     #[test]
