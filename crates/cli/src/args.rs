@@ -53,8 +53,8 @@ pub(crate) enum Command {
         /// seeds) or a shipped plan's name (pusht-paper, robomimic-can-mh, …).
         #[arg(long, conflicts_with_all = ["presets", "samplers"])]
         plan: Option<PathBuf>,
-        /// Every shipped plan of a task, one after another: robomimic-can (its mh and ph
-        /// tables), robomimic-square, robomimic-transport, robomimic (all six), pusht-paper.
+        /// Every shipped plan of a task, one after another: robomimic-can (its image, mh and ph
+        /// tables), robomimic-square, robomimic-transport, robomimic (all seven), pusht-paper.
         #[arg(long, conflicts_with_all = ["presets", "samplers"])]
         task: Option<String>,
         /// With --plan or --task: only these rows (comma-separated names).

@@ -83,6 +83,7 @@ pub struct PlanRow {
 /// `diffpolicy compare --plan NAME` and `--task PREFIX` work outside the source tree.
 pub const PLANS: &[(&str, &str)] = &[
     ("pusht-paper", include_str!("../../../../configs/compare/pusht-paper.toml")),
+    ("robomimic-can-image", include_str!("../../../../configs/compare/robomimic-can-image.toml")),
     ("robomimic-can-mh", include_str!("../../../../configs/compare/robomimic-can-mh.toml")),
     ("robomimic-can-ph", include_str!("../../../../configs/compare/robomimic-can-ph.toml")),
     ("robomimic-square-mh", include_str!("../../../../configs/compare/robomimic-square-mh.toml")),
@@ -91,8 +92,9 @@ pub const PLANS: &[(&str, &str)] = &[
     ("robomimic-transport-ph", include_str!("../../../../configs/compare/robomimic-transport-ph.toml")),
 ];
 
-/// The shipped plans of a task, in [`PLANS`]' order: `robomimic-can` gives `robomimic-can-mh`
-/// and `robomimic-can-ph`, `robomimic` every robomimic plan, a full name that plan alone.
+/// The shipped plans of a task, in [`PLANS`]' order: `robomimic-can` gives `robomimic-can-image`,
+/// `robomimic-can-mh` and `robomimic-can-ph`, `robomimic` every robomimic plan, a full name that
+/// plan alone.
 pub fn task_plans(task: &str) -> anyhow::Result<Vec<&'static str>> {
     let names: Vec<&str> = PLANS.iter().map(|(n, _)| *n).filter(|n| *n == task || n.starts_with(&format!("{task}-"))).collect();
     anyhow::ensure!(!names.is_empty(), "no shipped plan for task `{task}` (the plans: {})", PLANS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "));
@@ -676,8 +678,8 @@ mod tests {
 
     #[test]
     fn a_task_names_its_plans_and_a_plan_resolves_by_name() {
-        assert_eq!(task_plans("robomimic-can").unwrap(), ["robomimic-can-mh", "robomimic-can-ph"]);
-        assert_eq!(task_plans("robomimic").unwrap().len(), 6);
+        assert_eq!(task_plans("robomimic-can").unwrap(), ["robomimic-can-image", "robomimic-can-mh", "robomimic-can-ph"]);
+        assert_eq!(task_plans("robomimic").unwrap().len(), 7);
         assert_eq!(task_plans("pusht-paper").unwrap(), ["pusht-paper"]);
         let err = task_plans("robomimic-ca").unwrap_err().to_string();
         assert!(err.contains("robomimic-ca") && err.contains("robomimic-can-mh"), "{err}");
