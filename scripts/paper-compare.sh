@@ -2,8 +2,8 @@
 # Runs (or resumes) comparison plans in the background with the paper's protocol
 # (`diffpolicy compare --plan`), one plan after another: niced, on one thread, with a frozen copy
 # of the release binary, so the other core stays free for building and a rebuild cannot change a
-# run half-way. Never redoes a finished evaluation. One table runs at a time on this machine: a
-# start while any plan runs is a no-op.
+# run half-way. Never redoes a finished evaluation. A start while one of its plans runs is a
+# no-op, and at most two tables run at once (one per core, each on one thread).
 #
 #   scripts/paper-compare.sh [PLAN ...]          (default: configs/compare/pusht-paper.toml)
 #   scripts/paper-compare.sh configs/compare/robomimic-*.toml     (the robomimic tables; data
@@ -17,12 +17,19 @@ for p in "${plans[@]}"; do
   [ -f "$p" ] || { echo "no plan at $p" >&2; exit 1; }
 done
 mkdir -p runs/compare
+running=0
 for pidfile in runs/compare/*/run.pid; do
   if [ -f "$pidfile" ] && kill -0 "$(cat "$pidfile")" 2>/dev/null; then
-    echo "already running (pid $(cat "$pidfile")); log: $(dirname "$pidfile")/run.log"
-    exit 0
+    running=$((running + 1))
+    for p in "${plans[@]}"; do
+      if [ "$(dirname "$pidfile")" = "runs/compare/$(basename "$p" .toml)" ]; then
+        echo "already running (pid $(cat "$pidfile")); log: $(dirname "$pidfile")/run.log"
+        exit 0
+      fi
+    done
   fi
 done
+[ "$running" -lt 2 ] || { echo "two tables are running already (one per core); start this one when one ends" >&2; exit 1; }
 source scripts/env.sh
 use_cached_build
 cargo build --release -p diffpolicy-cli
@@ -44,5 +51,5 @@ run_plans() {
     rm -f "$out/run.pid"
   done
 }
-( trap '' HUP; run_plans ) > runs/compare/paper-compare.log 2>&1 < /dev/null &
+( trap '' HUP; run_plans ) > "runs/compare/$(basename "${plans[0]}" .toml).queue.log" 2>&1 < /dev/null &
 echo "started pid $! on ${plans[*]}; logs: runs/compare/<plan>/run.log, tables: runs/compare/<plan>/summary.md"

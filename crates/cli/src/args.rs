@@ -67,6 +67,11 @@ pub(crate) enum Command {
         /// evaluation), and write OUT/estimate.md with the hours the whole plan takes.
         #[arg(long, value_name = "N", requires = "protocol")]
         estimate: Option<NonZeroUsize>,
+        /// With --plan or --task: re-time each finished row's final checkpoint (batch-1 chunk
+        /// latency) on the machine as it is now, then rewrite the summary; train nothing. Run it
+        /// when nothing else runs: the latencies timed at the end of training shared the cores.
+        #[arg(long, requires = "protocol", conflicts_with_all = ["estimate", "summary_only"])]
+        latency: bool,
         /// Comma-separated presets, one run each.
         #[arg(long, default_value = "pusht-dp-cpu,pusht-bc-cpu,pusht-lstm-gmm-cpu,pusht-ibc-cpu")]
         presets: String,

@@ -77,12 +77,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             }
         }
-        Command::Compare { plan: Some(plan), only, summary_only, estimate, overrides, out, .. } => compare_plan(&plan, &only, summary_only, estimate, &overrides, out)?,
-        Command::Compare { task: Some(task), only, summary_only, estimate, overrides, out, .. } => {
+        Command::Compare { plan: Some(plan), only, summary_only, estimate, latency, overrides, out, .. } => compare_plan(&plan, &only, PlanMode::new(summary_only, estimate, latency), &overrides, out)?,
+        Command::Compare { task: Some(task), only, summary_only, estimate, latency, overrides, out, .. } => {
             let out = out.unwrap_or_else(|| "runs/compare".into());
             for name in diffpolicy::jobs::paper_protocol::task_plans(&task)? {
                 println!("== plan {name}");
-                compare_plan(Path::new(name), &only, summary_only, estimate, &overrides, Some(out.join(name)))?;
+                compare_plan(Path::new(name), &only, PlanMode::new(summary_only, estimate, latency), &overrides, Some(out.join(name)))?;
             }
         }
         Command::Compare { presets, samplers, overrides, out, .. } => compare(&presets, &samplers.0, &overrides, &out.unwrap_or_else(|| "runs/pusht-compare".into()))?,

@@ -146,27 +146,48 @@ pub(crate) fn compare(presets: &str, samplers: &[Sampling], overrides: &[String]
     Ok(())
 }
 
+/// What `compare --plan` does with the plan (the flags are exclusive).
+pub(crate) enum PlanMode {
+    /// Train and evaluate what is unfinished, then summarize.
+    Run,
+    /// Summarize the finished evaluations.
+    SummaryOnly,
+    /// Measure each row's cost with N training steps.
+    Estimate(NonZeroUsize),
+    /// Re-time the finished rows' final checkpoints.
+    Latency,
+}
+
+impl PlanMode {
+    pub(crate) fn new(summary_only: bool, estimate: Option<NonZeroUsize>, latency: bool) -> Self {
+        match (summary_only, estimate, latency) {
+            (_, Some(n), _) => PlanMode::Estimate(n),
+            (_, _, true) => PlanMode::Latency,
+            (true, _, _) => PlanMode::SummaryOnly,
+            _ => PlanMode::Run,
+        }
+    }
+}
+
 /// `diffpolicy compare --plan`: the paper's protocol over a plan's rows and seeds.
-pub(crate) fn compare_plan(
-    plan_path: &Path,
-    only: &[String],
-    summary_only: bool,
-    estimate: Option<NonZeroUsize>,
-    overrides: &[String],
-    out: Option<PathBuf>,
-) -> anyhow::Result<()> {
+pub(crate) fn compare_plan(plan_path: &Path, only: &[String], mode: PlanMode, overrides: &[String], out: Option<PathBuf>) -> anyhow::Result<()> {
     use diffpolicy::jobs::paper_protocol as protocol;
     let (name, plan) = protocol::Plan::resolve(plan_path)?;
     let out = out.unwrap_or_else(|| Path::new("runs/compare").join(name));
     let (only, overrides) = (only.to_vec(), overrides.to_vec());
-    if let Some(steps) = estimate {
-        let costs = protocol::estimate(&plan, &out, &overrides, &only, steps.get(), false)?;
-        println!("total {:.1} hours; wrote {}/estimate.md", costs.iter().map(|c| c.hours).sum::<f64>(), out.display());
-        return Ok(());
-    }
-    let opts = protocol::Options { plan, out: out.clone(), overrides, only, summary_only, quiet: false };
-    let cells = protocol::run(&opts)?;
-    println!("\n{}", protocol::table(&opts.plan, &cells));
+    let cells = match mode {
+        PlanMode::Estimate(steps) => {
+            let costs = protocol::estimate(&plan, &out, &overrides, &only, steps.get(), false)?;
+            println!("total {:.1} hours; wrote {}/estimate.md", costs.iter().map(|c| c.hours).sum::<f64>(), out.display());
+            return Ok(());
+        }
+        PlanMode::Latency => protocol::remeasure_latency(&plan, &out, &overrides, &only)?,
+        PlanMode::Run | PlanMode::SummaryOnly => {
+            let summary_only = matches!(mode, PlanMode::SummaryOnly);
+            protocol::run(&protocol::Options { plan: plan.clone(), out: out.clone(), overrides, only, summary_only, quiet: false })?
+        }
+    };
+    println!("\n{}", protocol::table(&plan, &cells));
     println!("Wrote {0}/summary.md, {0}/summary.json and {0}/curves.png", out.display());
     Ok(())
 }

@@ -54,6 +54,15 @@ fn segments_are_exact_points_are_never_redone_and_the_summary_has_every_row() {
     assert!(std::fs::read_to_string(out.path().join("summary.md")).unwrap().contains("| dp |"));
     assert!(dp1.join("evals/step-0000012/eval.json").exists());
 
+    // Latencies timed at the end of training are marked as shared; re-timed alone, they are not.
+    assert!(!dp.latency_alone && std::fs::read_to_string(out.path().join("summary.md")).unwrap().contains(" ms * |"));
+    let retimed = protocol::remeasure_latency(&plan, out.path(), &[], &["bc".into()]).unwrap();
+    assert_eq!(retimed.iter().map(|c| c.latency_alone).collect::<Vec<_>>(), [false, true], "only the row asked for");
+    assert!(retimed[1].latency_ms.is_finite() && retimed[1].latency_ms > 0.0);
+    let fin: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(protocol::run_dir(out.path(), &plan.rows[1], 1).join("final.json")).unwrap()).unwrap();
+    assert_eq!((fin["alone"].as_bool(), fin["cpu"].is_string()), (Some(true), true));
+    assert!(protocol::remeasure_latency(&plan, out.path(), &[], &["nope".into()]).unwrap_err().to_string().contains("no row `nope`"));
+
     // Three segments and evaluations in between give the weights of one uninterrupted run.
     let cfg = plan.run_config(&plan.rows[0], 1, &[]).unwrap();
     let straight = out.path().join("straight");

@@ -230,6 +230,9 @@ pub struct Cell {
     /// Median wall time of one batch-1 policy call on the final checkpoint (one chunk), ms; NaN
     /// until the row's first run is finished.
     pub latency_ms: f64,
+    /// The latency was timed alone ([`remeasure_latency`]), not beside the other jobs.
+    #[serde(default)]
+    pub latency_alone: bool,
     pub env_steps_per_s: f64,
     /// Training seconds per step and per evaluation (first seed, wall clock).
     pub train_s_per_step: f64,
@@ -353,7 +356,8 @@ fn run_one(plan: &Plan, row: &PlanRow, seed: u64, opts: &Options) -> anyhow::Res
             // Measured once, on the final checkpoint (11 batch-1 calls), not at every summary;
             // before the point's marker, so an interrupted run cannot end without it.
             let steps = eval_cfg.eval.num_inference_steps;
-            let f = Final { params: policy.num_params(), latency_ms: crate::bench::policy::chunk_latency_ms(&policy, steps, 11)? };
+            let cpu = Some(crate::runtime::cpu::CpuFeatures::detect().describe());
+            let f = Final { params: policy.num_params(), latency_ms: crate::bench::policy::chunk_latency_ms(&policy, steps, LATENCY_CALLS)?, alone: false, cpu };
             write_json(&dir.join("final.json"), &f)?;
         }
         write_json(&marker, &p)?;
@@ -438,10 +442,45 @@ pub fn estimate(plan: &Plan, out: &Path, overrides: &[String], only: &[String], 
 }
 
 /// A finished run's size and the batch-1 latency of its final checkpoint (`final.json`).
-#[derive(Serialize, Deserialize, Clone, Copy, Debug)]
+#[derive(Serialize, Deserialize, Clone, Debug)]
 pub struct Final {
     pub params: i64,
     pub latency_ms: f64,
+    /// Timed by [`remeasure_latency`] with nothing else running, not at the end of training
+    /// beside the other lane's jobs.
+    #[serde(default)]
+    pub alone: bool,
+    /// The CPU it was timed on (absent in files written before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu: Option<String>,
+}
+
+/// Batch-1 calls timed per latency (the median is kept).
+const LATENCY_CALLS: usize = 11;
+
+/// Re-times every finished row's final checkpoint (its first seed) on the machine as it is now,
+/// for a latency column not inflated by the jobs that shared the cores at the end of training:
+/// run it when nothing else runs. `train.threads` of the row's config (the table's
+/// `--set train.threads=1`) sets the libtorch threads. Rewrites each `final.json` (marked
+/// `alone`) and the summary.
+pub fn remeasure_latency(plan: &Plan, out: &Path, overrides: &[String], only: &[String]) -> anyhow::Result<Vec<Cell>> {
+    check_only(plan, only)?;
+    for r in plan.rows.iter().filter(|r| only.is_empty() || only.contains(&r.name)) {
+        let dir = run_dir(out, r, r.seeds[0]);
+        if !dir.join("final.json").exists() {
+            continue;
+        }
+        let cfg = plan.run_config(r, r.seeds[0], overrides)?;
+        if cfg.train.threads > 0 {
+            tch::set_num_threads(cfg.train.threads as i32);
+        }
+        let (policy, eval_cfg, _) = saved::load_policy(&saved::latest_path(&dir), true)?;
+        let latency_ms = crate::bench::policy::chunk_latency_ms(&policy, eval_cfg.eval.num_inference_steps, LATENCY_CALLS)?;
+        let cpu = Some(crate::runtime::cpu::CpuFeatures::detect().describe());
+        eprintln!("{}: {latency_ms:.1} ms per chunk (batch 1, {} thread(s))", r.name, tch::get_num_threads());
+        write_json(&dir.join("final.json"), &Final { params: policy.num_params(), latency_ms, alone: true, cpu })?;
+    }
+    summarize(plan, out, overrides)
 }
 
 /// The finished points of a run, in step order.
@@ -481,7 +520,7 @@ pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Resul
         let final_point = first.last().context("no points")?;
         // Size and latency once the first seed's run is finished (NaN before).
         let fin: Option<Final> = std::fs::read_to_string(run_dir(out, r, first_seed).join("final.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
-        let (params, latency_ms) = fin.map_or((0, f64::NAN), |f| (f.params, f.latency_ms));
+        let (params, latency_ms, latency_alone) = fin.map_or((0, f64::NAN, false), |f| (f.params, f.latency_ms, f.alone));
         let n = final_point.episode_success.len().max(1) as f64;
         let p = final_point.success_rate;
         let train_s_per_step = final_point.train_elapsed_s / final_point.step.max(1) as f64;
@@ -502,6 +541,7 @@ pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Resul
             episode_se_success: (p * (1.0 - p) / n).sqrt(),
             episode_se_score: standard_error(&final_point.episode_scores),
             latency_ms,
+            latency_alone,
             env_steps_per_s: final_point.env_steps_per_s,
             train_s_per_step,
             eval_s: mean(&first.iter().map(|q| q.eval_wall_s).collect::<Vec<_>>()),
@@ -576,13 +616,20 @@ pub fn table(plan: &Plan, cells: &[Cell]) -> String {
             if c.params > 0 { format!("{:.2}M", c.params as f64 / 1e6) } else { "-".into() },
             c.train_s_per_step,
             c.eval_s,
-            if c.latency_ms.is_finite() { format!("{:.1} ms", c.latency_ms) } else { "-".into() },
+            match (c.latency_ms.is_finite(), c.latency_alone) {
+                (false, _) => "-".into(),
+                (true, true) => format!("{:.1} ms", c.latency_ms),
+                (true, false) => format!("{:.1} ms *", c.latency_ms),
+            },
             c.env_steps_per_s,
         );
     }
     let notes: Vec<String> = cells.iter().filter(|c| !c.note.is_empty()).map(|c| format!("- **{}**: {}", c.name, c.note)).collect();
     if !notes.is_empty() {
         s += &format!("\n{}\n", notes.join("\n"));
+    }
+    if cells.iter().any(|c| c.latency_ms.is_finite() && !c.latency_alone) {
+        s += "\n\\* timed at the end of training, beside the other jobs on the cores (an upper bound); `diffpolicy compare --plan P --latency` re-times them alone.\n";
     }
     s
 }
