@@ -109,14 +109,12 @@ fn is_hdf5(path: &Path) -> bool {
 
 /// `diffpolicy robomimic …`: the Python tools of `python/robomimic_sim`, in the robosuite venv.
 pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
-    if let RobomimicCommand::Paths { demos, runs, episodes, max_demos, title, out } = command {
-        return plot_paths(&demos, &runs, episodes, max_demos, title, &out);
-    }
-    let dir = diffpolicy::eval::robomimic::python_dir()?;
-    let venv = diffpolicy::eval::robomimic::venv()?;
+    let dir = diffpolicy::eval::robomimic::python_dir;
+    let venv = diffpolicy::eval::robomimic::venv;
     let mut args: Vec<String> = Vec::new();
     match command {
-        RobomimicCommand::Bench { task, workers, episodes, steps } => return bench_bridge(&venv, task, &workers, episodes, steps),
+        RobomimicCommand::Paths { demos, runs, episodes, max_demos, title, out } => return plot_paths(&demos, &runs, episodes, max_demos, title, &out),
+        RobomimicCommand::Bench { task, workers, episodes, steps } => return bench_bridge(&venv()?, task, &workers, episodes, steps),
         RobomimicCommand::Expert { task, style, episodes, seed } => {
             args.extend(["-m", "robomimic_sim.experts", "--task", task.name(), "--style", style.as_str()].map(String::from));
             args.extend(["--episodes".into(), episodes.to_string(), "--seed".into(), seed.to_string()]);
@@ -129,11 +127,11 @@ pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
                 args.push("--images".into());
             }
         }
-        RobomimicCommand::Paths { .. } => unreachable!("drawn above, without the simulator"),
         RobomimicCommand::Replay { file, demo } => {
             args.extend(["-m".into(), "robomimic_sim.replay".into(), std::path::absolute(&file)?.display().to_string(), "--demo".into(), demo]);
         }
     }
+    let (dir, venv) = (dir()?, venv()?);
     let status = std::process::Command::new(venv.join("bin/python"))
         .args(&args)
         .current_dir(&dir)
