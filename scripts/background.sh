@@ -5,8 +5,9 @@
 #
 #   lane 1  the Push-T paper-protocol table (#25): scripts/paper-compare.sh
 #   lane 2  the consistency student and its real-time-chunking rows (#26: scripts/rtc-table.sh
-#           student, then grid), then the robomimic datasets (scripts/robomimic-data.sh) and the
-#           robomimic tables (#23), the multimodal mh ones first
+#           student, then grid), the prefix-trained DP-C and its grid (rtc-table.sh trained),
+#           then the robomimic datasets (scripts/robomimic-data.sh) and the robomimic tables
+#           (#23), the multimodal mh ones first
 #
 #   scripts/background.sh;  tail -f runs/lane2.log runs/compare/*/run.log
 set -euo pipefail
@@ -37,6 +38,8 @@ lane2() {
   [ -f runs/rtc/cp-student/eval/eval.json ] || { echo "the student stopped unfinished; see runs/rtc/student.log"; exit 1; }
   scripts/rtc-table.sh grid
   wait_for runs/rtc/grid.pid
+  scripts/rtc-table.sh trained
+  wait_for runs/rtc/trained.pid
   nice -n 10 scripts/robomimic-data.sh
   for p in "${robomimic_plans[@]}"; do
     out=runs/compare/$(basename "$p" .toml)

@@ -12,11 +12,17 @@
 #                                  checkpoint of the paper-protocol run (runs/rtc/dpc-seed42-step12000.safetensors), then cm-1 and cm-3 on
 #                                  the student once it has finished; table in runs/rtc/grid
 #
+#   scripts/rtc-table.sh trained   training-time prefix conditioning: pusht-dp-cpu for 8000 steps
+#                                  with policy.prefix_conditioning (max_delay 4, probability 0.5)
+#                                  into runs/rtc/dp-prefix, then its grid (sync, async,
+#                                  rtc-inpaint, rtc-trained; DDIM-10 and DDPM-100) in
+#                                  runs/rtc/grid-trained
+#
 #   tail -f runs/rtc/<stage>.log
 set -euo pipefail
 cd "$(dirname "$0")/.."
-stage=${1:?usage: scripts/rtc-table.sh student|grid}
-case "$stage" in student|grid) ;; *) echo "unknown stage $stage (student or grid)" >&2; exit 2;; esac
+stage=${1:?usage: scripts/rtc-table.sh student|grid|trained}
+case "$stage" in student|grid|trained) ;; *) echo "unknown stage $stage (student, grid or trained)" >&2; exit 2;; esac
 mkdir -p runs/rtc/.bin
 pidfile=runs/rtc/$stage.pid
 if [ -f "$pidfile" ] && kill -0 "$(cat "$pidfile")" 2>/dev/null; then
@@ -50,6 +56,14 @@ grid() {
     nice -n 10 "$bin" bench execution --checkpoint "$dpc" --samplers ddim-10,ddpm-100 --threads 1 --out runs/rtc/grid
     echo "the student has not finished (scripts/rtc-table.sh student); its rows wait"
   fi
+}
+trained() {
+  if [ ! -f runs/rtc/dp-prefix/eval/eval.json ]; then
+    nice -n 10 "$bin" train --preset pusht-dp-cpu --out runs/rtc/dp-prefix --resume --eval --set train.steps=8000 $S \
+      --set 'policy.prefix_conditioning={ max_delay = 4, probability = 0.5 }'
+  fi
+  nice -n 10 "$bin" bench execution --checkpoint runs/rtc/dp-prefix/checkpoints/latest.safetensors --samplers ddim-10,ddpm-100 \
+    --strategies sync,async,rtc-inpaint,rtc-trained --threads 1 --out runs/rtc/grid-trained
 }
 ( trap '' HUP; echo "$BASHPID" > "$pidfile"; echo "== $(date -u +%FT%TZ) $rev $cpu"; "$stage"; rm -f "$pidfile" ) >> "runs/rtc/$stage.log" 2>&1 < /dev/null &
 echo "started $stage (pid $!); log: runs/rtc/$stage.log"

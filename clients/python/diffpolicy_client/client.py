@@ -138,8 +138,8 @@ class Client:
         time: "sync" (the call that needs a chunk waits for it), "async" (the next chunk is
         requested `delay_steps` actions early and computed while this one runs out), "rtc"
         (as async, sampled to continue the current chunk: real-time chunking), "rtc-step" (its
-        guidance clipped per step), "rtc-inpaint"
-        or "ensemble" (ACT's temporal ensembling). `delay_steps` is the inference delay in
+        guidance clipped per step), "rtc-inpaint", "rtc-trained" (a policy trained with
+        policy.prefix_conditioning) or "ensemble" (ACT's temporal ensembling). `delay_steps` is the inference delay in
         control steps: at least the chunk latency times the control rate. None: the server's
         --execution and --delay-steps. After each `act`, `last_response.requested` says whether
         that call started the next chunk early, and `last_response.waited_us` how long it waited

@@ -634,7 +634,8 @@ fn sampler_list(s: &str) -> Result<SamplerList, String> {
 #[derive(clap::Args, Clone, Debug, Default)]
 pub(crate) struct ExecutionArgs {
     /// How chunks follow each other under --delay-steps: sync (the robot waits), async (the next
-    /// chunk requested early), rtc (real-time chunking), rtc-step (its guidance clipped per step), rtc-inpaint (its inpainting-only variant)
+    /// chunk requested early), rtc (real-time chunking), rtc-step (its guidance clipped per step), rtc-inpaint (its inpainting-only variant),
+    /// rtc-trained (a policy trained with policy.prefix_conditioning continues the prefix unguided)
     /// (default: the config's eval.execution, sync; with serve, that of sessions whose Reset
     /// names none).
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(diffpolicy::policy::Strategy::NAMES))]

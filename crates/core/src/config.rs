@@ -250,8 +250,9 @@ pub struct EvalConfig {
     pub image_yaw_deg: f64,
     /// How chunks follow each other when inference takes `delay_steps` control steps: `sync`
     /// (the robot waits), `async` (the next chunk requested early), `rtc` (real-time chunking:
-    /// the next chunk sampled to continue the current one), `rtc-step` (its guidance clipped per step) or `rtc-inpaint` (its cheaper
-    /// inpainting-only variant); see `policy::runner`.
+    /// the next chunk sampled to continue the current one), `rtc-step` (its guidance clipped per step), `rtc-inpaint` (its cheaper
+    /// inpainting-only variant) or `rtc-trained` (for a policy trained with
+    /// `policy.prefix_conditioning`: the prefix given clean, no guidance); see `policy::runner`.
     #[serde(default = "sync_name", skip_serializing_if = "is_sync")]
     pub execution: String,
     /// The simulated inference delay, in control steps (0: none).

@@ -8,7 +8,7 @@
 use diffpolicy::config::RunConfig;
 use diffpolicy::data::normalizer::LinearNormalizer;
 use diffpolicy::diffusion::{GuideMode, TorchNoise};
-use diffpolicy::policy::diffusion::Continuation;
+use diffpolicy::policy::diffusion::{Continuation, DiffusionPolicy};
 use diffpolicy::policy::{Execution, Policy, RecedingHorizon, Sampling, Strategy};
 use diffpolicy::tch::{Device, Tensor};
 
@@ -209,7 +209,7 @@ fn without_a_delay_every_strategy_is_sync_bit_for_bit() {
     let _rng = diffpolicy::torch_rng_lock();
     let p = policy("ddim");
     let (sync, ..) = roll(&p, Execution::default(), 20);
-    for name in ["async", "rtc", "rtc-step", "rtc-inpaint"] {
+    for name in ["async", "rtc", "rtc-step", "rtc-inpaint", "rtc-trained"] {
         let (other, wait, ..) = roll(&p, Execution { strategy: Strategy::parse(name).unwrap(), delay: 0 }, 20);
         assert_eq!(sync, other, "{name} with no delay");
         assert_eq!(wait, 0);
@@ -280,4 +280,70 @@ fn the_executed_actions_per_chunk_can_be_changed_at_evaluation_within_the_horizo
     let err = p.set_action_steps(h - start + 1).unwrap_err().to_string();
     assert!(err.contains(&format!("1 to {} actions", h - start)), "{err}");
     assert!(p.set_action_steps(0).is_err());
+}
+
+/// Training-time prefix conditioning (`policy.prefix_conditioning`, strategy `rtc-trained`):
+/// the training windows' clean positions are the committed prefix of a drawn delay, nothing
+/// when switched off (the loss then equals diffusion_policy's from the same draws), and an
+/// `rtc-trained` chunk keeps its committed prefix exactly; the delay is bounded by the trained one.
+#[test]
+fn a_prefix_trained_policy_trains_on_clean_prefixes_and_continues_them() {
+    let _rng = diffpolicy::torch_rng_lock();
+    let with = |p: f64| {
+        let cfg = RunConfig::preset("pusht-dp-cpu")
+            .unwrap()
+            .with_overrides(&["policy.unet.down_dims=[8, 16]".into(), "policy.unet.diffusion_step_embed_dim=8".into(), format!("policy.prefix_conditioning={{ max_delay = 3, probability = {p:?} }}")])
+            .unwrap();
+        let obs: Vec<f32> = (0..400).map(|i| (i * 37 % 101) as f32 / 10.0).collect();
+        let act: Vec<f32> = (0..200).map(|i| (i * 13 % 51) as f32 * 3.0).collect();
+        let normalizer = LinearNormalizer::fit_fields(&[("obs", &obs, OBS), ("action", &act, ACT)]).unwrap();
+        tch::manual_seed(7);
+        Policy::new(&cfg.policy, OBS, ACT, normalizer, Device::Cpu).unwrap()
+    };
+    let (on, off, plain) = (with(1.0), with(0.0), policy("ddpm"));
+    let Some(dp) = on.downcast_ref::<DiffusionPolicy>() else { panic!("a diffusion policy") };
+    let (h, start) = (on.cfg.horizon, on.cfg.n_obs_steps - 1);
+    tch::manual_seed(1);
+    let mask = values(&dp.prefix_mask(on.cfg.prefix_conditioning.as_ref().unwrap(), 256, Device::Cpu).unwrap());
+    let mut delays = std::collections::BTreeSet::new();
+    for row in mask.chunks(h) {
+        let d = row.iter().filter(|&&m| m == 1.0).count();
+        assert!((1..=3).contains(&d) && row.iter().enumerate().all(|(j, &m)| (m == 1.0) == (j >= start && j < start + d)), "{row:?}");
+        delays.insert(d);
+    }
+    assert_eq!(delays.len(), 3, "every delay of 1..=3 is drawn");
+    let Some(dp_off) = off.downcast_ref::<DiffusionPolicy>() else { panic!("a diffusion policy") };
+    assert!(values(&dp_off.prefix_mask(off.cfg.prefix_conditioning.as_ref().unwrap(), 64, Device::Cpu).unwrap()).iter().all(|&m| m == 0.0));
+
+    // The loss: off equals the plain policy's (same weights, same draws), on differs.
+    let obs = Tensor::from_slice(&(0..8 * 2 * OBS).map(|i| (i % 7) as f32).collect::<Vec<_>>()).reshape([8, 2, OBS as i64]);
+    let act = Tensor::from_slice(&(0..8 * h * ACT).map(|i| (i * 13 % 51) as f32 * 3.0).collect::<Vec<_>>()).reshape([8, h as i64, ACT as i64]);
+    let loss = |p: &Policy| {
+        tch::manual_seed(2);
+        f64::try_from(p.compute_loss(&obs, None, &act).unwrap()).unwrap()
+    };
+    let (l_plain, l_off, l_on) = (loss(&plain), loss(&off), loss(&on));
+    assert!((l_off - l_plain).abs() <= 1e-6 * l_plain, "{l_off} vs {l_plain}");
+    assert!(l_on.is_finite() && (l_on - l_plain).abs() > 1e-6 * l_plain, "{l_on} vs {l_plain}");
+
+    // rtc-trained keeps the committed prefix exactly; delays past the trained one are refused.
+    let prev_vals: Vec<f32> = (0..2 * h * ACT).map(|i| 20.0 + (i * 29 % 97) as f32).collect();
+    let prev = Tensor::from_slice(&prev_vals).reshape([2, h as i64, ACT as i64]);
+    let c = Continuation { prev: &prev, has_prev: &[true, true], shift: on.cfg.n_action_steps, delay: 3, mode: GuideMode::Trained };
+    let got = values(&on.predict_action_continuing(&obs.narrow(0, 0, 2), None, 8, &mut TorchNoise, &c).unwrap().action_pred);
+    for row in 0..2 {
+        for j in start..start + 3 {
+            for k in 0..ACT {
+                let (g, w) = (got[(row * h + j) * ACT + k], prev_vals[(row * h + j + c.shift) * ACT + k]);
+                assert!((g - w).abs() <= 1e-5 * w.abs(), "row {row} index {j}: {g} vs the committed {w}");
+            }
+        }
+    }
+    let mut r = RecedingHorizon::new(1, &on);
+    let trained = Strategy::parse("rtc-trained").unwrap();
+    r.set_execution(&on, Execution { strategy: trained, delay: 3 }).unwrap();
+    let err = r.set_execution(&on, Execution { strategy: trained, delay: 4 }).unwrap_err().to_string();
+    assert!(err.contains("at most 3"), "{err}");
+    let err = RecedingHorizon::new(1, &plain).set_execution(&plain, Execution { strategy: trained, delay: 1 }).unwrap_err().to_string();
+    assert!(err.contains("without prefix conditioning"), "{err}");
 }

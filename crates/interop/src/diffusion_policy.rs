@@ -265,6 +265,7 @@ impl DpLowdimPolicy {
             consistency: None,
             image: None,
             point_cloud: None,
+            prefix_conditioning: None,
         };
         let unsupported = |e: anyhow::Error| InteropError::Unsupported { path: PathBuf::from("config.json"), field: "policy".into(), reason: format!("{e:#}") };
         let mut policy =

@@ -101,6 +101,7 @@ impl DpHybridConfig {
             consistency: None,
             image: Some(image),
             point_cloud: None,
+            prefix_conditioning: None,
         };
         let obs_dim = meta.low_dim.iter().map(|(_, d)| *d as usize).sum();
         policy.unet = unet_config_for(&policy, obs_dim, meta.action_dim as usize);

@@ -294,6 +294,15 @@ impl LoadedPolicy {
         Ok(())
     }
 
+    /// The longest prefix the policy was trained to continue (`policy.prefix_conditioning`,
+    /// for the `rtc-trained` execution); 0 when it was trained without one.
+    pub fn prefix_trained_delay(&self) -> usize {
+        match &self.inner {
+            Inner::Diffpolicy(p) => p.cfg.prefix_conditioning.as_ref().map_or(0, |pc| pc.max_delay),
+            _ => 0,
+        }
+    }
+
     /// [`Self::predict`] for chunks that continue the ones in `c` (real-time chunking:
     /// `Policy::predict_action_continuing`); see [`Self::continuation_support`].
     ///

@@ -75,6 +75,8 @@ pub struct Loaded {
     pub spec: PolicySpec,
     /// Why the policy's chunks cannot be continued (real-time chunking), if they cannot.
     pub continuation_unsupported: Option<String>,
+    /// The longest prefix the policy was trained to continue (`rtc-trained`; 0: none).
+    pub prefix_trained_delay: usize,
 }
 
 /// The handlers' side of the model thread.
@@ -105,7 +107,7 @@ impl Batcher {
             }
             match load(&cfg2) {
                 Ok(policy) => {
-                    let _ = ready_tx.send(Ok(Loaded { spec: policy.spec().clone(), continuation_unsupported: policy.continuation_support().err() }));
+                    let _ = ready_tx.send(Ok(Loaded { spec: policy.spec().clone(), continuation_unsupported: policy.continuation_support().err(), prefix_trained_delay: policy.prefix_trained_delay() }));
                     worker.run(&policy, &rx);
                 }
                 Err(e) => {

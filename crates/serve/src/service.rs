@@ -158,6 +158,9 @@ pub fn check_execution(loaded: &Loaded, e: &Execution) -> Result<(), (&'static s
             return Err(("execution", format!("{}: {why}", e.strategy.name())));
         }
     }
+    if e.strategy == Strategy::Rtc(diffpolicy_policy::diffusion::GuideMode::Trained) && e.delay > loaded.prefix_trained_delay {
+        return Err(("delay_steps", format!("{}: rtc-trained continues prefixes of at most {} steps, as the policy was trained (policy.prefix_conditioning.max_delay)", e.delay, loaded.prefix_trained_delay)));
+    }
     Ok(())
 }
 

@@ -12,8 +12,9 @@
 //!   calling; its actions from index T_o − 1 + d (the step it arrives at) queue behind the d
 //!   left. A call that finds the queue empty waits for it (the robot waits: the chunk took
 //!   longer than d steps);
-//! - `rtc`, `rtc-step`, `rtc-inpaint`: as `async`, with the next chunk sampled to continue the current one
-//!   (its d committed actions frozen, the rest of the overlap guided or inpainted).
+//! - `rtc`, `rtc-step`, `rtc-inpaint`, `rtc-trained`: as `async`, with the next chunk sampled to
+//!   continue the current one (its d committed actions frozen, the rest of the overlap guided or
+//!   inpainted, or, for a prefix-trained policy, left to the network).
 use std::collections::{BTreeMap, VecDeque};
 use std::time::Instant;
 

@@ -183,13 +183,14 @@ pub fn sample(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chain: &[f6
 pub fn sample_guided(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chain: &[f64], noise: &mut dyn NoiseSource, guide: &ChunkGuide) -> anyhow::Result<Tensor> {
     let _no_grad = tch::no_grad_guard();
     anyhow::ensure!(guide.target.size() == x_init.size(), "rtc: the committed chunk is {:?}, the sample {:?}", guide.target.size(), x_init.size());
+    anyhow::ensure!(guide.mode != GuideMode::Trained, "rtc-trained continues a prefix with a denoiser trained for it (policy.prefix_conditioning); the consistency student is distilled without one");
     let clamp = k.config().clamp;
     let dev = x_init.device();
     let s_min = sigma_tensor(k.sigma_min(), dev)?;
     let target = guide.target.f_to_kind(x_init.kind())?;
     let mask = match guide.mode {
         GuideMode::Vjp { .. } | GuideMode::VjpPerStep => guide.frozen.f_to_kind(x_init.kind())?,
-        GuideMode::Inpaint => guide.weights.f_maximum(&guide.frozen)?.f_to_kind(x_init.kind())?,
+        GuideMode::Inpaint | GuideMode::Trained => guide.weights.f_maximum(&guide.frozen)?.f_to_kind(x_init.kind())?,
     };
     let tau_min = 1.0 / (1.0 + k.sigma_min());
     let mut x = x_init.shallow_clone();
@@ -218,7 +219,7 @@ pub fn sample_guided(k: &Karras, net: &mut StudentNetwork, x_init: &Tensor, chai
                     guided
                 }
             }
-            GuideMode::Inpaint => jump(k, net, &x, &st, &s_min, clamp)?,
+            GuideMode::Inpaint | GuideMode::Trained => jump(k, net, &x, &st, &s_min, clamp)?,
         };
         out = out.f_add(&mask.f_mul(&target.f_sub(&out)?)?)?;
     }

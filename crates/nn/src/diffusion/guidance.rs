@@ -52,6 +52,15 @@
 //! holds the committed actions exactly. The cheaper mode [`GuideMode::Inpaint`] skips the VJP
 //! and blends the whole overlap the same way with the soft weights W (the paper's "soft masking"
 //! without guidance): one network evaluation per step instead of a forward and a backward.
+//!
+//! # Training-time conditioning (mode [`GuideMode::Trained`], strategy `rtc-trained`)
+//! The follow-up to RTC ("Training-Time Action Conditioning for Efficient Real-Time Chunking",
+//! Black et al., 2025) moves the work into training: the denoiser is trained on windows whose
+//! committed prefix enters clean (not noised) and is left out of the loss, so it learns to
+//! continue a prefix it is given. Sampling then needs no guidance and no extra network pass: the
+//! frozen prefix is the clean target Y at every step, from x_T on, and the rest of the chunk is
+//! denoised as usual. On a denoiser trained without it this is hard inpainting of clean values
+//! the network never saw among noisy ones; `policy.prefix_conditioning` trains for it.
 use tch::{Kind, Tensor};
 
 use super::noise::NoiseSource;
@@ -67,6 +76,10 @@ pub enum GuideMode {
     VjpPerStep,
     /// Inpainting only: the overlap replaced by the noised target with the soft weights.
     Inpaint,
+    /// For a denoiser trained with its committed prefix clean (training-time action
+    /// conditioning, module docs): the prefix is the clean target at every step, the rest is
+    /// sampled freely.
+    Trained,
 }
 
 impl GuideMode {
@@ -76,7 +89,7 @@ impl GuideMode {
         match self {
             Self::Vjp { beta } => beta,
             Self::VjpPerStep => 1.0 / dtau.max(f64::MIN_POSITIVE),
-            Self::Inpaint => 0.0,
+            Self::Inpaint | Self::Trained => 0.0,
         }
     }
 }
@@ -138,11 +151,16 @@ impl Scheduler {
         let x_init = x_t.shallow_clone();
         // Where the sample is replaced: the frozen prefix, or the whole soft mask when inpainting.
         let mask = match guide.mode {
-            GuideMode::Vjp { .. } | GuideMode::VjpPerStep => guide.frozen.f_to_kind(x_t.kind())?,
+            GuideMode::Vjp { .. } | GuideMode::VjpPerStep | GuideMode::Trained => guide.frozen.f_to_kind(x_t.kind())?,
             GuideMode::Inpaint => guide.weights.f_maximum(&guide.frozen)?.f_to_kind(x_t.kind())?,
         };
         let target = guide.target.f_to_kind(x_t.kind())?;
-        let mut x = x_t;
+        // A prefix-trained denoiser sees its prefix clean from the first step on.
+        let clean = guide.mode == GuideMode::Trained;
+        // x·(1 − m) + y·m puts y where m = 1 exactly (x + m·(y − x) does to round-off).
+        let keep = mask.f_neg()?.f_add_scalar(1.0)?;
+        let put = |x: &Tensor, y: &Tensor| -> Result<Tensor, tch::TchError> { x.f_mul(&keep)?.f_add(&y.f_mul(&mask)?) };
+        let mut x = if clean { put(&x_t, &target)? } else { x_t };
         for t in self.f_timesteps(num_inference_steps)? {
             let a_t = f64::from(self.alphas_cumprod()[t as usize]);
             let prev_t = self.prev_timestep(t, num_inference_steps);
@@ -152,7 +170,7 @@ impl Scheduler {
                     let (out, dv) = self.guided_velocity(&x, t, a_t, guide.mode.weight_clip(tau_prev - tau), model, guide)?;
                     (out, Some(dv))
                 }
-                GuideMode::Inpaint => (model(&x, t)?, None),
+                GuideMode::Inpaint | GuideMode::Trained => (model(&x, t)?, None),
             };
             x = self.f_step(&out, t, &x, num_inference_steps, noise)?;
             if let Some(dv) = dv {
@@ -160,13 +178,13 @@ impl Scheduler {
                 trace_step(t, tau, tau_prev, &inc, guide)?;
                 x = x.f_add(&inc)?;
             }
-            let y = if prev_t >= 0 {
+            let y = if prev_t >= 0 && !clean {
                 let a_prev = f64::from(self.alphas_cumprod()[prev_t as usize]);
                 target.f_mul_scalar(a_prev.sqrt())?.f_add(&x_init.f_mul_scalar((1.0 - a_prev).sqrt())?)?
             } else {
                 target.shallow_clone()
             };
-            x = x.f_add(&mask.f_mul(&y.f_sub(&x)?)?)?;
+            x = if clean { put(&x, &y)? } else { x.f_add(&mask.f_mul(&y.f_sub(&x)?)?)? };
         }
         Ok(x)
     }
@@ -240,7 +258,37 @@ fn flow(alpha_prod: f64) -> (f64, f64) {
 
 #[cfg(test)]
 mod tests {
-    use super::rtc_weights;
+    use super::*;
+    use crate::diffusion::{SamplerKind, SchedulerConfig, TorchNoise};
+
+    /// `rtc-trained` hands the model its committed prefix clean at every step, from x_T on, and
+    /// returns it exactly; elsewhere the sample is the model's.
+    #[test]
+    fn a_prefix_trained_denoiser_sees_its_prefix_clean_at_every_step() {
+        for sampler in [SamplerKind::Ddpm, SamplerKind::Ddim] {
+            let s = Scheduler::new(&SchedulerConfig { sampler, ..SchedulerConfig::default() }).unwrap();
+            let (b, h, d) = (2i64, 16i64, 3i64);
+            let target = Tensor::arange(b * h * 2, (Kind::Float, tch::Device::Cpu)).reshape([b, h, 2]).f_div_scalar(100.0).unwrap();
+            let frozen: Vec<f32> = (0..h).map(|j| f32::from(u8::from((1..1 + d).contains(&j)))).collect();
+            let frozen = Tensor::from_slice(&frozen).reshape([1, h, 1]).repeat([b, 1, 1]);
+            let guide = ChunkGuide { target: target.shallow_clone(), weights: frozen.shallow_clone(), frozen: frozen.shallow_clone(), mode: GuideMode::Trained };
+            let mut calls = 0;
+            let mut model = |x: &Tensor, _t: i64| -> anyhow::Result<Tensor> {
+                calls += 1;
+                let seen = x.f_mul(&frozen)?;
+                let want = target.f_mul(&frozen)?;
+                anyhow::ensure!(seen.allclose(&want, 0.0, 0.0, false), "call {calls}: the prefix is not the clean target");
+                Ok(x.f_mul_scalar(0.1)?)
+            };
+            tch::manual_seed(5);
+            let x_t = Tensor::randn([b, h, 2], (Kind::Float, tch::Device::Cpu));
+            let out = s.sample_guided(x_t, 10, &mut model, &mut TorchNoise, &guide).unwrap();
+            assert_eq!(calls, 10, "{sampler:?}: one network call per step, no guidance pass");
+            assert!(out.f_mul(&frozen).unwrap().allclose(&target.f_mul(&frozen).unwrap(), 0.0, 0.0, false), "{sampler:?}: the returned prefix is the committed one exactly");
+            let rest = frozen.f_neg().unwrap().f_add_scalar(1.0).unwrap();
+            assert!(!out.f_mul(&rest).unwrap().allclose(&target.f_mul(&rest).unwrap(), 1e-3, 1e-3, false), "{sampler:?}: past the prefix the sample is free");
+        }
+    }
 
     #[test]
     fn the_soft_mask_is_the_papers() {

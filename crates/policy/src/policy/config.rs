@@ -126,6 +126,31 @@ pub struct PolicyConfig {
     /// U-Net (the observation vector is then `[state ‖ N·C point values]`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub point_cloud: Option<PointCloudObsConfig>,
+    /// `diffusion`: train the denoiser to continue a committed prefix, for the `rtc-trained`
+    /// execution (absent: trained as diffusion_policy trains it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prefix_conditioning: Option<PrefixConditioning>,
+}
+
+/// `[policy.prefix_conditioning]`: training-time action conditioning for real-time chunking
+/// (the follow-up to RTC by Black, Galliker and Levine: "Training-Time Action Conditioning for
+/// Efficient Real-Time Chunking", 2025). With probability `probability` a training window gets a
+/// delay d drawn uniformly from 1..=`max_delay`; its d actions from index T_o − 1 (the actions a
+/// robot executes while the next chunk is computed) enter the denoiser clean instead of noised
+/// and are left out of the loss, so the network learns to continue them. The other windows train
+/// as usual, so `sync` and `async` execution are unchanged in kind.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PrefixConditioning {
+    /// The longest delay trained (and so the longest `rtc-trained` accepts), in control steps.
+    pub max_delay: usize,
+    /// The fraction of windows trained with a prefix.
+    #[serde(default = "half")]
+    pub probability: f64,
+}
+
+fn half() -> f64 {
+    0.5
 }
 
 fn is_default<T: Default + PartialEq>(v: &T) -> bool {
@@ -193,6 +218,20 @@ impl PolicyConfig {
                     p.n_obs_steps, p.n_action_steps, p.horizon
                 ),
             );
+        }
+        if let Some(pc) = &p.prefix_conditioning {
+            if p.kind != PolicyKind::Diffusion {
+                return invalid("policy.prefix_conditioning", format!("trains a diffusion policy's denoiser; a {} policy has none", p.kind.name()));
+            }
+            if pc.max_delay == 0 || p.n_obs_steps - 1 + pc.max_delay + p.n_action_steps > p.horizon {
+                return invalid(
+                    "policy.prefix_conditioning.max_delay",
+                    format!("must be between 1 and horizon - (n_obs_steps - 1) - n_action_steps = {}", p.horizon.saturating_sub(p.n_obs_steps - 1 + p.n_action_steps)),
+                );
+            }
+            if !(0.0..=1.0).contains(&pc.probability) {
+                return invalid("policy.prefix_conditioning.probability", format!("{} is not a probability", pc.probability));
+            }
         }
         match p.kind {
             PolicyKind::Diffusion | PolicyKind::BcMse if p.network == NoiseNetKind::Transformer => {

@@ -263,9 +263,20 @@ impl DiffusionPolicy {
                 let n = self.scheduler.config().num_train_timesteps as i64;
                 let t = batch_shard::rows(b, |g| Tensor::f_randint(n, [g], (Kind::Int64, nact.device())))?;
                 let noisy = self.scheduler.f_add_noise(&nact, &noise, &t)?;
-                let pred = self.predict(&noisy, &t, &cond, self.training)?;
                 let target = self.scheduler.training_target(&nact, &noise);
-                Ok(pred.f_mse_loss(target, tch::Reduction::Mean)?)
+                let Some(pc) = &self.cfg.prefix_conditioning else {
+                    let pred = self.predict(&noisy, &t, &cond, self.training)?;
+                    return Ok(pred.f_mse_loss(target, tch::Reduction::Mean)?);
+                };
+                // Training-time prefix conditioning (PrefixConditioning): each window's committed
+                // prefix enters clean and is left out of the loss.
+                let clean = self.prefix_mask(pc, b, nact.device())?;
+                let noisy = noisy.f_add(&clean.f_mul(&nact.f_sub(&noisy)?)?)?;
+                let pred = self.predict(&noisy, &t, &cond, self.training)?;
+                let keep = clean.f_neg()?.f_add_scalar(1.0)?;
+                let sq = pred.f_sub(&target)?.f_square()?.f_mul(&keep)?;
+                let n = keep.f_sum(Kind::Float)?.f_mul_scalar(nact.size()[2] as f64)?;
+                Ok(sq.f_sum(Kind::Float)?.f_div(&n.f_clamp_min(1.0)?)?)
             }
             // BC-MSE (`new` admits no other kind).
             _ => {
@@ -273,6 +284,24 @@ impl DiffusionPolicy {
                 Ok(pred.f_mse_loss(&nact, tch::Reduction::Mean)?)
             }
         }
+    }
+
+    /// The clean positions of `b` training windows under prefix conditioning: per row, with
+    /// probability `pc.probability`, a delay d uniform in 1..=`pc.max_delay` and ones at the
+    /// indices T_o − 1 .. T_o − 1 + d (the positions [`continuation_guide`] freezes).
+    ///
+    /// # Shapes
+    /// - returns (B, T, 1), 0 or 1
+    pub fn prefix_mask(&self, pc: &super::config::PrefixConditioning, b: i64, dev: Device) -> anyhow::Result<Tensor> {
+        let h = self.cfg.horizon as i64;
+        let start = self.cfg.n_obs_steps as i64 - 1;
+        let on = batch_shard::rows(b, |g| Tensor::f_rand([g], (Kind::Float, dev)))?.f_lt(pc.probability)?;
+        let d = batch_shard::rows(b, |g| Tensor::f_randint_low(1, pc.max_delay as i64 + 1, [g], (Kind::Int64, dev)))?;
+        let d = d.f_mul(&on.f_to_kind(Kind::Int64)?)?;
+        let j = Tensor::f_arange(h, (Kind::Int64, dev))?.f_reshape([1, h])?;
+        let after_start = j.f_ge(start)?;
+        let before_end = j.f_lt_tensor(&d.f_reshape([b, 1])?.f_add_scalar(start)?)?;
+        Ok(after_start.f_logical_and(&before_end)?.f_to_kind(Kind::Float)?.f_unsqueeze(-1)?)
     }
 
     fn bc_forward(&self, cond: &Tensor, b: i64, horizon: i64, train: bool) -> anyhow::Result<Tensor> {

@@ -50,10 +50,10 @@ pub enum Strategy {
 
 impl Strategy {
     /// Every strategy's name, as [`Strategy::parse`] reads them (and `--execution` offers them).
-    pub const NAMES: [&'static str; 5] = ["sync", "async", "rtc", "rtc-step", "rtc-inpaint"];
+    pub const NAMES: [&'static str; 6] = ["sync", "async", "rtc", "rtc-step", "rtc-inpaint", "rtc-trained"];
 
-    /// `sync`, `async`, `rtc` (guided, β = 5), `rtc-step` (guided, the weight clipped per step)
-    /// or `rtc-inpaint`.
+    /// `sync`, `async`, `rtc` (guided, β = 5), `rtc-step` (guided, the weight clipped per step),
+    /// `rtc-inpaint` or `rtc-trained` (a policy trained with `policy.prefix_conditioning`).
     pub fn parse(name: &str) -> anyhow::Result<Self> {
         Ok(match name {
             "sync" => Self::Sync,
@@ -61,6 +61,7 @@ impl Strategy {
             "rtc" => Self::Rtc(GuideMode::Vjp { beta: 5.0 }),
             "rtc-step" => Self::Rtc(GuideMode::VjpPerStep),
             "rtc-inpaint" => Self::Rtc(GuideMode::Inpaint),
+            "rtc-trained" => Self::Rtc(GuideMode::Trained),
             other => anyhow::bail!("execution `{other}`: expected one of {}", Self::NAMES.join(", ")),
         })
     }
@@ -72,6 +73,7 @@ impl Strategy {
             Self::Rtc(GuideMode::Vjp { .. }) => "rtc",
             Self::Rtc(GuideMode::VjpPerStep) => "rtc-step",
             Self::Rtc(GuideMode::Inpaint) => "rtc-inpaint",
+            Self::Rtc(GuideMode::Trained) => "rtc-trained",
         }
     }
 }
@@ -236,6 +238,15 @@ impl RecedingHorizon {
                 "--delay-steps {}: a chunk of horizon {h} executes {te} actions from index {start}, so the delay can be at most {max}",
                 execution.delay
             );
+            if execution.strategy == Strategy::Rtc(GuideMode::Trained) {
+                let trained = policy.cfg.prefix_conditioning.as_ref().map_or(0, |pc| pc.max_delay);
+                anyhow::ensure!(
+                    execution.delay <= trained,
+                    "--execution rtc-trained --delay-steps {}: the policy was trained to continue prefixes of at most {trained} steps (policy.prefix_conditioning.max_delay{})",
+                    execution.delay,
+                    if trained == 0 { "; it was trained without prefix conditioning" } else { "" }
+                );
+            }
         }
         self.execution = execution;
         Ok(())
