@@ -16,10 +16,14 @@ const OBS: usize = 4;
 const ACT: usize = 2;
 
 fn policy(sampler: &str) -> Policy {
-    let cfg = RunConfig::preset("pusht-dp-cpu")
-        .unwrap()
-        .with_overrides(&["policy.unet.down_dims=[8, 16]".into(), "policy.unet.diffusion_step_embed_dim=8".into(), format!("policy.scheduler.sampler=\"{sampler}\"")])
-        .unwrap();
+    policy_with(&[format!("policy.scheduler.sampler=\"{sampler}\"")])
+}
+
+/// The small untrained U-Net policy with `extra` overrides.
+fn policy_with(extra: &[String]) -> Policy {
+    let mut set = vec!["policy.unet.down_dims=[8, 16]".to_string(), "policy.unet.diffusion_step_embed_dim=8".into()];
+    set.extend(extra.iter().cloned());
+    let cfg = RunConfig::preset("pusht-dp-cpu").unwrap().with_overrides(&set).unwrap();
     let obs: Vec<f32> = (0..400).map(|i| (i * 37 % 101) as f32 / 10.0).collect();
     let act: Vec<f32> = (0..200).map(|i| (i * 13 % 51) as f32 * 3.0).collect();
     let normalizer = LinearNormalizer::fit_fields(&[("obs", &obs, OBS), ("action", &act, ACT)]).unwrap();
@@ -289,17 +293,7 @@ fn the_executed_actions_per_chunk_can_be_changed_at_evaluation_within_the_horizo
 #[test]
 fn a_prefix_trained_policy_trains_on_clean_prefixes_and_continues_them() {
     let _rng = diffpolicy::torch_rng_lock();
-    let with = |p: f64| {
-        let cfg = RunConfig::preset("pusht-dp-cpu")
-            .unwrap()
-            .with_overrides(&["policy.unet.down_dims=[8, 16]".into(), "policy.unet.diffusion_step_embed_dim=8".into(), format!("policy.prefix_conditioning={{ max_delay = 3, probability = {p:?} }}")])
-            .unwrap();
-        let obs: Vec<f32> = (0..400).map(|i| (i * 37 % 101) as f32 / 10.0).collect();
-        let act: Vec<f32> = (0..200).map(|i| (i * 13 % 51) as f32 * 3.0).collect();
-        let normalizer = LinearNormalizer::fit_fields(&[("obs", &obs, OBS), ("action", &act, ACT)]).unwrap();
-        tch::manual_seed(7);
-        Policy::new(&cfg.policy, OBS, ACT, normalizer, Device::Cpu).unwrap()
-    };
+    let with = |p: f64| policy_with(&["policy.scheduler.sampler=\"ddpm\"".into(), format!("policy.prefix_conditioning={{ max_delay = 3, probability = {p:?} }}")]);
     let (on, off, plain) = (with(1.0), with(0.0), policy("ddpm"));
     let Some(dp) = on.downcast_ref::<DiffusionPolicy>() else { panic!("a diffusion policy") };
     let (h, start) = (on.cfg.horizon, on.cfg.n_obs_steps - 1);
