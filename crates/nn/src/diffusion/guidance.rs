@@ -265,6 +265,7 @@ mod tests {
     /// returns it exactly; elsewhere the sample is the model's.
     #[test]
     fn a_prefix_trained_denoiser_sees_its_prefix_clean_at_every_step() {
+        let _rng = crate::torch_rng_lock(); // seeds and draws from the global generator
         for sampler in [SamplerKind::Ddpm, SamplerKind::Ddim] {
             let s = Scheduler::new(&SchedulerConfig { sampler, ..SchedulerConfig::default() }).unwrap();
             let (b, h, d) = (2i64, 16i64, 3i64);
