@@ -552,7 +552,11 @@ pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Resul
     write_json(&out.join("summary.json"), &cells)?;
     crate::atomic::write_atomic(&out.join("summary.md"), table(plan, &cells).as_bytes())?;
     curves(&out.join("curves.png"), plan, &cells)?;
-    eef_paths_picture(plan, out, overrides)?;
+    // A picture that cannot be drawn (say, the demonstrations' file moved) must not stop the
+    // table: it is reported and the summary stands.
+    if let Err(e) = eef_paths_picture(plan, out, overrides) {
+        tracing::warn!("{}: no end-effector picture: {e:#}", out.display());
+    }
     Ok(cells)
 }
 
