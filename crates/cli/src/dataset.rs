@@ -109,8 +109,7 @@ fn is_hdf5(path: &Path) -> bool {
 
 /// `diffpolicy robomimic …`: the Python tools of `python/robomimic_sim`, in the robosuite venv.
 pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
-    let dir = diffpolicy::eval::robomimic::python_dir;
-    let venv = diffpolicy::eval::robomimic::venv;
+    use diffpolicy::eval::robomimic::{python_dir, venv};
     let mut args: Vec<String> = Vec::new();
     match command {
         RobomimicCommand::Paths { demos, runs, episodes, max_demos, title, out } => return plot_paths(&demos, &runs, episodes, max_demos, title, &out),
@@ -131,7 +130,7 @@ pub(crate) fn robomimic(command: RobomimicCommand) -> anyhow::Result<()> {
             args.extend(["-m".into(), "robomimic_sim.replay".into(), std::path::absolute(&file)?.display().to_string(), "--demo".into(), demo]);
         }
     }
-    let (dir, venv) = (dir()?, venv()?);
+    let (dir, venv) = (python_dir()?, venv()?);
     let status = std::process::Command::new(venv.join("bin/python"))
         .args(&args)
         .current_dir(&dir)

@@ -298,7 +298,7 @@ impl LoadedPolicy {
     /// for the `rtc-trained` execution); 0 when it was trained without one.
     pub fn prefix_trained_delay(&self) -> usize {
         match &self.inner {
-            Inner::Diffpolicy(p) => p.cfg.prefix_conditioning.as_ref().map_or(0, |pc| pc.max_delay),
+            Inner::Diffpolicy(p) => p.cfg.prefix_trained_delay(),
             _ => 0,
         }
     }

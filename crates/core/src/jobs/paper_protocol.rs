@@ -267,16 +267,15 @@ pub fn standard_error(values: &[f64]) -> f64 {
 /// lists first what must finish first.
 pub fn run(opts: &Options) -> anyhow::Result<Vec<Cell>> {
     let plan = &opts.plan;
-    check_only(plan, &opts.only)?;
-    let chosen = |r: &PlanRow| opts.only.is_empty() || opts.only.contains(&r.name);
+    let rows = chosen_rows(plan, &opts.only)?;
     // Every config first: a typo in the plan fails before hours of training.
-    for r in plan.rows.iter().filter(|r| chosen(r)) {
+    for r in &rows {
         for &seed in &r.seeds {
             plan.run_config(r, seed, &opts.overrides)?;
         }
     }
     if !opts.summary_only {
-        for r in plan.rows.iter().filter(|r| chosen(r)) {
+        for r in &rows {
             for &seed in &r.seeds {
                 run_one(plan, r, seed, opts)?;
             }
@@ -285,12 +284,12 @@ pub fn run(opts: &Options) -> anyhow::Result<Vec<Cell>> {
     summarize(plan, &opts.out, &opts.overrides)
 }
 
-/// Every `--only` name is a row of the plan.
-fn check_only(plan: &Plan, only: &[String]) -> anyhow::Result<()> {
+/// The rows `--only` names (every row when it names none), each checked to be the plan's.
+fn chosen_rows<'a>(plan: &'a Plan, only: &[String]) -> anyhow::Result<Vec<&'a PlanRow>> {
     for name in only {
         anyhow::ensure!(plan.rows.iter().any(|r| &r.name == name), "--only {name}: the plan has no row `{name}` (rows: {})", row_names(plan));
     }
-    Ok(())
+    Ok(plan.rows.iter().filter(|r| only.is_empty() || only.contains(&r.name)).collect())
 }
 
 fn row_names(plan: &Plan) -> String {
@@ -355,10 +354,7 @@ fn run_one(plan: &Plan, row: &PlanRow, seed: u64, opts: &Options) -> anyhow::Res
         if i + 1 == points.len() {
             // Measured once, on the final checkpoint (11 batch-1 calls), not at every summary;
             // before the point's marker, so an interrupted run cannot end without it.
-            let steps = eval_cfg.eval.num_inference_steps;
-            let cpu = Some(crate::runtime::cpu::CpuFeatures::detect().describe());
-            let f = Final { params: policy.num_params(), latency_ms: crate::bench::policy::chunk_latency_ms(&policy, steps, LATENCY_CALLS)?, alone: false, cpu };
-            write_json(&dir.join("final.json"), &f)?;
+            write_json(&dir.join("final.json"), &Final::measure(&policy, eval_cfg.eval.num_inference_steps, false)?)?;
         }
         write_json(&marker, &p)?;
         if !opts.quiet {
@@ -392,10 +388,10 @@ pub const ESTIMATE_EPISODES: usize = 10;
 /// the runs go to a scratch folder.
 
 pub fn estimate(plan: &Plan, out: &Path, overrides: &[String], only: &[String], steps: usize, quiet: bool) -> anyhow::Result<Vec<Cost>> {
-    check_only(plan, only)?;
+    let rows = chosen_rows(plan, only)?;
     let scratch = out.join("estimate-runs");
     let mut costs = Vec::new();
-    for r in plan.rows.iter().filter(|r| only.is_empty() || only.contains(&r.name)) {
+    for r in rows {
         let cfg = plan.run_config(r, r.seeds[0], overrides)?;
         let timed = |n: usize| -> anyhow::Result<(f64, PathBuf)> {
             let dir = scratch.join(format!("{}-{n}", r.name));
@@ -458,14 +454,22 @@ pub struct Final {
 /// Batch-1 calls timed per latency (the median is kept).
 const LATENCY_CALLS: usize = 11;
 
+impl Final {
+    /// `policy`'s size and its median batch-1 chunk latency over [`LATENCY_CALLS`] calls, on
+    /// this CPU; `alone`: nothing else ran ([`remeasure_latency`]).
+    fn measure(policy: &crate::policy::Policy, num_inference_steps: usize, alone: bool) -> anyhow::Result<Self> {
+        let latency_ms = crate::bench::policy::chunk_latency_ms(policy, num_inference_steps, LATENCY_CALLS)?;
+        Ok(Self { params: policy.num_params(), latency_ms, alone, cpu: Some(crate::runtime::cpu::CpuFeatures::detect().describe()) })
+    }
+}
+
 /// Re-times every finished row's final checkpoint (its first seed) on the machine as it is now,
 /// for a latency column not inflated by the jobs that shared the cores at the end of training:
 /// run it when nothing else runs. `train.threads` of the row's config (the table's
 /// `--set train.threads=1`) sets the libtorch threads. Rewrites each `final.json` (marked
 /// `alone`) and the summary.
 pub fn remeasure_latency(plan: &Plan, out: &Path, overrides: &[String], only: &[String]) -> anyhow::Result<Vec<Cell>> {
-    check_only(plan, only)?;
-    for r in plan.rows.iter().filter(|r| only.is_empty() || only.contains(&r.name)) {
+    for r in chosen_rows(plan, only)? {
         let dir = run_dir(out, r, r.seeds[0]);
         if !dir.join("final.json").exists() {
             continue;
@@ -475,10 +479,9 @@ pub fn remeasure_latency(plan: &Plan, out: &Path, overrides: &[String], only: &[
             tch::set_num_threads(cfg.train.threads as i32);
         }
         let (policy, eval_cfg, _) = saved::load_policy(&saved::latest_path(&dir), true)?;
-        let latency_ms = crate::bench::policy::chunk_latency_ms(&policy, eval_cfg.eval.num_inference_steps, LATENCY_CALLS)?;
-        let cpu = Some(crate::runtime::cpu::CpuFeatures::detect().describe());
-        eprintln!("{}: {latency_ms:.1} ms per chunk (batch 1, {} thread(s))", r.name, tch::get_num_threads());
-        write_json(&dir.join("final.json"), &Final { params: policy.num_params(), latency_ms, alone: true, cpu })?;
+        let f = Final::measure(&policy, eval_cfg.eval.num_inference_steps, true)?;
+        eprintln!("{}: {:.1} ms per chunk (batch 1, {} thread(s))", r.name, f.latency_ms, tch::get_num_threads());
+        write_json(&dir.join("final.json"), &f)?;
     }
     summarize(plan, out, overrides)
 }
@@ -505,6 +508,8 @@ fn read_points(dir: &Path) -> anyhow::Result<Vec<Point>> {
 /// Reads every run folder of the plan and writes `OUT/summary.{json,md}` and `OUT/curves.png`.
 pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Result<Vec<Cell>> {
     let mut cells = Vec::new();
+    // Each row's latest evaluation of its first started seed: (label, evaluation folder).
+    let mut latest = Vec::new();
     for r in &plan.rows {
         let cfg = plan.run_config(r, r.seeds[0], overrides)?;
         let per_seed: Vec<(u64, Vec<Point>)> = r.seeds.iter().map(|&s| Ok((s, read_points(&run_dir(out, r, s))?))).collect::<anyhow::Result<_>>()?;
@@ -518,6 +523,7 @@ pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Resul
         let last_mean = |p: &[Point], f: fn(&Point) -> f64| mean(&p[p.len().saturating_sub(last)..].iter().map(f).collect::<Vec<_>>());
         let (first_seed, first) = (started[0].0, &started[0].1);
         let final_point = first.last().context("no points")?;
+        latest.push((format!("{} @ {}", r.name, final_point.step), point_dir(&run_dir(out, r, first_seed), final_point.step)));
         // Size and latency once the first seed's run is finished (NaN before).
         let fin: Option<Final> = std::fs::read_to_string(run_dir(out, r, first_seed).join("final.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
         let (params, latency_ms, latency_alone) = fin.map_or((0, f64::NAN, false), |f| (f.params, f.latency_ms, f.alone));
@@ -554,26 +560,22 @@ pub fn summarize(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Resul
     curves(&out.join("curves.png"), plan, &cells)?;
     // A picture that cannot be drawn (say, the demonstrations' file moved) must not stop the
     // table: it is reported and the summary stands.
-    if let Err(e) = eef_paths_picture(plan, out, overrides) {
+    if let Err(e) = eef_paths_picture(plan, out, overrides, &latest) {
         tracing::warn!("{}: no end-effector picture: {e:#}", out.display());
     }
     Ok(cells)
 }
 
 /// On a robomimic plan: `OUT/eef_paths.png`, the demonstrations' end-effector paths under the
-/// first 10 rollouts of each row's latest evaluation (its first seed), once one has them.
-fn eef_paths_picture(plan: &Plan, out: &Path, overrides: &[String]) -> anyhow::Result<()> {
+/// first 10 rollouts of each row's `latest` evaluation (label, folder), once one has them.
+fn eef_paths_picture(plan: &Plan, out: &Path, overrides: &[String], latest: &[(String, PathBuf)]) -> anyhow::Result<()> {
     use crate::eval::eef_paths::{self, EefPaths, FILE};
     let cfg = plan.run_config(&plan.rows[0], plan.rows[0].seeds[0], overrides)?;
     let (Some(task), data) = (&cfg.task.robomimic, Path::new(&cfg.task.dataset)) else { return Ok(()) };
     let mut rows = Vec::new();
-    for r in &plan.rows {
-        let dir = run_dir(out, r, r.seeds[0]);
-        if let Some(p) = read_points(&dir)?.last() {
-            let file = point_dir(&dir, p.step).join(FILE);
-            if file.exists() {
-                rows.push((format!("{} @ {}", r.name, p.step), EefPaths::read(&file)?));
-            }
+    for (label, dir) in latest {
+        if dir.join(FILE).exists() {
+            rows.push((label.clone(), EefPaths::read(dir)?));
         }
     }
     if rows.is_empty() || !data.is_file() {

@@ -193,6 +193,12 @@ impl PolicyConfig {
         c
     }
 
+    /// The longest committed prefix the policy was trained to continue
+    /// (`prefix_conditioning.max_delay`, for the `rtc-trained` execution); 0 without it.
+    pub fn prefix_trained_delay(&self) -> usize {
+        self.prefix_conditioning.as_ref().map_or(0, |pc| pc.max_delay)
+    }
+
     /// The `ibc` model config, with this table's windows.
     pub fn ibc_config(&self) -> IbcConfig {
         let mut c = self.ibc.clone().unwrap_or_default();

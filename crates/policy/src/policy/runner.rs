@@ -239,7 +239,7 @@ impl RecedingHorizon {
                 execution.delay
             );
             if execution.strategy == Strategy::Rtc(GuideMode::Trained) {
-                let trained = policy.cfg.prefix_conditioning.as_ref().map_or(0, |pc| pc.max_delay);
+                let trained = policy.cfg.prefix_trained_delay();
                 anyhow::ensure!(
                     execution.delay <= trained,
                     "--execution rtc-trained --delay-steps {}: the policy was trained to continue prefixes of at most {trained} steps (policy.prefix_conditioning.max_delay{})",
