@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Bounds a cargo target dir that CI reuses across clones: deletes all but the newest build of
 # each test or binary executable in <target>/<profile>/deps (each links libtorch and weighs
-# ~0.5 GB in debug; older builds of the same test otherwise pile up), and the incremental caches.
+# ~0.1 GB in debug; older builds of the same test otherwise pile up), and the incremental caches.
 # Usage: scripts/prune-target.sh TARGET_DIR
 set -euo pipefail
 target="${1:?usage: prune-target.sh TARGET_DIR}"
@@ -21,10 +21,10 @@ done
 find "$target" -path '*/deps/*' -name '*.rcgu.o' -delete 2>/dev/null || true
 rm -rf "$target"/*/incremental
 # A build from a clone at another path relinks every test binary (the packages' hashes include
-# their path) before the old ones can go, so it needs room for two sets (~25 GB in debug): with
-# less than 40 GB free, the remaining executables go too (they are relinked when next needed; a
+# their path) before the old ones can go, so it needs room for two sets (~8 GB in debug): with
+# less than 20 GB free, the remaining executables go too (they are relinked when next needed; a
 # full disk made the linker die with SIGBUS mid-build).
 free_kb=$(df -Pk "$target" | awk 'NR == 2 {print $4}')
-if [ "${free_kb:-0}" -lt $((40 * 1024 * 1024)) ]; then
+if [ "${free_kb:-0}" -lt $((20 * 1024 * 1024)) ]; then
   find "$target" -maxdepth 3 -path '*/deps/*' -type f -perm -u+x ! -name '*.*' -delete 2>/dev/null || true
 fi
