@@ -5,6 +5,16 @@
 # Usage: scripts/prune-target.sh TARGET_DIR
 set -euo pipefail
 target="${1:?usage: prune-target.sh TARGET_DIR}"
+# A change to Cargo.toml's [profile.*] sections rebuilds every artifact under new hashes and leaves
+# the old ones behind (cutting debug info once left ~35 GB of stale debug artifacts on a disk that
+# then filled mid-link): the profiles' text is keyed beside the target dir, and when the key
+# differs (or is missing) the profiles' dirs are emptied before the build.
+key=$(awk '/^\[/ {p = /^\[profile/} p' "$(dirname "${BASH_SOURCE[0]}")/../Cargo.toml" | sha256sum | cut -c1-16)
+if [ "$(cat "$target/.profiles-key" 2>/dev/null)" != "$key" ]; then
+  echo "prune-target: Cargo.toml's profiles changed (key $key); emptying $target/{debug,release}"
+  rm -rf "$target/debug" "$target/release"
+  echo "$key" > "$target/.profiles-key"
+fi
 for deps in "$target"/*/deps; do
   [ -d "$deps" ] || continue
   # Executables named NAME-HASH (no extension), newest first; keep the first of each NAME.
