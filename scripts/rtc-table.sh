@@ -12,7 +12,8 @@
 #                                  checkpoint of the paper-protocol run (runs/rtc/dpc-seed42-step12000.safetensors), then cm-1 and cm-3 on
 #                                  the student once it has finished; table in runs/rtc/grid
 #
-#   scripts/rtc-table.sh trained   training-time prefix conditioning: pusht-dp-cpu for 8000 steps
+#   scripts/rtc-table.sh trained   training-time prefix conditioning: the grid's DP-C checkpoint
+#                                  fine-tuned (train.init_weights) for 3000 steps of pusht-dp-cpu
 #                                  with policy.prefix_conditioning (max_delay 4, probability 0.5)
 #                                  into runs/rtc/dp-prefix, then its grid (sync, async,
 #                                  rtc-inpaint, rtc-trained; DDIM-10 and DDPM-100) in
@@ -59,7 +60,8 @@ grid() {
 }
 trained() {
   if [ ! -f runs/rtc/dp-prefix/eval/eval.json ]; then
-    nice -n 10 "$bin" train --preset pusht-dp-cpu --out runs/rtc/dp-prefix --resume --eval --set train.steps=8000 $S \
+    nice -n 10 "$bin" train --preset pusht-dp-cpu --out runs/rtc/dp-prefix --resume --eval --set train.steps=3000 $S \
+      --set 'train.init_weights="runs/rtc/dpc-seed42-step12000.safetensors"' \
       --set 'policy.prefix_conditioning={ max_delay = 4, probability = 0.5 }'
   fi
   nice -n 10 "$bin" bench execution --checkpoint runs/rtc/dp-prefix/checkpoints/latest.safetensors --samplers ddim-10,ddpm-100 \

@@ -225,6 +225,12 @@ pub struct TrainingConfig {
     /// Episodes of each in-loop evaluation (0 = `eval.episodes`), with `eval`'s seeds and steps.
     #[serde(default)]
     pub eval_episodes: usize,
+    /// Fine-tuning: start from this diffpolicy checkpoint's weights (its EMA copy when it has
+    /// one) instead of a fresh initialization. The architecture must be the same (every tensor
+    /// by name and shape); the optimizer, learning-rate schedule, EMA and step count start
+    /// afresh, and the normalizer is fitted on this run's data as usual.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_weights: Option<std::path::PathBuf>,
 }
 
 /// Closed-loop evaluation.

@@ -140,3 +140,35 @@ fn dataset_with_no_episodes_is_an_error() {
     let msg = train(&cfg, &data, dir.path(), &quiet(false, None)).unwrap_err().to_string();
     assert!(msg.contains("no episodes"), "{msg}");
 }
+
+#[test]
+fn init_weights_fine_tunes_from_a_checkpoint_of_the_same_architecture() {
+    use diffpolicy::policy::checkpoint::model_weights;
+    let cfg = tiny();
+    let data = demo_episodes(&cfg.task.obstacle, cfg.task.n_demos, cfg.task.demo_seed);
+    let dir = tempfile::tempdir().unwrap();
+    let base = train(&cfg, &data, &dir.path().join("base"), &quiet(false, None)).unwrap();
+    // One step at learning rate 0 from the base's weights: the run holds the base's EMA weights
+    // exactly, live and EMA, at step 1 of its own count.
+    let init = format!("train.init_weights={:?}", base.checkpoint.display().to_string());
+    let ft = cfg.clone().with_overrides(&["train.steps=1".into(), "train.lr=0".into(), init.clone()]).unwrap();
+    let out = train(&ft, &data, &dir.path().join("fine-tuned"), &quiet(false, None)).unwrap();
+    assert_eq!(out.step, 1);
+    let (b, f) = (Checkpoint::load(&base.checkpoint).unwrap(), Checkpoint::load(&out.checkpoint).unwrap());
+    let want = model_weights(&b, true);
+    for got in [model_weights(&f, false), model_weights(&f, true)] {
+        assert_eq!(got.keys().collect::<Vec<_>>(), want.keys().collect::<Vec<_>>());
+        for (k, t) in &got {
+            assert!(t.equal(&want[k]), "{k} is not the base checkpoint's EMA weight");
+        }
+    }
+    // Without it the same run starts elsewhere (the check above can fail).
+    let fresh = train(&cfg.clone().with_overrides(&["train.steps=1".into(), "train.lr=0".into()]).unwrap(), &data, &dir.path().join("fresh"), &quiet(false, None)).unwrap();
+    let fresh = model_weights(&Checkpoint::load(&fresh.checkpoint).unwrap(), false);
+    assert!(fresh.iter().any(|(k, t)| !t.equal(&want[k])));
+    // Another architecture is refused, naming the key and the file.
+    let wrong = cfg.with_overrides(&["train.steps=1".into(), "policy.unet.down_dims=[8, 16]".into(), init]).unwrap();
+    let err = format!("{:#}", train(&wrong, &data, &dir.path().join("wrong"), &quiet(false, None)).unwrap_err());
+    assert!(err.contains("train.init_weights") && err.contains("base"), "{err}");
+    assert!(!dir.path().join("wrong/checkpoints/latest.safetensors").exists(), "a refused run writes no checkpoint");
+}

@@ -64,6 +64,19 @@ pub fn step_seed(seed: u64, step: usize) -> u64 {
     z ^ (z >> 31)
 }
 
+/// Fine-tuning (`train.init_weights`): `policy`'s weights from the checkpoint at `path`, its EMA
+/// copy when it has one; every tensor must match by name and shape.
+fn init_weights(policy: &mut Policy, path: &Path) -> anyhow::Result<()> {
+    use crate::policy::checkpoint::{model_weights, read_header, Checkpoint};
+    let ck = Checkpoint::load(path).with_context(|| format!("train.init_weights = {}", path.display()))?;
+    let header = read_header(&ck, path)?;
+    let weights = model_weights(&ck, header.use_ema);
+    crate::nn::state_dict::load_into(policy.vs_mut(), &weights, "")
+        .with_context(|| format!("train.init_weights = {}: its weights do not fit this run's policy (the same architecture is needed)", path.display()))?;
+    tracing::info!("initialized from {} ({} weights)", path.display(), if header.use_ema { "EMA" } else { "live" });
+    Ok(())
+}
+
 /// Trains `cfg.policy` on `data`, writing into `run_dir`.
 ///
 /// libtorch's random generator is process-global, so concurrent runs in one process would
@@ -126,7 +139,10 @@ pub fn train(cfg: &RunConfig, data: &EpisodeData, run_dir: &Path, opts: &TrainOp
     policy.set_training(true);
     let resuming = opts.resume && ckpt_path.exists();
     if !resuming {
-        policy.load_pretrained()?; // a pretrained image backbone, when configured
+        match &tc.init_weights {
+            Some(init) => init_weights(&mut policy, init)?,
+            None => policy.load_pretrained()?, // a pretrained image backbone, when configured
+        }
     }
     policy.attach_teacher(!resuming)?; // consistency distillation only
     dp.broadcast_from_main(&sorted_variables(policy.vs()))?;
